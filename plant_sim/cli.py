@@ -1,0 +1,22 @@
+"""``plant-sim``: build tube models (and, with the SIL issue, serve the plant over Zenoh)."""
+
+from __future__ import annotations
+
+import argparse
+
+from .commands import add_model_commands, run_cli
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="plant-sim", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    add_model_commands(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

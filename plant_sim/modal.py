@@ -1,0 +1,140 @@
+"""The modal model of eq. (10)–(11): what every other part of the project reads.
+
+``x_k'' + 2 zeta_k omega_k x_k' + omega_k^2 x_k = b_k^T u``, ``w = C x``, with M-normalised
+modes, inputs ``u = (u_x, u_y)`` in V and outputs ``w = (w_x, w_y)`` in m.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .schema import ConfigError
+
+AXES = ("x", "y")
+AXIS_TAGS = ("x", "y", "xy", "-")
+
+
+@dataclass
+class ModalModel:
+    omega_rad_s: np.ndarray  # (n,)
+    b: np.ndarray  # (n, 2) modal input gains, columns u_x, u_y
+    c: np.ndarray  # (2, n) modal output gains, rows w_x, w_y
+    zeta: np.ndarray  # (n,)
+    axis: tuple[str, ...]  # (n,) which input excites each mode: x, y, xy or -
+    static_gain_fe: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        validate_arrays(self, "model")
+
+    @property
+    def n_modes(self) -> int:
+        return self.omega_rad_s.size
+
+    @property
+    def f_hz(self) -> np.ndarray:
+        return self.omega_rad_s / (2 * np.pi)
+
+    def static_gain(self) -> np.ndarray:
+        """(2, 2) static gain of the truncated model, ``C diag(1/omega^2) b`` (m/V)."""
+        return (self.c / self.omega_rad_s**2) @ self.b
+
+    def frf(self, f_hz: np.ndarray) -> np.ndarray:
+        """(len(f), 2, 2) complex frequency response ``w/u`` at frequencies ``f_hz``."""
+        w = 2 * np.pi * np.asarray(f_hz, float)[:, None]
+        den = self.omega_rad_s**2 - w**2 + 2j * self.zeta * self.omega_rad_s * w  # (F, n)
+        return np.einsum("in,fn,nj->fij", self.c, 1.0 / den, self.b)
+
+    def with_damping(self, zeta: float | np.ndarray) -> ModalModel:
+        z = np.broadcast_to(np.asarray(zeta, float), self.omega_rad_s.shape).copy()
+        return ModalModel(self.omega_rad_s, self.b, self.c, z, self.axis,
+                          self.static_gain_fe, dict(self.meta))
+
+    def modes_of(self, axis: str) -> np.ndarray:
+        """Indices (ascending frequency) of the modes tagged with ``axis``."""
+        return np.array([k for k, a in enumerate(self.axis) if a == axis], dtype=int)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the model as ``.npz`` atomically (temp file + rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {
+            "omega_rad_s": self.omega_rad_s,
+            "b": self.b,
+            "c": self.c,
+            "zeta": self.zeta,
+            "axis": np.array(self.axis, dtype="U2"),
+            "f_hz": self.f_hz,
+            "static_gain_fe": self.static_gain_fe,
+            "meta": np.array(json.dumps(self.meta, sort_keys=True)),
+        }
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                np.savez(fh, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        return path
+
+
+def validate_arrays(m: ModalModel, where: str) -> None:
+    """Check shapes and values; errors name the array."""
+    om = np.asarray(m.omega_rad_s, float)
+    n = om.size
+    if om.ndim != 1 or n == 0:
+        raise ConfigError(f"{where}.omega_rad_s", f"must be a non-empty 1-D array, got shape {om.shape}")
+    if not np.all(np.isfinite(om)) or np.any(om <= 0):
+        raise ConfigError(f"{where}.omega_rad_s", "all natural frequencies must be finite and > 0")
+    if np.any(np.diff(om) < 0):
+        raise ConfigError(f"{where}.omega_rad_s", "modes must be sorted by ascending frequency")
+    for name, shape in (("b", (n, 2)), ("c", (2, n)), ("zeta", (n,))):
+        a = np.asarray(getattr(m, name), float)
+        if a.shape != shape:
+            raise ConfigError(f"{where}.{name}", f"must have shape {shape}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ConfigError(f"{where}.{name}", "contains NaN or inf")
+    if np.any(np.asarray(m.zeta) < 0) or np.any(np.asarray(m.zeta) >= 1):
+        raise ConfigError(f"{where}.zeta", "damping ratios must be in [0, 1)")
+    if len(m.axis) != n or any(a not in AXIS_TAGS for a in m.axis):
+        raise ConfigError(f"{where}.axis", f"must list {n} tags from {AXIS_TAGS}, got {list(m.axis)}")
+    m.omega_rad_s = om
+    m.b, m.c, m.zeta = (np.asarray(a, float) for a in (m.b, m.c, m.zeta))
+    m.axis = tuple(str(a) for a in m.axis)
+
+
+def load_model(path: str | Path) -> ModalModel:
+    """Read a ``.npz`` model file; a broken or incomplete file names what is wrong."""
+    path = Path(path)
+    where = str(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except FileNotFoundError as exc:
+        raise ConfigError(where, "model file not found") from exc
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ConfigError(where, f"not a readable .npz model file: {exc}") from exc
+    for key in ("omega_rad_s", "b", "c", "zeta", "axis"):
+        if key not in data:
+            raise ConfigError(f"{where}:{key}", "array missing from model file")
+    meta: dict[str, Any] = {}
+    if "meta" in data:
+        try:
+            meta = json.loads(str(data["meta"]))
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{where}:meta", f"not valid JSON: {exc}") from exc
+    gain = data.get("static_gain_fe", np.full((2, 2), np.nan))
+    try:
+        return ModalModel(data["omega_rad_s"], data["b"], data["c"], data["zeta"],
+                          tuple(data["axis"].tolist()), np.asarray(gain, float), meta)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}:{exc.field.split('.', 1)[-1]}", exc.reason) from exc

@@ -1,0 +1,129 @@
+"""Small helpers to validate nested config mappings with errors that name the field.
+
+Every config, job message and model file in the project is checked with these, so a bad
+value always fails with the dotted path of the key (``tube.wall``) and the reason.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Mapping
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A config or message value is missing, unknown or out of range.
+
+    Attributes
+    ----------
+    field : str
+        Dotted path of the offending key, e.g. ``"tube.wall"``.
+    reason : str
+        Why it was rejected, for a person.
+    """
+
+    def __init__(self, field: str, reason: str):
+        self.field = field
+        self.reason = reason
+        super().__init__(f"{field}: {reason}")
+
+
+def join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
+def mapping(value: Any, field: str) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ConfigError(field or "<root>", f"must be a mapping, got {type(value).__name__}")
+    return value
+
+
+def check_keys(value: Mapping[str, Any], field: str, required: set[str], optional: set[str]) -> None:
+    """Reject unknown keys and report missing required ones."""
+    for key in value:
+        if not isinstance(key, str) or key not in required | optional:
+            allowed = ", ".join(sorted(required | optional))
+            raise ConfigError(join(field, str(key)), f"unknown key (allowed: {allowed})")
+    for key in sorted(required):
+        if key not in value:
+            raise ConfigError(join(field, key), "required key is missing")
+
+
+def number(
+    value: Any,
+    field: str,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> float:
+    """A finite real number within optional bounds (closed unless ``*_open``)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(field, f"must be a number, got {type(value).__name__} {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ConfigError(field, f"must be finite, got {x}")
+    if lo is not None and (x < lo or (lo_open and x == lo)):
+        raise ConfigError(field, f"must be {'>' if lo_open else '>='} {lo:g}, got {x:g}")
+    if hi is not None and (x > hi or (hi_open and x == hi)):
+        raise ConfigError(field, f"must be {'<' if hi_open else '<='} {hi:g}, got {x:g}")
+    return x
+
+
+def positive(value: Any, field: str) -> float:
+    return number(value, field, lo=0.0, lo_open=True)
+
+
+def integer(value: Any, field: str, *, lo: int | None = None, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise ConfigError(field, f"must be an integer, got {type(value).__name__} {value!r}")
+    if lo is not None and value < lo:
+        raise ConfigError(field, f"must be >= {lo}, got {value}")
+    if hi is not None and value > hi:
+        raise ConfigError(field, f"must be <= {hi}, got {value}")
+    return int(value)
+
+
+def vector(value: Any, field: str, n: int) -> tuple[float, ...]:
+    if isinstance(value, str | bytes) or not hasattr(value, "__len__") or len(value) != n:
+        raise ConfigError(field, f"must be a list of {n} numbers, got {value!r}")
+    return tuple(number(v, f"{field}[{i}]") for i, v in enumerate(value))
+
+
+def choice(value: Any, field: str, options: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in options:
+        raise ConfigError(field, f"must be one of {', '.join(options)}, got {value!r}")
+    return value
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that reads ``1e10`` and ``12.72e10`` as floats (YAML 1.2), not strings."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+        |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+        |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+        |[-+]?\.(?:inf|Inf|INF)
+        |\.(?:nan|NaN|NAN))$""",
+        re.X,
+    ),
+    list("-+0123456789."),
+)
+
+
+def load_yaml(text: str, what: str) -> Any:
+    """Parse YAML text; a syntax error becomes a :class:`ConfigError` naming ``what``."""
+    try:
+        return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        raise ConfigError(what, f"not valid YAML: {exc}") from exc

@@ -1,0 +1,3 @@
+"""scanctl: controller runtime for piezoelectric tube scanners."""
+
+__version__ = "0.1.0"

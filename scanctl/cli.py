@@ -1,0 +1,22 @@
+"""``scanctl``: the command line of the controller runtime."""
+
+from __future__ import annotations
+
+import argparse
+
+from plant_sim.commands import add_model_commands, run_cli
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="scanctl", description="Controller runtime for piezo tube scanners")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    add_model_commands(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli(parser(), argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
