@@ -1,0 +1,18 @@
+# The raster of paper §4.2: 250 Hz triangle on y (one line every 2 ms), an x step at each
+# reversal, 20 µm × 20 µm, 16 lines, 0.5 ms transitions, 2DOF control at 50 kHz.
+scan:
+  range: [20.0e-6, 20.0e-6]   # m, full range x (slow, staircase) and y (fast, triangle)
+  center: [0.0, 0.0]          # m
+  lines: 16
+  fast_axis_hz: 250
+  transition_s: 0.5e-3
+control:
+  mode: 2dof
+  rate_hz: 50000
+planner:
+  modes: 3
+  # Gevrey step of eq. (14). σ = 1.5 rather than the default 1.0: at 0.5 ms = 25 samples the
+  # plan is sampling-limited, and on the 12-mode design model (exact ZOH) σ = 1 leaves a
+  # residual of 2.5e-3 of each x step (aliases of the 50 kHz ZOH, the 25 kHz mode left out),
+  # σ = 1.5 leaves 1.7e-4 for a 14 % higher peak voltage (σ = 2: 3.7e-4 and +61 %).
+  sigma: 1.5
