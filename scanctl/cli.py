@@ -6,11 +6,16 @@ import argparse
 
 from plant_sim.commands import add_model_commands, run_cli
 
+from .plan_cmd import add_plan_command
+from .run_cmd import add_run_command
+
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="scanctl", description="Controller runtime for piezo tube scanners")
     sub = p.add_subparsers(dest="cmd", required=True)
     add_model_commands(sub)
+    add_plan_command(sub)
+    add_run_command(sub)
     return p
 
 

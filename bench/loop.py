@@ -1,0 +1,143 @@
+"""Benchmark of the control runtime; prints one JSON object.
+
+(a) lockstep ticks/s through the full runtime (in-process plant, PI + damping, recording)
+    against a bare loop doing the same arithmetic with no runtime objects, in the same run;
+(b) realtime pacing at 10 kHz and 20 kHz (lateness percentiles, overruns) against a bare
+    sleep-then-spin loop to the same deadlines: what the machine allows vs what the runtime adds;
+(c) lockstep ticks/s with Rerun telemetry to an .rrd file vs without.
+"""
+
+from __future__ import annotations
+
+import gc
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from drivers.sim import ModalPlant, SimDriver  # noqa: E402
+from plant_sim.cache import model_from  # noqa: E402
+from scanctl.control import PPF, ControllerSettings  # noqa: E402
+from scanctl.loop import ControlLoop, LoopSettings  # noqa: E402
+
+TS = 2e-5
+
+
+def controller(G0: float) -> ControllerSettings:
+    return ControllerSettings(kp=0.01 / G0, ki=50 / G0, damping="ppf",
+                              ppf=PPF(gain=0.3 / G0, freq_hz=850, zeta=0.3))
+
+
+def tables(n: int) -> tuple[np.ndarray, np.ndarray]:
+    t = np.arange(n) * TS
+    u = np.stack([np.sin(2 * np.pi * 50 * t), np.cos(2 * np.pi * 50 * t)], 1)
+    return u, u * 1.9e-7
+
+
+def runtime_rate(model, n: int, clock: str = "lockstep", rate_hz: float = 1 / TS,
+                 telemetry=None) -> tuple[float, np.ndarray, int]:
+    Ts = 1.0 / rate_hz
+    u, r = tables(n)
+    G0 = model.static_gain()[0, 0]
+    loop = ControlLoop(SimDriver(model, Ts, 150.0), Ts, u, r, True, controller(G0),
+                       LoopSettings(clock=clock, ramp_s=0.0))
+    loop.arm()
+    if telemetry is not None:
+        telemetry.start(loop, None)
+    out = loop.run()
+    if telemetry is not None:
+        telemetry.stop()
+    return out.ticks / out.elapsed_s, loop.rec.lateness[: out.ticks].copy(), out.overruns
+
+
+def bare_rate(model, n: int) -> float:
+    """The same per-tick arithmetic as the runtime, written as one plain loop."""
+    p = ModalPlant(model, TS)
+    A, B, C = p.A, p.B, p.C
+    s, tmp, uv, wv = np.zeros(A.shape[0]), np.zeros(A.shape[0]), np.zeros(2), np.zeros(2)
+    u, r = tables(n)
+    ul, rl = u.tolist(), r.tolist()
+    G0 = model.static_gain()[0, 0]
+    kp, ki_ts = 0.01 / G0, 50 / G0 * TS
+    ix = iy = 0.0
+    rec = np.zeros((n, 2))
+    gc.disable()
+    t0 = time.perf_counter()
+    for k in range(n):
+        np.dot(C, s, out=wv)
+        wx, wy = float(wv[0]), float(wv[1])
+        ex, ey = rl[k][0] - wx, rl[k][1] - wy
+        ix += ki_ts * ex
+        iy += ki_ts * ey
+        uv[0], uv[1] = ul[k][0] + kp * ex + ix, ul[k][1] + kp * ey + iy
+        np.dot(A, s, out=tmp)
+        np.dot(B, uv, out=s)
+        s += tmp
+        rec[k, 0], rec[k, 1] = wx, wy
+    dt = time.perf_counter() - t0
+    gc.enable()
+    return n / dt
+
+
+def bare_pacing(rate_hz: float, seconds: float, spin_s: float = 200e-6) -> tuple[np.ndarray, int]:
+    Ts = 1.0 / rate_hz
+    n = int(seconds * rate_hz)
+    late = np.zeros(n)
+    perf, sleep = time.perf_counter, time.sleep
+    t0 = perf()
+    for k in range(n):
+        deadline = t0 + k * Ts
+        now = perf()
+        if deadline - now > spin_s:
+            sleep(deadline - now - spin_s)
+        while perf() < deadline:
+            pass
+        late[k] = perf() - deadline
+    return late, int(np.sum(late > Ts))
+
+
+def pct(late: np.ndarray) -> dict:
+    us = late * 1e6
+    return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)),
+            "p99.9": float(np.percentile(us, 99.9)), "max": float(us.max())}
+
+
+def main() -> None:
+    os.environ.setdefault("SCANCTL_CACHE", tempfile.mkdtemp(prefix="loop-bench-"))
+    model = model_from(ROOT / "configs" / "tube-test.yaml")
+    n = 200_000
+    bare = bare_rate(model, n)
+    rt, _, _ = runtime_rate(model, n)
+    out: dict = {"lockstep": {"ticks": n, "runtime_ticks_per_s": rt, "bare_ticks_per_s": bare,
+                              "ratio_runtime_over_bare": rt / bare}}
+    pacing = {}
+    for rate in (10_000, 20_000):
+        seconds = 5.0
+        _, late, over = runtime_rate(model, int(seconds * rate), "realtime", rate)
+        bl, bover = bare_pacing(rate, seconds)
+        pacing[f"{rate // 1000}kHz"] = {
+            "ticks": late.size, "runtime_lateness_us": pct(late), "runtime_overruns": over,
+            "runtime_overrun_fraction": over / late.size,
+            "bare_lateness_us": pct(bl), "bare_overruns": bover,
+        }
+    out["realtime"] = pacing
+    from scanctl.telemetry import RerunTelemetry
+
+    with tempfile.TemporaryDirectory() as d:
+        tel = RerunTelemetry(Path(d) / "bench.rrd")
+        with_tel, _, _ = runtime_rate(model, n, telemetry=tel)
+        size = (Path(d) / "bench.rrd").stat().st_size
+    out["telemetry"] = {"ticks_per_s_off": rt, "ticks_per_s_on": with_tel,
+                        "cost_fraction": 1 - with_tel / rt, "rrd_bytes": size}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

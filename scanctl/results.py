@@ -1,0 +1,54 @@
+"""Results of a run: the per-tick channels (npz) and the metrics (JSON), written atomically."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def atomic_write_bytes(path: Path, write) -> Path:
+    """Write through a temp file in the same directory and rename: no half files on a crash."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            write(fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
+    return atomic_write_bytes(path, lambda fh: np.savez(fh, **arrays))
+
+
+def save_json(path: Path, obj: dict[str, Any]) -> Path:
+    return atomic_write_bytes(path, lambda fh: fh.write(json.dumps(obj, indent=2).encode()))
+
+
+def tracking_metrics(w: np.ndarray, w_des: np.ndarray, active: np.ndarray) -> dict[str, Any]:
+    """RMS and max error against the desired raster over the active (pixel) samples."""
+    n = min(len(w), len(active))
+    act = active[:n]
+    e = (w_des[:n] - w[:n])[act]
+    if e.size == 0:
+        nan = {"x": None, "y": None}
+        return {"rms_error_m": nan, "max_error_m": nan}
+    rms = np.sqrt(np.mean(e**2, axis=0))
+    mx = np.max(np.abs(e), axis=0)
+    return {"rms_error_m": {"x": float(rms[0]), "y": float(rms[1])},
+            "max_error_m": {"x": float(mx[0]), "y": float(mx[1])}}
+
+
+def rms_xy(a: np.ndarray) -> dict[str, float]:
+    r = np.sqrt(np.mean(a**2, axis=0)) if len(a) else np.zeros(2)
+    return {"x": float(r[0]), "y": float(r[1])}

@@ -1,0 +1,201 @@
+"""Run one scan job: plan (design model) → check the loop → run against a driver → results.
+
+This is what ``scanctl run`` and the daemon call; it never lets the planner see the plant.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from drivers.base import Driver
+from drivers.sim import DacSettings, SensorSettings, SimDriver
+from plant_sim.cache import model_from
+from plant_sim.modal import ModalModel
+from plant_sim.schema import ConfigError, check_keys, integer, mapping, number
+
+from .control import ControllerSettings, parse_controller
+from .job import Job
+from .loop import ControlLoop, LoopSettings, RunOutcome, parse_loop
+from .planner import plan
+from .results import rms_xy, save_json, save_npz, tracking_metrics
+from .scanner import ScannerConfig
+from .stability import require_stable
+
+Say = Callable[[str], None]
+
+
+def parse_sensor(raw) -> SensorSettings:
+    if raw is None:
+        return SensorSettings()
+    raw = mapping(raw, "sensor")
+    check_keys(raw, "sensor", set(), {"noise_m", "adc_bits", "adc_range_m", "seed"})
+    d = SensorSettings()
+    return SensorSettings(
+        noise_m=number(raw.get("noise_m", d.noise_m), "sensor.noise_m", lo=0.0),
+        adc_bits=integer(raw.get("adc_bits", d.adc_bits), "sensor.adc_bits", lo=0, hi=32),
+        adc_range_m=number(raw.get("adc_range_m", d.adc_range_m), "sensor.adc_range_m", lo=0.0, lo_open=True),
+        seed=integer(raw.get("seed", d.seed), "sensor.seed", lo=0),
+    )
+
+
+def parse_dac(raw) -> DacSettings:
+    if raw is None:
+        return DacSettings()
+    raw = mapping(raw, "dac")
+    check_keys(raw, "dac", set(), {"bits", "amp_gain"})
+    d = DacSettings()
+    return DacSettings(
+        bits=integer(raw.get("bits", d.bits), "dac.bits", lo=0, hi=32),
+        amp_gain=number(raw.get("amp_gain", d.amp_gain), "dac.amp_gain", lo=0.0, lo_open=True),
+    )
+
+
+@dataclass
+class RunSetup:
+    """Everything a run needs, validated before any voltage is written."""
+
+    job: Job
+    scanner: ScannerConfig
+    design: ModalModel
+    controller: ControllerSettings
+    loop: LoopSettings
+    sensor: SensorSettings
+    dac: DacSettings
+
+
+def setup(job: Job, scanner: ScannerConfig, clock: str | None = None) -> RunSetup:
+    sec = scanner.sections
+    loop = parse_loop(sec.get("loop"))
+    if clock is not None:
+        loop = LoopSettings(**{**loop.__dict__, "clock": clock})
+    return RunSetup(job, scanner, model_from(scanner.design_model_path),
+                    parse_controller(sec.get("controller")), loop,
+                    parse_sensor(sec.get("sensor")), parse_dac(sec.get("dac")))
+
+
+def mode_tables(table, mode: str) -> tuple[np.ndarray, np.ndarray, bool]:
+    """(u_ff, reference, feedback on) that the loop plays for each of the paper's four cases."""
+    if mode == "uncompensated":
+        return table.u_unc, table.w_des, False
+    if mode == "feedforward":
+        return table.u_ff, table.w_ref, False
+    if mode == "feedback":
+        return np.zeros_like(table.u_ff), table.w_des, True
+    return table.u_ff, table.w_ref, True
+
+
+def sim_driver(s: RunSetup, Ts: float) -> SimDriver:
+    if s.scanner.plant_model_path is None:
+        raise ConfigError("scanner.plant_model", "the sim backend needs a plant model")
+    plant = model_from(s.scanner.plant_model_path)
+    return SimDriver(plant, Ts, s.scanner.limit_v, s.sensor, s.dac)
+
+
+def run_job(
+    s: RunSetup,
+    driver_factory: Callable[[RunSetup, float], Driver] = sim_driver,
+    results_dir: Path | None = None,
+    telemetry=None,
+    say: Say | None = None,
+    on_loop: Callable[[ControlLoop], None] | None = None,
+) -> dict[str, Any]:
+    """Plan, check, run and record one job; returns the metrics (also saved as JSON)."""
+    say = say or (lambda _m: None)
+    job = s.job
+    mode = job.control.mode
+    Ts = 1.0 / job.control.rate_hz
+    t0 = time.perf_counter()
+    table = plan(job, s.scanner, s.design)
+    plan_s = time.perf_counter() - t0
+    say(f"planned {table.t.size} samples ({table.t.size * Ts:.4f} s) in {plan_s:.2f} s")
+    u_ff, ref, feedback = mode_tables(table, mode)
+    chk = None
+    if feedback:
+        chk = require_stable(s.design, s.controller, Ts)
+        say(f"closed loop stable: spectral radius {chk.spectral_radius:.6f}, "
+            f"first mode damped to {chk.first_mode_damping:.3f}")
+    driver = driver_factory(s, Ts)
+    loop = ControlLoop(driver, Ts, u_ff, ref, feedback, s.controller, s.loop)
+    loop.arm()
+    if on_loop:
+        on_loop(loop)
+    if telemetry is not None:
+        telemetry.start(loop, table)
+
+    last = [time.perf_counter()]
+
+    def progress(n: int, N: int) -> None:  # at most twice a second, off the hot path
+        now = time.perf_counter()
+        if now - last[0] >= 0.5:
+            last[0] = now
+            say(f"running: {100 * n // N:3d} % ({n}/{N} ticks)")
+
+    try:
+        outcome = loop.run(progress)
+    finally:
+        if telemetry is not None:
+            telemetry.stop()
+    rec = loop.rec.trimmed()
+    metrics = summarise(s, table, rec, outcome, plan_s, chk)
+    if results_dir is not None:
+        results_dir = Path(results_dir)
+        table.save(results_dir / "table.npz")
+        arrays = dict(rec)
+        arrays["w_des"] = table.w_des[: outcome.ticks]
+        arrays["active"] = table.active[: outcome.ticks]
+        arrays["line"] = table.line[: outcome.ticks]
+        save_npz(results_dir / "run.npz", arrays)
+        metrics["result_path"] = str(results_dir)
+        save_json(results_dir / "metrics.json", metrics)
+    return metrics
+
+
+def summarise(s: RunSetup, table, rec: dict[str, np.ndarray], out: RunOutcome, plan_s: float,
+              chk) -> dict[str, Any]:
+    n = out.ticks
+    late = rec["lateness"][:n] * 1e6
+    realtime = s.loop.clock == "realtime"
+
+    def pct(q: float) -> float:
+        return float(np.percentile(late, q)) if realtime and n else 0.0
+
+    m: dict[str, Any] = {
+        "mode": s.job.control.mode,
+        "state": out.state.value,
+        "reason": out.reason,
+        "error": out.error,
+        "clock": s.loop.clock,
+        "rate_hz": s.job.control.rate_hz,
+        "ticks": n,
+        "ticks_planned": int(table.t.size),
+        "ticks_per_s": n / out.elapsed_s if out.elapsed_s > 0 else 0.0,
+        "elapsed_s": out.elapsed_s,
+        "plan_s": plan_s,
+        "overruns": out.overruns,
+        "clamps": out.clamps,
+        "lateness_us": {"p50": pct(50), "p99": pct(99), "max": float(late.max()) if realtime and n else 0.0},
+        "u_ff_rms_v": rms_xy(rec["u_ff"][:n]),
+        "u_fb_rms_v": rms_xy(rec["u_fb"][:n]),
+        "u_peak_v": {"x": float(np.abs(rec["u"][:, 0]).max(initial=0)),
+                     "y": float(np.abs(rec["u"][:, 1]).max(initial=0))},
+        "final_command_v": [float(v) for v in rec["u"][-1]] if len(rec["u"]) else [0.0, 0.0],
+        "job_hash": s.job.hash(),
+        "sched": out.sched,
+        "result_path": None,
+    }
+    if chk is not None:
+        m["loop_check"] = {"spectral_radius": chk.spectral_radius,
+                           "first_mode_damping": chk.first_mode_damping}
+    m.update(tracking_metrics(rec["w"][:n], table.w_des, table.active))
+    return m
+
+
+def stderr_say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)

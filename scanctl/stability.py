@@ -1,0 +1,81 @@
+"""Closed-loop check of the discrete loop before a job runs (paper Fig. 3, DESIGN.md §4).
+
+The closed loop is the design model under ZOH, the controllers of :mod:`scanctl.control`
+on both axes, and the one-sample computational delay; it is stable iff the spectral radius
+of its state matrix is below 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.sim import ModalPlant
+from plant_sim.modal import ModalModel
+from plant_sim.schema import ConfigError
+
+from .control import ControllerSettings, filter_discrete
+
+
+@dataclass
+class LoopCheck:
+    spectral_radius: float
+    stable: bool
+    first_mode_damping: float  # damping ratio of the closed-loop pole nearest the first bending mode
+
+
+def closed_loop_matrix(model: ModalModel, s: ControllerSettings, Ts: float) -> np.ndarray:
+    """State matrix of plant (2n) + per axis [integrator, q, q', delayed output]."""
+    p = ModalPlant(model, Ts)
+    n2 = p.A.shape[0]
+    f, z, c_q, c_qd = s.damping_filter()
+    Af, bf = filter_discrete(f, z, Ts)
+    nc = 4
+    N = n2 + 2 * nc
+    A = np.zeros((N, N))
+    A[:n2, :n2] = p.A
+    for ax in range(2):
+        o = n2 + nc * ax
+        i_int, i_q, i_qd, i_d = o, o + 1, o + 2, o + 3
+        e_row = -p.C[ax]  # e = -w (reference 0), as a row on the plant state
+        A[:n2, i_d] = p.B[:, ax]  # the plant gets the delayed output
+        A[i_int, :n2] = s.ki * Ts * e_row
+        A[i_int, i_int] = 1.0
+        A[i_q, i_q], A[i_q, i_qd] = Af[0]
+        A[i_qd, i_q], A[i_qd, i_qd] = Af[1]
+        A[i_q, :n2] = bf[0] * e_row
+        A[i_qd, :n2] = bf[1] * e_row
+        # next delayed output = (kp + ki Ts) e + integ + c_q q + c_qd q' (the integrator has
+        # already taken this tick's error when the output is formed; q, q' have not)
+        A[i_d, :n2] = (s.kp + s.ki * Ts) * e_row
+        A[i_d, i_int] = 1.0
+        A[i_d, i_q], A[i_d, i_qd] = c_q, c_qd
+    return A
+
+
+def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck:
+    A = closed_loop_matrix(model, s, Ts)
+    if s.ki == 0.0:  # an unused integrator is a pole at 1 outside the loop: leave it out
+        n2 = 2 * model.n_modes
+        keep = np.setdiff1d(np.arange(A.shape[0]), [n2, n2 + 4])
+        A = A[np.ix_(keep, keep)]
+    lam = np.linalg.eigvals(A)
+    rho = float(np.max(np.abs(lam)))
+    lam = lam[np.abs(lam) > 1e-12]  # pure delays sit at z = 0
+    sl = np.log(lam.astype(complex)) / Ts
+    near = sl[np.argmin(np.abs(np.abs(sl) - model.omega_rad_s[0]) + 1e9 * (sl.imag <= 0))]
+    zeta = float(-near.real / abs(near))
+    return LoopCheck(rho, rho < 1.0 - 1e-12, zeta)
+
+
+def require_stable(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck:
+    """Raise a :class:`ConfigError` naming the gains when the discrete loop is unstable."""
+    chk = check_loop(model, s, Ts)
+    if not chk.stable:
+        raise ConfigError(
+            "controller",
+            f"closed loop unstable at {1 / Ts:g} Hz: spectral radius {chk.spectral_radius:.6f} >= 1 "
+            f"(kp {s.kp:g} V/m, ki {s.ki:g} V/(m s), ppf gain {s.ppf.gain:g} V/m)",
+        )
+    return chk

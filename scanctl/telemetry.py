@@ -1,0 +1,159 @@
+"""Rerun telemetry of a run: per-axis time series, the xy raster (paper Fig. 9), loop timing,
+the design model's FRF (Fig. 4), with a default blueprint laid out like Figs. 5–9.
+
+Rows are sent in batches with ``rr.send_columns`` from a background thread that reads the
+loop's preallocated recording up to the tick it has reached, so the cycle never waits on it.
+Units in the viewer are for people: positions in µm, errors in nm, voltages in V.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from plant_sim.modal import ModalModel
+
+TIMELINE = "time"
+SERIES = ("reference", "measured", "error", "u_ff", "u_fb", "u")
+
+
+def blueprint() -> rrb.Blueprint:
+    axis_views = []
+    for ax in ("x", "y"):
+        axis_views.append(rrb.Vertical(
+            rrb.TimeSeriesView(origin=f"/{ax}/position", name=f"{ax}: reference vs measured (µm)"),
+            rrb.TimeSeriesView(origin=f"/{ax}/error", name=f"{ax}: tracking error (nm)"),
+            rrb.TimeSeriesView(origin=f"/{ax}/voltage", name=f"{ax}: u_ff, u_fb, u (V)"),
+            name=f"{ax} axis",
+        ))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            *axis_views,
+            rrb.Vertical(
+                rrb.Spatial2DView(origin="/raster", name="xy raster (µm)"),
+                rrb.Spatial2DView(origin="/frf", name="FRF u_x→w_x, u_x→w_y (dB re 1 m/V)"),
+                rrb.TimeSeriesView(origin="/timing", name="loop timing (µs)"),
+            ),
+            column_shares=[2, 2, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class RerunTelemetry:
+    """Stream a run to a ``.rrd`` file and/or a viewer.
+
+    Parameters
+    ----------
+    rrd : path of the recording to save, or None.
+    viewer : None, ``"spawn"`` (start a viewer) or a gRPC URL of a running viewer.
+    period_s : how often the background thread sends a batch.
+    """
+
+    def __init__(self, rrd: str | Path | None = None, viewer: str | None = None,
+                 period_s: float = 0.1, design: ModalModel | None = None, name: str = "scanctl"):
+        self.rec = rr.RecordingStream(application_id="scanctl", recording_id=None)
+        sinks = []
+        if viewer == "spawn":
+            self.rec.spawn(connect=False, default_blueprint=blueprint())
+            sinks.append(rr.GrpcSink())
+        elif viewer:
+            sinks.append(rr.GrpcSink(viewer))
+        if rrd is not None:
+            Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(rrd)))
+        if not sinks:
+            raise ValueError("telemetry needs an .rrd path or a viewer")
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint())
+        self.period_s = period_s
+        self.design = design
+        self._sent = 0
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.batches = 0
+
+    def start(self, loop, table) -> None:
+        self.loop, self.table = loop, table
+        if self.design is not None:
+            self.log_frf(self.design)
+        self._thread = threading.Thread(target=self._pump, name="rerun-telemetry", daemon=True)
+        self._thread.start()
+
+    def _pump(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.send_up_to(self.loop.rec.n)
+
+    def send_up_to(self, n: int) -> None:
+        lo = self._sent
+        if n <= lo:
+            return
+        rec = self.loop.rec
+        sl = slice(lo, n)
+        times = rr.TimeColumn(TIMELINE, duration=rec.t[sl])
+        for i, ax in enumerate(("x", "y")):
+            ref, w = rec.w_ref[sl, i], rec.w[sl, i]
+            cols = {
+                f"/{ax}/position/reference": ref * 1e6,
+                f"/{ax}/position/measured": w * 1e6,
+                f"/{ax}/error/error": (ref - w) * 1e9,
+                f"/{ax}/voltage/u_ff": rec.u_ff[sl, i],
+                f"/{ax}/voltage/u_fb": rec.u_fb[sl, i],
+                f"/{ax}/voltage/u": rec.u[sl, i],
+            }
+            for path, vals in cols.items():
+                rr.send_columns(path, indexes=[times], columns=rr.Scalars.columns(scalars=vals),
+                                recording=self.rec)
+        rr.send_columns("/timing/lateness_us", indexes=[times],
+                        columns=rr.Scalars.columns(scalars=rec.lateness[sl] * 1e6), recording=self.rec)
+        self._sent = n
+        self.batches += 1
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        self.send_up_to(self.loop.rec.n)
+        self.log_raster()
+        self.rec.flush()
+
+    def log_raster(self) -> None:
+        rec = self.loop.rec
+        n = rec.n
+        step = max(1, n // 20000)  # a path of ≤ 20 k points is plenty on screen
+        ref = rec.w_ref[:n:step] * 1e6
+        meas = rec.w[:n:step] * 1e6
+        # the 2D view's y axis points down: flip y so the raster reads as in Fig. 9
+        flip = np.array([1.0, -1.0])
+        self.rec.log("/raster/reference", rr.LineStrips2D([ref * flip], colors=[[150, 150, 150]], radii=0.02),
+                     static=True)
+        self.rec.log("/raster/measured", rr.LineStrips2D([meas * flip], colors=[[230, 80, 40]], radii=0.02),
+                     static=True)
+
+    def log_frf(self, model: ModalModel) -> None:
+        """Bode magnitude (Fig. 4) as a static 2D plot: x = 100 per decade from 10 Hz, y = dB.
+
+        A time-series view can only plot against the active timeline, so the FRF, whose axis
+        is frequency, is drawn as line strips with labelled decade and 20 dB grid points.
+        """
+        f = np.geomspace(10.0, 20000.0, 400)
+        H = model.frf(f)
+        x = 100 * np.log10(f / 10.0)
+        db = {name: 20 * np.log10(np.maximum(np.abs(H[:, i, j]), 1e-30))
+              for name, (i, j) in {"x_to_x": (0, 0), "x_to_y": (1, 0)}.items()}
+        top = np.ceil(max(v.max() for v in db.values()) / 20) * 20
+        bottom = max(top - 160, np.floor(min(v.min() for v in db.values()) / 20) * 20)
+        colours = {"x_to_x": [70, 140, 230], "x_to_y": [230, 160, 40]}
+        for name, v in db.items():
+            pts = np.stack([x, -np.maximum(v, bottom)], 1)  # y down in 2D views: plot -dB
+            self.rec.log(f"/frf/{name}", rr.LineStrips2D([pts], colors=[colours[name]], radii=0.6,
+                                                          labels=[name.replace("_to_", "→")]), static=True)
+        decades = [10, 100, 1000, 10000]
+        levels = np.arange(bottom, top + 1, 20)
+        grid = [(100 * np.log10(d / 10), -bottom + 6) for d in decades] + [(-25, -lv) for lv in levels]
+        labels = [f"{d:g} Hz" for d in decades] + [f"{lv:.0f} dB" for lv in levels]
+        self.rec.log("/frf/grid", rr.Points2D(grid, labels=labels, radii=0.8, colors=[[90, 90, 90]]),
+                     static=True)

@@ -1,0 +1,153 @@
+"""Runtime with the in-process plant: driver limits, loop check, feedforward accuracy."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim import SimDriver
+from plant_sim.schema import ConfigError
+from scanctl.control import ControllerSettings
+from scanctl.job import load_job
+from scanctl.run import run_job, setup
+from scanctl.scanner import load_scanner
+from scanctl.stability import check_loop, require_stable
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
+
+
+def with_mode(job, mode):
+    return replace(job, control=replace(job.control, mode=mode))
+
+
+def test_driver_clamps_and_counts(nominal_model):
+    d = SimDriver(nominal_model, 2e-5, limit_v=10.0)
+    with d:
+        d.read(0)
+        assert d.write(0, 25.0, -3.0) == (10.0, -3.0)
+        d.read(1)
+        assert d.write(1, -11.0, 12.0) == (-10.0, 10.0)
+    assert d.clamps == 3
+
+
+def test_pi_stability_limits_match_measurement(nominal_model):
+    # DESIGN.md §4 measured on the 850 Hz, 0.5 %-damped mode with 1.5 samples of delay at
+    # 50 kHz: P alone stable for kp*G0 <= 0.0675, I alone for ki*G0 <= ~57 rad/s
+    G0 = nominal_model.static_gain()[0, 0]
+    Ts = 2e-5
+    ok = lambda **k: check_loop(nominal_model, ControllerSettings(damping="none", **k), Ts).stable  # noqa: E731
+    assert ok(kp=0.060 / G0) and not ok(kp=0.075 / G0)
+    assert ok(ki=50 / G0) and not ok(ki=70 / G0)
+    with pytest.raises(ConfigError, match="spectral radius"):
+        require_stable(nominal_model, ControllerSettings(kp=0.1 / G0, damping="none"), Ts)
+
+
+def test_nominal_feedforward_tracks_paper_raster():
+    sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
+    ff = run_job(setup(with_mode(JOB, "feedforward"), sc))
+    unc = run_job(setup(with_mode(JOB, "uncompensated"), sc))
+    for ax in ("x", "y"):
+        # issue bound: <= 10 nm (damped design) and >= 30x below the uncompensated baseline
+        assert ff["rms_error_m"][ax] <= 10e-9
+        assert unc["rms_error_m"][ax] >= 30 * ff["rms_error_m"][ax]
+    assert ff["ticks"] == ff["ticks_planned"] and ff["state"] == "stopped"
+    # every stop ramps the outputs to zero
+    assert ff["final_command_v"] == [0.0, 0.0]
+    assert ff["clamps"] == 0 and np.isfinite(ff["ticks_per_s"])
+
+
+class CancelAt(SimDriver):
+    """The in-process plant, cancelling its loop at a given tick (as a client would)."""
+
+    def __init__(self, *a, at: int, **k):
+        super().__init__(*a, **k)
+        self.at = at
+        self.loop = None
+
+    def _write(self, tick, ux, uy):
+        if tick == self.at and self.loop is not None:
+            self.loop.cancel()
+        super()._write(tick, ux, uy)
+
+
+class DiesAt(SimDriver):
+    def __init__(self, *a, at: int, **k):
+        super().__init__(*a, **k)
+        self.at = at
+        self.sent = []
+
+    def _write(self, tick, ux, uy):
+        self.sent.append((ux, uy))
+        if tick == self.at:
+            from drivers.base import DriverFault
+
+            raise DriverFault("plant tube0 lost")
+        super()._write(tick, ux, uy)
+
+
+def factory(cls, **kw):
+    def make(s, Ts):
+        from plant_sim.cache import model_from
+
+        return cls(model_from(s.scanner.plant_model_path), Ts, s.scanner.limit_v, s.sensor, s.dac, **kw)
+    return make
+
+
+def test_cancel_ramps_to_zero():
+    sc = load_scanner(CONFIGS / "scanner-sil.yaml")
+    drivers = []
+
+    def hook(loop):
+        loop.driver.loop = loop
+        drivers.append(loop.driver)
+
+    m = run_job(setup(with_mode(JOB, "feedforward"), sc), factory(CancelAt, at=700), on_loop=hook)
+    assert m["state"] == "stopped" and m["reason"] == "cancelled"
+    assert m["ticks"] == 701 < m["ticks_planned"]
+    d = drivers[0]
+    assert d.last_command == (0.0, 0.0)
+
+
+def test_ramp_is_monotone_and_reaches_zero(tmp_path):
+    sc = load_scanner(CONFIGS / "scanner-sil.yaml")
+    loops = []
+
+    def hook(loop):
+        loop.driver.loop = loop
+        loops.append(loop)
+
+    run_job(setup(with_mode(JOB, "feedforward"), sc), factory(CancelAt, at=400), on_loop=hook)
+    rec = loops[0].rec
+    ramp = np.abs(rec.u[401:rec.n])
+    assert ramp.shape[0] == loops[0].n_ramp
+    assert np.all(np.diff(ramp, axis=0) <= 1e-12) and np.all(ramp[-1] == 0.0)
+    assert np.abs(rec.u[400]).max() > 1.0  # it was driving the tube when cancelled
+
+
+def test_driver_fault_faults_the_loop_and_commands_zero():
+    sc = load_scanner(CONFIGS / "scanner-sil.yaml")
+    drivers = []
+    m = run_job(setup(with_mode(JOB, "feedforward"), sc), factory(DiesAt, at=300),
+                on_loop=lambda loop: drivers.append(loop.driver))
+    assert m["state"] == "faulted" and m["reason"] == "fault"
+    assert "tube0" in m["error"]
+    assert drivers[0].sent[-1] == (0.0, 0.0)  # the last thing tried is zero volts
+
+
+def test_realtime_clock_gives_the_lockstep_trajectory():
+    # the in-process plant advances one period per write in either clock, so pacing must not
+    # change a single sample; only lateness is recorded on top
+    sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
+    short = replace(JOB, scan=replace(JOB.scan, lines=2))
+    loops = {}
+    for clock in ("lockstep", "realtime"):
+        run_job(setup(with_mode(short, "2dof"), sc, clock=clock),
+                on_loop=lambda loop, c=clock: loops.__setitem__(c, loop))
+    a, b = loops["lockstep"].rec, loops["realtime"].rec
+    assert a.n == b.n
+    np.testing.assert_array_equal(a.w[: a.n], b.w[: b.n])
+    assert np.all(b.lateness[: b.n - loops["realtime"].n_ramp] >= 0)
+    assert np.all(a.lateness == 0)
