@@ -58,29 +58,57 @@ def runtime_rate(model, n: int, clock: str = "lockstep", rate_hz: float = 1 / TS
 
 
 def bare_rate(model, n: int) -> float:
-    """The same per-tick arithmetic as the runtime, written as one plain loop."""
+    """The runtime's per-tick arithmetic (fused plant update, PI + damping filter per axis,
+    clamp, recording of the same channels) written as one plain loop with no objects."""
+    from scanctl.control import filter_discrete
+
     p = ModalPlant(model, TS)
-    A, B, C = p.A, p.B, p.C
-    s, tmp, uv, wv = np.zeros(A.shape[0]), np.zeros(A.shape[0]), np.zeros(2), np.zeros(2)
+    M, n2 = p.M, p.n2
+    bufs = [np.zeros(n2 + 2), np.zeros(n2 + 2)]
+    mvs = [memoryview(b) for b in bufs]
+    cur = 0
+    wx = wy = 0.0
     u, r = tables(n)
     ul, rl = u.tolist(), r.tolist()
     G0 = model.static_gain()[0, 0]
-    kp, ki_ts = 0.01 / G0, 50 / G0 * TS
-    ix = iy = 0.0
-    rec = np.zeros((n, 2))
+    c = controller(G0)
+    kp, ki_ts = c.kp, c.ki * TS
+    f, z, cq, cqd = c.damping_filter()
+    Af, bf = filter_discrete(f, z, TS)
+    a11, a12, a21, a22 = Af.ravel().tolist()
+    b1, b2 = bf.tolist()
+    ix = iy = qx = qdx = qy = qdy = px = py = 0.0
+    lim = 150.0
+    rec = {k: np.zeros((n, 2)) for k in ("ref", "w", "ff", "fb", "u")}
+    rt = np.zeros(n)
+    mr, mw, mf, mb, mu = (memoryview(rec[k].reshape(-1)) for k in ("ref", "w", "ff", "fb", "u"))
+    mt = memoryview(rt)
     gc.disable()
     t0 = time.perf_counter()
     for k in range(n):
-        np.dot(C, s, out=wv)
-        wx, wy = float(wv[0]), float(wv[1])
-        ex, ey = rl[k][0] - wx, rl[k][1] - wy
+        rx, ry = rl[k]
+        fx, fy = ul[k]
+        ex, ey = rx - wx, ry - wy
+        bx, by = px, py
         ix += ki_ts * ex
         iy += ki_ts * ey
-        uv[0], uv[1] = ul[k][0] + kp * ex + ix, ul[k][1] + kp * ey + iy
-        np.dot(A, s, out=tmp)
-        np.dot(B, uv, out=s)
-        s += tmp
-        rec[k, 0], rec[k, 1] = wx, wy
+        px = kp * ex + ix + cq * qx + cqd * qdx
+        py = kp * ey + iy + cq * qy + cqd * qdy
+        qx, qdx = a11 * qx + a12 * qdx + b1 * ex, a21 * qx + a22 * qdx + b2 * ex
+        qy, qdy = a11 * qy + a12 * qdy + b1 * ey, a21 * qy + a22 * qdy + b2 * ey
+        ux, uy = min(max(fx + bx, -lim), lim), min(max(fy + by, -lim), lim)
+        mv = mvs[cur]
+        mv[n2], mv[n2 + 1] = ux, uy
+        np.dot(M, bufs[cur], out=bufs[1 - cur])
+        mt[k] = k * TS
+        j = 2 * k
+        mr[j], mr[j + 1] = rx, ry
+        mw[j], mw[j + 1] = wx, wy
+        mf[j], mf[j + 1] = fx, fy
+        mb[j], mb[j + 1] = bx, by
+        mu[j], mu[j + 1] = ux, uy
+        cur = 1 - cur
+        wx, wy = mvs[cur][n2], mvs[cur][n2 + 1]
     dt = time.perf_counter() - t0
     gc.enable()
     return n / dt

@@ -6,8 +6,36 @@ scanner:
 amplifier:
   limit_v: 150.0          # V; output range ±limit_v (a typical HV piezo amplifier)
   slew_v_per_s: 2.0e6     # V/s (2 V/µs)
-controller: {}  # runtime settings: added by the runtime issue
-sensor: {}      # runtime settings: added by the runtime issue
-dac: {}         # runtime settings: added by the runtime issue
+controller:
+  # PI on the tracking error plus band-limited velocity feedback that damps the first bending
+  # mode (scanctl/control.py); designed on the design model alone by
+  #   scanctl tune --scanner configs/scanner-sil.yaml --rate 50000
+  # (|S| <= 2 everywhere, <= 1.1 below 1.6 f1; kp*G0 = 3.3e-5, ki*G0 = 109 rad/s).
+  kp: 168.221              # V/m
+  ki: 5.62686e+08          # V/(m s)
+  damping: velocity        # velocity | ppf | none
+  velocity:
+    gain: 140.918          # V s/m on the filtered error rate
+    cutoff_hz: 1888.7      # 2nd-order roll-off of the differentiator
+    zeta: 0.0530241
+  ppf:                     # used with damping: ppf (positive position feedback)
+    gain: 2.67e5           # V/m (gain * G0 = 0.05)
+    freq_hz: 882.8
+    zeta: 0.396
+  antiwindup: true
+sensor:                    # capacitive displacement sensor + ADC
+  noise_m: 0.2e-9          # RMS per sample
+  adc_bits: 20
+  adc_range_m: 50.0e-6     # ADC full scale ±50 µm: LSB 95 pm
+  seed: 1
+dac:
+  bits: 20                 # over ±limit_v: LSB 0.29 mV
+  amp_gain: 1.0            # tube volts per commanded volt
+loop:
+  clock: lockstep          # lockstep (virtual time) | realtime (wall clock)
+  ramp_s: 2.0e-3           # every stop ramps the outputs to zero over this time
+  overrun_policy: continue # continue | fault (past max_overruns late ticks)
+  max_overruns: 100
+  spin_s: 200.0e-6         # realtime: sleep until this long before a deadline, then spin
 backend: {}     # runtime settings: added by the runtime issue
 daemon: {}      # runtime settings: added by the runtime issue

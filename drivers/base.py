@@ -47,7 +47,8 @@ class Driver:
 
     ``read(tick)`` returns the measured displacements (m) at tick ``tick``; ``write(tick, ux,
     uy)`` commands the voltages held from that tick to the next. Subclasses implement
-    ``_read`` and ``_write``; this class clamps, counts clamps and rejects non-finite values.
+    ``read`` and ``_write``; :meth:`write` clamps, counts clamps and rejects non-finite values
+    before anything reaches ``_write``.
     """
 
     info: ChannelInfo
@@ -71,8 +72,9 @@ class Driver:
     def close(self) -> None:
         self.is_open = False
 
-    def read(self, tick: int) -> tuple[float, float]:
-        return self._read(tick)
+    def read(self, tick: int) -> tuple[float, float]:  # pragma: no cover - interface
+        """Measured (w_x, w_y) in m at ``tick``."""
+        raise NotImplementedError
 
     def write(self, tick: int, ux: float, uy: float) -> tuple[float, float]:
         """Clamp to ±limit, count clamps, send; returns the voltages actually sent."""
@@ -88,9 +90,6 @@ class Driver:
         self._write(tick, ux, uy)
         self.last_command = (ux, uy)
         return ux, uy
-
-    def _read(self, tick: int) -> tuple[float, float]:  # pragma: no cover - interface
-        raise NotImplementedError
 
     def _write(self, tick: int, ux: float, uy: float) -> None:  # pragma: no cover - interface
         raise NotImplementedError

@@ -38,34 +38,49 @@ def quantiser(bits: int, full_scale: float) -> float:
 
 
 class ModalPlant:
-    """Exact ZOH state update of a modal model, one period per :meth:`step` (no allocation)."""
+    """Exact ZOH update of a modal model, one period per :meth:`step`, allocation-free.
+
+    State and input share one vector ``xu = [s; u]``; one product with
+    ``M = [[A, B], [C A, C B]]`` gives the next state and the next output together, written
+    into the other of two buffers (so input and output never alias), which then becomes the
+    current one.
+    """
 
     def __init__(self, model: ModalModel, Ts: float):
         d = discretize(model, Ts)
         n = d.n_modes
         # block form on the stacked state [x_1..x_n, v_1..v_n]
-        self.A = np.zeros((2 * n, 2 * n))
+        A = np.zeros((2 * n, 2 * n))
         idx = np.arange(n)
-        self.A[idx, idx], self.A[idx, n + idx] = d.Ad[:, 0, 0], d.Ad[:, 0, 1]
-        self.A[n + idx, idx], self.A[n + idx, n + idx] = d.Ad[:, 1, 0], d.Ad[:, 1, 1]
-        self.B = np.vstack([d.Bd[:, [0]] * d.b, d.Bd[:, [1]] * d.b])  # (2n, 2)
-        self.C = np.hstack([d.c, np.zeros((2, n))])
-        self.s = np.zeros(2 * n)
-        self._tmp = np.zeros(2 * n)
-        self._u = np.zeros(2)
-        self._w = np.zeros(2)
+        A[idx, idx], A[idx, n + idx] = d.Ad[:, 0, 0], d.Ad[:, 0, 1]
+        A[n + idx, idx], A[n + idx, n + idx] = d.Ad[:, 1, 0], d.Ad[:, 1, 1]
+        B = np.vstack([d.Bd[:, [0]] * d.b, d.Bd[:, [1]] * d.b])  # (2n, 2)
+        C = np.hstack([d.c, np.zeros((2, n))])
+        self.A, self.B, self.C = A, B, C
+        self.M = np.block([[A, B], [C @ A, C @ B]])
+        self.n2 = 2 * n
+        self._buf = (np.zeros(2 * n + 2), np.zeros(2 * n + 2))
+        self._mv = tuple(memoryview(b) for b in self._buf)
+        self.reset()
 
     def reset(self) -> None:
-        self.s[:] = 0.0
+        for b in self._buf:
+            b[:] = 0.0
+        self._cur = 0
+        self.wx = self.wy = 0.0
 
-    def output(self) -> np.ndarray:
-        return np.dot(self.C, self.s, out=self._w)
+    @property
+    def s(self) -> np.ndarray:
+        return self._buf[self._cur][: self.n2]
 
     def step(self, ux: float, uy: float) -> None:
-        self._u[0], self._u[1] = ux, uy
-        np.dot(self.A, self.s, out=self._tmp)
-        np.dot(self.B, self._u, out=self.s)
-        self.s += self._tmp
+        cur, nxt = self._cur, 1 - self._cur
+        mv = self._mv[cur]
+        mv[self.n2], mv[self.n2 + 1] = ux, uy
+        np.dot(self.M, self._buf[cur], out=self._buf[nxt])
+        out = self._mv[nxt]
+        self.wx, self.wy = out[self.n2], out[self.n2 + 1]
+        self._cur = nxt
 
 
 class SimDriver(Driver):
@@ -99,11 +114,10 @@ class SimDriver(Driver):
         self.plant.reset()
         self._tick = 0
 
-    def _read(self, tick: int) -> tuple[float, float]:
+    def read(self, tick: int) -> tuple[float, float]:
         if tick != self._tick:
             raise DriverError(f"lockstep: read of tick {tick}, plant is at tick {self._tick}")
-        w = self.plant.output()
-        wx, wy = float(w[0]), float(w[1])
+        wx, wy = self.plant.wx, self.plant.wy
         if tick < len(self._noise_list):
             nx, ny = self._noise_list[tick]
             wx, wy = wx + nx, wy + ny

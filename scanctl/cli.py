@@ -8,6 +8,7 @@ from plant_sim.commands import add_model_commands, run_cli
 
 from .plan_cmd import add_plan_command
 from .run_cmd import add_run_command
+from .tune_cmd import add_tune_command
 
 
 def parser() -> argparse.ArgumentParser:
@@ -16,6 +17,7 @@ def parser() -> argparse.ArgumentParser:
     add_model_commands(sub)
     add_plan_command(sub)
     add_run_command(sub)
+    add_tune_command(sub)
     return p
 
 

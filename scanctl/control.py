@@ -32,7 +32,8 @@ class PPF:
 @dataclass(frozen=True)
 class Velocity:
     gain: float = 0.0  # V s/m on the filtered error rate
-    cutoff_hz: float = 3000.0  # 2nd-order Butterworth roll-off of the differentiator
+    cutoff_hz: float = 3000.0  # 2nd-order roll-off of the differentiator
+    zeta: float = 0.7071  # damping of the roll-off (1/sqrt(2): Butterworth)
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class ControllerSettings:
             return self.ppf.freq_hz, self.ppf.zeta, -self.ppf.gain * w * w, 0.0
         if self.damping == "velocity" and self.velocity.gain > 0:
             w = 2 * np.pi * self.velocity.cutoff_hz
-            return self.velocity.cutoff_hz, 1 / np.sqrt(2), 0.0, self.velocity.gain * w * w
+            return self.velocity.cutoff_hz, self.velocity.zeta, 0.0, self.velocity.gain * w * w
         return 1000.0, 1.0, 0.0, 0.0
 
 
@@ -73,10 +74,11 @@ def parse_controller(raw, field: str = "controller") -> ControllerSettings:
     vel = Velocity()
     if raw.get("velocity") is not None:
         v = mapping(raw["velocity"], f"{field}.velocity")
-        check_keys(v, f"{field}.velocity", set(), {"gain", "cutoff_hz"})
+        check_keys(v, f"{field}.velocity", set(), {"gain", "cutoff_hz", "zeta"})
         vel = Velocity(
             gain=number(v.get("gain", 0.0), f"{field}.velocity.gain", lo=0.0),
             cutoff_hz=number(v.get("cutoff_hz", 3000.0), f"{field}.velocity.cutoff_hz", lo=0.0, lo_open=True),
+            zeta=number(v.get("zeta", 0.7071), f"{field}.velocity.zeta", lo=0.0, hi=2.0, lo_open=True),
         )
     aw = raw.get("antiwindup", True)
     if not isinstance(aw, bool):

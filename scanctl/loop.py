@@ -201,8 +201,10 @@ class ControlLoop:
         spin = self.settings.spin_s
         fault_after = self.settings.max_overruns if self.settings.overrun_policy == "fault" else -1
         cancel = self.cancel_event
-        r_t, r_ref, r_w = rec.t, rec.w_ref, rec.w
-        r_ff, r_fb, r_u, r_late = rec.u_ff, rec.u_fb, rec.u, rec.lateness
+        # flat memoryviews: storing a Python float through them costs a third of ndarray[n, i]
+        r_t, r_late = memoryview(rec.t), memoryview(rec.lateness)
+        r_ref, r_w, r_ff, r_fb, r_u = (memoryview(a.reshape(-1))
+                                       for a in (rec.w_ref, rec.w, rec.u_ff, rec.u_fb, rec.u))
         step_progress = max(1, N // 20)
         sat_x = sat_y = 0.0
         overruns = 0
@@ -242,11 +244,12 @@ class ControlLoop:
                 sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
                 # record
                 r_t[n] = n * Ts
-                r_ref[n, 0], r_ref[n, 1] = rx, ry
-                r_w[n, 0], r_w[n, 1] = wx, wy
-                r_ff[n, 0], r_ff[n, 1] = fx, fy
-                r_fb[n, 0], r_fb[n, 1] = bx, by
-                r_u[n, 0], r_u[n, 1] = sx, sy
+                k = 2 * n
+                r_ref[k], r_ref[k + 1] = rx, ry
+                r_w[k], r_w[k + 1] = wx, wy
+                r_ff[k], r_ff[k + 1] = fx, fy
+                r_fb[k], r_fb[k + 1] = bx, by
+                r_u[k], r_u[k + 1] = sx, sy
                 n += 1
                 rec.n = n
                 if cancel.is_set():

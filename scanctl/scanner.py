@@ -12,6 +12,7 @@
     controller: {...}                   # raw sections: validated by the runtime
     sensor: {...}
     dac: {...}
+    loop: {...}
     backend: {...}
     daemon: {...}
 """
@@ -25,7 +26,7 @@ from typing import Any
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError, check_keys, load_yaml, mapping, positive
 
-RAW_SECTIONS = ("controller", "sensor", "dac", "backend", "daemon")
+RAW_SECTIONS = ("controller", "sensor", "dac", "loop", "backend", "daemon")
 
 
 def default_configs_dir() -> Path:

@@ -169,7 +169,16 @@ def test_shipped_scanner_configs():
         assert sc.path.is_absolute() and sc.limit_v > 0 and sc.slew_v_per_s > 0
         # the paper raster needs ~52 V at the 20 µm edge (10 µm / 0.194 µm/V): limits leave room
         assert sc.limit_v >= 100
-        assert set(sc.sections) == {"controller", "sensor", "dac", "backend", "daemon"}
+        assert set(sc.sections) == {"controller", "sensor", "dac", "loop", "backend", "daemon"}
+        # the runtime sections are complete and valid
+        from scanctl.control import parse_controller
+        from scanctl.loop import parse_loop
+        from scanctl.run import parse_dac, parse_sensor
+
+        assert parse_controller(sc.sections["controller"]).damping == "velocity"
+        assert parse_sensor(sc.sections["sensor"]).noise_m > 0
+        assert parse_dac(sc.sections["dac"]).bits > 0
+        assert parse_loop(sc.sections["loop"]).clock == "lockstep"
 
 
 def scanner_raw(tmp_path: Path) -> dict:

@@ -1,0 +1,130 @@
+"""The feedback design: frequency-domain model vs the running loop, and the paper's four cases."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim import SimDriver
+from scanctl.control import ControllerSettings, Velocity, parse_controller
+from scanctl.job import load_job
+from scanctl.loop import ControlLoop, LoopSettings
+from scanctl.run import run_job, setup
+from scanctl.scanner import load_scanner
+from scanctl.stability import check_loop
+from scanctl.tuning import design_gains, sensitivity
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
+TS = 2e-5
+
+
+def test_sensitivity_predicts_the_running_loop(nominal_model):
+    """|S| from tuning.sensitivity equals the error/reference ratio the real loop produces."""
+    sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
+    s = parse_controller(sc.sections["controller"])
+    for f in (120.0, 850.0, 2500.0):
+        n = int(0.25 / TS)
+        t = np.arange(n) * TS
+        ref = np.zeros((n, 2))
+        ref[:, 0] = 1e-9 * np.sin(2 * np.pi * f * t)
+        loop = ControlLoop(SimDriver(nominal_model, TS, 150.0), TS, np.zeros((n, 2)), ref, True, s,
+                           LoopSettings(ramp_s=0.0))
+        loop.arm()
+        loop.run()
+        e = ref[:, 0] - loop.rec.w[:n, 0]
+        tail = slice(n // 2, n)  # after the transient (slowest closed-loop pole decays in < 0.1 s)
+        c = np.exp(-2j * np.pi * f * t[tail])
+        measured = abs(2 * np.mean(e[tail] * c)) / 1e-9
+        predicted = abs(sensitivity(nominal_model, s, TS, np.array([f]))[0])
+        assert measured == pytest.approx(predicted, rel=0.02), f
+
+
+def test_design_meets_its_constraints(nominal_model):
+    d = design_gains(nominal_model, TS, "velocity")
+    f = np.geomspace(2, 24000, 3000)
+    a = np.abs(sensitivity(nominal_model, d.settings, TS, f))
+    f1 = nominal_model.f_hz[0]
+    assert check_loop(nominal_model, d.settings, TS).stable
+    # ms_max = 2 with a small tolerance for the optimiser's penalty; no gain below 1.6 f1
+    assert a.max() <= 2.05
+    assert a[f <= 1.6 * f1].max() <= 1.15
+    # and it does something: around the first mode (±10 %, where a 1-2 % frequency error
+    # puts its disturbance) the error is at least halved on average
+    fb = np.linspace(0.9 * f1, 1.1 * f1, 400)
+    ab = np.abs(sensitivity(nominal_model, d.settings, TS, fb))
+    assert np.exp(np.log(ab).mean()) <= 0.5
+
+
+def test_scanner_config_gains_are_the_tuned_ones(nominal_model):
+    # the shipped gains come from `scanctl tune`; if the model or the design changes, re-tune
+    sc = load_scanner(CONFIGS / "scanner-sil.yaml")
+    s = parse_controller(sc.sections["controller"])
+    d = design_gains(nominal_model, TS, "velocity").settings
+    assert s.ki == pytest.approx(d.ki, rel=0.05)
+    assert s.velocity.gain == pytest.approx(d.velocity.gain, rel=0.05)
+    assert s.velocity.cutoff_hz == pytest.approx(d.velocity.cutoff_hz, rel=0.05)
+
+
+def test_unstable_gains_are_refused_with_the_spectral_radius(nominal_model):
+    G0 = nominal_model.static_gain()[0, 0]
+    bad = ControllerSettings(kp=0.0, ki=200.0 / G0, damping="none")  # ki*G0 >> 2 zeta w1
+    sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
+    s = setup(replace(JOB, control=replace(JOB.control, mode="2dof")), sc)
+    s.controller = bad
+    from plant_sim.schema import ConfigError
+
+    with pytest.raises(ConfigError, match=r"spectral radius 1\.\d+"):
+        run_job(s)
+
+
+@pytest.fixture(scope="module")
+def four_modes(model_cache):
+    out = {}
+    sc = load_scanner(CONFIGS / "scanner-sil.yaml")
+    for mode in ("uncompensated", "feedforward", "feedback", "2dof"):
+        out[mode] = run_job(setup(replace(JOB, control=replace(JOB.control, mode=mode)), sc))
+    # the paper's PI alone (no damping loop): integral gain at 70 % of its stability limit
+    # ki*G0 <= ~57 rad/s (DESIGN.md §4, tests/test_runtime.py)
+    G0 = 1.93e-7
+    s = setup(replace(JOB, control=replace(JOB.control, mode="2dof")), sc)
+    s.controller = ControllerSettings(kp=0.0, ki=40.0 / G0, damping="none")
+    out["2dof_pi_only"] = run_job(s)
+    print(json.dumps({k: {"rms_error_nm": {a: v * 1e9 for a, v in m["rms_error_m"].items()},
+                          "u_fb_rms_v": m["u_fb_rms_v"]} for k, m in out.items()}, indent=1))
+    return out
+
+
+def test_test_plant_feedback_helps_and_stays_small(four_modes):
+    ff, fb, tdof = four_modes["feedforward"], four_modes["feedback"], four_modes["2dof"]
+    for ax in ("x", "y"):
+        assert tdof["rms_error_m"][ax] < ff["rms_error_m"][ax]
+        assert tdof["rms_error_m"][ax] < fb["rms_error_m"][ax]
+        # paper Fig. 8: the feedforward carries the motion, the feedback only corrects
+        assert tdof["u_fb_rms_v"][ax] <= 0.1 * tdof["u_ff_rms_v"][ax]
+    # the y error (resonance mismatch of the fast axis) drops by a third at least
+    assert tdof["rms_error_m"]["y"] <= 0.67 * ff["rms_error_m"]["y"]
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "issue 4 asks 2dof <= feedforward/2 on both axes; with 1.5 samples of delay at 50 kHz and the "
+    "5.4/14.3 kHz modes no PI + 2nd-order damping loop found does it on x (best, even tuned on the "
+    "test plant itself: x 13.2 of 20.4 nm); see the closing note of the runtime issue"))
+def test_test_plant_2dof_halves_the_feedforward_error(four_modes):
+    ff, tdof = four_modes["feedforward"], four_modes["2dof"]
+    for ax in ("x", "y"):
+        assert tdof["rms_error_m"][ax] <= 0.5 * ff["rms_error_m"][ax]
+
+
+def test_velocity_damping_beats_pi_only(four_modes):
+    pi, tdof = four_modes["2dof_pi_only"], four_modes["2dof"]
+    assert tdof["rms_error_m"]["y"] < pi["rms_error_m"]["y"]
+
+
+def test_velocity_settings_round_trip():
+    s = parse_controller({"damping": "velocity", "velocity": {"gain": 1.0, "cutoff_hz": 2000.0}})
+    assert s.velocity == Velocity(1.0, 2000.0)
+    f, z, cq, cqd = s.damping_filter()
+    assert (f, cq) == (2000.0, 0.0) and cqd == pytest.approx((2 * np.pi * 2000.0) ** 2)

@@ -1,0 +1,86 @@
+"""``scanctl run`` as a user runs it: JSON contract, results on disk, Rerun recording, Ctrl-C."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+JOB = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
+
+
+def scanctl(*args, **kw):
+    return [sys.executable, "-m", "scanctl.cli", *args]
+
+
+def test_run_json_results_and_recording(tmp_path, model_cache):
+    rrd = tmp_path / "run.rrd"
+    out = tmp_path / "res"
+    r = subprocess.run(scanctl("run", str(CONFIGS / "jobs" / "paper-raster.yaml"), "--backend", "sim",
+                               "--scanner", str(CONFIGS / "scanner-sil.yaml"), "--rrd", str(rrd),
+                               "--results", str(out), "--json"),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    m = json.loads(r.stdout)
+    for key in ("rms_error_m", "max_error_m", "ticks", "ticks_per_s", "overruns", "lateness_us",
+                "u_ff_rms_v", "u_fb_rms_v", "result_path"):
+        assert key in m, key
+    assert set(m["lateness_us"]) >= {"p50", "p99", "max"}
+    assert m["ticks"] == m["ticks_planned"] > 0
+    # results: every channel of every tick, and the same metrics as printed
+    with np.load(out / "run.npz") as z:
+        for k in ("t", "w_ref", "w", "u_ff", "u_fb", "u", "lateness"):
+            assert k in z.files
+        n = z["t"].size
+        assert n == m["ticks"] + round(2e-3 * m["rate_hz"])  # the job, then the 2 ms ramp
+    assert json.loads((out / "metrics.json").read_text())["rms_error_m"] == m["rms_error_m"]
+    assert (out / "table.npz").exists()
+    # the recording holds one row per recorded tick on every time series
+    from rerun.chunk import RrdReader
+
+    rows = Counter()
+    for ch in RrdReader(rrd).stream():
+        rows[ch.entity_path] += ch.num_rows
+    for ax in ("x", "y"):
+        for path in ("position/reference", "position/measured", "error/error",
+                     "voltage/u_ff", "voltage/u_fb", "voltage/u"):
+            assert rows[f"/{ax}/{path}"] == n, (ax, path)
+    assert rows["/timing/lateness_us"] == n
+    assert rows["/raster/measured"] == 1 and rows["/raster/reference"] == 1
+    assert rows["/frf/x_to_x"] == 1
+
+
+def test_ctrl_c_ramps_to_zero(tmp_path, model_cache):
+    job = json.loads(json.dumps(JOB))
+    job["scan"]["lines"] = 512  # ~1 s of scanning in real time
+    jp = tmp_path / "long.yaml"
+    jp.write_text(yaml.safe_dump(job))
+    p = subprocess.Popen(scanctl("run", str(jp), "--backend", "sim", "--clock", "realtime",
+                                 "--scanner", str(CONFIGS / "scanner-sil.yaml"),
+                                 "--results", str(tmp_path / "res"), "--json"),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        line = ""
+        while "running:" not in line and time.monotonic() < deadline:
+            line = p.stderr.readline()
+            assert line or p.poll() is None, "scanctl run ended before it ran"
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 1, err
+    m = json.loads(out)
+    assert m["reason"] == "interrupted" and m["state"] == "stopped"
+    assert 0 < m["ticks"] < m["ticks_planned"]
+    assert m["final_command_v"] == [0.0, 0.0]
+    with np.load(tmp_path / "res" / "run.npz") as z:
+        assert np.all(z["u"][-1] == 0.0)
