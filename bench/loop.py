@@ -148,22 +148,31 @@ def main() -> None:
     pacing = {}
     for rate in (10_000, 20_000):
         seconds = 5.0
-        _, late, over = runtime_rate(model, int(seconds * rate), "realtime", rate)
-        bl, bover = bare_pacing(rate, seconds)
-        pacing[f"{rate // 1000}kHz"] = {
-            "ticks": late.size, "runtime_lateness_us": pct(late), "runtime_overruns": over,
-            "runtime_overrun_fraction": over / late.size,
-            "bare_lateness_us": pct(bl), "bare_overruns": bover,
-        }
+        runs = []
+        for _ in range(2):  # alternate, so both see the same (shared, noisy) machine
+            _, late, over = runtime_rate(model, int(seconds * rate), "realtime", rate)
+            bl, bover = bare_pacing(rate, seconds)
+            runs.append({
+                "ticks": late.size, "runtime_lateness_us": pct(late), "runtime_overruns": over,
+                "runtime_overrun_fraction": over / late.size,
+                "bare_lateness_us": pct(bl), "bare_overruns": bover,
+                "bare_overrun_fraction": bover / bl.size,
+            })
+        pacing[f"{rate // 1000}kHz"] = runs
     out["realtime"] = pacing
     from scanctl.telemetry import RerunTelemetry
 
-    with tempfile.TemporaryDirectory() as d:
-        tel = RerunTelemetry(Path(d) / "bench.rrd")
-        with_tel, _, _ = runtime_rate(model, n, telemetry=tel)
-        size = (Path(d) / "bench.rrd").stat().st_size
-    out["telemetry"] = {"ticks_per_s_off": rt, "ticks_per_s_on": with_tel,
-                        "cost_fraction": 1 - with_tel / rt, "rrd_bytes": size}
+    tel_out = {"ticks_per_s_off": rt}
+    for live in (False, True):
+        with tempfile.TemporaryDirectory() as d:
+            tel = RerunTelemetry(Path(d) / "bench.rrd", live=live)
+            t0 = time.perf_counter()
+            with_tel, _, _ = runtime_rate(model, n, telemetry=tel)
+            total = time.perf_counter() - t0
+            key = "live_stream" if live else "rrd_after_run"
+            tel_out[key] = {"ticks_per_s": with_tel, "cost_fraction": 1 - with_tel / rt,
+                            "job_wall_s": total, "rrd_bytes": (Path(d) / "bench.rrd").stat().st_size}
+    out["telemetry"] = tel_out
     print(json.dumps(out))
 
 

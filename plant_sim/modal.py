@@ -7,8 +7,6 @@ modes, inputs ``u = (u_x, u_y)`` in V and outputs ``w = (w_x, w_y)`` in m.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from .files import save_npz
 from .schema import ConfigError
 
 AXES = ("x", "y")
@@ -64,8 +63,6 @@ class ModalModel:
 
     def save(self, path: str | Path) -> Path:
         """Write the model as ``.npz`` atomically (temp file + rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {
             "omega_rad_s": self.omega_rad_s,
             "b": self.b,
@@ -76,15 +73,7 @@ class ModalModel:
             "static_gain_fe": self.static_gain_fe,
             "meta": np.array(json.dumps(self.meta, sort_keys=True)),
         }
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return save_npz(path, arrays)
 
 
 def validate_arrays(m: ModalModel, where: str) -> None:

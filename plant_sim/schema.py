@@ -127,3 +127,15 @@ def load_yaml(text: str, what: str) -> Any:
         return yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
     except yaml.YAMLError as exc:
         raise ConfigError(what, f"not valid YAML: {exc}") from exc
+
+
+def read_yaml(path, what: str) -> Any:
+    """Read and parse a YAML file; an unreadable file or bad YAML names the file."""
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError(str(path), f"cannot read {what}: {exc.strerror or exc}") from exc
+    return load_yaml(text, str(path))

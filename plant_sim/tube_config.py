@@ -18,6 +18,7 @@ from .schema import (
     mapping,
     number,
     positive,
+    read_yaml,
     vector,
 )
 
@@ -205,10 +206,6 @@ def parse_tube_config(raw: Any, *, materials_path: Path | None = None, source: s
 def load_tube_config(path: str | Path) -> TubeConfig:
     """Read and validate a tube YAML; ``materials.yaml`` beside it wins over the default."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(str(path), f"cannot read config: {exc.strerror or exc}") from exc
-    raw = load_yaml(text, str(path))
+    raw = read_yaml(path, "config")
     local = path.parent / "materials.yaml"
-    return parse_tube_config(raw, materials_path=local if local.exists() else None, source=text)
+    return parse_tube_config(raw, materials_path=local if local.exists() else None, source=path.read_text())

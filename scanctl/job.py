@@ -33,10 +33,10 @@ from plant_sim.schema import (
     check_keys,
     choice,
     integer,
-    load_yaml,
     mapping,
     number,
     positive,
+    read_yaml,
     vector,
 )
 
@@ -178,9 +178,4 @@ def parse_job(raw: Any) -> Job:
 
 def load_job(path: str | Path) -> Job:
     """Read and validate a job file (YAML; JSON is valid YAML)."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(str(path), f"cannot read job file: {exc.strerror or exc}") from exc
-    return parse_job(load_yaml(text, str(path)))
+    return parse_job(read_yaml(path, "job file"))

@@ -3,36 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-
-def atomic_write_bytes(path: Path, write) -> Path:
-    """Write through a temp file in the same directory and rename: no half files on a crash."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> Path:
-    return atomic_write_bytes(path, lambda fh: np.savez(fh, **arrays))
+from plant_sim.files import atomic_write
 
 
 def save_json(path: Path, obj: dict[str, Any]) -> Path:
-    return atomic_write_bytes(path, lambda fh: fh.write(json.dumps(obj, indent=2).encode()))
+    return atomic_write(path, lambda fh: fh.write(json.dumps(obj, indent=2).encode()))
 
 
 def tracking_metrics(w: np.ndarray, w_des: np.ndarray, active: np.ndarray) -> dict[str, Any]:

@@ -17,6 +17,7 @@ import numpy as np
 from drivers.base import Driver
 from drivers.sim import DacSettings, SensorSettings, SimDriver
 from plant_sim.cache import model_from
+from plant_sim.files import save_npz
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError, check_keys, integer, mapping, number
 
@@ -24,7 +25,7 @@ from .control import ControllerSettings, parse_controller
 from .job import Job
 from .loop import ControlLoop, LoopSettings, RunOutcome, parse_loop
 from .planner import plan
-from .results import rms_xy, save_json, save_npz, tracking_metrics
+from .results import rms_xy, save_json, tracking_metrics
 from .scanner import ScannerConfig
 from .stability import require_stable
 

@@ -8,6 +8,8 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from plant_sim.cache import model_from
+
 from .job import load_job
 from .loop import MODES
 from .run import run_job, setup, sim_driver, stderr_say
@@ -31,7 +33,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.rrd or args.viewer:
         from .telemetry import RerunTelemetry
 
-        telemetry = RerunTelemetry(args.rrd, args.viewer, design=s.design)
+        plant = model_from(scanner.plant_model_path) if scanner.plant_model_path else None
+        telemetry = RerunTelemetry(args.rrd, args.viewer, design=s.design, plant=plant)
     out = Path(args.results) if args.results else default_results_dir(job.hash())
     say = None if args.quiet else stderr_say
     m = run_job(s, BACKENDS[args.backend], results_dir=out, telemetry=telemetry, say=say)

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from plant_sim.modal import ModalModel
-from plant_sim.schema import ConfigError, check_keys, load_yaml, mapping, positive
+from plant_sim.schema import ConfigError, check_keys, mapping, positive, read_yaml
 
 RAW_SECTIONS = ("controller", "sensor", "dac", "loop", "backend", "daemon")
 
@@ -89,9 +89,4 @@ def parse_scanner(raw: Any, path: Path) -> ScannerConfig:
 
 def load_scanner(path: str | Path) -> ScannerConfig:
     """Read and validate a scanner config file."""
-    path = Path(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(str(path), f"cannot read scanner config: {exc.strerror or exc}") from exc
-    return parse_scanner(load_yaml(text, str(path)), path)
+    return parse_scanner(read_yaml(path, "scanner config"), path)

@@ -7,14 +7,13 @@ Sample ``n`` is at ``t_n = n / rate_hz``. ``u_ff[n]`` and ``u_unc[n]`` are held 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from plant_sim.files import save_npz
 from plant_sim.schema import ConfigError
 
 ARRAYS_2D = ("u_ff", "w_ref", "w_des", "u_unc")
@@ -75,8 +74,6 @@ class FeedforwardTable:
 
     def save(self, path: str | Path) -> Path:
         """Write atomically (temp file in the same folder + ``os.replace``)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {name: getattr(self, name) for name in ("t", *ARRAYS_2D, "active", "line")}
         arrays.update(
             rate_hz=np.array(self.rate_hz),
@@ -85,15 +82,7 @@ class FeedforwardTable:
             meta=np.array(json.dumps(self.meta, sort_keys=True)),
             format=np.array(FORMAT),
         )
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        return path
+        return save_npz(path, arrays)
 
 
 def validate(tab: FeedforwardTable, where: str) -> None:

@@ -1,9 +1,11 @@
 """Rerun telemetry of a run: per-axis time series, the xy raster (paper Fig. 9), loop timing,
 the design model's FRF (Fig. 4), with a default blueprint laid out like Figs. 5–9.
 
-Rows are sent in batches with ``rr.send_columns`` from a background thread that reads the
-loop's preallocated recording up to the tick it has reached, so the cycle never waits on it.
-Units in the viewer are for people: positions in µm, errors in nm, voltages in V.
+Rows are sent in batches with ``rr.send_columns`` (several series per entity and row, the
+cheapest form) from the loop's preallocated recording. With a live viewer a background thread
+sends what the loop has recorded so far every ``period_s``, so the cycle never waits on it;
+with only an ``.rrd`` file everything is sent once the loop has stopped, so the cycle pays
+nothing. Units in the viewer are for people: positions in µm, errors in nm, voltages in V.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ import rerun.blueprint as rrb
 from plant_sim.modal import ModalModel
 
 TIMELINE = "time"
-SERIES = ("reference", "measured", "error", "u_ff", "u_fb", "u")
+SERIES = {"position": ("reference", "measured"), "error": ("error",), "voltage": ("u_ff", "u_fb", "u")}
 
 
 def blueprint() -> rrb.Blueprint:
@@ -26,7 +28,7 @@ def blueprint() -> rrb.Blueprint:
     for ax in ("x", "y"):
         axis_views.append(rrb.Vertical(
             rrb.TimeSeriesView(origin=f"/{ax}/position", name=f"{ax}: reference vs measured (µm)"),
-            rrb.TimeSeriesView(origin=f"/{ax}/error", name=f"{ax}: tracking error (nm)"),
+            rrb.TimeSeriesView(origin=f"/{ax}/error", name=f"{ax}: tracking error w_ref - w (nm)"),
             rrb.TimeSeriesView(origin=f"/{ax}/voltage", name=f"{ax}: u_ff, u_fb, u (V)"),
             name=f"{ax} axis",
         ))
@@ -55,7 +57,8 @@ class RerunTelemetry:
     """
 
     def __init__(self, rrd: str | Path | None = None, viewer: str | None = None,
-                 period_s: float = 0.1, design: ModalModel | None = None, name: str = "scanctl"):
+                 period_s: float = 0.1, design: ModalModel | None = None,
+                 plant: ModalModel | None = None, live: bool | None = None):
         self.rec = rr.RecordingStream(application_id="scanctl", recording_id=None)
         sinks = []
         if viewer == "spawn":
@@ -70,18 +73,22 @@ class RerunTelemetry:
             raise ValueError("telemetry needs an .rrd path or a viewer")
         self.rec.set_sinks(*sinks, default_blueprint=blueprint())
         self.period_s = period_s
-        self.design = design
+        self.design, self.plant = design, plant
+        self.live = bool(viewer) if live is None else live
         self._sent = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.batches = 0
 
-    def start(self, loop, table) -> None:
+    def start(self, loop, table=None) -> None:
         self.loop, self.table = loop, table
-        if self.design is not None:
-            self.log_frf(self.design)
-        self._thread = threading.Thread(target=self._pump, name="rerun-telemetry", daemon=True)
-        self._thread.start()
+        for ax in ("x", "y"):
+            for group, names in SERIES.items():
+                self.rec.log(f"/{ax}/{group}", rr.SeriesLines(names=list(names)), static=True)
+        self.log_frf(self.design, self.plant)
+        if self.live:
+            self._thread = threading.Thread(target=self._pump, name="rerun-telemetry", daemon=True)
+            self._thread.start()
 
     def _pump(self) -> None:
         while not self._stop.wait(self.period_s):
@@ -97,16 +104,14 @@ class RerunTelemetry:
         for i, ax in enumerate(("x", "y")):
             ref, w = rec.w_ref[sl, i], rec.w[sl, i]
             cols = {
-                f"/{ax}/position/reference": ref * 1e6,
-                f"/{ax}/position/measured": w * 1e6,
-                f"/{ax}/error/error": (ref - w) * 1e9,
-                f"/{ax}/voltage/u_ff": rec.u_ff[sl, i],
-                f"/{ax}/voltage/u_fb": rec.u_fb[sl, i],
-                f"/{ax}/voltage/u": rec.u[sl, i],
+                f"/{ax}/position": np.stack([ref, w], 1) * 1e6,
+                f"/{ax}/error": ((ref - w) * 1e9)[:, None],
+                f"/{ax}/voltage": np.stack([rec.u_ff[sl, i], rec.u_fb[sl, i], rec.u[sl, i]], 1),
             }
             for path, vals in cols.items():
-                rr.send_columns(path, indexes=[times], columns=rr.Scalars.columns(scalars=vals),
-                                recording=self.rec)
+                k = vals.shape[1]
+                col = rr.Scalars.columns(scalars=vals.ravel()).partition([k] * vals.shape[0])
+                rr.send_columns(path, indexes=[times], columns=col, recording=self.rec)
         rr.send_columns("/timing/lateness_us", indexes=[times],
                         columns=rr.Scalars.columns(scalars=rec.lateness[sl] * 1e6), recording=self.rec)
         self._sent = n
@@ -133,24 +138,33 @@ class RerunTelemetry:
         self.rec.log("/raster/measured", rr.LineStrips2D([meas * flip], colors=[[230, 80, 40]], radii=0.02),
                      static=True)
 
-    def log_frf(self, model: ModalModel) -> None:
+    def log_frf(self, design: ModalModel | None, plant: ModalModel | None = None) -> None:
         """Bode magnitude (Fig. 4) as a static 2D plot: x = 100 per decade from 10 Hz, y = dB.
 
         A time-series view can only plot against the active timeline, so the FRF, whose axis
-        is frequency, is drawn as line strips with labelled decade and 20 dB grid points.
+        is frequency, is drawn as line strips with labelled decade and 20 dB grid points:
+        u_x→w_x and u_x→w_y of the design model and, when known, of the plant.
         """
         f = np.geomspace(10.0, 20000.0, 400)
-        H = model.frf(f)
         x = 100 * np.log10(f / 10.0)
-        db = {name: 20 * np.log10(np.maximum(np.abs(H[:, i, j]), 1e-30))
-              for name, (i, j) in {"x_to_x": (0, 0), "x_to_y": (1, 0)}.items()}
+        db = {}
+        for who, model in (("design", design), ("plant", plant)):
+            if model is None:
+                continue
+            H = model.frf(f)
+            for name, (i, j) in {"x_to_x": (0, 0), "x_to_y": (1, 0)}.items():
+                db[f"{who}/{name}"] = 20 * np.log10(np.maximum(np.abs(H[:, i, j]), 1e-30))
+        if not db:
+            return
         top = np.ceil(max(v.max() for v in db.values()) / 20) * 20
         bottom = max(top - 160, np.floor(min(v.min() for v in db.values()) / 20) * 20)
-        colours = {"x_to_x": [70, 140, 230], "x_to_y": [230, 160, 40]}
+        colours = {"design/x_to_x": [70, 140, 230], "design/x_to_y": [120, 190, 255],
+                   "plant/x_to_x": [230, 90, 40], "plant/x_to_y": [240, 170, 60]}
         for name, v in db.items():
             pts = np.stack([x, -np.maximum(v, bottom)], 1)  # y down in 2D views: plot -dB
+            label = name.replace("/", " ").replace("_to_", "→")
             self.rec.log(f"/frf/{name}", rr.LineStrips2D([pts], colors=[colours[name]], radii=0.6,
-                                                          labels=[name.replace("_to_", "→")]), static=True)
+                                                          labels=[label]), static=True)
         decades = [10, 100, 1000, 10000]
         levels = np.arange(bottom, top + 1, 20)
         grid = [(100 * np.log10(d / 10), -bottom + 6) for d in decades] + [(-25, -lv) for lv in levels]

@@ -48,12 +48,11 @@ def test_run_json_results_and_recording(tmp_path, model_cache):
     for ch in RrdReader(rrd).stream():
         rows[ch.entity_path] += ch.num_rows
     for ax in ("x", "y"):
-        for path in ("position/reference", "position/measured", "error/error",
-                     "voltage/u_ff", "voltage/u_fb", "voltage/u"):
-            assert rows[f"/{ax}/{path}"] == n, (ax, path)
+        for group in ("position", "error", "voltage"):
+            assert rows[f"/{ax}/{group}"] == n + 1, (ax, group)  # + the static series names
     assert rows["/timing/lateness_us"] == n
     assert rows["/raster/measured"] == 1 and rows["/raster/reference"] == 1
-    assert rows["/frf/x_to_x"] == 1
+    assert rows["/frf/design/x_to_x"] == 1 and rows["/frf/plant/x_to_y"] == 1
 
 
 def test_ctrl_c_ramps_to_zero(tmp_path, model_cache):
