@@ -69,16 +69,18 @@ class RunSetup:
     loop: LoopSettings
     sensor: SensorSettings
     dac: DacSettings
+    say: Say | None = None  # progress for people (model builds), or None
 
 
-def setup(job: Job, scanner: ScannerConfig, clock: str | None = None) -> RunSetup:
+def setup(job: Job, scanner: ScannerConfig, clock: str | None = None, say: Say | None = None) -> RunSetup:
+    """Validate the scanner's runtime sections and load the design model (building it if new)."""
     sec = scanner.sections
     loop = parse_loop(sec.get("loop"))
     if clock is not None:
         loop = LoopSettings(**{**loop.__dict__, "clock": clock})
-    return RunSetup(job, scanner, model_from(scanner.design_model_path),
+    return RunSetup(job, scanner, model_from(scanner.design_model_path, say),
                     parse_controller(sec.get("controller")), loop,
-                    parse_sensor(sec.get("sensor")), parse_dac(sec.get("dac")))
+                    parse_sensor(sec.get("sensor")), parse_dac(sec.get("dac")), say)
 
 
 def mode_tables(table, mode: str) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -95,7 +97,7 @@ def mode_tables(table, mode: str) -> tuple[np.ndarray, np.ndarray, bool]:
 def sim_driver(s: RunSetup, Ts: float) -> SimDriver:
     if s.scanner.plant_model_path is None:
         raise ConfigError("scanner.plant_model", "the sim backend needs a plant model")
-    plant = model_from(s.scanner.plant_model_path)
+    plant = model_from(s.scanner.plant_model_path, s.say)
     return SimDriver(plant, Ts, s.scanner.limit_v, s.sensor, s.dac)
 
 

@@ -28,7 +28,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.mode:
         job = replace(job, control=replace(job.control, mode=args.mode))
     scanner = load_scanner(args.scanner)
-    s = setup(job, scanner, clock=args.clock)
+    say = None if args.quiet else stderr_say
+    s = setup(job, scanner, clock=args.clock, say=say)
     telemetry = None
     if args.rrd or args.viewer:
         from .telemetry import RerunTelemetry
@@ -36,7 +37,6 @@ def cmd_run(args: argparse.Namespace) -> int:
         plant = model_from(scanner.plant_model_path) if scanner.plant_model_path else None
         telemetry = RerunTelemetry(args.rrd, args.viewer, design=s.design, plant=plant)
     out = Path(args.results) if args.results else default_results_dir(job.hash())
-    say = None if args.quiet else stderr_say
     m = run_job(s, BACKENDS[args.backend], results_dir=out, telemetry=telemetry, say=say)
     if args.json:
         print(json.dumps(m))
