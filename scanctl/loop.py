@@ -102,22 +102,38 @@ class RunOutcome:
     sched: dict = field(default_factory=dict)
 
 
-def apply_sched(s: LoopSettings) -> dict:
-    """CPU affinity and SCHED_FIFO when permitted; returns what was applied."""
-    out = {"cpu": None, "fifo_priority": None}
+def apply_sched(s: LoopSettings) -> tuple[dict, dict]:
+    """CPU affinity and SCHED_FIFO for the calling thread when permitted.
+
+    Returns what was applied (for the metrics) and what to restore afterwards.
+    """
+    out: dict = {"cpu": None, "fifo_priority": None}
+    restore: dict = {}
     if s.cpu is not None and hasattr(os, "sched_setaffinity"):
         try:
+            restore["affinity"] = os.sched_getaffinity(0)
             os.sched_setaffinity(0, {s.cpu})
             out["cpu"] = s.cpu
         except OSError as exc:
             out["cpu_error"] = str(exc)
     if s.fifo_priority is not None and hasattr(os, "sched_setscheduler"):
         try:
+            restore["policy"] = (os.sched_getscheduler(0), os.sched_getparam(0))
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(s.fifo_priority))
             out["fifo_priority"] = s.fifo_priority
         except OSError as exc:
             out["fifo_error"] = str(exc)
-    return out
+    return out, restore
+
+
+def restore_sched(restore: dict) -> None:
+    try:
+        if "affinity" in restore:
+            os.sched_setaffinity(0, restore["affinity"])
+        if "policy" in restore:
+            os.sched_setscheduler(0, *restore["policy"])
+    except OSError:
+        pass
 
 
 class ControlLoop:
@@ -167,7 +183,7 @@ class ControlLoop:
     def run(self, progress: Callable[[int, int], None] | None = None) -> RunOutcome:
         if self.state is not State.ARMED:
             raise RuntimeError(f"run() in state {self.state.value}")
-        sched = apply_sched(self.settings)
+        sched, restore = apply_sched(self.settings)
         # Ctrl-C becomes a stop request checked between ticks, so it can never land half way
         # through a tick or during the ramp to zero (only possible from the main thread)
         old_handler = None
@@ -184,6 +200,7 @@ class ControlLoop:
             gc.unfreeze()
             if old_handler is not None:
                 signal.signal(signal.SIGINT, old_handler)
+            restore_sched(restore)
         outcome.sched = sched
         return outcome
 

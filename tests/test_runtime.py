@@ -151,3 +151,58 @@ def test_realtime_clock_gives_the_lockstep_trajectory():
     np.testing.assert_array_equal(a.w[: a.n], b.w[: b.n])
     assert np.all(b.lateness[: b.n - loops["realtime"].n_ramp] >= 0)
     assert np.all(a.lateness == 0)
+
+
+class Slow(SimDriver):
+    """A backend that takes two periods to answer every write (an overloaded instrument)."""
+
+    def _write(self, tick, ux, uy):
+        import time
+
+        time.sleep(2 * self.Ts)
+        super()._write(tick, ux, uy)
+
+
+def test_overrun_policy_fault_stops_a_late_loop(nominal_model):
+    from scanctl.loop import ControlLoop, LoopSettings
+
+    Ts = 1e-3
+    n = 200
+    u = np.zeros((n, 2))
+    loop = ControlLoop(Slow(nominal_model, Ts, 10.0), Ts, u, u, False, ControllerSettings(),
+                       LoopSettings(clock="realtime", overrun_policy="fault", max_overruns=5))
+    loop.arm()
+    out = loop.run()
+    # every tick after the first is later than a period: the 6th overrun faults the loop
+    assert out.state.value == "faulted" and "overrun" in out.error
+    assert out.overruns == 6 and out.ticks < n
+
+
+def test_cpu_affinity_is_applied_when_permitted(nominal_model):
+    import os
+
+    from scanctl.loop import ControlLoop, LoopSettings
+
+    before = os.sched_getaffinity(0)
+    cpu = min(before)
+    u = np.zeros((10, 2))
+    loop = ControlLoop(SimDriver(nominal_model, 2e-5, 10.0), 2e-5, u, u, False, ControllerSettings(),
+                       LoopSettings(cpu=cpu))
+    seen = []
+    loop.driver.prepare = lambda n: None
+    orig = loop.driver._write
+
+    def spy(tick, ux, uy):
+        seen.append(os.sched_getaffinity(0))
+        orig(tick, ux, uy)
+
+    loop.driver._write = spy
+    loop.arm()
+    try:
+        out = loop.run()
+        assert out.sched["cpu"] == cpu or "cpu_error" in out.sched
+        if out.sched["cpu"] == cpu:
+            assert seen[0] == {cpu}  # pinned while running
+        assert os.sched_getaffinity(0) == before  # and given back afterwards
+    finally:
+        os.sched_setaffinity(0, before)
