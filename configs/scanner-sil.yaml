@@ -39,4 +39,9 @@ loop:
   max_overruns: 100
   spin_s: 200.0e-6         # realtime: sleep until this long before a deadline, then spin
 backend: {}     # runtime settings: added by the runtime issue
-daemon: {}      # runtime settings: added by the runtime issue
+daemon:
+  listen: tcp/127.0.0.1:7447   # where clients reach the daemon (scanctl submit --connect)
+  results_dir: ../results      # relative to this file: one folder per job + journal.jsonl
+  queue_size: 16               # jobs waiting beyond this are refused, not dropped
+  state_hz: 20                 # decimated live telemetry on scanctl/<scanner>/state
+  rrd: true                    # a Rerun recording with every job's results

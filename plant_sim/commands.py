@@ -135,7 +135,7 @@ def add_model_commands(sub: argparse._SubParsersAction) -> None:
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     """Parse, dispatch, and turn a config error into one clear line and exit code 2."""
-    from .schema import ConfigError
+    from .schema import ConfigError, ServiceError
 
     args = parser.parse_args(argv)
     try:
@@ -145,3 +145,8 @@ def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
             print(json.dumps({"error": exc.reason, "field": exc.field}))
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except ServiceError as exc:  # e.g. no daemon answered: one line, not a traceback
+        if getattr(args, "json", False):
+            print(json.dumps({"error": str(exc), "field": None}))
+        print(f"error: {exc}", file=sys.stderr)
+        return 3

@@ -31,6 +31,10 @@ class ConfigError(ValueError):
         super().__init__(f"{field}: {reason}")
 
 
+class ServiceError(RuntimeError):
+    """A service (a daemon, a plant) did not answer or refused: said in one line, exit code 3."""
+
+
 def join(prefix: str, key: str) -> str:
     return f"{prefix}.{key}" if prefix else key
 

@@ -6,6 +6,7 @@ import argparse
 
 from plant_sim.commands import add_model_commands, run_cli
 
+from .client import add_daemon_commands
 from .plan_cmd import add_plan_command
 from .run_cmd import add_run_command
 from .tune_cmd import add_tune_command
@@ -18,6 +19,7 @@ def parser() -> argparse.ArgumentParser:
     add_plan_command(sub)
     add_run_command(sub)
     add_tune_command(sub)
+    add_daemon_commands(sub)
     return p
 
 

@@ -167,6 +167,16 @@ def _sampling_warnings(job: Job, plans: dict[str, AxisPlan], T: float) -> list[s
     return out
 
 
+def precheck(job: Job, scanner: ScannerConfig, model: ModalModel) -> None:
+    """The checks that need no table (a model able to give the subsystems, rest voltages, the
+    fast-axis slope against the slew rate): cheap enough to run when a job is submitted."""
+    damped = resolve_damped(job.planner.damped, model)
+    plans = {ax: axis_plan(axis_subsystem(model, ax, job.planner.modes, damped=damped), job.planner.residual)
+             for ax in AXES}
+    make_step(job.planner.step, job.planner.sigma, job.planner.modes)
+    _static_checks(job, plans, scanner)
+
+
 def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTable:
     """Plan the feedforward table of a raster job on the *design* model.
 

@@ -110,14 +110,37 @@ def run_job(
     on_loop: Callable[[ControlLoop], None] | None = None,
 ) -> dict[str, Any]:
     """Plan, check, run and record one job; returns the metrics (also saved as JSON)."""
+    table, plan_s = plan_job(s, say)
+    return execute(s, table, plan_s, driver_factory, results_dir, telemetry, say, on_loop)
+
+
+def plan_job(s: RunSetup, say: Say | None = None):
+    """The feedforward table of the job on the design model, and the seconds it took."""
+    t0 = time.perf_counter()
+    table = plan(s.job, s.scanner, s.design)
+    plan_s = time.perf_counter() - t0
+    if say:
+        say(f"planned {table.t.size} samples ({table.t.size / s.job.control.rate_hz:.4f} s) "
+            f"in {plan_s:.2f} s")
+    return table, plan_s
+
+
+def execute(
+    s: RunSetup,
+    table,
+    plan_s: float = 0.0,
+    driver_factory: Callable[[RunSetup, float], Driver] = sim_driver,
+    results_dir: Path | None = None,
+    telemetry=None,
+    say: Say | None = None,
+    on_loop: Callable[[ControlLoop], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Check the loop, run the planned table against a fresh driver, record and summarise."""
     say = say or (lambda _m: None)
     job = s.job
     mode = job.control.mode
     Ts = 1.0 / job.control.rate_hz
-    t0 = time.perf_counter()
-    table = plan(job, s.scanner, s.design)
-    plan_s = time.perf_counter() - t0
-    say(f"planned {table.t.size} samples ({table.t.size * Ts:.4f} s) in {plan_s:.2f} s")
     u_ff, ref, feedback = mode_tables(table, mode)
     chk = None
     if feedback:
@@ -134,14 +157,14 @@ def run_job(
 
     last = [time.perf_counter()]
 
-    def progress(n: int, N: int) -> None:  # at most twice a second, off the hot path
+    def say_progress(n: int, N: int) -> None:  # at most twice a second, off the hot path
         now = time.perf_counter()
         if now - last[0] >= 0.5:
             last[0] = now
             say(f"running: {100 * n // N:3d} % ({n}/{N} ticks)")
 
     try:
-        outcome = loop.run(progress)
+        outcome = loop.run(progress or say_progress)
     finally:
         if telemetry is not None:
             telemetry.stop()

@@ -1,0 +1,421 @@
+"""The scan-job daemon: jobs arrive as Zenoh queries, run one at a time, results land on disk.
+
+Key expressions (the public contract; ``<s>`` is the scanner name):
+
+- ``scanctl/<s>/jobs/submit`` (queryable): payload a job as JSON; reply ``{"job_id", "state"}``,
+  or an error reply ``{"error", "field"}``.
+- ``scanctl/<s>/jobs/<job_id>`` (queryable): ``{"job_id", "state", "progress", "error"?,
+  "metrics"?, "result"?}``; states queued, planning, running, done, failed, cancelled.
+- ``scanctl/<s>/jobs/<job_id>/cancel`` (queryable): cancel a queued or running job.
+- ``scanctl/<s>/jobs`` (queryable): ``{"jobs": [...]}``, every job and its state.
+- ``scanctl/<s>/events``: a publication per state change and progress step.
+- ``scanctl/<s>/state``: decimated live telemetry of the running job.
+- ``scanctl/<s>/alive``: liveliness token while the daemon serves.
+
+Threads: Zenoh callbacks only validate and queue (they never plan or block); a planner thread
+turns the oldest queued job into a table; a runner thread runs tables one at a time. While a
+real-time job runs, the planner waits, so planning never competes with the loop for the CPU.
+Every accepted job and state change goes to the journal before it is announced; a restarted
+daemon reports the jobs it had, and those it lost mid-way as ``failed`` ("daemon restarted").
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import shutil
+import signal
+import sys
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from plant_sim.schema import ConfigError, check_keys, integer, mapping, number
+
+from .job import parse_job
+from .journal import TERMINAL, Journal
+from .planner import precheck
+from .run import RunSetup, execute, plan_job, setup, stderr_say
+from .scanner import ScannerConfig
+from .zsession import DEFAULT_ENDPOINT, open_session
+
+MAX_PAYLOAD = 1 << 20  # a job is a few hundred bytes; anything near this is garbage
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    listen: tuple[str, ...] = (DEFAULT_ENDPOINT,)
+    results_dir: Path = Path("results")
+    queue_size: int = 16
+    state_hz: float = 20.0  # rate of the decimated telemetry on scanctl/<s>/state
+    rrd: bool = True  # save a Rerun recording with every job's results
+
+
+def parse_daemon(raw: Any, base: Path) -> DaemonSettings:
+    if raw is None:
+        raw = {}
+    raw = mapping(raw, "daemon")
+    check_keys(raw, "daemon", set(), {"listen", "results_dir", "queue_size", "state_hz", "rrd"})
+    d = DaemonSettings()
+    listen = raw.get("listen", list(d.listen))
+    if isinstance(listen, str):
+        listen = [listen]
+    if not isinstance(listen, list) or not all(isinstance(e, str) and "/" in e for e in listen):
+        raise ConfigError("daemon.listen", f"must be zenoh endpoints like {DEFAULT_ENDPOINT}, got {listen!r}")
+    rd = raw.get("results_dir", str(d.results_dir))
+    if not isinstance(rd, str) or not rd:
+        raise ConfigError("daemon.results_dir", f"must be a folder name, got {rd!r}")
+    rdp = Path(rd) if Path(rd).is_absolute() else (base / rd)
+    rrd = raw.get("rrd", d.rrd)
+    if not isinstance(rrd, bool):
+        raise ConfigError("daemon.rrd", f"must be true or false, got {rrd!r}")
+    return DaemonSettings(
+        listen=tuple(listen),
+        results_dir=rdp.resolve(),
+        queue_size=integer(raw.get("queue_size", d.queue_size), "daemon.queue_size", lo=1, hi=10000),
+        state_hz=number(raw.get("state_hz", d.state_hz), "daemon.state_hz", lo=0.0, hi=1000.0),
+        rrd=rrd,
+    )
+
+
+def error_body(exc: Exception) -> dict[str, Any]:
+    if isinstance(exc, ConfigError):
+        return {"error": exc.reason, "field": exc.field}
+    return {"error": str(exc) or type(exc).__name__, "field": None}
+
+
+class Daemon:
+    """One scanner's job service. ``start()``, then ``wait()``; ``stop()`` from any thread."""
+
+    def __init__(self, scanner: ScannerConfig, settings: DaemonSettings, driver_factory,
+                 zenoh_config: str | None = None, say=stderr_say, clock: str | None = None):
+        self.scanner = scanner
+        self.settings = settings
+        self.driver_factory = driver_factory
+        self.zenoh_config = zenoh_config
+        self.say = say or (lambda _m: None)
+        self.prefix = f"scanctl/{scanner.name}"
+        self.jobs: dict[str, dict[str, Any]] = {}
+        self.queue: collections.deque[str] = collections.deque()
+        self.lock = threading.Condition()
+        self.ready: collections.deque[tuple[str, RunSetup, Any, float]] = collections.deque()
+        self.running_id: str | None = None
+        self.loop = None
+        self.stopping = threading.Event()
+        self.results = settings.results_dir
+        self.results.mkdir(parents=True, exist_ok=True)
+        self._recover()
+        self.journal = Journal(self.results / "journal.jsonl")
+        # everything a job needs that does not depend on the job, validated once at start
+        self.base_setup = setup(parse_job(_probe_job()), scanner, clock=clock, say=self.say)
+        self.clock = self.base_setup.loop.clock
+
+    # ----- journal and records -------------------------------------------------------------
+
+    def _recover(self) -> None:
+        """Replay the journal: finished jobs as they were, lost ones failed (daemon restarted)."""
+        path = self.results / "journal.jsonl"
+        jobs = Journal.replay(path)
+        lost = [j for j, r in jobs.items() if r.get("state") not in TERMINAL]
+        for partial in self.results.glob(".*.partial"):
+            shutil.rmtree(partial, ignore_errors=True)
+        self.jobs = jobs
+        if lost:
+            j = Journal(path)
+            for jid in lost:
+                rec = jobs[jid]
+                rec.update(state="failed", error="daemon restarted", finished_at=time.time())
+                j.append({"job_id": jid, "state": "failed", "error": "daemon restarted",
+                          "finished_at": rec["finished_at"]})
+            j.close()
+
+    def _set(self, jid: str, **change: Any) -> None:
+        """Change a job's record: journal first, then memory, then the event."""
+        with self.lock:
+            rec = self.jobs[jid]
+            entry = {"job_id": jid, **change}
+            if set(change) != {"progress"}:
+                self.journal.append(entry)
+            rec.update(change)
+            event = {k: rec.get(k) for k in ("job_id", "state", "progress", "error")}
+            self.lock.notify_all()
+        self._publish_event(event)
+
+    def _publish_event(self, event: dict[str, Any]) -> None:
+        try:
+            self.events.put(json.dumps(event))
+        except Exception:  # noqa: BLE001 - a closed session at shutdown
+            pass
+
+    def public(self, jid: str) -> dict[str, Any]:
+        rec = self.jobs[jid]
+        out = {k: rec.get(k) for k in ("job_id", "state", "progress")}
+        for k in ("error", "field", "metrics", "result", "submitted_at", "started_at", "finished_at"):
+            if rec.get(k) is not None:
+                out[k] = rec[k]
+        return out
+
+    # ----- zenoh ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.session = open_session(listen=list(self.settings.listen), config_file=self.zenoh_config)
+        self.events = self.session.declare_publisher(f"{self.prefix}/events")
+        self.state_pub = self.session.declare_publisher(f"{self.prefix}/state")
+        self.queryable = self.session.declare_queryable(f"{self.prefix}/jobs/**", self._on_query)
+        self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+        self.threads = [threading.Thread(target=self._planner, name="planner", daemon=True),
+                        threading.Thread(target=self._runner, name="runner", daemon=True)]
+        for t in self.threads:
+            t.start()
+        self.say(f"daemon for scanner {self.scanner.name} listening on {', '.join(self.settings.listen)}; "
+                 f"results in {self.results}")
+
+    def _on_query(self, query) -> None:
+        try:
+            key = str(query.key_expr)
+            rest = key[len(self.prefix) + len("/jobs"):].strip("/")
+            parts = rest.split("/") if rest else []
+            if not parts:
+                body = {"jobs": [self.public(j) for j in list(self.jobs)]}
+            elif parts == ["submit"]:
+                raw = query.payload.to_bytes() if query.payload is not None else b""
+                body = self.submit(raw)
+            elif len(parts) == 1:
+                body = self.status(parts[0])
+            elif len(parts) == 2 and parts[1] == "cancel":
+                body = self.cancel(parts[0])
+            else:
+                raise ConfigError("key", f"unknown key expression {key}")
+            query.reply(key, json.dumps(body))
+        except Exception as exc:  # noqa: BLE001 - nothing a client sends may kill the daemon
+            try:
+                query.reply_err(json.dumps(error_body(exc)))
+            except Exception:  # noqa: BLE001 - the querier is gone
+                pass
+
+    # ----- the three requests --------------------------------------------------------------
+
+    def submit(self, raw: bytes) -> dict[str, Any]:
+        if len(raw) > MAX_PAYLOAD:
+            raise ConfigError("payload", f"{len(raw)} bytes is not a job (limit {MAX_PAYLOAD})")
+        try:
+            text = raw.decode("utf-8")
+            data = json.loads(text)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ConfigError("payload", f"not a JSON job: {exc}") from exc
+        job = parse_job(data)
+        precheck(job, self.scanner, self.base_setup.design)
+        with self.lock:
+            if len(self.queue) >= self.settings.queue_size:
+                raise ConfigError("queue", f"queue full: {len(self.queue)} jobs waiting "
+                                  f"(daemon.queue_size {self.settings.queue_size})")
+            jid = uuid.uuid4().hex[:12]
+            rec = {"job_id": jid, "state": "queued", "progress": 0.0, "job": job.to_dict(),
+                   "submitted_at": time.time()}
+            self.journal.append(dict(rec))
+            self.jobs[jid] = rec
+            self.queue.append(jid)
+            self.lock.notify_all()
+        self._publish_event({"job_id": jid, "state": "queued", "progress": 0.0, "error": None})
+        return {"job_id": jid, "state": "queued"}
+
+    def status(self, jid: str) -> dict[str, Any]:
+        if jid not in self.jobs:
+            raise ConfigError("job_id", f"unknown job {jid!r}")
+        return self.public(jid)
+
+    def cancel(self, jid: str) -> dict[str, Any]:
+        with self.lock:
+            if jid not in self.jobs:
+                raise ConfigError("job_id", f"unknown job {jid!r}")
+            state = self.jobs[jid]["state"]
+            if state in TERMINAL:
+                return self.public(jid)
+            self.jobs[jid]["cancel"] = True
+            queued = jid in self.queue
+            if queued:
+                self.queue.remove(jid)
+            loop = self.loop if self.running_id == jid else None
+        if queued:
+            self._set(jid, state="cancelled", finished_at=time.time())
+        # planning: the planner drops it when done; running: the loop ramps to zero and stops
+        if loop is not None:
+            loop.cancel()  # the runner ramps to zero and records the job as cancelled
+        return self.public(jid)
+
+    # ----- planner and runner --------------------------------------------------------------
+
+    def _planner(self) -> None:
+        while not self.stopping.is_set():
+            with self.lock:
+                while not self.stopping.is_set() and (
+                        not self.queue or len(self.ready) >= 1
+                        or (self.running_id is not None and self.clock == "realtime")):
+                    self.lock.wait(0.5)
+                if self.stopping.is_set():
+                    return
+                jid = self.queue.popleft()
+            self._set(jid, state="planning")
+            try:
+                s = self._setup(jid)
+                table, plan_s = plan_job(s)
+            except Exception as exc:  # noqa: BLE001 - a job that cannot be planned fails alone
+                self._set(jid, state="failed", finished_at=time.time(), **error_body(exc))
+                continue
+            with self.lock:
+                if self.jobs[jid].get("cancel"):
+                    cancelled = True
+                else:
+                    cancelled = False
+                    self.ready.append((jid, s, table, plan_s))
+                    self.lock.notify_all()
+            if cancelled:
+                self._set(jid, state="cancelled", finished_at=time.time())
+
+    def _setup(self, jid: str) -> RunSetup:
+        b = self.base_setup
+        return RunSetup(parse_job(self.jobs[jid]["job"]), b.scanner, b.design, b.controller, b.loop,
+                        b.sensor, b.dac, None)
+
+    def _runner(self) -> None:
+        while not self.stopping.is_set():
+            with self.lock:
+                while not self.stopping.is_set() and not self.ready:
+                    self.lock.wait(0.5)
+                if self.stopping.is_set():
+                    return
+                jid, s, table, plan_s = self.ready.popleft()
+                self.running_id = jid
+            self._run_one(jid, s, table, plan_s)
+            with self.lock:
+                self.running_id = None
+                self.loop = None
+                self.lock.notify_all()
+
+    def _run_one(self, jid: str, s: RunSetup, table, plan_s: float) -> None:
+        final = self.results / jid
+        partial = self.results / f".{jid}.partial"
+        shutil.rmtree(partial, ignore_errors=True)
+        self._set(jid, state="running", started_at=time.time())
+        telemetry = None
+        if self.settings.rrd:
+            from .telemetry import RerunTelemetry
+
+            telemetry = RerunTelemetry(partial / "run.rrd", design=s.design)
+        stop_state = threading.Event()
+        last = [0.0]
+
+        def on_loop(loop) -> None:
+            with self.lock:
+                self.loop = loop
+                cancel = self.jobs[jid].get("cancel")
+            if cancel:
+                loop.cancel()
+            if self.settings.state_hz > 0:
+                threading.Thread(target=self._stream_state, args=(jid, loop, stop_state),
+                                 name="state", daemon=True).start()
+
+        def progress(n: int, N: int) -> None:
+            now = time.perf_counter()
+            if now - last[0] >= 0.2:
+                last[0] = now
+                self._set(jid, progress=round(n / N, 4))
+
+        try:
+            m = execute(s, table, plan_s, self.driver_factory, results_dir=partial, telemetry=telemetry,
+                        on_loop=on_loop, progress=progress)
+        except Exception as exc:  # noqa: BLE001 - the daemon outlives any one job
+            stop_state.set()
+            shutil.rmtree(partial, ignore_errors=True)
+            self._set(jid, state="failed", finished_at=time.time(), **error_body(exc))
+            return
+        stop_state.set()
+        partial.rename(final)  # the whole result directory appears at once
+        m["result_path"] = str(final)
+        if m["state"] == "faulted":
+            state, err = "failed", m["error"]
+        elif m["reason"] in ("cancelled", "interrupted"):
+            state, err = "cancelled", None
+        else:
+            state, err = "done", None
+        self._set(jid, state=state, error=err, progress=round(m["ticks"] / max(m["ticks_planned"], 1), 4),
+                  metrics=_metrics_summary(m), result=str(final), finished_at=time.time())
+
+    def _stream_state(self, jid: str, loop, stop: threading.Event) -> None:
+        """Latest sample of the running job, ``state_hz`` times a second."""
+        period = 1.0 / self.settings.state_hz
+        while not stop.wait(period):
+            rec = loop.rec
+            n = rec.n - 1
+            if n < 0:
+                continue
+            msg = {"job_id": jid, "tick": n, "t": float(rec.t[n]),
+                   "w_ref": rec.w_ref[n].tolist(), "w": rec.w[n].tolist(),
+                   "u_ff": rec.u_ff[n].tolist(), "u_fb": rec.u_fb[n].tolist(), "u": rec.u[n].tolist()}
+            try:
+                self.state_pub.put(json.dumps(msg))
+            except Exception:  # noqa: BLE001
+                return
+
+    # ----- lifecycle -----------------------------------------------------------------------
+
+    def stop(self) -> None:
+        self.stopping.set()
+        with self.lock:
+            loop = self.loop
+            self.lock.notify_all()
+        if loop is not None:
+            loop.cancel()
+
+    def wait(self) -> None:
+        for t in self.threads:
+            while t.is_alive():
+                t.join(0.2)
+
+    def close(self) -> None:
+        self.stop()
+        self.wait()
+        try:
+            self.token.undeclare()
+            self.session.close()
+        except Exception:  # noqa: BLE001
+            pass
+        self.journal.close()
+
+
+def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
+    keys = ("mode", "ticks", "ticks_planned", "ticks_per_s", "rms_error_m", "max_error_m", "overruns",
+            "lateness_us", "u_ff_rms_v", "u_fb_rms_v", "clamps", "reason", "error")
+    return {k: m.get(k) for k in keys}
+
+
+def _probe_job() -> dict[str, Any]:
+    """A minimal valid job, only to validate the scanner's runtime sections at start."""
+    return {"scan": {"range": [1e-6, 1e-6], "lines": 2, "fast_axis_hz": 100, "transition_s": 1e-3},
+            "control": {"mode": "feedforward", "rate_hz": 10000}}
+
+
+def serve(d: Daemon) -> int:
+    """Run until SIGTERM or SIGINT; the running job (if any) ramps to zero."""
+    def handler(signum, frame):
+        d.say(f"signal {signum}: stopping")
+        d.stop()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    d.start()
+    print(json.dumps({"ready": True, "scanner": d.scanner.name, "listen": list(d.settings.listen)}),
+          flush=True)
+    try:
+        while not d.stopping.is_set():
+            d.stopping.wait(0.5)
+    finally:
+        d.close()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("use: scanctl daemon")

@@ -1,0 +1,49 @@
+"""The daemon's journal: every accepted job and every state change, one JSON line each.
+
+Lines are appended and fsynced before the change is announced, so after a crash (even
+SIGKILL) a restarted daemon knows every job it had accepted. A torn last line (killed
+mid-write) is ignored.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+TERMINAL = ("done", "failed", "cancelled")
+
+
+class Journal:
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._fh = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 - held for the daemon's life
+
+    def append(self, entry: dict[str, Any]) -> None:
+        self._fh.write(json.dumps(entry, sort_keys=True) + "\n")
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        self._fh.close()
+
+    @staticmethod
+    def replay(path: Path) -> dict[str, dict[str, Any]]:
+        """The last known record of every job, in submission order."""
+        jobs: dict[str, dict[str, Any]] = {}
+        if not Path(path).exists():
+            return jobs
+        with open(path, encoding="utf-8") as fh:
+            for line in fh:
+                try:
+                    e = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line torn by a kill mid-write
+                jid = e.get("job_id")
+                if not isinstance(jid, str):
+                    continue
+                rec = jobs.setdefault(jid, {})
+                rec.update(e)
+        return jobs
