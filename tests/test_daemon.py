@@ -1,0 +1,318 @@
+"""The scan-job daemon as a real process, driven by real Zenoh sessions on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from scanctl.client import Client, NoReply
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+JOB = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
+JOB["scan"]["lines"] = 4  # a short job: ~0.02 s of scan at 50 kHz
+TERMINAL = ("done", "failed", "cancelled")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class DaemonProcess:
+    """``scanctl daemon`` in its own process; always ended by :meth:`stop`."""
+
+    def __init__(self, results: Path, *extra: str, port: int | None = None):
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.results = results
+        self.cmd = [sys.executable, "-m", "scanctl.cli", "daemon", "--backend", "sim",
+                    "--scanner", str(CONFIGS / "scanner-sil.yaml"), "--listen", self.endpoint,
+                    "--results", str(results), *extra]
+        self.p = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                  env=os.environ.copy())
+        line = self.p.stdout.readline()  # {"ready": true, ...} once it serves (models cached)
+        if not line:
+            err = self.p.stderr.read()
+            self.stop()
+            raise RuntimeError(f"daemon did not start: {err}")
+        assert json.loads(line)["ready"] is True
+
+    def kill(self, sig=signal.SIGKILL) -> None:
+        self.p.send_signal(sig)
+        self.p.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.p.poll() is None:
+            self.p.terminate()
+            try:
+                self.p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+        for f in (self.p.stdout, self.p.stderr):
+            if f:
+                f.close()
+
+
+@pytest.fixture
+def daemon(tmp_path, model_cache):
+    procs = []
+
+    def start(*extra, results=None, port=None):
+        d = DaemonProcess(results or tmp_path / "results", *extra, port=port)
+        procs.append(d)
+        return d
+
+    yield start
+    for d in procs:
+        d.stop()
+
+
+@pytest.fixture
+def client():
+    made = []
+
+    def make(d, **kw):
+        c = Client("tube0", d.endpoint, **kw)
+        made.append(c)
+        return c
+
+    yield make
+    for c in made:
+        c.close()
+
+
+def wait_for(c: Client, jid: str, states=TERMINAL, timeout=120.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ok, body = c.status(jid)
+        assert ok, body
+        if body["state"] in states:
+            return body
+        time.sleep(0.05)
+    raise AssertionError(f"job {jid} never reached {states}: {body}")
+
+
+def test_submit_runs_to_done_with_results(daemon, client):
+    d = daemon()
+    c = client(d)
+    events = []
+    sub = c.session.declare_subscriber("scanctl/tube0/events",
+                                       lambda s: events.append(json.loads(s.payload.to_bytes())))
+    ok, body = c.submit(JOB)
+    assert ok and body["state"] == "queued"
+    jid = body["job_id"]
+    rec = wait_for(c, jid)
+    assert rec["state"] == "done", rec
+    m = rec["metrics"]
+    assert m["ticks"] == m["ticks_planned"] > 0
+    assert m["rms_error_m"]["y"] < 200e-9  # the SIL test tube under 2DOF: ~50 nm (README table)
+    res = Path(rec["result"])
+    assert {"table.npz", "run.npz", "metrics.json", "run.rrd"} <= {p.name for p in res.iterdir()}
+    assert json.loads((res / "metrics.json").read_text())["ticks"] == m["ticks"]
+    time.sleep(0.2)
+    sub.undeclare()
+    states = [e["state"] for e in events if e["job_id"] == jid]
+    # every state change is published, in order
+    order = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
+    assert order == ["queued", "planning", "running", "done"], states
+    ok, listing = c.status()
+    assert ok and [j["job_id"] for j in listing["jobs"]] == [jid]
+
+
+def test_two_clients_at_once_run_one_after_the_other(daemon, client):
+    d = daemon()
+    ids = []
+
+    def submit():
+        c = Client("tube0", d.endpoint)
+        try:
+            ok, body = c.submit(JOB)
+            assert ok, body
+            ids.append(body["job_id"])
+        finally:
+            c.close()
+
+    th = [threading.Thread(target=submit) for _ in range(2)]
+    for t in th:
+        t.start()
+    for t in th:
+        t.join(60)
+    assert len(set(ids)) == 2
+    c = client(d)
+    recs = sorted((wait_for(c, j) for j in ids), key=lambda r: r["started_at"])
+    assert all(r["state"] == "done" for r in recs)
+    assert recs[1]["started_at"] >= recs[0]["finished_at"] - 1e-3  # one job at a time
+
+
+def long_job(lines=400):
+    j = json.loads(json.dumps(JOB))
+    j["scan"]["lines"] = lines  # 0.8 s of scan in real time
+    return j
+
+
+def test_cancel_running_and_queued_jobs(daemon, client):
+    d = daemon("--clock", "realtime")
+    c = client(d)
+    ok, a = c.submit(long_job())
+    ok2, b = c.submit(long_job())
+    assert ok and ok2
+    deadline = time.monotonic() + 60
+    while c.status(a["job_id"])[1].get("progress", 0) < 0.1:  # well into the scan
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    ok, qb = c.cancel(b["job_id"])  # still queued behind a
+    assert ok and qb["state"] == "cancelled"
+    ok, _ = c.cancel(a["job_id"])
+    ra = wait_for(c, a["job_id"])
+    assert ra["state"] == "cancelled"
+    assert 0 < ra["metrics"]["ticks"] < ra["metrics"]["ticks_planned"]
+    with np.load(Path(ra["result"]) / "run.npz") as z:
+        assert np.all(z["u"][-1] == 0.0)  # ramped to zero
+        assert np.abs(z["u"]).max() > 1.0  # it was driving the tube
+    assert c.status(b["job_id"])[1]["state"] == "cancelled"
+    assert not (d.results / b["job_id"]).exists()
+
+
+BAD = [
+    (b"{not json", "payload"),
+    (b"\xff\xfe\x00", "payload"),
+    (json.dumps({"scan": {"range": "wide"}}).encode(), "control"),
+    (json.dumps({**JOB, "colour": "red"}).encode(), "colour"),
+    (json.dumps({**JOB, "scan": {**JOB["scan"], "lines": "many"}}).encode(), "scan.lines"),
+    (json.dumps({**JOB, "scan": {**JOB["scan"], "lines": 1}}).encode(), "scan.lines"),
+    (json.dumps({**JOB, "control": {"mode": "2dof", "rate_hz": -5}}).encode(), "control.rate_hz"),
+    (json.dumps({**JOB, "control": {"mode": "magic", "rate_hz": 50000}}).encode(), "control.mode"),
+    # 2 mm at 0.194 µm/V would need ~5 kV: an infeasible plan, refused at once with the numbers
+    (json.dumps({**JOB, "scan": {**JOB["scan"], "range": [2e-3, 2e-3]}}).encode(), "scan.range"),
+]
+
+
+def test_bad_jobs_get_an_error_naming_the_field(daemon, client):
+    d = daemon()
+    c = client(d)
+    for payload, field in BAD:
+        ok, body = c.ask("jobs/submit", payload)
+        assert not ok and body["field"] == field, (payload, body)
+        assert body["error"]
+    ok, body = c.ask("jobs/nosuchjob")
+    assert not ok and body["field"] == "job_id"
+    ok, body = c.ask("jobs/nosuchjob/cancel")
+    assert not ok and body["field"] == "job_id"
+    ok, listing = c.status()
+    assert ok and listing["jobs"] == []  # nothing was queued
+
+
+def test_garbage_does_not_hurt_the_daemon(daemon, client):
+    d = daemon()
+    c = client(d)
+    rng = random.Random(7)
+    good = json.dumps(JOB).encode()
+    answered = 0
+    for i in range(500):
+        kind = i % 4
+        if kind == 0:  # random bytes
+            p = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 200)))
+        elif kind == 1:  # a valid job with bytes flipped
+            b = bytearray(good)
+            for _ in range(rng.randrange(1, 6)):
+                b[rng.randrange(len(b))] = rng.randrange(256)
+            p = bytes(b)
+        elif kind == 2:  # a valid job with a field set to a random JSON value
+            j = json.loads(good)
+            sec = rng.choice(["scan", "control"])
+            key = rng.choice(list(j[sec]))
+            j[sec][key] = rng.choice([None, -1, 0, 1e300, "x", [], {}, [1, 2, 3], True])
+            p = json.dumps(j).encode()
+        else:  # truncated
+            p = good[: rng.randrange(len(good))]
+        try:
+            ok, body = c.ask("jobs/submit", p)
+        except NoReply:
+            continue
+        answered += 1
+        if ok:  # a mutation that is still a valid job is accepted: cancel it again
+            c.cancel(body["job_id"])
+        else:
+            assert "field" in body and body["error"]
+    assert answered == 500  # every single one got an answer
+    # still alive, and runs a normal job correctly
+    alive = list(c.session.liveliness().get("scanctl/tube0/alive", timeout=2.0))
+    assert len(alive) == 1
+    ok, body = c.submit(JOB)
+    rec = wait_for(c, body["job_id"])
+    assert rec["state"] == "done" and rec["metrics"]["rms_error_m"]["y"] < 200e-9
+
+
+def test_restart_after_sigkill_accounts_for_every_job(daemon, client, tmp_path):
+    results = tmp_path / "results"
+    d = daemon("--clock", "realtime", results=results)
+    c = client(d)
+    ok, done = c.submit(JOB)
+    done_rec = wait_for(c, done["job_id"])
+    assert done_rec["state"] == "done"
+    ok, running = c.submit(long_job())
+    ok, queued = c.submit(long_job())
+    wait_for(c, running["job_id"], states=("running",))
+    d.kill(signal.SIGKILL)
+    d2 = daemon(results=results)
+    c2 = client(d2)
+    ok, listing = c2.status()
+    states = {j["job_id"]: j for j in listing["jobs"]}
+    assert set(states) == {done["job_id"], running["job_id"], queued["job_id"]}
+    assert states[done["job_id"]]["state"] == "done"
+    for lost in (running["job_id"], queued["job_id"]):
+        assert states[lost]["state"] == "failed" and states[lost]["error"] == "daemon restarted"
+    # the finished result is intact; nothing half-written is left behind
+    res = Path(done_rec["result"])
+    with np.load(res / "run.npz") as z:
+        assert z["t"].size > 0
+    assert json.loads((res / "metrics.json").read_text())["state"] == "stopped"
+    assert not list(results.glob(".*.partial"))
+    assert not (results / running["job_id"]).exists()
+
+
+def test_access_control_lets_only_one_user_submit(daemon, client, tmp_path):
+    acl = tmp_path / "acl"
+    acl.mkdir()
+    (acl / "users.txt").write_text("alice:alice-pw\nbob:bob-pw\ndaemon:daemon-pw\n")
+
+    def auth(user):
+        return {"usrpwd": {"user": user, "password": f"{user}-pw", "dictionary_file": str(acl / "users.txt")}}
+
+    (acl / "daemon.json5").write_text(json.dumps({
+        "transport": {"auth": auth("daemon")},
+        "access_control": {
+            "enabled": True, "default_permission": "allow",
+            "rules": [{"id": "no-submit", "permission": "deny", "flows": ["ingress"], "messages": ["query"],
+                       "key_exprs": ["scanctl/tube0/jobs/submit"]}],
+            "subjects": [{"id": "others", "usernames": ["bob"]}],
+            "policies": [{"rules": ["no-submit"], "subjects": ["others"]}],
+        },
+    }))
+    for u in ("alice", "bob"):
+        (acl / f"{u}.json5").write_text(json.dumps({"transport": {"auth": auth(u)}}))
+    d = daemon("--zenoh-config", str(acl / "daemon.json5"))
+    bob = client(d, zenoh_config=str(acl / "bob.json5"), timeout_s=2.0)
+    with pytest.raises(NoReply):
+        bob.submit(JOB)
+    ok, listing = bob.status()  # bob may still look
+    assert ok and listing["jobs"] == []
+    alice = client(d, zenoh_config=str(acl / "alice.json5"))
+    ok, body = alice.submit(JOB)
+    assert ok and wait_for(alice, body["job_id"])["state"] == "done"
+    ok, listing = alice.status()
+    assert [j["job_id"] for j in listing["jobs"]] == [body["job_id"]]  # none of bob's got in
