@@ -30,6 +30,9 @@ class ConfigError(ValueError):
         self.reason = reason
         super().__init__(f"{field}: {reason}")
 
+    def __reduce__(self):  # survives pickling (errors from a planner process)
+        return (type(self), (self.field, self.reason))
+
 
 class ServiceError(RuntimeError):
     """A service (a daemon, a plant) did not answer or refused: said in one line, exit code 3."""

@@ -13,8 +13,10 @@ Key expressions (the public contract; ``<s>`` is the scanner name):
 - ``scanctl/<s>/alive``: liveliness token while the daemon serves.
 
 Threads: Zenoh callbacks only validate and queue (they never plan or block); a planner thread
-turns the oldest queued job into a table; a runner thread runs tables one at a time. While a
-real-time job runs, the planner waits, so planning never competes with the loop for the CPU.
+hands the oldest queued job to a planner *process* (so planning never holds this process's
+GIL, which the loop and the callbacks need) and waits for its table; a runner thread runs
+tables one at a time. While a real-time job runs, no planning starts, so it never competes with
+the loop for the CPU either.
 Every accepted job and state change goes to the journal before it is announced; a restarted
 daemon reports the jobs it had, and those it lost mid-way as ``failed`` ("daemon restarted").
 """
@@ -23,12 +25,14 @@ from __future__ import annotations
 
 import collections
 import json
+import multiprocessing
 import shutil
 import signal
 import sys
 import threading
 import time
 import uuid
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,8 +41,8 @@ from plant_sim.schema import ConfigError, check_keys, integer, mapping, number
 
 from .job import parse_job
 from .journal import TERMINAL, Journal
-from .planner import precheck
-from .run import RunSetup, execute, plan_job, setup, stderr_say
+from .planner import plan, precheck
+from .run import RunSetup, execute, setup, stderr_say
 from .scanner import ScannerConfig
 from .zsession import DEFAULT_ENDPOINT, open_session
 
@@ -153,7 +157,8 @@ class Daemon:
     def public(self, jid: str) -> dict[str, Any]:
         rec = self.jobs[jid]
         out = {k: rec.get(k) for k in ("job_id", "state", "progress")}
-        for k in ("error", "field", "metrics", "result", "submitted_at", "started_at", "finished_at"):
+        for k in ("error", "field", "metrics", "result", "submitted_at", "started_at", "first_tick_at",
+                  "finished_at"):
             if rec.get(k) is not None:
                 out[k] = rec[k]
         return out
@@ -161,6 +166,10 @@ class Daemon:
     # ----- zenoh ---------------------------------------------------------------------------
 
     def start(self) -> None:
+        # spawn, not fork: the planner process must not inherit a zenoh session or threads
+        self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=_planner_init, initargs=(self.scanner,))
+        self.pool.submit(_plan_in_worker, None).result()  # loaded and ready before we serve
         self.session = open_session(listen=list(self.settings.listen), config_file=self.zenoh_config)
         self.events = self.session.declare_publisher(f"{self.prefix}/events")
         self.state_pub = self.session.declare_publisher(f"{self.prefix}/state")
@@ -183,6 +192,9 @@ class Daemon:
             elif parts == ["submit"]:
                 raw = query.payload.to_bytes() if query.payload is not None else b""
                 body = self.submit(raw)
+                query.reply(key, json.dumps(body))
+                self._accepted(body["job_id"])  # sync, announce and wake the planner after the ack
+                return
             elif len(parts) == 1:
                 body = self.status(parts[0])
             elif len(parts) == 2 and parts[1] == "cancel":
@@ -215,12 +227,16 @@ class Daemon:
             jid = uuid.uuid4().hex[:12]
             rec = {"job_id": jid, "state": "queued", "progress": 0.0, "job": job.to_dict(),
                    "submitted_at": time.time()}
-            self.journal.append(dict(rec))
+            self.journal.append(dict(rec), sync=False)
             self.jobs[jid] = rec
             self.queue.append(jid)
+        return {"job_id": jid, "state": "queued"}
+
+    def _accepted(self, jid: str) -> None:
+        self.journal.sync()
+        with self.lock:
             self.lock.notify_all()
         self._publish_event({"job_id": jid, "state": "queued", "progress": 0.0, "error": None})
-        return {"job_id": jid, "state": "queued"}
 
     def status(self, jid: str) -> dict[str, Any]:
         if jid not in self.jobs:
@@ -261,7 +277,9 @@ class Daemon:
             self._set(jid, state="planning")
             try:
                 s = self._setup(jid)
-                table, plan_s = plan_job(s)
+                t0 = time.perf_counter()
+                table = self.pool.submit(_plan_in_worker, self.jobs[jid]["job"]).result()
+                plan_s = time.perf_counter() - t0
             except Exception as exc:  # noqa: BLE001 - a job that cannot be planned fails alone
                 self._set(jid, state="failed", finished_at=time.time(), **error_body(exc))
                 continue
@@ -311,6 +329,7 @@ class Daemon:
         def on_loop(loop) -> None:
             with self.lock:
                 self.loop = loop
+                self.jobs[jid]["first_tick_at"] = time.time()  # the loop starts right after this
                 cancel = self.jobs[jid].get("cancel")
             if cancel:
                 loop.cancel()
@@ -383,7 +402,23 @@ class Daemon:
             self.session.close()
         except Exception:  # noqa: BLE001
             pass
+        self.pool.shutdown(wait=True, cancel_futures=True)
         self.journal.close()
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _planner_init(scanner: ScannerConfig) -> None:
+    _WORKER["scanner"] = scanner
+    _WORKER["design"] = scanner.design_model()
+
+
+def _plan_in_worker(job: dict[str, Any] | None):
+    """In the planner process: the table of a job (None: just warm up)."""
+    if job is None:
+        return None
+    return plan(parse_job(job), _WORKER["scanner"], _WORKER["design"])
 
 
 def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:

@@ -167,13 +167,26 @@ def _sampling_warnings(job: Job, plans: dict[str, AxisPlan], T: float) -> list[s
     return out
 
 
+_PLANS_CACHE: dict[tuple, dict[str, AxisPlan]] = {}
+
+
+def axis_plans(model: ModalModel, modes: int, damped: bool, residual: bool) -> dict[str, AxisPlan]:
+    """Both axes' operators, memoised per model and settings (a model never changes in place)."""
+    key = (id(model), model_hash(model), modes, damped, residual)
+    if key not in _PLANS_CACHE:
+        if len(_PLANS_CACHE) > 64:
+            _PLANS_CACHE.clear()
+        _PLANS_CACHE[key] = {ax: axis_plan(axis_subsystem(model, ax, modes, damped=damped), residual)
+                             for ax in AXES}
+    return _PLANS_CACHE[key]
+
+
 def precheck(job: Job, scanner: ScannerConfig, model: ModalModel) -> None:
     """The checks that need no table (a model able to give the subsystems, rest voltages, the
     fast-axis slope against the slew rate): cheap enough to run when a job is submitted."""
-    damped = resolve_damped(job.planner.damped, model)
-    plans = {ax: axis_plan(axis_subsystem(model, ax, job.planner.modes, damped=damped), job.planner.residual)
-             for ax in AXES}
-    make_step(job.planner.step, job.planner.sigma, job.planner.modes)
+    pl = job.planner
+    plans = axis_plans(model, pl.modes, resolve_damped(pl.damped, model), pl.residual)
+    make_step(pl.step, pl.sigma, pl.modes)
     _static_checks(job, plans, scanner)
 
 
@@ -202,8 +215,7 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
     """
     pl = job.planner
     damped = resolve_damped(pl.damped, model)
-    plans = {ax: axis_plan(axis_subsystem(model, ax, pl.modes, damped=damped), pl.residual)
-             for ax in AXES}
+    plans = axis_plans(model, pl.modes, damped, pl.residual)
     step = make_step(pl.step, pl.sigma, pl.modes)
     rate = job.control.rate_hz
     Ts = 1.0 / rate

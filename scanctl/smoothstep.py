@@ -15,6 +15,7 @@ Both steps are written in normalised time ``τ = t/T`` on ``[0, 1]``: ``Ψ(τ) =
 
 from __future__ import annotations
 
+import functools
 from math import comb, factorial
 
 import numpy as np
@@ -203,8 +204,11 @@ class PolynomialStep(SmoothStep):
         return np.where(tau >= 1.0, tau - 0.5, np.where(tau <= 0.0, 0.0, out))
 
 
+@functools.lru_cache(maxsize=32)
 def make_step(kind: str, sigma: float = 1.0, modes: int = 3) -> SmoothStep:
-    """The step a job asks for: ``gevrey`` (σ) or ``polynomial`` (smoothness ``2m + 1``)."""
+    """The step a job asks for: ``gevrey`` (σ) or ``polynomial`` (smoothness ``2m + 1``).
+
+    Memoised: a step is immutable once built, and building one integrates H and S once."""
     if kind == "gevrey":
         return GevreyStep(sigma)
     if kind == "polynomial":

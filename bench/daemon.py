@@ -1,0 +1,107 @@
+"""Benchmark of the daemon; prints one JSON object.
+
+Submit-to-ack latency of 200 submissions (each cancelled again at once so the queue never
+fills) against the round trip of a raw zenoh ``get`` to a trivial queryable in another
+process, measured in the same run on the same loopback; and the time from a submit to the
+job's first control tick.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from scanctl.client import Client  # noqa: E402
+from scanctl.zsession import open_session  # noqa: E402
+
+TRIVIAL = """
+import sys, time
+sys.path.insert(0, {root!r})
+from scanctl.zsession import open_session
+s = open_session(listen=[{ep!r}])
+q = s.declare_queryable("bench/echo", lambda q: q.reply("bench/echo", b"{{}}"))
+print("ready", flush=True)
+time.sleep(3600)
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pct(a) -> dict:
+    a = np.asarray(a) * 1e3
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "unit": "ms"}
+
+
+def main() -> None:
+    os.environ.setdefault("SCANCTL_CACHE", str(Path.home() / ".cache" / "scanctl"))
+    tmp = Path(tempfile.mkdtemp(prefix="daemon-bench-"))
+    job = yaml.safe_load((ROOT / "configs" / "jobs" / "paper-raster.yaml").read_text())
+    job["scan"]["lines"] = 4
+    ep_d, ep_t = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    d = subprocess.Popen([sys.executable, "-m", "scanctl.cli", "daemon", "--backend", "sim",
+                          "--listen", ep_d, "--results", str(tmp / "results")],
+                         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    t = subprocess.Popen([sys.executable, "-c", TRIVIAL.format(root=str(ROOT), ep=ep_t)],
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert json.loads(d.stdout.readline())["ready"]
+        assert t.stdout.readline().strip() == "ready"
+        c = Client("tube0", ep_d)
+        raw = open_session(connect=[ep_t])
+        time.sleep(0.5)
+        payload = json.dumps(job).encode()
+        rtt, ack = [], []
+        for _ in range(200):  # interleaved, so both see the same machine
+            t0 = time.perf_counter()
+            replies = list(raw.get("bench/echo", payload=payload, timeout=5.0))
+            rtt.append(time.perf_counter() - t0)
+            assert replies and replies[0].ok is not None
+            t0 = time.perf_counter()
+            ok, body = c.submit(job)
+            ack.append(time.perf_counter() - t0)
+            assert ok, body
+            c.cancel(body["job_id"])
+        time.sleep(1.0)
+        first = []
+        for _ in range(5):
+            t_sub = time.time()
+            ok, body = c.submit(job)
+            while True:
+                ok, rec = c.status(body["job_id"])
+                if rec["state"] in ("done", "failed", "cancelled"):
+                    break
+                time.sleep(0.01)
+            first.append(rec["first_tick_at"] - t_sub)
+        c.close()
+        raw.close()
+        out = {"submissions": len(ack), "submit_to_ack": pct(ack), "raw_get_round_trip": pct(rtt),
+               "ratio_p50": float(np.median(ack) / np.median(rtt)),
+               "submit_to_first_tick": pct(first), "target_ratio": 2.0}
+        print(json.dumps(out))
+    finally:
+        for p in (d, t):
+            p.terminate()
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+if __name__ == "__main__":
+    main()
