@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
@@ -30,3 +31,17 @@ def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
 
 def save_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
     return atomic_write(path, lambda fh: np.savez(fh, **arrays))
+
+
+def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
+    """All arrays of an ``.npz`` (no pickles); a missing or broken file names the file."""
+    from .schema import ConfigError
+
+    where = str(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except FileNotFoundError as exc:
+        raise ConfigError(where, f"{what} file not found") from exc
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise ConfigError(where, f"not a readable .npz {what} file: {exc}") from exc

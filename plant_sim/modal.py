@@ -7,14 +7,13 @@ modes, inputs ``u = (u_x, u_y)`` in V and outputs ``w = (w_x, w_y)`` in m.
 from __future__ import annotations
 
 import json
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .files import save_npz
+from .files import read_npz, save_npz
 from .schema import ConfigError
 
 AXES = ("x", "y")
@@ -103,15 +102,8 @@ def validate_arrays(m: ModalModel, where: str) -> None:
 
 def load_model(path: str | Path) -> ModalModel:
     """Read a ``.npz`` model file; a broken or incomplete file names what is wrong."""
-    path = Path(path)
     where = str(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except FileNotFoundError as exc:
-        raise ConfigError(where, "model file not found") from exc
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        raise ConfigError(where, f"not a readable .npz model file: {exc}") from exc
+    data = read_npz(path, "model")
     for key in ("omega_rad_s", "b", "c", "zeta", "axis"):
         if key not in data:
             raise ConfigError(f"{where}:{key}", "array missing from model file")

@@ -34,6 +34,12 @@ class Client:
     def close(self) -> None:
         self.session.close()
 
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def ask(self, key: str, payload: bytes | None = None) -> tuple[bool, dict[str, Any]]:
         """(ok, body) of the daemon's reply; :class:`NoReply` when nobody (allowed) answers."""
         sel = f"{self.prefix}/{key}"
@@ -84,8 +90,7 @@ def _out(args, ok: bool, body: dict[str, Any], human) -> int:
 
 def cmd_submit(args) -> int:
     job = read_yaml(args.job, "job file")
-    c = _client(args)
-    try:
+    with _client(args) as c:
         ok, body = c.submit(job)
         if ok and args.wait:
             body = c.wait(body["job_id"], say=None if args.json else lambda m: print(m, file=sys.stderr))
@@ -93,8 +98,6 @@ def cmd_submit(args) -> int:
             if not ok and args.json:
                 print(json.dumps(body))
                 return 1
-    finally:
-        c.close()
 
     def human(b):
         print(f"job {b['job_id']}: {b['state']}")
@@ -108,11 +111,8 @@ def cmd_submit(args) -> int:
 
 
 def cmd_status(args) -> int:
-    c = _client(args)
-    try:
+    with _client(args) as c:
         ok, body = c.status(args.job_id)
-    finally:
-        c.close()
 
     def human(b):
         rows = b["jobs"] if "jobs" in b else [b]
@@ -123,11 +123,8 @@ def cmd_status(args) -> int:
 
 
 def cmd_cancel(args) -> int:
-    c = _client(args)
-    try:
+    with _client(args) as c:
         ok, body = c.cancel(args.job_id)
-    finally:
-        c.close()
     return _out(args, ok, body, lambda b: print(f"job {b['job_id']}: {b['state']}"))
 
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.files import save_npz
+from plant_sim.files import read_npz, save_npz
 from plant_sim.schema import ConfigError
 
 ARRAYS_2D = ("u_ff", "w_ref", "w_des", "u_unc")
@@ -124,15 +124,8 @@ def validate(tab: FeedforwardTable, where: str) -> None:
 
 def load_table(path: str | Path) -> FeedforwardTable:
     """Read a table ``.npz``; a missing, broken or incomplete file names what is wrong."""
-    path = Path(path)
     where = str(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except FileNotFoundError as exc:
-        raise ConfigError(where, "table file not found") from exc
-    except (OSError, ValueError) as exc:
-        raise ConfigError(where, f"not a readable .npz table: {exc}") from exc
+    data = read_npz(path, "table")
     need = ("t", *ARRAYS_2D, "active", "line", "rate_hz", "job_hash", "model_hash", "meta")
     for key in need:
         if key not in data:
