@@ -44,4 +44,6 @@ def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
     except FileNotFoundError as exc:
         raise ConfigError(where, f"{what} file not found") from exc
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        if not zipfile.is_zipfile(path):
+            raise ConfigError(where, f"not a .npz {what} file (not a zip archive of arrays)") from exc
         raise ConfigError(where, f"not a readable .npz {what} file: {exc}") from exc

@@ -69,6 +69,14 @@ def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck
     return LoopCheck(rho, rho < 1.0 - 1e-12, zeta)
 
 
+def describe_damping(s: ControllerSettings) -> str:
+    if s.damping == "ppf":
+        return f"ppf gain {s.ppf.gain:g} V/m at {s.ppf.freq_hz:g} Hz"
+    if s.damping == "velocity":
+        return f"velocity gain {s.velocity.gain:g} V s/m, roll-off {s.velocity.cutoff_hz:g} Hz"
+    return "none"
+
+
 def require_stable(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck:
     """Raise a :class:`ConfigError` naming the gains when the discrete loop is unstable."""
     chk = check_loop(model, s, Ts)
@@ -76,6 +84,7 @@ def require_stable(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopC
         raise ConfigError(
             "controller",
             f"closed loop unstable at {1 / Ts:g} Hz: spectral radius {chk.spectral_radius:.6f} >= 1 "
-            f"(kp {s.kp:g} V/m, ki {s.ki:g} V/(m s), ppf gain {s.ppf.gain:g} V/m)",
+            f"(kp {s.kp:g} V/m, ki {s.ki:g} V/(m s), damping {describe_damping(s)}); "
+            f"`scanctl tune` designs stable gains",
         )
     return chk

@@ -141,7 +141,7 @@ def test_bad_model_file_names_array(nominal_model, tmp_path, mutate, field):
 def test_truncated_model_file(nominal_model, tmp_path):
     p = nominal_model.save(tmp_path / "m.npz")
     p.write_bytes(p.read_bytes()[:100])
-    with pytest.raises(ConfigError, match="not a readable"):
+    with pytest.raises(ConfigError, match="not a .*npz model file"):
         load_model(p)
 
 
