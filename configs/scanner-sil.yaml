@@ -38,7 +38,14 @@ loop:
   overrun_policy: continue # continue | fault (past max_overruns late ticks)
   max_overruns: 100
   spin_s: 200.0e-6         # realtime: sleep until this long before a deadline, then spin
-backend: {}     # runtime settings: added by the runtime issue
+backend:
+  kind: zenoh              # zenoh: the plant as its own process (SIL) | sim: in-process
+  endpoint: null           # null: scanctl run starts plant-sim serve on a free loopback port
+  zenoh_config: null       # Zenoh json5 (TLS, user/password, ACL), relative to this file
+  name: tube0              # plant name: keys scanctl/plant/<name>/...
+  reply_timeout_s: 0.5     # lockstep: no measurement this long after a command -> fault
+  connect_timeout_s: 10.0  # wait this long for the plant's liveliness token
+  lease_ms: 1000           # Zenoh lease: a frozen peer is dropped after about this long
 daemon:
   listen: tcp/127.0.0.1:7447   # where clients reach the daemon (scanctl submit --connect)
   results_dir: ../results      # relative to this file: one folder per job + journal.jsonl

@@ -3,7 +3,8 @@
 The plant (e.g. the test model) sits behind the same interface as hardware: a DAC with
 ``dac_bits`` over ±limit, an amplifier of gain ``amp_gain``, the tube (exact ZOH update of
 every mode per period, :mod:`plant_sim.zoh`), a displacement sensor with seeded Gaussian noise
-and an ADC with ``adc_bits`` over ±``adc_range_m``.
+and an ADC with ``adc_bits`` over ±``adc_range_m``. That chain is :class:`PlantChain`, which
+the SIL plant process (:mod:`plant_sim.server`) runs too: one arithmetic, the same numbers.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plant_sim.modal import ModalModel
+from plant_sim.schema import check_keys, integer, mapping, number
 from plant_sim.zoh import discretize
 
 from .base import Channel, ChannelInfo, Driver, DriverError
@@ -30,6 +32,35 @@ class SensorSettings:
 class DacSettings:
     bits: int = 0  # 0: no quantisation
     amp_gain: float = 1.0  # tube volts per commanded volt
+
+
+def parse_sensor(raw, field: str = "sensor") -> SensorSettings:
+    """Sensor settings from a scanner config's ``sensor`` section (``None``: defaults)."""
+    if raw is None:
+        return SensorSettings()
+    raw = mapping(raw, field)
+    check_keys(raw, field, set(), {"noise_m", "adc_bits", "adc_range_m", "seed"})
+    d = SensorSettings()
+    return SensorSettings(
+        noise_m=number(raw.get("noise_m", d.noise_m), f"{field}.noise_m", lo=0.0),
+        adc_bits=integer(raw.get("adc_bits", d.adc_bits), f"{field}.adc_bits", lo=0, hi=32),
+        adc_range_m=number(raw.get("adc_range_m", d.adc_range_m), f"{field}.adc_range_m", lo=0.0,
+                           lo_open=True),
+        seed=integer(raw.get("seed", d.seed), f"{field}.seed", lo=0),
+    )
+
+
+def parse_dac(raw, field: str = "dac") -> DacSettings:
+    """DAC settings from a scanner config's ``dac`` section (``None``: defaults)."""
+    if raw is None:
+        return DacSettings()
+    raw = mapping(raw, field)
+    check_keys(raw, field, set(), {"bits", "amp_gain"})
+    d = DacSettings()
+    return DacSettings(
+        bits=integer(raw.get("bits", d.bits), f"{field}.bits", lo=0, hi=32),
+        amp_gain=number(raw.get("amp_gain", d.amp_gain), f"{field}.amp_gain", lo=0.0, lo_open=True),
+    )
 
 
 def quantiser(bits: int, full_scale: float) -> float:
@@ -83,6 +114,109 @@ class ModalPlant:
         self._cur = nxt
 
 
+class LockstepError(DriverError):
+    """A lockstep read or write of a tick other than the one the plant is at."""
+
+
+class PlantChain:
+    """The plant side of one axis pair, one tick at a time: DAC → amplifier → tube → sensor → ADC.
+
+    This is the arithmetic both the in-process :class:`SimDriver` and the SIL plant process
+    (:mod:`plant_sim.server`) run, so the two give the same numbers for the same model, period,
+    seed and job length. Lockstep: :meth:`measure` of tick ``n`` is the output before ``u[n]``
+    acts; :meth:`apply` of tick ``n`` holds ``u[n]`` for one period and moves to tick ``n + 1``.
+
+    Parameters
+    ----------
+    model : the plant's modal model.
+    Ts : period (s).
+    limit_v : DAC full scale, ±limit_v (V).
+    sensor, dac : converter and noise settings; ``sensor.seed`` seeds the noise.
+    """
+
+    def __init__(self, model: ModalModel, Ts: float, limit_v: float,
+                 sensor: SensorSettings = SensorSettings(), dac: DacSettings = DacSettings()):
+        self.model = model
+        self.limit_v = float(limit_v)
+        self.sensor, self.dac = sensor, dac
+        self._dac_lsb = quantiser(dac.bits, limit_v)
+        self._adc_lsb = quantiser(sensor.adc_bits, sensor.adc_range_m)
+        self._gain = dac.amp_gain
+        self._range = sensor.adc_range_m
+        self.set_period(Ts)
+        self.reseed(sensor.seed)
+        self.tick = 0
+
+    def set_period(self, Ts: float) -> None:
+        """Rediscretise the tube for period ``Ts`` (s) and reset its state."""
+        self.Ts = float(Ts)
+        self.plant = ModalPlant(self.model, self.Ts)
+        self.tick = 0
+
+    def reseed(self, seed: int) -> None:
+        """Restart the noise generator from ``seed``; no noise is drawn until :meth:`prepare`."""
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+        self._noise_list: list = []
+
+    def prepare(self, ticks: int) -> None:
+        """Draw the sensor noise of ticks 0..ticks at once (continuing the generator)."""
+        noise = (self._rng.standard_normal((ticks + 1, 2)) * self.sensor.noise_m
+                 if self.sensor.noise_m > 0 else np.zeros((ticks + 1, 2)))
+        self._noise_list = noise.tolist()
+
+    def extend_noise(self, ticks: int) -> None:
+        """Append noise for ``ticks`` more ticks (a free-running plant past the drawn ones)."""
+        if self.sensor.noise_m > 0:
+            self._noise_list += (self._rng.standard_normal((ticks, 2)) * self.sensor.noise_m).tolist()
+        else:
+            self._noise_list += [[0.0, 0.0]] * ticks
+
+    @property
+    def noise_ticks(self) -> int:
+        return len(self._noise_list)
+
+    def reset(self) -> None:
+        """Tube at rest, tick 0 (the drawn noise stays)."""
+        self.plant.reset()
+        self.tick = 0
+
+    def measure(self, tick: int) -> tuple[float, float]:
+        """ADC reading (m) at ``tick``, which must be the plant's current tick."""
+        if tick != self.tick:
+            raise LockstepError(f"lockstep: read of tick {tick}, plant is at tick {self.tick}")
+        return self.sample()
+
+    def sample(self) -> tuple[float, float]:
+        """ADC reading (m) now: tube output, plus the noise of this tick if drawn, quantised."""
+        wx, wy = self.plant.wx, self.plant.wy
+        tick = self.tick
+        if tick < len(self._noise_list):
+            nx, ny = self._noise_list[tick]
+            wx, wy = wx + nx, wy + ny
+        lsb = self._adc_lsb
+        if lsb:
+            r = self._range
+            wx = min(max(round(wx / lsb) * lsb, -r), r)
+            wy = min(max(round(wy / lsb) * lsb, -r), r)
+        return wx, wy
+
+    def apply(self, tick: int, ux: float, uy: float) -> None:
+        """Hold ``(ux, uy)`` (V, within the limit) for the period of ``tick``, the current tick."""
+        if tick != self.tick:
+            raise LockstepError(f"lockstep: write of tick {tick}, plant is at tick {self.tick}")
+        self.advance(ux, uy)
+
+    def advance(self, ux: float, uy: float) -> None:
+        """One period with ``(ux, uy)`` (V) held: DAC quantisation, amplifier, exact ZOH step."""
+        lsb = self._dac_lsb
+        if lsb:
+            ux, uy = round(ux / lsb) * lsb, round(uy / lsb) * lsb
+        g = self._gain
+        self.plant.step(ux * g, uy * g)
+        self.tick += 1
+
+
 class SimDriver(Driver):
     """The in-process plant behind the driver interface (lockstep: one period per write)."""
 
@@ -90,14 +224,9 @@ class SimDriver(Driver):
                  sensor: SensorSettings = SensorSettings(), dac: DacSettings = DacSettings()):
         super().__init__(limit_v)
         self.Ts = float(Ts)
-        self.plant = ModalPlant(plant, Ts)
+        self.chain = PlantChain(plant, Ts, limit_v, sensor, dac)
+        self.plant = self.chain.plant
         self.sensor, self.dac = sensor, dac
-        self._dac_lsb = quantiser(dac.bits, limit_v)
-        self._adc_lsb = quantiser(sensor.adc_bits, sensor.adc_range_m)
-        self._rng = np.random.default_rng(sensor.seed)
-        self._noise = np.zeros((0, 2))
-        self._noise_list: list = []
-        self._tick = 0
         self.info = ChannelInfo(
             outputs=(Channel("u_x", "V", limit_v, dac.amp_gain), Channel("u_y", "V", limit_v, dac.amp_gain)),
             inputs=(Channel("w_x", "m", sensor.adc_range_m), Channel("w_y", "m", sensor.adc_range_m)),
@@ -105,35 +234,14 @@ class SimDriver(Driver):
 
     def prepare(self, ticks: int) -> None:
         """Draw the sensor noise for a whole job at once (seeded, no per-tick allocation)."""
-        self._noise = (self._rng.standard_normal((ticks + 1, 2)) * self.sensor.noise_m
-                       if self.sensor.noise_m > 0 else np.zeros((ticks + 1, 2)))
-        self._noise_list = self._noise.tolist()
+        self.chain.prepare(ticks)
 
     def open(self) -> None:
         super().open()
-        self.plant.reset()
-        self._tick = 0
+        self.chain.reset()
 
     def read(self, tick: int) -> tuple[float, float]:
-        if tick != self._tick:
-            raise DriverError(f"lockstep: read of tick {tick}, plant is at tick {self._tick}")
-        wx, wy = self.plant.wx, self.plant.wy
-        if tick < len(self._noise_list):
-            nx, ny = self._noise_list[tick]
-            wx, wy = wx + nx, wy + ny
-        lsb = self._adc_lsb
-        if lsb:
-            r = self.sensor.adc_range_m
-            wx = min(max(round(wx / lsb) * lsb, -r), r)
-            wy = min(max(round(wy / lsb) * lsb, -r), r)
-        return wx, wy
+        return self.chain.measure(tick)
 
     def _write(self, tick: int, ux: float, uy: float) -> None:
-        if tick != self._tick:
-            raise DriverError(f"lockstep: write of tick {tick}, plant is at tick {self._tick}")
-        lsb = self._dac_lsb
-        if lsb:
-            ux, uy = round(ux / lsb) * lsb, round(uy / lsb) * lsb
-        g = self.dac.amp_gain
-        self.plant.step(ux * g, uy * g)
-        self._tick += 1
+        self.chain.apply(tick, ux, uy)

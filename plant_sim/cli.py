@@ -1,16 +1,18 @@
-"""``plant-sim``: build tube models (and, with the SIL issue, serve the plant over Zenoh)."""
+"""``plant-sim``: build tube models, and serve the simulated plant over Zenoh (SIL)."""
 
 from __future__ import annotations
 
 import argparse
 
 from .commands import add_model_commands, run_cli
+from .serve_cmd import add_serve_command
 
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="plant-sim", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     add_model_commands(sub)
+    add_serve_command(sub)
     return p
 
 

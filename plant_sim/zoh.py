@@ -12,7 +12,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import expm
-from scipy.signal import lfilter
 
 from .modal import ModalModel
 
@@ -56,6 +55,8 @@ def simulate(model: ModalModel, u: np.ndarray, Ts: float) -> np.ndarray:
     Each mode is run as its exact ZOH transfer function
     ``x(z) = [1 0] (zI - Ad)^-1 Bd * (b^T u)(z)`` with :func:`scipy.signal.lfilter`.
     """
+    from scipy.signal import lfilter  # 0.6 s to import: only for offline simulation
+
     d = discretize(model, Ts)
     u = np.asarray(u, float)
     w = np.zeros((u.shape[0], 2))

@@ -138,7 +138,10 @@ def cmd_daemon(args) -> int:
         settings = type(settings)(**{**settings.__dict__, "listen": (args.listen,)})
     if args.results:
         settings = type(settings)(**{**settings.__dict__, "results_dir": Path(args.results).resolve()})
-    factory = BACKENDS[args.backend]
+    from drivers.zenoh_settings import parse_backend
+
+    kind, _ = parse_backend(sc.sections.get("backend"), sc.path.parent)
+    factory = BACKENDS[args.backend or kind or "zenoh"]
     d = Daemon(sc, settings, factory, zenoh_config=args.zenoh_config, clock=args.clock)
     return serve(d)
 
@@ -159,7 +162,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--zenoh-config", help="zenoh json5 config (auth, ACL, TLS)")
     d.add_argument("--listen", help="zenoh endpoint to listen on (default: the scanner's daemon.listen)")
     d.add_argument("--results", help="results directory (default: the scanner's daemon.results_dir)")
-    d.add_argument("--backend", choices=sorted(BACKENDS), default="sim")
+    d.add_argument("--backend", choices=sorted(BACKENDS), default=None,
+                   help="driver backend (default: the scanner's backend.kind, else zenoh)")
     d.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
     d.set_defaults(func=cmd_daemon)
     s = sub.add_parser("submit", help="submit a job to a daemon")

@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 
 from drivers.base import Driver
-from drivers.sim import DacSettings, SensorSettings, SimDriver
+from drivers.sim import DacSettings, SensorSettings, SimDriver, parse_dac, parse_sensor
 from plant_sim.cache import model_from
 from plant_sim.files import save_npz
 from plant_sim.modal import ModalModel
-from plant_sim.schema import ConfigError, check_keys, integer, mapping, number
+from plant_sim.schema import ConfigError
 
 from .control import ControllerSettings, parse_controller
 from .job import Job
@@ -30,32 +30,6 @@ from .scanner import ScannerConfig
 from .stability import require_stable
 
 Say = Callable[[str], None]
-
-
-def parse_sensor(raw) -> SensorSettings:
-    if raw is None:
-        return SensorSettings()
-    raw = mapping(raw, "sensor")
-    check_keys(raw, "sensor", set(), {"noise_m", "adc_bits", "adc_range_m", "seed"})
-    d = SensorSettings()
-    return SensorSettings(
-        noise_m=number(raw.get("noise_m", d.noise_m), "sensor.noise_m", lo=0.0),
-        adc_bits=integer(raw.get("adc_bits", d.adc_bits), "sensor.adc_bits", lo=0, hi=32),
-        adc_range_m=number(raw.get("adc_range_m", d.adc_range_m), "sensor.adc_range_m", lo=0.0, lo_open=True),
-        seed=integer(raw.get("seed", d.seed), "sensor.seed", lo=0),
-    )
-
-
-def parse_dac(raw) -> DacSettings:
-    if raw is None:
-        return DacSettings()
-    raw = mapping(raw, "dac")
-    check_keys(raw, "dac", set(), {"bits", "amp_gain"})
-    d = DacSettings()
-    return DacSettings(
-        bits=integer(raw.get("bits", d.bits), "dac.bits", lo=0, hi=32),
-        amp_gain=number(raw.get("amp_gain", d.amp_gain), "dac.amp_gain", lo=0.0, lo_open=True),
-    )
 
 
 @dataclass

@@ -3,19 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
+from drivers.base import DriverError
+from drivers.zenoh_settings import parse_backend
 from plant_sim.cache import model_from
 
 from .job import load_job
 from .loop import MODES
 from .run import run_job, setup, sim_driver, stderr_say
 from .scanner import default_configs_dir, load_scanner
+from .zenoh_backend import zenoh_driver
 
-BACKENDS = {"sim": sim_driver}
+BACKENDS = {"sim": sim_driver, "zenoh": zenoh_driver}
+DEFAULT_BACKEND = "zenoh"  # the plant as its own process; ``sim`` keeps it in-process
 
 
 def default_results_dir(job_hash: str) -> Path:
@@ -37,11 +43,25 @@ def cmd_run(args: argparse.Namespace) -> int:
         plant = model_from(scanner.plant_model_path) if scanner.plant_model_path else None
         telemetry = RerunTelemetry(args.rrd, args.viewer, design=s.design, plant=plant)
     out = Path(args.results) if args.results else default_results_dir(job.hash())
-    m = run_job(s, BACKENDS[args.backend], results_dir=out, telemetry=telemetry, say=say)
+    kind, _ = parse_backend(scanner.sections.get("backend"), scanner.path.parent)  # validated either way
+    backend = args.backend or kind or DEFAULT_BACKEND
+    factory = BACKENDS[backend]
+    if backend == "zenoh":
+        factory = functools.partial(zenoh_driver, endpoint=args.plant_endpoint,
+                                    zenoh_config=args.zenoh_config, name=args.plant_name)
+    try:
+        m = run_job(s, factory, results_dir=out, telemetry=telemetry, say=say)
+    except DriverError as exc:  # the backend could not be opened: nothing ran, nothing to ramp
+        if args.json:
+            print(json.dumps({"state": "faulted", "reason": "fault", "error": str(exc)}))
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     if args.json:
         print(json.dumps(m))
     else:
         print_run(m)
+    if m["error"]:
+        print(f"error: {m['error']}", file=sys.stderr)
     return 0 if m["state"] == "stopped" and m["reason"] == "done" else 1
 
 
@@ -65,11 +85,17 @@ def print_run(m: dict) -> None:
 
 
 def add_run_command(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="plan and run a scan job (in-process plant by default)")
+    p = sub.add_parser("run", help="plan and run a scan job (against a plant process on Zenoh by default)")
     p.add_argument("job", nargs="?", default=str(default_configs_dir() / "jobs" / "paper-raster.yaml"),
                    help="job YAML (default: configs/jobs/paper-raster.yaml)")
     p.add_argument("--scanner", default=str(default_configs_dir() / "scanner-sil.yaml"))
-    p.add_argument("--backend", choices=sorted(BACKENDS), default="sim")
+    p.add_argument("--backend", choices=sorted(BACKENDS), default=None,
+                   help=f"zenoh: plant process (SIL); sim: in-process plant "
+                        f"(default: the scanner's backend.kind, else {DEFAULT_BACKEND})")
+    p.add_argument("--plant-endpoint", help="zenoh: use the plant running at this endpoint, e.g. "
+                   "tcp/127.0.0.1:7447 (default: start one on a free loopback port)")
+    p.add_argument("--plant-name", help="zenoh: the plant's name (default: the scanner's backend.name)")
+    p.add_argument("--zenoh-config", help="zenoh: Zenoh json5 config (TLS, user/password, access control)")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                    help="override the scanner's loop.clock")
     p.add_argument("--mode", choices=MODES, default=None, help="override the job's control.mode")

@@ -38,9 +38,11 @@ class DaemonProcess:
         self.port = port or free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.results = results
-        self.cmd = [sys.executable, "-m", "scanctl.cli", "daemon", "--backend", "sim",
-                    "--scanner", str(CONFIGS / "scanner-sil.yaml"), "--listen", self.endpoint,
-                    "--results", str(results), *extra]
+        extra = list(extra)
+        backend = [] if "--backend" in extra else ["--backend", "sim"]
+        scanner = [] if "--scanner" in extra else ["--scanner", str(CONFIGS / "scanner-sil.yaml")]
+        self.cmd = [sys.executable, "-m", "scanctl.cli", "daemon", *backend, *scanner,
+                    "--listen", self.endpoint, "--results", str(results), *extra]
         self.p = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                   env=os.environ.copy())
         line = self.p.stdout.readline()  # {"ready": true, ...} once it serves (models cached)
@@ -316,3 +318,76 @@ def test_access_control_lets_only_one_user_submit(daemon, client, tmp_path):
     assert ok and wait_for(alice, body["job_id"])["state"] == "done"
     ok, listing = alice.status()
     assert [j["job_id"] for j in listing["jobs"]] == [body["job_id"]]  # none of bob's got in
+
+
+class PlantProcess:
+    """``plant-sim serve`` on a loopback port; ready once its stderr says so (or its token shows)."""
+
+    def __init__(self, scanner: Path, port: int):
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.p = subprocess.Popen([sys.executable, "-m", "plant_sim.serve_cmd", "--scanner", str(scanner),
+                                   "--listen", self.endpoint], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
+
+    def wait_ready(self, timeout=60.0) -> None:
+        from scanctl.zsession import open_session
+
+        s = open_session(connect=[self.endpoint])
+        try:
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                if list(s.liveliness().get("scanctl/plant/tube0/alive", timeout=1.0)):
+                    return
+                assert self.p.poll() is None, "plant died at start"
+                time.sleep(0.2)
+            raise AssertionError("plant never showed its liveliness token")
+        finally:
+            s.close()
+
+    def stop(self, sig=signal.SIGTERM) -> None:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+            try:
+                self.p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait()
+
+
+def test_plant_killed_mid_job_fails_the_job_and_the_daemon_carries_on(daemon, client, tmp_path):
+    plant_port = free_port()
+    raw = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
+    for k in ("design_model", "plant_model"):
+        raw["scanner"][k] = str((CONFIGS / raw["scanner"][k]).resolve())
+    raw["backend"]["endpoint"] = f"tcp/127.0.0.1:{plant_port}"
+    sc = tmp_path / "scanner-standing-plant.yaml"
+    sc.write_text(yaml.safe_dump(raw))
+    plants = [PlantProcess(sc, plant_port)]
+    try:
+        d = DaemonProcess(tmp_path / "results", "--backend", "zenoh", "--scanner", str(sc))
+        try:
+            c = client(d)
+            plants[0].wait_ready()
+            ok, body = c.submit(long_job(60))  # ~8 k ticks: seconds at the SIL's lockstep rate
+            assert ok, body
+            jid = body["job_id"]
+            deadline = time.monotonic() + 60
+            while c.status(jid)[1].get("progress", 0) < 0.05:
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+            plants[0].stop(signal.SIGKILL)
+            rec = wait_for(c, jid, timeout=30)
+            assert rec["state"] == "failed" and "tube0" in rec["error"], rec
+            # the daemon is still up, and once a plant is back it runs the next job
+            assert len(list(c.session.liveliness().get("scanctl/tube0/alive", timeout=2.0))) == 1
+            plants.append(PlantProcess(sc, plant_port))
+            plants[1].wait_ready()
+            ok, body = c.submit(JOB)
+            nxt = wait_for(c, body["job_id"], timeout=120)
+            assert nxt["state"] == "done", nxt
+            assert nxt["metrics"]["rms_error_m"]["y"] < 200e-9
+        finally:
+            d.stop()
+    finally:
+        for p in plants:
+            p.stop()

@@ -1,0 +1,328 @@
+"""The Zenoh SIL driver: the plant is another process, reached as an instrument would be.
+
+Lockstep, one exchange per tick: ``write(n, u)`` publishes the command of tick ``n``; the plant
+applies it for one period and publishes the measurement of tick ``n + 1``, which ``read(n + 1)``
+waits for in a blocking ``recv`` (as cheap as a wait in zenoh-python gets: no Python callback,
+no thread hand-off). ``recv`` has no timeout, so the two things that must end a wait put a
+wake-up, session-local, on the driver's own measurement key: the liveliness callback when the
+plant's token disappears (:class:`DriverFault`), and a watchdog thread when a reply is later
+than ``reply_timeout_s`` (:class:`DriverTimeout`). Every wait is bounded; nothing hangs.
+
+Realtime: ``write`` publishes, ``read`` takes the latest measurement of the free-running plant
+from a ring buffer, without waiting.
+
+A killed plant's token disappears within milliseconds (its link closes); a frozen one's after
+the plant's lease (``transport/link/tx/lease``, 1000 ms for the plants here). Wire format and
+key expressions: :mod:`drivers.zenoh_wire`; settings: :mod:`drivers.zenoh_settings`.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import math
+import threading
+import time
+import weakref
+
+from plant_sim.schema import ConfigError, choice
+
+from .base import Channel, ChannelInfo, Driver, DriverFault, DriverTimeout
+from .zenoh_session import open_session, session_config
+from .zenoh_settings import ZenohSettings
+from .zenoh_wire import (
+    CLOCKS,
+    COMMAND,
+    KIND_COMMAND,
+    KIND_MEASUREMENT,
+    MAGIC,
+    MEASUREMENT,
+    VERSION,
+    Status,
+    WireError,
+    decode_reply,
+    encode_ctl,
+    encode_error,
+    plant_keys,
+    status_name,
+)
+
+_pack = COMMAND.pack
+_unpack = MEASUREMENT.unpack
+_MEAS_SIZE = MEASUREMENT.size
+_open_drivers: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:  # a session left open can hang the interpreter's exit
+    for d in list(_open_drivers):
+        d.close()
+
+
+class ZenohDriver(Driver):
+    """A plant process on Zenoh behind the driver interface.
+
+    Parameters
+    ----------
+    settings : endpoint, plant name, config file, timeouts, lease.
+    Ts : the period (s), sent to the plant at every reset.
+    limit_v : output range ±limit_v (V); the plant refuses anything beyond its own.
+    seed : sensor noise seed, sent to the plant at every reset.
+    clock : ``lockstep`` or ``realtime``; must be the plant's.
+    amp_gain, adc_range_m : channel metadata (the plant applies its own).
+    launcher : an :class:`drivers.zenoh_embedded.EmbeddedPlant` to start at :meth:`open` and end
+        at :meth:`close` (the embedded default); its endpoint replaces ``settings.endpoint``.
+    """
+
+    def __init__(self, settings: ZenohSettings, Ts: float, limit_v: float, *, seed: int = 0,
+                 clock: str = "lockstep", amp_gain: float = 1.0, adc_range_m: float = 50e-6,
+                 launcher=None):
+        super().__init__(limit_v)
+        if settings.endpoint is None and launcher is None:
+            raise ConfigError("backend.endpoint", "no plant endpoint and no embedded plant to start")
+        self.settings = settings
+        self.keys = plant_keys(settings.name)
+        self.Ts = float(Ts)
+        self.seed = int(seed)
+        self.clock = choice(clock, "loop.clock", CLOCKS)
+        self.launcher = launcher
+        self.endpoint = settings.endpoint
+        self.info = ChannelInfo(
+            outputs=(Channel("u_x", "V", limit_v, amp_gain), Channel("u_y", "V", limit_v, amp_gain)),
+            inputs=(Channel("w_x", "m", adc_range_m), Channel("w_y", "m", adc_range_m)),
+        )
+        self.epoch = 0
+        self.plant_status: dict = {}
+        self._ticks: int | None = None
+        self._session = None
+        self._entities: list = []
+        self._alive = threading.Event()
+        self._lost: str | None = None
+        self._have_tick = -1
+        self._have = (math.nan, math.nan)
+        self._waiting: int | None = None  # lockstep: the tick a read waits for, and since when
+        self._wait_t0 = 0.0
+        self._stop = threading.Event()
+        self._watchdog: threading.Thread | None = None
+        self._latest_t = 0.0  # realtime: monotonic time of the latest measurement
+        self._rt_error: str | None = None
+
+    @property
+    def where(self) -> str:
+        return f"plant {self.settings.name!r} at {self.endpoint}"
+
+    def prepare(self, ticks: int) -> None:
+        """The job length: the plant draws its sensor noise for ``ticks`` ticks at the reset."""
+        self._ticks = int(ticks)
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    def open(self) -> None:
+        import zenoh
+
+        s, k = self.settings, self.keys
+        self._stop.clear()
+        self._alive.clear()
+        self._lost = self._rt_error = None
+        try:
+            if self.launcher is not None:
+                self.endpoint = self.launcher.start()  # before our session: never fork with one open
+            cfg = session_config(connect=[self.endpoint], config_file=s.zenoh_config, lease_ms=s.lease_ms)
+            self._session = session = open_session(cfg, self.endpoint)
+            _open_drivers.add(self)
+            qos = dict(priority=zenoh.Priority.REAL_TIME, express=True,
+                       congestion_control=zenoh.CongestionControl.BLOCK)
+            pub = session.declare_publisher(k.cmd, **qos)
+            if self.clock == "lockstep":
+                meas = session.declare_subscriber(k.meas)  # FIFO: every reply, in order
+                self._recv = meas.recv
+            else:
+                meas = session.declare_subscriber(k.meas, zenoh.handlers.RingChannel(64))  # the latest
+                self._try_recv = meas.try_recv
+            self._entities = [pub, meas,
+                              session.liveliness().declare_subscriber(k.alive, self._on_alive, history=True)]
+            self._put = pub.put
+            self._local = zenoh.Locality.SESSION_LOCAL
+            self._wait_alive()
+            self._reset()
+            if self.clock == "lockstep":
+                self._watchdog = threading.Thread(target=self._watch, daemon=True, name=f"driver-{s.name}")
+                self._watchdog.start()
+        except BaseException:
+            self.close()
+            raise
+        super().open()
+
+    def _wake(self, code: Status, tick: int, text: str) -> None:
+        """End a blocking ``recv``: a message to ourselves on our measurement key."""
+        session = self._session
+        if session is not None:
+            try:
+                session.put(self.keys.meas, encode_error(code, text, self.epoch, tick),
+                            allowed_destination=self._local)
+            except Exception:  # noqa: BLE001 - closing; nobody waits any more
+                pass
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._alive.set()
+        elif self._alive.is_set() and self._lost is None:
+            self._lost = (f"{self.where} lost: its liveliness token {self.keys.alive} disappeared "
+                          f"(process killed, or frozen past its lease)")
+            self._wake(Status.DRIVER_LOST, -1, self._lost)
+
+    def _watch(self) -> None:
+        """Wake a read that waits longer than the reply timeout (checked every ~timeout/5)."""
+        timeout = self.settings.reply_timeout_s
+        poll = min(max(timeout / 5, 0.005), 0.1)
+        woken = None
+        while not self._stop.wait(poll):
+            tick = self._waiting
+            if tick is not None and tick != woken and time.monotonic() - self._wait_t0 > timeout:
+                woken = tick
+                self._wake(Status.DRIVER_TIMEOUT, tick, "reply timeout")
+
+    def _wait_alive(self) -> None:
+        deadline = time.monotonic() + self.settings.connect_timeout_s
+        while not self._alive.wait(0.02):
+            if self.launcher is not None and self.launcher.poll() is not None:
+                raise DriverFault(f"{self.where} exited before serving: {self.launcher.tail()}")
+            if time.monotonic() > deadline:
+                raise DriverTimeout(f"no {self.where}: its liveliness token {self.keys.alive} did not appear "
+                                    f"within {self.settings.connect_timeout_s:g} s")
+
+    def _reset(self) -> None:
+        fields = {"Ts": self.Ts, "seed": self.seed, "clock": self.clock}
+        if self._ticks is not None:
+            fields["ticks"] = self._ticks
+        rep = self.control("reset", **fields)
+        self.epoch = int(rep["epoch"])
+        self.plant_status = rep["status"]
+        wx, wy = rep["w"]
+        self._have_tick, self._have = 0, (float(wx), float(wy))
+        self._latest_t = time.monotonic()
+        lim = float(self.plant_status.get("limit_v", math.inf))
+        if lim < self.limit_v:
+            raise DriverFault(f"{self.where} refuses voltages beyond ±{lim:g} V, the scanner's range is "
+                              f"±{self.limit_v:g} V (the wrong plant, or started with another --limit-v)")
+
+    def control(self, op: str, **fields) -> dict:
+        """One control query (``reset`` or ``status``) → the plant's JSON reply."""
+        if self._session is None:
+            raise DriverFault(f"{self.where}: control query {op!r} on a closed driver")
+        timeout = max(self.settings.connect_timeout_s, self.settings.reply_timeout_s)
+        replies = self._session.get(self.keys.ctl, payload=encode_ctl(op, **fields), timeout=timeout)
+        for reply in replies:
+            if reply.ok is not None:
+                return json.loads(reply.ok.payload.to_bytes())
+            err = reply.err.payload.to_bytes().decode("utf-8", "replace")
+            raise DriverFault(f"{self.where} refused {op}: {err}")
+        raise DriverTimeout(f"{self.where} did not answer the {op} query on {self.keys.ctl} within "
+                            f"{timeout:g} s (gone, or denied by access control)")
+
+    def close(self) -> None:
+        """Undeclare, close the session, end an embedded plant. Never raises, safe to repeat."""
+        self._stop.set()
+        if self._watchdog is not None:
+            self._watchdog.join(timeout=1.0)
+            self._watchdog = None
+        ents, self._entities = self._entities, []
+        for e in reversed(ents):
+            try:
+                e.undeclare()
+            except Exception:  # noqa: BLE001 - the session may already be gone
+                pass
+        session, self._session = self._session, None
+        if session is not None:
+            try:
+                session.close()
+            except Exception:  # noqa: BLE001
+                pass
+        _open_drivers.discard(self)
+        if self.launcher is not None:
+            self.launcher.stop()
+        super().close()
+
+    # -- per tick -------------------------------------------------------------------------------
+
+    def read(self, tick: int) -> tuple[float, float]:
+        """Measured (w_x, w_y) in m at ``tick`` (lockstep: waits for the plant's reply)."""
+        if self._lost is not None:
+            raise DriverFault(self._lost)
+        if tick == self._have_tick:
+            return self._have
+        if self.clock == "realtime":
+            return self._read_latest(tick)
+        recv, epoch = self._recv, self.epoch
+        self._wait_t0 = time.monotonic()
+        self._waiting = tick
+        try:
+            while True:
+                buf = recv().payload.to_bytes()
+                if len(buf) == _MEAS_SIZE and buf[3] == KIND_MEASUREMENT:  # the common case, inline
+                    _, _, _, e, t, wx, wy = _unpack(buf)
+                    if e == epoch:
+                        if t == tick:
+                            self._have_tick, self._have = tick, (wx, wy)
+                            return wx, wy
+                        if t > tick:
+                            raise DriverFault(f"{self.where} answered tick {t}, the loop is at tick {tick}")
+                    continue  # another epoch's, or an old one
+                self._refused(buf, tick, epoch)
+        finally:
+            self._waiting = None
+
+    def _refused(self, buf: bytes, tick: int, epoch: int) -> None:
+        """An error reply or a wake-up while waiting for ``tick``: raise, or return to wait on."""
+        try:
+            r = decode_reply(buf)
+        except WireError as exc:
+            raise DriverFault(f"{self.where}: bad reply: {exc}") from None
+        if r.epoch != epoch:
+            return
+        if r.code == Status.DRIVER_LOST:
+            raise DriverFault(self._lost)
+        if r.code == Status.DRIVER_TIMEOUT:
+            waited = time.monotonic() - self._wait_t0
+            if r.tick == tick and waited >= self.settings.reply_timeout_s:
+                raise DriverTimeout(f"{self.where}: no measurement of tick {tick} within "
+                                    f"{self.settings.reply_timeout_s:g} s (plant frozen or overloaded, "
+                                    f"or the message was lost)")
+            return  # a wake-up for an earlier wait, late
+        raise DriverFault(f"{self.where} refused the command of tick {r.tick} "
+                          f"({status_name(r.code)}): {r.text}")
+
+    def _read_latest(self, tick: int) -> tuple[float, float]:
+        """Realtime: drain the ring buffer, keep the newest measurement of our epoch."""
+        try_recv, epoch = self._try_recv, self.epoch
+        sample = try_recv()
+        while sample is not None:
+            try:
+                r = decode_reply(sample.payload.to_bytes())
+            except WireError:
+                r = None
+            if r is not None and r.epoch == epoch:
+                if r.code in (Status.DRIVER_LOST, Status.DRIVER_TIMEOUT):
+                    pass
+                elif r.code:
+                    self._rt_error = f"{self.where} reports {status_name(r.code)} at tick {r.tick}: {r.text}"
+                else:
+                    self._have = (r.wx, r.wy)
+                    self._latest_t = time.monotonic()
+            sample = try_recv()
+        if self._rt_error is not None:
+            raise DriverFault(self._rt_error)
+        age = time.monotonic() - self._latest_t
+        if age > self.settings.reply_timeout_s:
+            raise DriverTimeout(f"{self.where}: no measurement for {age:.3f} s at tick {tick} "
+                                f"(timeout {self.settings.reply_timeout_s:g} s)")
+        return self._have
+
+    def _write(self, tick: int, ux: float, uy: float) -> None:
+        # published even when the plant is lost: the zero command after a fault must go out
+        try:
+            self._put(_pack(MAGIC, VERSION, KIND_COMMAND, self.epoch, tick, ux, uy))
+        except Exception as exc:  # zenoh's own error: the session is gone
+            raise DriverFault(f"{self.where}: cannot send the command of tick {tick}: {exc}") from None
