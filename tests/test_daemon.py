@@ -169,6 +169,9 @@ def long_job(lines=400):
 def test_cancel_running_and_queued_jobs(daemon, client):
     d = daemon("--clock", "realtime")
     c = client(d)
+    live = []
+    sub = c.session.declare_subscriber("scanctl/tube0/state",
+                                       lambda smp: live.append(json.loads(smp.payload.to_bytes())))
     ok, a = c.submit(long_job())
     ok2, b = c.submit(long_job())
     assert ok and ok2
@@ -181,6 +184,11 @@ def test_cancel_running_and_queued_jobs(daemon, client):
     ok, _ = c.cancel(a["job_id"])
     ra = wait_for(c, a["job_id"])
     assert ra["state"] == "cancelled"
+    sub.undeclare()
+    # decimated live telemetry of the running job: at 20 Hz over >= 0.08 s of scanning
+    mine = [m for m in live if m["job_id"] == a["job_id"]]
+    assert len(mine) >= 1 and all(len(m["w"]) == 2 and len(m["u"]) == 2 for m in mine)
+    assert [m["tick"] for m in mine] == sorted(m["tick"] for m in mine)
     assert 0 < ra["metrics"]["ticks"] < ra["metrics"]["ticks_planned"]
     with np.load(Path(ra["result"]) / "run.npz") as z:
         assert np.all(z["u"][-1] == 0.0)  # ramped to zero
