@@ -96,7 +96,10 @@ class PlantCore:
         self.last_error: str | None = None
         self._last_said = 0.0
         self._quiet_errors = 0
-        # realtime
+        self._clear_motion()
+
+    def _clear_motion(self) -> None:
+        """No command held, no tick seen, watchdog and overrun count cleared (start, reset)."""
         self.held = (0.0, 0.0)
         self.last_cmd_tick = NO_TICK
         self.last_cmd_time = time.monotonic()
@@ -117,12 +120,7 @@ class PlantCore:
         ch.reset()
         self.epoch = self._next_epoch
         self._next_epoch = (self._next_epoch + 1) & 0xFFFFFFFF
-        self.held = (0.0, 0.0)
-        self.last_cmd_tick = NO_TICK
-        self.last_cmd_time = time.monotonic()
-        self.watchdog_tripped = False
-        self.overruns = 0
-        self.t0 = time.perf_counter()
+        self._clear_motion()
         wx, wy = ch.sample()
         return {"epoch": self.epoch, "tick": 0, "w": [wx, wy], "status": self.status()}
 
