@@ -23,6 +23,23 @@ TIMELINE = "time"
 SERIES = {"position": ("reference", "measured"), "error": ("error",), "voltage": ("u_ff", "u_fb", "u")}
 
 
+def spawn_viewer(rec: rr.RecordingStream) -> None:
+    """Start a Rerun viewer; the ``rerun`` of this environment is found even when not on PATH."""
+    import os
+    import sys
+
+    from plant_sim.schema import ServiceError
+
+    bindir = str(Path(sys.executable).parent)
+    if bindir not in os.environ.get("PATH", "").split(os.pathsep):
+        os.environ["PATH"] = bindir + os.pathsep + os.environ.get("PATH", "")
+    try:
+        rec.spawn(connect=False, default_blueprint=blueprint())
+    except Exception as exc:  # rerun raises plain Exceptions for a missing or failing viewer
+        raise ServiceError(f"cannot start a Rerun viewer ({exc.__class__.__name__}); give the URL of a "
+                           f"running one with --viewer URL, or save with --rrd PATH") from exc
+
+
 def blueprint() -> rrb.Blueprint:
     axis_views = []
     for ax in ("x", "y"):
@@ -62,7 +79,7 @@ class RerunTelemetry:
         self.rec = rr.RecordingStream(application_id="scanctl", recording_id=None)
         sinks = []
         if viewer == "spawn":
-            self.rec.spawn(connect=False, default_blueprint=blueprint())
+            spawn_viewer(self.rec)
             sinks.append(rr.GrpcSink())
         elif viewer:
             sinks.append(rr.GrpcSink(viewer))
@@ -92,7 +109,10 @@ class RerunTelemetry:
 
     def _pump(self) -> None:
         while not self._stop.wait(self.period_s):
-            self.send_up_to(self.loop.rec.n)
+            try:
+                self.send_up_to(self.loop.rec.n)
+            except Exception:  # noqa: BLE001 - the final send in stop() reports it
+                return
 
     def send_up_to(self, n: int) -> None:
         lo = self._sent
@@ -118,12 +138,18 @@ class RerunTelemetry:
         self.batches += 1
 
     def stop(self) -> None:
+        """Send what is left and flush; a viewer that went away costs the viewer, not the run."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join()
-        self.send_up_to(self.loop.rec.n)
-        self.log_raster()
-        self.rec.flush()
+        try:
+            self.send_up_to(self.loop.rec.n)
+            self.log_raster()
+            self.rec.flush(timeout_sec=10.0)
+        except Exception as exc:  # noqa: BLE001 - results are saved whatever the viewer does
+            import sys
+
+            print(f"warning: telemetry not delivered: {exc}", file=sys.stderr)
 
     def log_raster(self) -> None:
         rec = self.loop.rec
