@@ -83,3 +83,20 @@ def test_ctrl_c_ramps_to_zero(tmp_path, model_cache):
     assert m["final_command_v"] == [0.0, 0.0]
     with np.load(tmp_path / "res" / "run.npz") as z:
         assert np.all(z["u"][-1] == 0.0)
+
+
+def test_an_unreachable_viewer_does_not_cost_the_results(tmp_path, model_cache):
+    import socket
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "res"
+    r = subprocess.run(scanctl("run", str(CONFIGS / "jobs" / "paper-raster.yaml"), "--backend", "sim",
+                               "--viewer", f"rerun+http://127.0.0.1:{port}/proxy", "--results", str(out),
+                               "--json", "-q"),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "telemetry not delivered" in r.stderr
+    assert json.loads(r.stdout)["state"] == "stopped"
+    assert (out / "run.npz").exists() and (out / "metrics.json").exists()
