@@ -119,10 +119,13 @@ def design_gains(model: ModalModel, Ts: float, damping: str = "velocity", ms_max
                 + 20.0 * max(0.0, a.max() - ms_max) + 20.0 * max(0.0, a[below].max() - no_gain_max))
 
     if starts is None:
+        # the last start of each is a gentle loop, stable at any sensible rate, so the search
+        # always has a feasible point to improve from
         starts = {"velocity": [[0.0, 50.0, 0.2, 2.0, 0.5], [0.02, 300.0, 0.3, 1.8, 0.2],
-                               [0.0, 100.0, 0.1, 3.0, 0.7]],
-                  "ppf": [[0.0, 50.0, 0.5, 1.3, 0.5], [0.0, 300.0, 0.3, 1.0, 0.3]],
-                  "none": [[0.01, 20.0, 0.0, 1.0, 1.0]]}[damping]
+                               [0.0, 100.0, 0.1, 3.0, 0.7], [0.0, 5.0, 0.01, 2.0, 0.7]],
+                  "ppf": [[0.0, 50.0, 0.5, 1.3, 0.5], [0.0, 300.0, 0.3, 1.0, 0.3],
+                          [0.0, 5.0, 0.05, 1.2, 0.5]],
+                  "none": [[0.01, 20.0, 0.0, 1.0, 1.0], [0.0, 5.0, 0.0, 1.0, 1.0]]}[damping]
     best = None
     for x0 in starts:
         r = minimize(cost, x0, method="Nelder-Mead", options={"maxfev": 800, "xatol": 1e-4, "fatol": 1e-5})
@@ -131,6 +134,9 @@ def design_gains(model: ModalModel, Ts: float, damping: str = "velocity", ms_max
     s, a = evaluate(best.x)
     chk = check_loop(model, s, Ts)
     if not chk.stable:
-        raise ValueError("no stable design found")
+        from plant_sim.schema import ConfigError
+
+        raise ConfigError("rate", f"no stable {damping} design found at {1 / Ts:g} Hz from the "
+                          f"starting points tried; try --damping none or another rate")
     return Design(s, float(a.max()), float(np.exp(np.log(a[in_band]).mean())),
                   float(np.exp(np.log(a[in_low]).mean())), chk.spectral_radius)
