@@ -119,15 +119,17 @@ def design_gains(model: ModalModel, Ts: float, damping: str = "velocity", ms_max
                 + 20.0 * max(0.0, a.max() - ms_max) + 20.0 * max(0.0, a[below].max() - no_gain_max))
 
     if starts is None:
-        # the last start of each is a gentle loop, stable at any sensible rate, so the search
-        # always has a feasible point to improve from
         starts = {"velocity": [[0.0, 50.0, 0.2, 2.0, 0.5], [0.02, 300.0, 0.3, 1.8, 0.2],
-                               [0.0, 100.0, 0.1, 3.0, 0.7], [0.0, 5.0, 0.01, 2.0, 0.7]],
-                  "ppf": [[0.0, 50.0, 0.5, 1.3, 0.5], [0.0, 300.0, 0.3, 1.0, 0.3],
-                          [0.0, 5.0, 0.05, 1.2, 0.5]],
-                  "none": [[0.01, 20.0, 0.0, 1.0, 1.0], [0.0, 5.0, 0.0, 1.0, 1.0]]}[damping]
+                               [0.0, 100.0, 0.1, 3.0, 0.7]],
+                  "ppf": [[0.0, 50.0, 0.5, 1.3, 0.5], [0.0, 300.0, 0.3, 1.0, 0.3]],
+                  "none": [[0.01, 20.0, 0.0, 1.0, 1.0]]}[damping]
+    # a gentle loop, stable at any sensible rate: tried only when no start above is feasible
+    fallback = {"velocity": [0.0, 5.0, 0.01, 2.0, 0.7], "ppf": [0.0, 5.0, 0.05, 1.2, 0.5],
+                "none": [0.0, 5.0, 0.0, 1.0, 1.0]}[damping]
     best = None
-    for x0 in starts:
+    for x0 in [*starts, fallback]:
+        if x0 is fallback and best is not None and best.fun < 1e3:
+            break
         r = minimize(cost, x0, method="Nelder-Mead", options={"maxfev": 800, "xatol": 1e-4, "fatol": 1e-5})
         if best is None or r.fun < best.fun:
             best = r
