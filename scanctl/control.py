@@ -57,29 +57,26 @@ class ControllerSettings:
         return 1000.0, 1.0, 0.0, 0.0
 
 
+def _block(raw, field: str, cls, bounds: dict[str, tuple[float, float | None, bool]]):
+    """A damping block (``ppf``, ``velocity``): each key a number in (lo, hi), defaults from cls."""
+    if raw is None:
+        return cls()
+    raw = mapping(raw, field)
+    check_keys(raw, field, set(), set(bounds))
+    d = cls()
+    return cls(**{k: number(raw.get(k, getattr(d, k)), f"{field}.{k}", lo=lo, hi=hi, lo_open=lo_open)
+                  for k, (lo, hi, lo_open) in bounds.items()})
+
+
 def parse_controller(raw, field: str = "controller") -> ControllerSettings:
     if raw is None:
         return ControllerSettings()
     raw = mapping(raw, field)
     check_keys(raw, field, set(), {"kp", "ki", "damping", "ppf", "velocity", "antiwindup"})
-    ppf = PPF()
-    if raw.get("ppf") is not None:
-        p = mapping(raw["ppf"], f"{field}.ppf")
-        check_keys(p, f"{field}.ppf", set(), {"gain", "freq_hz", "zeta"})
-        ppf = PPF(
-            gain=number(p.get("gain", 0.0), f"{field}.ppf.gain", lo=0.0),
-            freq_hz=number(p.get("freq_hz", 850.0), f"{field}.ppf.freq_hz", lo=0.0, lo_open=True),
-            zeta=number(p.get("zeta", 0.3), f"{field}.ppf.zeta", lo=0.0, hi=2.0, lo_open=True),
-        )
-    vel = Velocity()
-    if raw.get("velocity") is not None:
-        v = mapping(raw["velocity"], f"{field}.velocity")
-        check_keys(v, f"{field}.velocity", set(), {"gain", "cutoff_hz", "zeta"})
-        vel = Velocity(
-            gain=number(v.get("gain", 0.0), f"{field}.velocity.gain", lo=0.0),
-            cutoff_hz=number(v.get("cutoff_hz", 3000.0), f"{field}.velocity.cutoff_hz", lo=0.0, lo_open=True),
-            zeta=number(v.get("zeta", 0.7071), f"{field}.velocity.zeta", lo=0.0, hi=2.0, lo_open=True),
-        )
+    ppf = _block(raw.get("ppf"), f"{field}.ppf", PPF,
+                 {"gain": (0.0, None, False), "freq_hz": (0.0, None, True), "zeta": (0.0, 2.0, True)})
+    vel = _block(raw.get("velocity"), f"{field}.velocity", Velocity,
+                 {"gain": (0.0, None, False), "cutoff_hz": (0.0, None, True), "zeta": (0.0, 2.0, True)})
     aw = raw.get("antiwindup", True)
     if not isinstance(aw, bool):
         raise ConfigError(f"{field}.antiwindup", f"must be true or false, got {aw!r}")

@@ -21,11 +21,9 @@ from enum import StrEnum
 import numpy as np
 
 from drivers.base import Driver, DriverError
-from plant_sim.schema import ConfigError, check_keys, choice, integer, mapping, number
+from plant_sim.schema import check_keys, choice, integer, mapping, number
 
 from .control import AxisController, ControllerSettings
-
-MODES = ("uncompensated", "feedforward", "feedback", "2dof")
 
 
 class State(StrEnum):
@@ -309,8 +307,3 @@ class ControlLoop:
             except DriverError:
                 pass
 
-
-def check_mode(mode: str) -> str:
-    if mode not in MODES:
-        raise ConfigError("control.mode", f"must be one of {', '.join(MODES)}, got {mode!r}")
-    return mode

@@ -14,8 +14,7 @@ from drivers.base import DriverError
 from drivers.zenoh_settings import parse_backend
 from plant_sim.cache import model_from
 
-from .job import load_job
-from .loop import MODES
+from .job import MODES, load_job
 from .run import run_job, setup, sim_driver, stderr_say
 from .scanner import default_configs_dir, load_scanner
 from .zenoh_backend import zenoh_driver
