@@ -24,15 +24,17 @@ sys.path.insert(0, str(ROOT))
 
 from drivers.sim import ModalPlant, SimDriver  # noqa: E402
 from plant_sim.cache import model_from  # noqa: E402
-from scanctl.control import PPF, ControllerSettings  # noqa: E402
+from scanctl.control import PPF, ControllerSettings, Notch  # noqa: E402
 from scanctl.loop import ControlLoop, LoopSettings  # noqa: E402
 
 TS = 2e-5
 
 
 def controller(G0: float) -> ControllerSettings:
+    """PPF through a notch: every branch of the runtime's controller arithmetic is live."""
     return ControllerSettings(kp=0.01 / G0, ki=50 / G0, damping="ppf",
-                              ppf=PPF(gain=0.3 / G0, freq_hz=850, zeta=0.3))
+                              ppf=PPF(gain=0.3 / G0, freq_hz=850, zeta=0.3),
+                              notch=Notch(freq_hz=11000.0, zeta_zero=0.05, zeta_pole=1.4))
 
 
 def tables(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -60,7 +62,7 @@ def runtime_rate(model, n: int, clock: str = "lockstep", rate_hz: float = 1 / TS
 def bare_rate(model, n: int) -> float:
     """The runtime's per-tick arithmetic (fused plant update, PI + damping filter per axis,
     clamp, recording of the same channels) written as one plain loop with no objects."""
-    from scanctl.control import filter_discrete
+    from scanctl.control import filter_discrete, notch_discrete
 
     p = ModalPlant(model, TS)
     M, n2 = p.M, p.n2
@@ -77,7 +79,9 @@ def bare_rate(model, n: int) -> float:
     Af, bf = filter_discrete(f, z, TS)
     a11, a12, a21, a22 = Af.ravel().tolist()
     b1, b2 = bf.tolist()
+    nb0, nb1, nb2, na1, na2 = notch_discrete(c.notch, TS)
     ix = iy = qx = qdx = qy = qdy = px = py = 0.0
+    n1x = n2x = n1y = n2y = 0.0
     lim = 150.0
     rec = {k: np.zeros((n, 2)) for k in ("ref", "w", "ff", "fb", "u")}
     rt = np.zeros(n)
@@ -92,8 +96,12 @@ def bare_rate(model, n: int) -> float:
         bx, by = px, py
         ix += ki_ts * ex
         iy += ki_ts * ey
-        px = kp * ex + ix + cq * qx + cqd * qdx
-        py = kp * ey + iy + cq * qy + cqd * qdy
+        vx, vy = cq * qx + cqd * qdx, cq * qy + cqd * qdy
+        yx, yy = nb0 * vx + n1x, nb0 * vy + n1y
+        n1x, n2x = nb1 * vx - na1 * yx + n2x, nb2 * vx - na2 * yx
+        n1y, n2y = nb1 * vy - na1 * yy + n2y, nb2 * vy - na2 * yy
+        px = kp * ex + ix + yx
+        py = kp * ey + iy + yy
         qx, qdx = a11 * qx + a12 * qdx + b1 * ex, a21 * qx + a22 * qdx + b2 * ex
         qy, qdy = a11 * qy + a12 * qdy + b1 * ey, a21 * qy + a22 * qdy + b2 * ey
         ux, uy = min(max(fx + bx, -lim), lim), min(max(fy + by, -lim), lim)

@@ -9,16 +9,23 @@ amplifier:
   slew_v_per_s: 2.0e6     # V/s (2 V/µs)
 controller:
   # PI on the tracking error plus band-limited velocity feedback that damps the first bending
-  # mode (scanctl/control.py); designed on the design model alone by
-  #   scanctl tune --scanner configs/scanner-sil.yaml --rate 50000
-  # (|S| <= 2 everywhere, <= 1.1 below 1.6 f1; kp*G0 = 3.3e-5, ki*G0 = 109 rad/s).
-  kp: 168.221              # V/m
-  ki: 5.62686e+08          # V/(m s)
+  # mode, through a wide notch that keeps the loop stable at the 11-25 kHz modes
+  # (scanctl/control.py). Designed on the design model alone, for the paper raster, robust to
+  # a ±2 % error on every mode frequency and stable over ±5 %, by
+  #   scanctl tune --scanner configs/scanner-sil.yaml --job configs/jobs/paper-raster.yaml
+  # (|S| <= 2.40; kp*G0 = 0.041, ki*G0 = 679 rad/s; predicted to leave <= 37 % (x) and
+  # 20 % (y) of the feedforward's error on that family).
+  kp: 214579               # V/m
+  ki: 3.51478e+09          # V/(m s)
   damping: velocity        # velocity | ppf | none
   velocity:
-    gain: 140.918          # V s/m on the filtered error rate
-    cutoff_hz: 1888.7      # 2nd-order roll-off of the differentiator
-    zeta: 0.0530241
+    gain: 1438.1           # V s/m on the filtered error rate
+    cutoff_hz: 3019.78     # 2nd-order roll-off of the differentiator
+    zeta: 0.0307378
+  notch:                   # band-stop on the damping path; freq_hz: 0 for none
+    freq_hz: 11013.6
+    zeta_zero: 0.0477535
+    zeta_pole: 1.37721
   ppf:                     # used with damping: ppf (positive position feedback)
     gain: 2.67e5           # V/m (gain * G0 = 0.05)
     freq_hz: 882.8

@@ -15,7 +15,7 @@ from drivers.sim import ModalPlant
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 
-from .control import ControllerSettings, filter_discrete
+from .control import ControllerSettings, controller_ss
 
 
 @dataclass
@@ -26,39 +26,32 @@ class LoopCheck:
 
 
 def closed_loop_matrix(model: ModalModel, s: ControllerSettings, Ts: float) -> np.ndarray:
-    """State matrix of plant (2n) + per axis [integrator, q, q', delayed output]."""
+    """State matrix of plant (2n) + per axis [controller states (:func:`controller_ss`),
+    delayed output]."""
     p = ModalPlant(model, Ts)
     n2 = p.A.shape[0]
-    f, z, c_q, c_qd = s.damping_filter()
-    Af, bf = filter_discrete(f, z, Ts)
-    nc = 4
+    Ak, Bk, Ck, Dk = controller_ss(s, Ts)
+    nc = Ak.shape[0] + 1
     N = n2 + 2 * nc
     A = np.zeros((N, N))
     A[:n2, :n2] = p.A
     for ax in range(2):
         o = n2 + nc * ax
-        i_int, i_q, i_qd, i_d = o, o + 1, o + 2, o + 3
+        k, i_d = slice(o, o + nc - 1), o + nc - 1
         e_row = -p.C[ax]  # e = -w (reference 0), as a row on the plant state
         A[:n2, i_d] = p.B[:, ax]  # the plant gets the delayed output
-        A[i_int, :n2] = s.ki * Ts * e_row
-        A[i_int, i_int] = 1.0
-        A[i_q, i_q], A[i_q, i_qd] = Af[0]
-        A[i_qd, i_q], A[i_qd, i_qd] = Af[1]
-        A[i_q, :n2] = bf[0] * e_row
-        A[i_qd, :n2] = bf[1] * e_row
-        # next delayed output = (kp + ki Ts) e + integ + c_q q + c_qd q' (the integrator has
-        # already taken this tick's error when the output is formed; q, q' have not)
-        A[i_d, :n2] = (s.kp + s.ki * Ts) * e_row
-        A[i_d, i_int] = 1.0
-        A[i_d, i_q], A[i_d, i_qd] = c_q, c_qd
+        A[k, k] = Ak
+        A[k, :n2] = np.outer(Bk, e_row)
+        A[i_d, k] = Ck
+        A[i_d, :n2] = Dk * e_row
     return A
 
 
 def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck:
     A = closed_loop_matrix(model, s, Ts)
     if s.ki == 0.0:  # an unused integrator is a pole at 1 outside the loop: leave it out
-        n2 = 2 * model.n_modes
-        keep = np.setdiff1d(np.arange(A.shape[0]), [n2, n2 + 4])
+        n2, nc = 2 * model.n_modes, (A.shape[0] - 2 * model.n_modes) // 2
+        keep = np.setdiff1d(np.arange(A.shape[0]), [n2, n2 + nc])
         A = A[np.ix_(keep, keep)]
     lam = np.linalg.eigvals(A)
     rho = float(np.max(np.abs(lam)))

@@ -1,9 +1,18 @@
-"""``scanctl tune``: design PI + damping gains for a scanner from its design model."""
+"""``scanctl tune``: design PI + damping gains for a scanner from its design model.
+
+Without ``--job``, :func:`scanctl.tuning.design_gains` shapes ``|S|`` over generic bands; with
+``--job``, :func:`scanctl.robust_tuning.design_for_job` designs for that job's planned tables,
+robust to a frequency error of ``±--uncertainty`` (never looking at the plant model).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
+import time
+
+from plant_sim.schema import ConfigError
 
 from .scanner import default_configs_dir, load_scanner
 from .tuning import design_gains
@@ -21,19 +30,77 @@ def controller_yaml(d) -> str:
         p = s.ppf
         lines += ["  ppf:", f"    gain: {p.gain:.6g}        # V/m", f"    freq_hz: {p.freq_hz:.6g}",
                   f"    zeta: {p.zeta:.6g}"]
+    n = s.notch
+    if n.freq_hz > 0 and s.damping != "none":
+        lines += ["  notch:                  # band-stop on the damping path",
+                  f"    freq_hz: {n.freq_hz:.6g}", f"    zeta_zero: {n.zeta_zero:.6g}",
+                  f"    zeta_pole: {n.zeta_pole:.6g}"]
     return "\n".join(lines)
+
+
+def settings_json(s) -> dict:
+    return {"kp": s.kp, "ki": s.ki, "damping": s.damping, "velocity": vars(s.velocity),
+            "ppf": vars(s.ppf), "notch": vars(s.notch)}
+
+
+def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
+    from .job import load_job
+    from .planner import plan
+    from .robust_tuning import design_for_job
+
+    for name, v, lo, hi in (("--uncertainty", args.uncertainty, 0.0, 0.2),
+                            ("--stability-range", args.stability_range, args.uncertainty, 0.5)):
+        if not lo < v <= hi:
+            raise ConfigError(name, f"must be in ({lo:g}, {hi:g}], got {v:g}")
+    for name, v in (("--maxiter", args.maxiter), ("--workers", args.workers)):
+        if v < 1:
+            raise ConfigError(name, f"must be at least 1, got {v}")
+    job = load_job(args.job)
+    Ts = 1.0 / job.control.rate_hz
+    table = plan(job, sc, model)
+    t0 = time.perf_counter()
+
+    def progress(gen: int, best: float) -> None:
+        print(f"generation {gen}/{args.maxiter}: best cost {best:.4f} "
+              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+
+    d = design_for_job(model, Ts, table.u_ff, table.w_ref, table.w_des, table.active,
+                       args.damping, not args.no_notch, args.uncertainty, args.stability_range,
+                       args.ms_max if args.ms_max is not None else 2.5, args.maxiter,
+                       seed=args.seed, workers=args.workers, progress=progress)
+    G0 = float(model.static_gain()[0, 0])
+    s = d.settings
+    worst = d.ratios.max(axis=0)
+    if args.json:
+        print(json.dumps({
+            "controller": settings_json(s), "kp_g0": s.kp * G0, "ki_g0_rad_s": s.ki * G0,
+            "s_max": d.s_max, "cost": d.cost, "rate_hz": job.control.rate_hz, "job": str(args.job),
+            "uncertainty": args.uncertainty, "stability_range": args.stability_range,
+            "predicted_ratio": {"x": float(worst[0]), "y": float(worst[1])},
+            "generations": d.generations, "evaluations": d.evaluations,
+        }))
+        return 0
+    print(f"# gains for {sc.path.name} and {args.job} at {job.control.rate_hz:g} Hz, designed on "
+          f"its design model only,\n# robust to ±{100 * args.uncertainty:g} % on every mode "
+          f"frequency (stable over ±{100 * args.stability_range:g} %)")
+    print(f"# predicted: the loop leaves {100 * worst[0]:.0f} % (x) and {100 * worst[1]:.0f} % (y) "
+          f"of the feedforward's error at worst; |S| max {d.s_max:.2f}")
+    print(controller_yaml(d))
+    return 0
 
 
 def cmd_tune(args: argparse.Namespace) -> int:
     sc = load_scanner(args.scanner)
     model = sc.design_model()
-    d = design_gains(model, 1.0 / args.rate, args.damping, ms_max=args.ms_max)
+    if args.job is not None:
+        return cmd_tune_job(args, sc, model)
+    d = design_gains(model, 1.0 / args.rate, args.damping,
+                     ms_max=args.ms_max if args.ms_max is not None else 2.0)
     G0 = float(model.static_gain()[0, 0])
     if args.json:
         s = d.settings
         print(json.dumps({
-            "controller": {"kp": s.kp, "ki": s.ki, "damping": s.damping,
-                           "velocity": vars(s.velocity), "ppf": vars(s.ppf)},
+            "controller": settings_json(s),
             "kp_g0": s.kp * G0, "ki_g0_rad_s": s.ki * G0, "s_max": d.s_max,
             "s_band_mean": d.s_band, "s_low_mean": d.s_low, "spectral_radius": d.spectral_radius,
             "rate_hz": args.rate,
@@ -49,8 +116,20 @@ def cmd_tune(args: argparse.Namespace) -> int:
 def add_tune_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("tune", help="design PI + damping gains from the scanner's design model")
     p.add_argument("--scanner", default=str(default_configs_dir() / "scanner-sil.yaml"))
-    p.add_argument("--rate", type=float, default=50000.0, help="control rate, Hz")
+    p.add_argument("--rate", type=float, default=50000.0,
+                   help="control rate, Hz (with --job: the job's rate)")
     p.add_argument("--damping", choices=("velocity", "ppf", "none"), default="velocity")
-    p.add_argument("--ms-max", type=float, default=2.0, help="maximum sensitivity |S|_inf allowed")
+    p.add_argument("--ms-max", type=float, default=None,
+                   help="maximum sensitivity |S|_inf allowed (default 2; 2.5 with --job)")
+    p.add_argument("--job", default=None,
+                   help="design for this job's planned tables, robust to --uncertainty")
+    p.add_argument("--uncertainty", type=float, default=0.02,
+                   help="with --job: relative mode-frequency error designed for (default 0.02)")
+    p.add_argument("--stability-range", type=float, default=0.05,
+                   help="with --job: stay stable for frequency errors up to this (default 0.05)")
+    p.add_argument("--no-notch", action="store_true", help="with --job: no notch on the damping path")
+    p.add_argument("--maxiter", type=int, default=60, help="with --job: generations of the search")
+    p.add_argument("--seed", type=int, default=2, help="with --job: seed of the search")
+    p.add_argument("--workers", type=int, default=1, help="with --job: processes for the search")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tune)

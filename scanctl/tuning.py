@@ -20,7 +20,7 @@ from scipy.optimize import minimize
 from plant_sim.modal import ModalModel
 from plant_sim.zoh import discretize
 
-from .control import PPF, ControllerSettings, Velocity, filter_discrete
+from .control import PPF, ControllerSettings, Notch, Velocity, controller_ss
 from .stability import check_loop
 
 
@@ -39,13 +39,12 @@ def axis_response(model: ModalModel, Ts: float, f_hz: np.ndarray, axis: int = 0)
 
 def controller_response(s: ControllerSettings, Ts: float, f_hz: np.ndarray) -> np.ndarray:
     """``K(e^{j w Ts})`` of :class:`scanctl.control.AxisController`, without the delay."""
-    z = np.exp(2j * np.pi * np.asarray(f_hz) * Ts)
-    f, zeta, c_q, c_qd = s.damping_filter()
-    Af, bf = filter_discrete(f, zeta, Ts)
-    det = (z - Af[0, 0]) * (z - Af[1, 1]) - Af[0, 1] * Af[1, 0]
-    q = ((z - Af[1, 1]) * bf[0] + Af[0, 1] * bf[1]) / det
-    qd = (Af[1, 0] * bf[0] + (z - Af[0, 0]) * bf[1]) / det
-    return s.kp + s.ki * Ts * z / (z - 1) + c_q * q + c_qd * qd
+    z = np.exp(2j * np.pi * np.atleast_1d(np.asarray(f_hz, float)) * Ts)
+    A, B, C, D = controller_ss(s, Ts)
+    # C (zI - A)^-1 B + D for every z at once
+    M = z[:, None, None] * np.eye(A.shape[0]) - A
+    X = np.linalg.solve(M, np.broadcast_to(B[:, None], (z.size, B.size, 1)))[..., 0]
+    return X @ C + D
 
 
 def sensitivity(model: ModalModel, s: ControllerSettings, Ts: float, f_hz: np.ndarray,
@@ -73,17 +72,23 @@ class Design:
     spectral_radius: float
 
 
-def settings_from(p: np.ndarray, damping: str, G0: float, f1: float) -> ControllerSettings:
-    """Dimensionless parameters to gains: (kp G0, ki G0 [rad/s], damping gain, f/f1, zeta)."""
-    kpn, kin, gn, fr, zf = (float(v) for v in p)
+def settings_from(p: np.ndarray, damping: str, G0: float, f1: float, nyq: float = 25e3) -> ControllerSettings:
+    """Dimensionless parameters to gains: (kp G0, ki G0 [rad/s], damping gain, f/f1, zeta) and,
+    for a notched design, (notch centre / Nyquist, notch zeta_zero, zeta_pole - zeta_zero)."""
+    kpn, kin, gn, fr, zf = (float(v) for v in p[:5])
     kp, ki = max(kpn, 0.0) / G0, max(kin, 0.0) / G0
+    notch = Notch()
+    if len(p) > 5:
+        fn, zz, dz = (float(v) for v in p[5:8])
+        zz = abs(zz)
+        notch = Notch(freq_hz=min(abs(fn), 0.98) * nyq, zeta_zero=zz, zeta_pole=zz + abs(dz) + 1e-3)
     if damping == "velocity":
         # added damping of the first mode ~ gain G0 w1 / 2: gn is that added damping ratio
         vel = Velocity(gain=max(gn, 0.0) * 2 / (G0 * 2 * np.pi * f1), cutoff_hz=abs(fr) * f1,
                        zeta=abs(zf) + 1e-3)
-        return ControllerSettings(kp=kp, ki=ki, damping="velocity", velocity=vel)
+        return ControllerSettings(kp=kp, ki=ki, damping="velocity", velocity=vel, notch=notch)
     if damping == "ppf":
-        return ControllerSettings(kp=kp, ki=ki, damping="ppf",
+        return ControllerSettings(kp=kp, ki=ki, damping="ppf", notch=notch,
                                   ppf=PPF(gain=max(gn, 0.0) / G0, freq_hz=abs(fr) * f1, zeta=abs(zf) + 1e-3))
     return ControllerSettings(kp=kp, ki=ki, damping="none")
 
@@ -106,7 +111,7 @@ def design_gains(model: ModalModel, Ts: float, damping: str = "velocity", ms_max
     below = f <= no_gain_below * f1
 
     def evaluate(p):
-        s = settings_from(p, damping, G0, f1)
+        s = settings_from(p, damping, G0, f1, 0.5 / Ts)
         a = np.abs(sensitivity(model, s, Ts, f))
         return s, a
 

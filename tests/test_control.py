@@ -11,6 +11,8 @@ from drivers.sim import SimDriver
 from scanctl.control import ControllerSettings, Velocity, parse_controller
 from scanctl.job import load_job
 from scanctl.loop import ControlLoop, LoopSettings
+from scanctl.planner import plan
+from scanctl.robust_tuning import JobObjective
 from scanctl.run import run_job, setup
 from scanctl.scanner import load_scanner
 from scanctl.stability import check_loop
@@ -58,14 +60,19 @@ def test_design_meets_its_constraints(nominal_model):
     assert np.exp(np.log(ab).mean()) <= 0.5
 
 
-def test_scanner_config_gains_are_the_tuned_ones(nominal_model):
-    # the shipped gains come from `scanctl tune`; if the model or the design changes, re-tune
+def test_scanner_config_gains_keep_the_promises_of_their_design(nominal_model):
+    """The shipped gains come from `scanctl tune --job paper-raster.yaml` (a 2.5-minute search,
+    not rerun here); what its comment promises is checked on the design model's family."""
     sc = load_scanner(CONFIGS / "scanner-sil.yaml")
     s = parse_controller(sc.sections["controller"])
-    d = design_gains(nominal_model, TS, "velocity").settings
-    assert s.ki == pytest.approx(d.ki, rel=0.05)
-    assert s.velocity.gain == pytest.approx(d.velocity.gain, rel=0.05)
-    assert s.velocity.cutoff_hz == pytest.approx(d.velocity.cutoff_hz, rel=0.05)
+    assert parse_controller(load_scanner(CONFIGS / "scanner-nominal.yaml").sections["controller"]) == s
+    table = plan(JOB, sc, nominal_model)
+    obj = JobObjective(nominal_model, TS, "velocity", table.u_ff, table.w_ref, table.w_des,
+                       table.active, uncertainty=0.02, stability_range=0.05, ms_max=2.5)
+    assert obj.s_max(s) <= 2.40 + 0.005
+    assert obj.stable(s)
+    worst = obj.ratios(s).max(axis=0)
+    assert worst[0] <= 0.37 + 0.005 and worst[1] <= 0.20 + 0.005
 
 
 def test_unstable_gains_are_refused_with_the_spectral_radius(nominal_model):
@@ -108,11 +115,10 @@ def test_test_plant_feedback_helps_and_stays_small(four_modes):
     assert tdof["rms_error_m"]["y"] <= 0.67 * ff["rms_error_m"]["y"]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 4 asks 2dof <= feedforward/2 on both axes; with 1.5 samples of delay at 50 kHz and the "
-    "5.4/14.3 kHz modes no PI + 2nd-order damping loop found does it on x (best, even tuned on the "
-    "test plant itself: x 13.2 of 20.4 nm); see the closing note of the runtime issue"))
 def test_test_plant_2dof_halves_the_feedforward_error(four_modes):
+    """Issue 4's bar: with gains designed on the nominal model only (robust to ±2 % on the mode
+    frequencies), the loop at least halves the feedforward's error on the -1.6 %, eccentric
+    test tube. Measured 8.0 / 18.4 nm against 20.4 / 80.0 nm."""
     ff, tdof = four_modes["feedforward"], four_modes["2dof"]
     for ax in ("x", "y"):
         assert tdof["rms_error_m"][ax] <= 0.5 * ff["rms_error_m"][ax]
@@ -120,7 +126,8 @@ def test_test_plant_2dof_halves_the_feedforward_error(four_modes):
 
 def test_velocity_damping_beats_pi_only(four_modes):
     pi, tdof = four_modes["2dof_pi_only"], four_modes["2dof"]
-    assert tdof["rms_error_m"]["y"] < pi["rms_error_m"]["y"]
+    for ax in ("x", "y"):
+        assert tdof["rms_error_m"][ax] < 0.5 * pi["rms_error_m"][ax]
 
 
 def test_velocity_settings_round_trip():
