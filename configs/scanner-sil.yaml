@@ -11,21 +11,21 @@ controller:
   # PI on the tracking error plus band-limited velocity feedback that damps the first bending
   # mode, through a wide notch that keeps the loop stable at the 11-25 kHz modes
   # (scanctl/control.py). Designed on the design model alone, for the paper raster, robust to
-  # a ±2 % error on every mode frequency and stable over ±5 %, by
-  #   scanctl tune --scanner configs/scanner-sil.yaml --job configs/jobs/paper-raster.yaml
-  # (|S| <= 2.40; kp*G0 = 0.041, ki*G0 = 679 rad/s; predicted to leave <= 37 % (x) and
-  # 20 % (y) of the feedforward's error on that family).
-  kp: 214579               # V/m
-  ki: 3.51478e+09          # V/(m s)
+  # ±2 % on every mode frequency and ±0.5 % on the static gain, stable over ±5 %, by
+  #   scanctl tune --scanner configs/scanner-sil.yaml --job configs/jobs/paper-raster.yaml --fresh
+  # (|S| <= 2.46; kp*G0 = 0.016, ki*G0 = 3914 rad/s; predicted to leave <= 31 % (x) and
+  # 39 % (y) of the feedforward's error on that family).
+  kp: 84242.7              # V/m
+  ki: 2.02533e+10          # V/(m s)
   damping: velocity        # velocity | ppf | none
   velocity:
-    gain: 1438.1           # V s/m on the filtered error rate
-    cutoff_hz: 3019.78     # 2nd-order roll-off of the differentiator
-    zeta: 0.0307378
+    gain: 1484.1           # V s/m on the filtered error rate
+    cutoff_hz: 3022.37     # 2nd-order roll-off of the differentiator
+    zeta: 0.0468044
   notch:                   # band-stop on the damping path; freq_hz: 0 for none
-    freq_hz: 11013.6
-    zeta_zero: 0.0477535
-    zeta_pole: 1.37721
+    freq_hz: 10156.3
+    zeta_zero: 0.016365
+    zeta_pole: 1.3049
   ppf:                     # used with damping: ppf (positive position feedback)
     gain: 2.67e5           # V/m (gain * G0 = 0.05)
     freq_hz: 882.8

@@ -4,18 +4,22 @@
 loop will play: the feedforward table planned on the design model is run, in simulation, through
 the closed loop around a *family* of plants derived from the design model alone,
 
-``P_d``: every mode frequency ``× (1 + d)`` and every modal input gain ``× (1 + d)^2``,
+``P_(d,g)``: every mode frequency ``× (1 + d)`` and every modal input gain ``× (1 + d)^2 (1 + g)``,
 
-i.e. the tube with a sample a few per cent heavier or lighter than designed (the static gain
-``Σ c_k b_k / ω_k²`` is unchanged, as a mass change leaves the stiffness alone). The paper's test
-model is such an error (−1.6 % on the first mode, §4) plus eccentricity; it is never used here.
+i.e. the tube with a sample a few per cent heavier or lighter than designed (which leaves the
+static gain ``Σ c_k b_k / ω_k²`` alone, as a mass change leaves the stiffness alone) and a static
+gain off by ``g`` (the piezo coefficient, the sensor calibration). The paper's test model is such
+an error (−1.6 % on the first mode, +0.13 % static gain, §4) plus eccentricity; it is never used
+here.
 
-The design minimises ``max_d max_axis rms_2dof / rms_ff + 0.1 · mean`` over ``d = ±uncertainty``
-(rms over the job's active samples against the desired raster: how much of the feedforward's
-error the loop leaves), subject to
+The design minimises ``max max_axis rms_2dof / rms_ff + 0.1 · mean`` over the four corners
+``d = ±uncertainty``, ``g = ±gain_uncertainty`` (rms over the job's active samples against the
+desired raster: how much of the feedforward's error the loop leaves), subject to
 
 - a stable discrete closed loop for every ``d`` in ``±stability_range`` (and ``d = 0``),
 - ``|S| <= ms_max`` on ``d = 0, ±uncertainty`` (modulus margin ``1 / ms_max``),
+
+and the search starts from the scanner's present gains when asked to.
 
 by differential evolution (Storn & Price, J. Global Optim. 11:341, 1997) over the dimensionless
 parameters of :func:`scanctl.tuning.settings_from`.
@@ -35,7 +39,7 @@ from plant_sim.modal import ModalModel
 
 from .control import ControllerSettings, controller_ss
 from .stability import closed_loop_matrix
-from .tuning import axis_response, controller_response, settings_from
+from .tuning import axis_response, controller_response, params_from, settings_from
 
 # search box of settings_from's parameters, per damping law; the notch adds its three
 BOUNDS = {
@@ -43,13 +47,13 @@ BOUNDS = {
     "ppf": [(0.0, 0.06), (0.0, 4000.0), (0.0, 0.9), (0.7, 1.6), (0.05, 1.0)],
     "none": [(0.0, 0.06), (0.0, 4000.0), (0.0, 1e-12), (1.0, 1.0 + 1e-12), (1.0, 1.0 + 1e-12)],
 }
-NOTCH_BOUNDS = [(0.3, 0.98), (0.0, 0.2), (0.05, 1.5)]  # centre / Nyquist, zeta_zero, width
+NOTCH_BOUNDS = [(5.0, 30.0), (0.0, 0.2), (0.05, 1.5)]  # centre / f1, zeta_zero, width
 STABLE_BELOW = 0.9995  # spectral radius a design may have: slowest pole decays in < 2000 ticks
 
 
-def scaled_model(m: ModalModel, d: float) -> ModalModel:
-    """The design model with every frequency ``× (1 + d)`` at the same static gain."""
-    return dataclasses.replace(m, omega_rad_s=m.omega_rad_s * (1 + d), b=m.b * (1 + d) ** 2)
+def scaled_model(m: ModalModel, d: float, g: float = 0.0) -> ModalModel:
+    """The design model with every frequency ``× (1 + d)`` and the static gain ``× (1 + g)``."""
+    return dataclasses.replace(m, omega_rad_s=m.omega_rad_s * (1 + d), b=m.b * (1 + d) ** 2 * (1 + g))
 
 
 @dataclass(frozen=True)
@@ -126,13 +130,14 @@ class JobObjective:
     uncertainty: float
     stability_range: float
     ms_max: float
+    gain_uncertainty: float = 0.005
 
     def __post_init__(self) -> None:
         m = self.design
         self.G0 = float(m.static_gain()[0, 0])
         self.f1 = float(m.f_hz[m.modes_of("x")[0]])
-        u = self.uncertainty
-        self.perf = [LinearPlant.of(scaled_model(m, d), self.Ts) for d in (-u, u)]
+        u, g = self.uncertainty, self.gain_uncertainty
+        self.perf = [LinearPlant.of(scaled_model(m, d, gg), self.Ts) for d in (-u, u) for gg in (-g, g)]
         self.ff_rms = [active_rms(open_loop_run(p, self.u_ff), self.w_des, self.active) for p in self.perf]
         r = self.stability_range
         self.stab = [scaled_model(m, d) for d in (-r, -r / 2, 0.0, r / 2, r)]
@@ -172,7 +177,7 @@ class JobObjective:
 class JobDesign:
     settings: ControllerSettings
     cost: float
-    ratios: np.ndarray  # (2 family members, 2 axes)
+    ratios: np.ndarray  # (4 family members, 2 axes)
     s_max: float
     generations: int
     evaluations: int
@@ -181,13 +186,21 @@ class JobDesign:
 def design_for_job(design: ModalModel, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
                    w_des: np.ndarray, active: np.ndarray, damping: str = "velocity",
                    notch: bool = True, uncertainty: float = 0.02, stability_range: float = 0.05,
+                   gain_uncertainty: float = 0.005,
                    ms_max: float = 2.5, maxiter: int = 60, popsize: int = 12, seed: int = 2,
-                   workers: int = 1, progress: Callable[[int, float], None] | None = None) -> JobDesign:
+                   workers: int = 1, progress: Callable[[int, float], None] | None = None,
+                   start: ControllerSettings | None = None) -> JobDesign:
     """Robust gains for one planned job (tables from the planner on ``design``); see the module
-    docstring for the family, the cost and the constraints."""
+    docstring for the family, the cost and the constraints. ``start`` (e.g. the scanner's
+    present gains) joins the first generation when it lies inside the search box."""
     obj = JobObjective(design, Ts, damping, u_ff, w_ref, w_des, active, uncertainty,
-                       stability_range, ms_max)
+                       stability_range, ms_max, gain_uncertainty)
     bounds = BOUNDS[damping] + (NOTCH_BOUNDS if notch and damping != "none" else [])
+    x0 = None
+    if start is not None and start.damping == damping:
+        x0 = params_from(start, obj.G0, obj.f1)[: len(bounds)]
+        if not all(lo <= v <= hi for v, (lo, hi) in zip(x0, bounds, strict=True)):
+            x0 = None
     gen = [0]
 
     def callback(intermediate_result) -> None:
@@ -196,8 +209,8 @@ def design_for_job(design: ModalModel, Ts: float, u_ff: np.ndarray, w_ref: np.nd
             progress(gen[0], float(intermediate_result.fun))
 
     r = differential_evolution(obj, bounds, maxiter=maxiter, popsize=popsize, seed=seed,
-                               workers=workers, updating="deferred" if workers != 1 else "immediate",
-                               tol=1e-4, polish=False, callback=callback)
+                               workers=workers, updating="deferred",  # same result for any workers
+                               tol=1e-4, polish=False, callback=callback, x0=x0)
     s = obj.settings(r.x)
     if r.fun >= 5.0:
         from plant_sim.schema import ConfigError

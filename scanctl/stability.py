@@ -63,10 +63,11 @@ def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck
 
 
 def describe_damping(s: ControllerSettings) -> str:
+    notch = f", notch at {s.notch.freq_hz:g} Hz" if s.notch.freq_hz > 0 else ""
     if s.damping == "ppf":
-        return f"ppf gain {s.ppf.gain:g} V/m at {s.ppf.freq_hz:g} Hz"
+        return f"ppf gain {s.ppf.gain:g} V/m at {s.ppf.freq_hz:g} Hz{notch}"
     if s.damping == "velocity":
-        return f"velocity gain {s.velocity.gain:g} V s/m, roll-off {s.velocity.cutoff_hz:g} Hz"
+        return f"velocity gain {s.velocity.gain:g} V s/m, roll-off {s.velocity.cutoff_hz:g} Hz{notch}"
     return "none"
 
 

@@ -44,6 +44,7 @@ def settings_json(s) -> dict:
 
 
 def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
+    from .control import parse_controller
     from .job import load_job
     from .planner import plan
     from .robust_tuning import design_for_job
@@ -52,6 +53,8 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
                             ("--stability-range", args.stability_range, args.uncertainty, 0.5)):
         if not lo < v <= hi:
             raise ConfigError(name, f"must be in ({lo:g}, {hi:g}], got {v:g}")
+    if not 0.0 <= args.gain_uncertainty <= 0.2:
+        raise ConfigError("--gain-uncertainty", f"must be in [0, 0.2], got {args.gain_uncertainty:g}")
     for name, v in (("--maxiter", args.maxiter), ("--workers", args.workers)):
         if v < 1:
             raise ConfigError(name, f"must be at least 1, got {v}")
@@ -66,8 +69,10 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
 
     d = design_for_job(model, Ts, table.u_ff, table.w_ref, table.w_des, table.active,
                        args.damping, not args.no_notch, args.uncertainty, args.stability_range,
+                       args.gain_uncertainty,
                        args.ms_max if args.ms_max is not None else 2.5, args.maxiter,
-                       seed=args.seed, workers=args.workers, progress=progress)
+                       seed=args.seed, workers=args.workers, progress=progress,
+                       start=None if args.fresh else parse_controller(sc.sections.get("controller")))
     G0 = float(model.static_gain()[0, 0])
     s = d.settings
     worst = d.ratios.max(axis=0)
@@ -75,14 +80,16 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
         print(json.dumps({
             "controller": settings_json(s), "kp_g0": s.kp * G0, "ki_g0_rad_s": s.ki * G0,
             "s_max": d.s_max, "cost": d.cost, "rate_hz": job.control.rate_hz, "job": str(args.job),
-            "uncertainty": args.uncertainty, "stability_range": args.stability_range,
+            "uncertainty": args.uncertainty, "gain_uncertainty": args.gain_uncertainty,
+            "stability_range": args.stability_range,
             "predicted_ratio": {"x": float(worst[0]), "y": float(worst[1])},
             "generations": d.generations, "evaluations": d.evaluations,
         }))
         return 0
     print(f"# gains for {sc.path.name} and {args.job} at {job.control.rate_hz:g} Hz, designed on "
           f"its design model only,\n# robust to ±{100 * args.uncertainty:g} % on every mode "
-          f"frequency (stable over ±{100 * args.stability_range:g} %)")
+          f"frequency and ±{100 * args.gain_uncertainty:g} % on the static gain "
+          f"(stable over ±{100 * args.stability_range:g} %)")
     print(f"# predicted: the loop leaves {100 * worst[0]:.0f} % (x) and {100 * worst[1]:.0f} % (y) "
           f"of the feedforward's error at worst; |S| max {d.s_max:.2f}")
     print(controller_yaml(d))
@@ -125,11 +132,15 @@ def add_tune_command(sub: argparse._SubParsersAction) -> None:
                    help="design for this job's planned tables, robust to --uncertainty")
     p.add_argument("--uncertainty", type=float, default=0.02,
                    help="with --job: relative mode-frequency error designed for (default 0.02)")
+    p.add_argument("--gain-uncertainty", type=float, default=0.005,
+                   help="with --job: relative static-gain error designed for (default 0.005)")
     p.add_argument("--stability-range", type=float, default=0.05,
                    help="with --job: stay stable for frequency errors up to this (default 0.05)")
     p.add_argument("--no-notch", action="store_true", help="with --job: no notch on the damping path")
     p.add_argument("--maxiter", type=int, default=60, help="with --job: generations of the search")
     p.add_argument("--seed", type=int, default=2, help="with --job: seed of the search")
     p.add_argument("--workers", type=int, default=1, help="with --job: processes for the search")
+    p.add_argument("--fresh", action="store_true",
+                   help="with --job: do not start the search from the scanner's present gains")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tune)

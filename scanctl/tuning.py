@@ -54,6 +54,19 @@ def sensitivity(model: ModalModel, s: ControllerSettings, Ts: float, f_hz: np.nd
     return 1.0 / (1.0 + L)
 
 
+def params_from(s: ControllerSettings, G0: float, f1: float) -> np.ndarray:
+    """The inverse of :func:`settings_from` (a start point for a search from existing gains)."""
+    if s.damping == "velocity":
+        v = s.velocity
+        p = [s.kp * G0, s.ki * G0, v.gain * G0 * 2 * np.pi * f1 / 2, v.cutoff_hz / f1, v.zeta - 1e-3]
+    elif s.damping == "ppf":
+        p = [s.kp * G0, s.ki * G0, s.ppf.gain * G0, s.ppf.freq_hz / f1, s.ppf.zeta - 1e-3]
+    else:
+        p = [s.kp * G0, s.ki * G0, 0.0, 1.0, 1.0]
+    n = s.notch
+    return np.array(p + [n.freq_hz / f1, n.zeta_zero, n.zeta_pole - n.zeta_zero - 1e-3])
+
+
 def design_grid(model: ModalModel, Ts: float) -> np.ndarray:
     """Log grid to Nyquist plus dense points around every mode (their peaks are ~1 % wide)."""
     nyq = 0.5 / Ts
@@ -74,14 +87,15 @@ class Design:
 
 def settings_from(p: np.ndarray, damping: str, G0: float, f1: float, nyq: float = 25e3) -> ControllerSettings:
     """Dimensionless parameters to gains: (kp G0, ki G0 [rad/s], damping gain, f/f1, zeta) and,
-    for a notched design, (notch centre / Nyquist, notch zeta_zero, zeta_pole - zeta_zero)."""
+    for a notched design, (notch centre / f1, notch zeta_zero, zeta_pole - zeta_zero); the
+    centre is kept below 0.98 of Nyquist."""
     kpn, kin, gn, fr, zf = (float(v) for v in p[:5])
     kp, ki = max(kpn, 0.0) / G0, max(kin, 0.0) / G0
     notch = Notch()
     if len(p) > 5:
         fn, zz, dz = (float(v) for v in p[5:8])
         zz = abs(zz)
-        notch = Notch(freq_hz=min(abs(fn), 0.98) * nyq, zeta_zero=zz, zeta_pole=zz + abs(dz) + 1e-3)
+        notch = Notch(freq_hz=min(abs(fn) * f1, 0.98 * nyq), zeta_zero=zz, zeta_pole=zz + abs(dz) + 1e-3)
     if damping == "velocity":
         # added damping of the first mode ~ gain G0 w1 / 2: gn is that added damping ratio
         vel = Velocity(gain=max(gn, 0.0) * 2 / (G0 * 2 * np.pi * f1), cutoff_hz=abs(fr) * f1,

@@ -61,18 +61,18 @@ def test_design_meets_its_constraints(nominal_model):
 
 
 def test_scanner_config_gains_keep_the_promises_of_their_design(nominal_model):
-    """The shipped gains come from `scanctl tune --job paper-raster.yaml` (a 2.5-minute search,
-    not rerun here); what its comment promises is checked on the design model's family."""
+    """The shipped gains come from `scanctl tune --job paper-raster.yaml --fresh` (a 4-minute
+    search, not rerun here); what their comment promises is checked on the design model's family."""
     sc = load_scanner(CONFIGS / "scanner-sil.yaml")
     s = parse_controller(sc.sections["controller"])
     assert parse_controller(load_scanner(CONFIGS / "scanner-nominal.yaml").sections["controller"]) == s
     table = plan(JOB, sc, nominal_model)
     obj = JobObjective(nominal_model, TS, "velocity", table.u_ff, table.w_ref, table.w_des,
                        table.active, uncertainty=0.02, stability_range=0.05, ms_max=2.5)
-    assert obj.s_max(s) <= 2.40 + 0.005
+    assert obj.s_max(s) <= 2.46 + 0.005
     assert obj.stable(s)
     worst = obj.ratios(s).max(axis=0)
-    assert worst[0] <= 0.37 + 0.005 and worst[1] <= 0.20 + 0.005
+    assert worst[0] <= 0.31 + 0.005 and worst[1] <= 0.39 + 0.005
 
 
 def test_unstable_gains_are_refused_with_the_spectral_radius(nominal_model):
@@ -117,8 +117,8 @@ def test_test_plant_feedback_helps_and_stays_small(four_modes):
 
 def test_test_plant_2dof_halves_the_feedforward_error(four_modes):
     """Issue 4's bar: with gains designed on the nominal model only (robust to ±2 % on the mode
-    frequencies), the loop at least halves the feedforward's error on the -1.6 %, eccentric
-    test tube. Measured 8.0 / 18.4 nm against 20.4 / 80.0 nm."""
+    frequencies and ±0.5 % on the static gain), the loop at least halves the feedforward's error
+    on the -1.6 %, eccentric test tube. Measured 8.4 / 20.1 nm against 20.4 / 80.0 nm."""
     ff, tdof = four_modes["feedforward"], four_modes["2dof"]
     for ax in ("x", "y"):
         assert tdof["rms_error_m"][ax] <= 0.5 * ff["rms_error_m"][ax]

@@ -114,7 +114,7 @@ def test_the_objective_refuses_what_its_constraints_exclude(nominal_model):
     assert obj.s_max(shipped) > 2.0  # so a 2.0 bound must refuse it
     # an aggressive design an unconstrained search found (|S| 3.6): stable on the design model,
     # unstable with every mode 3 % stiffer; refused on stability alone when |S| is not bounded
-    p = np.array([0.01637, 46.48, 1.0676, 3.5073, 0.02232, 0.32878, 0.023549, 0.92925])
+    p = np.array([0.01637, 46.48, 1.0676, 3.5073, 0.02232, 0.32878 * 25e3 / 848.1, 0.023549, 0.92925])
     loose = objective(50.0)
     s = loose.settings(p)
     rho = lambda m: np.abs(np.linalg.eigvals(closed_loop_matrix(m, s, TS))).max()  # noqa: E731
@@ -147,3 +147,53 @@ def test_tune_job_flags_are_checked():
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "--uncertainty" in r.stderr
+
+
+def test_a_search_from_the_present_gains_keeps_them_or_does_better(nominal_model):
+    """design_for_job with a tiny budget, started from the shipped gains: the best of its first
+    generation is at least those gains, and whatever it returns meets the constraints."""
+    from scanctl.robust_tuning import design_for_job
+
+    table = plan(JOB, SHIPPED, nominal_model)
+    shipped = shipped_controller()
+    args = (nominal_model, TS, table.u_ff, table.w_ref, table.w_des, table.active)
+    obj = JobObjective(*args[:2], "velocity", *args[2:], uncertainty=0.02, stability_range=0.05,
+                       ms_max=2.5)
+    gens = []
+    d = design_for_job(*args, maxiter=2, popsize=3, start=shipped,
+                       progress=lambda g, best: gens.append(best))
+    assert gens and d.generations == len(gens)
+    assert d.cost <= obj(obj_params(obj, shipped)) + 1e-12
+    assert d.s_max <= 2.5 and obj.stable(d.settings)
+    assert d.ratios.shape == (4, 2) and d.ratios.max() < 0.5
+
+
+def obj_params(obj, s):
+    from scanctl.tuning import params_from
+
+    return params_from(s, obj.G0, obj.f1)
+
+
+@pytest.mark.parametrize("notch, field, reason", [
+    ({"freq_hz": 9000.0, "zeta_zero": 0.5, "zeta_pole": 0.4}, "controller.notch.zeta_pole", "exceed"),
+    ({"freq_hz": -1.0}, "controller.notch.freq_hz", ""),
+    ({"freq_hz": 9000.0, "width": 1.0}, "controller.notch.width", "unknown key"),
+    ({"freq_hz": "high"}, "controller.notch.freq_hz", ""),
+])
+def test_bad_notch_settings_name_their_field(notch, field, reason):
+    from scanctl.control import parse_controller
+
+    with pytest.raises(ConfigError) as err:
+        parse_controller({"damping": "velocity", "notch": notch})
+    assert err.value.field == field and reason in str(err.value)
+
+
+def test_a_notch_above_the_jobs_nyquist_is_refused_before_any_voltage(nominal_model):
+    """Gains for 50 kHz run at 20 kHz: the 10.2 kHz notch cannot exist there."""
+    from dataclasses import replace as dc_replace
+
+    job = dc_replace(JOB, control=dc_replace(JOB.control, rate_hz=20000.0))
+    loops = []
+    with pytest.raises(ConfigError, match="controller.notch.freq_hz|Nyquist"):
+        run_job(setup(job, SHIPPED), on_loop=loops.append)
+    assert not loops

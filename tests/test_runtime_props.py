@@ -26,8 +26,9 @@ G0 = 1.93e-7  # static gain of the design model, m/V (tests/test_fe_model.py hol
     mode=st.sampled_from(["uncompensated", "feedforward", "feedback", "2dof"]),
     limit=st.floats(5.0, 150.0),
     kp=st.floats(0, 0.1), ki=st.floats(0, 80), ppf=st.floats(0, 1.2),
+    notch=st.one_of(st.just(0.0), st.floats(3000.0, 24000.0)),
 )
-def test_outputs_never_exceed_the_range(rng, lines, fast, trans_frac, mode, limit, kp, ki, ppf):
+def test_outputs_never_exceed_the_range(rng, lines, fast, trans_frac, mode, limit, kp, ki, ppf, notch):
     job = parse_job({
         "scan": {"range": list(rng), "lines": lines, "fast_axis_hz": fast,
                  "transition_s": trans_frac * 0.5 / fast},
@@ -35,7 +36,8 @@ def test_outputs_never_exceed_the_range(rng, lines, fast, trans_frac, mode, limi
     })
     sections = dict(SCANNER.sections)
     sections["controller"] = {"kp": kp / G0, "ki": ki / G0, "damping": "ppf",
-                              "ppf": {"gain": ppf / G0, "freq_hz": 1100.0, "zeta": 0.5}}
+                              "ppf": {"gain": ppf / G0, "freq_hz": 1100.0, "zeta": 0.5},
+                              "notch": {"freq_hz": notch, "zeta_zero": 0.05, "zeta_pole": 1.0}}
     sc = replace(SCANNER, limit_v=limit, sections=sections)
     loops = []
     try:
