@@ -36,6 +36,7 @@ from scipy.optimize import differential_evolution
 
 from drivers.sim import ModalPlant
 from plant_sim.modal import ModalModel
+from plant_sim.schema import ConfigError
 
 from .control import ControllerSettings, controller_ss
 from .stability import closed_loop_matrix
@@ -49,6 +50,7 @@ BOUNDS = {
 }
 NOTCH_BOUNDS = [(5.0, 30.0), (0.0, 0.2), (0.05, 1.5)]  # centre / f1, zeta_zero, width
 STABLE_BELOW = 0.9995  # spectral radius a design may have: slowest pole decays in < 2000 ticks
+INFEASIBLE = 5.0  # cost floor of a design outside the constraints (a feasible one scores < 2)
 
 
 def scaled_model(m: ModalModel, d: float, g: float = 0.0) -> ModalModel:
@@ -166,9 +168,9 @@ class JobObjective:
         s = self.settings(p)
         excess = self.s_max(s) - self.ms_max
         if excess > 0:
-            return 5.0 + excess
+            return INFEASIBLE + excess
         if not self.stable(s):
-            return 10.0
+            return 2 * INFEASIBLE
         q = self.ratios(s)
         return float(q.max() + 0.1 * q.mean())
 
@@ -181,6 +183,7 @@ class JobDesign:
     s_max: float
     generations: int
     evaluations: int
+    seeded: bool  # the start gains were in the first generation
 
 
 def design_for_job(design: ModalModel, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
@@ -212,9 +215,7 @@ def design_for_job(design: ModalModel, Ts: float, u_ff: np.ndarray, w_ref: np.nd
                                workers=workers, updating="deferred",  # same result for any workers
                                tol=1e-4, polish=False, callback=callback, x0=x0)
     s = obj.settings(r.x)
-    if r.fun >= 5.0:
-        from plant_sim.schema import ConfigError
-
+    if r.fun >= INFEASIBLE:
         raise ConfigError("rate", f"no design at {1 / Ts:g} Hz met |S| <= {ms_max:g} and stability "
                           f"over ±{100 * stability_range:g} %; raise --ms-max or the budget")
-    return JobDesign(s, float(r.fun), obj.ratios(s), obj.s_max(s), gen[0], int(r.nfev))
+    return JobDesign(s, float(r.fun), obj.ratios(s), obj.s_max(s), gen[0], int(r.nfev), x0 is not None)

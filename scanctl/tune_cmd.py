@@ -83,7 +83,7 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
             "uncertainty": args.uncertainty, "gain_uncertainty": args.gain_uncertainty,
             "stability_range": args.stability_range,
             "predicted_ratio": {"x": float(worst[0]), "y": float(worst[1])},
-            "generations": d.generations, "evaluations": d.evaluations,
+            "generations": d.generations, "evaluations": d.evaluations, "seeded": d.seeded,
         }))
         return 0
     print(f"# gains for {sc.path.name} and {args.job} at {job.control.rate_hz:g} Hz, designed on "
@@ -92,6 +92,8 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
           f"(stable over ±{100 * args.stability_range:g} %)")
     print(f"# predicted: the loop leaves {100 * worst[0]:.0f} % (x) and {100 * worst[1]:.0f} % (y) "
           f"of the feedforward's error at worst; |S| max {d.s_max:.2f}")
+    if not d.seeded and not args.fresh:
+        print("# (the scanner's present gains were outside the search box: searched from scratch)")
     print(controller_yaml(d))
     return 0
 

@@ -119,7 +119,7 @@ def test_the_objective_refuses_what_its_constraints_exclude(nominal_model):
     s = loose.settings(p)
     rho = lambda m: np.abs(np.linalg.eigvals(closed_loop_matrix(m, s, TS))).max()  # noqa: E731
     assert rho(nominal_model) < 1.0 < rho(scaled_model(nominal_model, 0.03))
-    assert loose(p) == 10.0
+    assert loose(p) == 10.0  # 2 x INFEASIBLE: unstable within the range
     assert objective(2.0)(p) > 5.0
     # the shipped design passes both and is scored by its ratios
     q = obj.ratios(shipped)
