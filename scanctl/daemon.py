@@ -17,8 +17,11 @@ hands the oldest queued job to a planner *process* (so planning never holds this
 GIL, which the loop and the callbacks need) and waits for its table; a runner thread runs
 tables one at a time. While a real-time job runs, no planning starts, so it never competes with
 the loop for the CPU either.
-Every accepted job and state change goes to the journal before it is announced; a restarted
-daemon reports the jobs it had, and those it lost mid-way as ``failed`` ("daemon restarted").
+Every accepted job and state change goes to the journal before it is announced: a submission is
+in the kernel before its ack, and its fsync (power loss) follows at once on the journal's commit
+thread, off the client's round trip; events go out from that thread once their line is fsynced, in
+journal order. A restarted daemon reports the jobs it had, and those it lost mid-way as ``failed``
+("daemon restarted").
 """
 
 from __future__ import annotations
@@ -26,12 +29,12 @@ from __future__ import annotations
 import collections
 import json
 import multiprocessing
+import os
 import shutil
 import signal
 import sys
 import threading
 import time
-import uuid
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -112,7 +115,7 @@ class Daemon:
         self.results = settings.results_dir
         self.results.mkdir(parents=True, exist_ok=True)
         self._recover()
-        self.journal = Journal(self.results / "journal.jsonl")
+        self.journal = Journal(self.results / "journal.jsonl", on_error=self.say)
         # everything a job needs that does not depend on the job, validated once at start
         self.base_setup = setup(parse_job(_probe_job()), scanner, clock=clock, say=self.say)
         self.clock = self.base_setup.loop.clock
@@ -137,16 +140,27 @@ class Daemon:
             j.close()
 
     def _set(self, jid: str, **change: Any) -> None:
-        """Change a job's record: journal first, then memory, then the event."""
+        """Change a job's record: journal first, then memory, then the event.
+
+        The event is published by the journal's commit thread once the line is fsynced, so every
+        event goes out in journal order (a job's queued, planning, running, done); this returns
+        after that, without holding the lock across the fsync. A progress step is not journaled
+        and is published at once.
+        """
+        journaled = set(change) != {"progress"}
         with self.lock:
             rec = self.jobs[jid]
-            entry = {"job_id": jid, **change}
-            if set(change) != {"progress"}:
-                self.journal.append(entry)
+            event = {k: change[k] if k in change else rec.get(k)
+                     for k in ("job_id", "state", "progress", "error")}
+            if journaled:
+                n = self.journal.append({"job_id": jid, **change}, sync=False,
+                                        then=lambda: self._publish_event(event))
             rec.update(change)
-            event = {k: rec.get(k) for k in ("job_id", "state", "progress", "error")}
             self.lock.notify_all()
-        self._publish_event(event)
+        if journaled:
+            self.journal.wait(n)
+        else:
+            self._publish_event(event)
 
     def _publish_event(self, event: dict[str, Any]) -> None:
         try:
@@ -184,24 +198,24 @@ class Daemon:
 
     def _on_query(self, query) -> None:
         try:
-            key = str(query.key_expr)
+            ke = query.key_expr
+            key = str(ke)
             rest = key[len(self.prefix) + len("/jobs"):].strip("/")
             parts = rest.split("/") if rest else []
             if not parts:
                 body = {"jobs": [self.public(j) for j in list(self.jobs)]}
             elif parts == ["submit"]:
                 raw = query.payload.to_bytes() if query.payload is not None else b""
-                body = self.submit(raw)
-                query.reply(key, json.dumps(body))
-                self._accepted(body["job_id"])  # sync, announce and wake the planner after the ack
-                return
+                body = self.submit(raw)  # in the journal (the kernel) when this returns
+                # nothing after the reply: zenoh sends it when this callback returns; the fsync,
+                # the queued event and waking the planner follow on the journal's commit thread
             elif len(parts) == 1:
                 body = self.status(parts[0])
             elif len(parts) == 2 and parts[1] == "cancel":
                 body = self.cancel(parts[0])
             else:
                 raise ConfigError("key", f"unknown key expression {key}")
-            query.reply(key, json.dumps(body))
+            query.reply(ke, json.dumps(body).encode())  # the query's own key, parsed once
         except Exception as exc:  # noqa: BLE001 - nothing a client sends may kill the daemon
             try:
                 query.reply_err(json.dumps(error_body(exc)))
@@ -220,23 +234,26 @@ class Daemon:
             raise ConfigError("payload", f"not a JSON job: {exc}") from exc
         job = parse_job(data)
         precheck(job, self.scanner, self.base_setup.design)
+        job_dict = job.to_dict()
         with self.lock:
             if len(self.queue) >= self.settings.queue_size:
                 raise ConfigError("queue", f"queue full: {len(self.queue)} jobs waiting "
                                   f"(daemon.queue_size {self.settings.queue_size})")
-            jid = uuid.uuid4().hex[:12]
-            rec = {"job_id": jid, "state": "queued", "progress": 0.0, "job": job.to_dict(),
+            jid = os.urandom(6).hex()  # 48 random bits, as uuid4().hex[:12]
+            while jid in self.jobs:
+                jid = os.urandom(6).hex()
+            rec = {"job_id": jid, "state": "queued", "progress": 0.0, "job": job_dict,
                    "submitted_at": time.time()}
-            self.journal.append(dict(rec), sync=False)
+            self.journal.append(rec, sync=False, then=lambda: self._accepted(jid))
             self.jobs[jid] = rec
             self.queue.append(jid)
         return {"job_id": jid, "state": "queued"}
 
     def _accepted(self, jid: str) -> None:
-        self.journal.sync()
+        """On the journal's commit thread, once the job's line is fsynced: announce, wake the planner."""
+        self._publish_event({"job_id": jid, "state": "queued", "progress": 0.0, "error": None})
         with self.lock:
             self.lock.notify_all()
-        self._publish_event({"job_id": jid, "state": "queued", "progress": 0.0, "error": None})
 
     def status(self, jid: str) -> dict[str, Any]:
         if jid not in self.jobs:

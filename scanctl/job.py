@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -83,12 +83,15 @@ class Job:
     planner: Planner = field(default_factory=Planner)
 
     def to_dict(self) -> dict[str, Any]:
-        """All fields, defaults filled in: parsing this gives the same job back."""
-        d = asdict(self)
-        d["scan"]["range"] = list(self.scan.range)
-        d["scan"]["center"] = list(self.scan.center)
-        if d["scan"]["approach_s"] is None:
-            del d["scan"]["approach_s"]
+        """All fields, defaults filled in: parsing this gives the same job back.
+
+        Each section is a flat frozen dataclass of numbers, strings and tuples, so shallow copies
+        suffice (a third of ``dataclasses.asdict``'s cost; the daemon calls this before an ack)."""
+        d = {f.name: dict(vars(getattr(self, f.name))) for f in fields(self)}
+        scan = d["scan"]
+        scan["range"], scan["center"] = list(self.scan.range), list(self.scan.center)
+        if scan["approach_s"] is None:
+            del scan["approach_s"]
         return d
 
     def hash(self) -> str:

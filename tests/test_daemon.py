@@ -399,3 +399,120 @@ def test_plant_killed_mid_job_fails_the_job_and_the_daemon_carries_on(daemon, cl
     finally:
         for p in plants:
             p.stop()
+
+
+# ----- the journal: in the kernel before the ack, fsynced by its commit thread ---------------
+
+
+class SlowDisk:
+    """``os.fsync`` stand-in: records which thread synced how many bytes; can be held shut."""
+
+    def __init__(self, delay_s=0.0):
+        self.calls: list[tuple[str, int]] = []
+        self.gate = threading.Event()
+        self.gate.set()
+        self.delay_s = delay_s
+        self.real = os.fsync
+
+    def __call__(self, fd):
+        self.gate.wait(10)
+        time.sleep(self.delay_s)
+        size = os.fstat(fd).st_size
+        self.real(fd)
+        self.calls.append((threading.current_thread().name, size))
+
+
+def test_journal_line_is_in_the_kernel_at_once_and_fsynced_by_the_commit_thread(tmp_path, monkeypatch):
+    from scanctl.journal import Journal
+
+    disk = SlowDisk()
+    monkeypatch.setattr(os, "fsync", disk)
+    path = tmp_path / "journal.jsonl"
+    j = Journal(path)
+    try:
+        disk.gate.clear()  # the disk hangs: appends must not wait for it
+        done = []
+        t0 = time.monotonic()
+        for i in range(10):
+            j.append({"job_id": f"j{i}", "state": "queued"}, sync=False, then=lambda i=i: done.append(i))
+        assert time.monotonic() - t0 < 1.0
+        assert list(Journal.replay(path)) == [f"j{i}" for i in range(10)]  # readable: in the kernel
+        assert done == []  # nothing is announced before its line is durable
+        disk.gate.set()
+        deadline = time.monotonic() + 10
+        while not (disk.calls and disk.calls[-1][1] == path.stat().st_size):  # nobody asks for a sync
+            assert time.monotonic() < deadline, disk.calls
+            time.sleep(0.005)
+        assert {name for name, _ in disk.calls} == {"journal-sync"}
+        assert len(disk.calls) <= 2  # one fsync covers every line appended while the disk hung
+        j.wait()
+        assert done == list(range(10))  # in line order
+        n = j.append({"job_id": "x", "state": "done"})  # sync=True: durable when it returns
+        assert j.synced >= n and disk.calls[-1][1] == path.stat().st_size
+    finally:
+        disk.gate.set()
+        j.close()
+
+
+def test_journal_close_syncs_every_line(tmp_path, monkeypatch):
+    from scanctl.journal import Journal
+
+    disk = SlowDisk(delay_s=0.02)
+    monkeypatch.setattr(os, "fsync", disk)
+    path = tmp_path / "journal.jsonl"
+    j = Journal(path)
+    for i in range(20):
+        j.append({"job_id": f"j{i}", "state": "queued"}, sync=False)
+        time.sleep(0.003)
+    j.close()  # the daemon's shutdown
+    assert disk.calls and disk.calls[-1][1] == path.stat().st_size
+    with pytest.raises(ValueError):
+        j.append({"job_id": "late", "state": "queued"})
+
+
+def test_journal_after_a_torn_line_keeps_the_next_entry(tmp_path):
+    from scanctl.journal import Journal
+
+    path = tmp_path / "journal.jsonl"
+    path.write_text('{"job_id": "a", "state": "done"}\n{"job_id": "b", "sta')  # killed mid-write
+    j = Journal(path)
+    j.append({"job_id": "c", "state": "failed"})
+    j.close()
+    assert Journal.replay(path) == {"a": {"job_id": "a", "state": "done"},
+                                    "c": {"job_id": "c", "state": "failed"}}
+
+
+def test_job_dict_is_the_deep_asdict():
+    """Job.to_dict's shallow copies (the daemon's ack path) equal dataclasses.asdict's."""
+    from dataclasses import asdict
+
+    from scanctl.job import parse_job
+
+    approach = {**JOB, "scan": {**JOB["scan"], "approach_s": 2e-3, "center": [-0.0, 1e-6]}}
+    no_planner = {k: v for k, v in JOB.items() if k != "planner"}
+    for raw in (JOB, approach, no_planner, long_job(7)):
+        job = parse_job(raw)
+        want = asdict(job)
+        want["scan"]["range"], want["scan"]["center"] = list(job.scan.range), list(job.scan.center)
+        if want["scan"]["approach_s"] is None:
+            del want["scan"]["approach_s"]
+        assert job.to_dict() == want
+        assert parse_job(job.to_dict()) == job
+
+
+def test_acked_jobs_survive_a_sigkill_right_after_the_ack(daemon, client, tmp_path):
+    results = tmp_path / "results"
+    d = daemon(results=results)
+    c = client(d)
+    ids = []
+    for _ in range(5):
+        ok, body = c.submit(long_job())
+        assert ok, body
+        ids.append(body["job_id"])
+    d.kill(signal.SIGKILL)  # at once: the last ack is a few hundred microseconds old
+    d2 = daemon(results=results)
+    c2 = client(d2)
+    ok, listing = c2.status()
+    assert ok and [j["job_id"] for j in listing["jobs"]] == ids
+    for j in listing["jobs"]:
+        assert j["state"] in TERMINAL
