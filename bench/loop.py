@@ -34,7 +34,7 @@ def controller(G0: float) -> ControllerSettings:
     """PPF through a notch: every branch of the runtime's controller arithmetic is live."""
     return ControllerSettings(kp=0.01 / G0, ki=50 / G0, damping="ppf",
                               ppf=PPF(gain=0.3 / G0, freq_hz=850, zeta=0.3),
-                              notch=Notch(freq_hz=11000.0, zeta_zero=0.05, zeta_pole=1.4))
+                              notch=Notch(freq_hz=4000.0, zeta_zero=0.05, zeta_pole=1.4))  # < 10 kHz Nyquist
 
 
 def tables(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -149,10 +149,14 @@ def main() -> None:
     os.environ.setdefault("SCANCTL_CACHE", tempfile.mkdtemp(prefix="loop-bench-"))
     model = model_from(ROOT / "configs" / "tube-test.yaml")
     n = 200_000
-    bare = bare_rate(model, n)
-    rt, _, _ = runtime_rate(model, n)
+    # alternate and take medians, so both see the same (shared, noisy) machine
+    bares, rts = [], []
+    for _ in range(3):
+        bares.append(bare_rate(model, n))
+        rts.append(runtime_rate(model, n)[0])
+    bare, rt = float(np.median(bares)), float(np.median(rts))
     out: dict = {"lockstep": {"ticks": n, "runtime_ticks_per_s": rt, "bare_ticks_per_s": bare,
-                              "ratio_runtime_over_bare": rt / bare}}
+                              "ratio_runtime_over_bare": rt / bare, "repeats": 3}}
     pacing = {}
     for rate in (10_000, 20_000):
         seconds = 5.0
@@ -170,16 +174,25 @@ def main() -> None:
     out["realtime"] = pacing
     from scanctl.telemetry import RerunTelemetry
 
-    tel_out = {"ticks_per_s_off": rt}
-    for live in (False, True):
-        with tempfile.TemporaryDirectory() as d:
-            tel = RerunTelemetry(Path(d) / "bench.rrd", live=live)
-            t0 = time.perf_counter()
-            with_tel, _, _ = runtime_rate(model, n, telemetry=tel)
-            total = time.perf_counter() - t0
-            key = "live_stream" if live else "rrd_after_run"
-            tel_out[key] = {"ticks_per_s": with_tel, "cost_fraction": 1 - with_tel / rt,
-                            "job_wall_s": total, "rrd_bytes": (Path(d) / "bench.rrd").stat().st_size}
+    tel_out: dict = {"repeats": 3}
+    runs: dict[str, list] = {"off": [], "rrd_after_run": [], "live_stream": []}
+    for _ in range(3):  # off, file, live in turn; medians of each
+        runs["off"].append((runtime_rate(model, n)[0], 0.0, 0))
+        for live in (False, True):
+            with tempfile.TemporaryDirectory() as d:
+                tel = RerunTelemetry(Path(d) / "bench.rrd", live=live)
+                t0 = time.perf_counter()
+                with_tel, _, _ = runtime_rate(model, n, telemetry=tel)
+                total = time.perf_counter() - t0
+                runs["live_stream" if live else "rrd_after_run"].append(
+                    (with_tel, total, (Path(d) / "bench.rrd").stat().st_size))
+    off = float(np.median([r[0] for r in runs["off"]]))
+    tel_out["ticks_per_s_off"] = off
+    for key in ("rrd_after_run", "live_stream"):
+        on = float(np.median([r[0] for r in runs[key]]))
+        tel_out[key] = {"ticks_per_s": on, "cost_fraction": 1 - on / off,
+                        "job_wall_s": float(np.median([r[1] for r in runs[key]])),
+                        "rrd_bytes": runs[key][-1][2]}
     out["telemetry"] = tel_out
     print(json.dumps(out))
 

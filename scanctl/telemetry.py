@@ -128,10 +128,9 @@ class RerunTelemetry:
                 f"/{ax}/error": ((ref - w) * 1e9)[:, None],
                 f"/{ax}/voltage": np.stack([rec.u_ff[sl, i], rec.u_fb[sl, i], rec.u[sl, i]], 1),
             }
-            for path, vals in cols.items():
-                k = vals.shape[1]
-                col = rr.Scalars.columns(scalars=vals.ravel()).partition([k] * vals.shape[0])
-                rr.send_columns(path, indexes=[times], columns=col, recording=self.rec)
+            for path, vals in cols.items():  # a 2-D array: one row of k scalars per tick
+                rr.send_columns(path, indexes=[times], columns=rr.Scalars.columns(scalars=vals),
+                                recording=self.rec)
         rr.send_columns("/timing/lateness_us", indexes=[times],
                         columns=rr.Scalars.columns(scalars=rec.lateness[sl] * 1e6), recording=self.rec)
         self._sent = n
