@@ -16,13 +16,12 @@ The design minimises ``max max_axis rms_2dof / rms_ff + 0.1 · mean`` over the f
 ``d = ±uncertainty``, ``g = ±gain_uncertainty`` (rms over the job's active samples against the
 desired raster: how much of the feedforward's error the loop leaves), subject to
 
-- a stable discrete closed loop for every ``d`` in ``±stability_range`` (and ``d = 0``),
+- a stable discrete closed loop at ``d = 0, ±stability_range / 2, ±stability_range``,
 - ``|S| <= ms_max`` on ``d = 0, ±uncertainty`` (modulus margin ``1 / ms_max``),
 
-and the search starts from the scanner's present gains when asked to.
-
 by differential evolution (Storn & Price, J. Global Optim. 11:341, 1997) over the dimensionless
-parameters of :func:`scanctl.tuning.settings_from`.
+parameters of :func:`scanctl.tuning.settings_from`, starting, when asked to, from the scanner's
+present gains.
 """
 
 from __future__ import annotations

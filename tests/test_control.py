@@ -12,7 +12,7 @@ from scanctl.control import ControllerSettings, Velocity, parse_controller
 from scanctl.job import load_job
 from scanctl.loop import ControlLoop, LoopSettings
 from scanctl.planner import plan
-from scanctl.robust_tuning import JobObjective
+from scanctl.robust_tuning import JobObjective, scaled_model
 from scanctl.run import run_job, setup
 from scanctl.scanner import load_scanner
 from scanctl.stability import check_loop
@@ -71,6 +71,10 @@ def test_scanner_config_gains_keep_the_promises_of_their_design(nominal_model):
                        table.active, uncertainty=0.02, stability_range=0.05, ms_max=2.5)
     assert obj.s_max(s) <= 2.46 + 0.005
     assert obj.stable(s)
+    # the search checked five points of ±5 %; the loop is stable between them too
+    for d in np.linspace(-0.05, 0.05, 21):
+        for g in (-0.005, 0.005):
+            assert check_loop(scaled_model(nominal_model, d, g), s, TS).stable, (d, g)
     worst = obj.ratios(s).max(axis=0)
     assert worst[0] <= 0.31 + 0.005 and worst[1] <= 0.39 + 0.005
 
