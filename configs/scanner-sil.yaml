@@ -9,7 +9,7 @@ amplifier:
   slew_v_per_s: 2.0e6     # V/s (2 V/µs)
 controller:
   # PI on the tracking error plus band-limited velocity feedback that damps the first bending
-  # mode, through a wide notch that keeps the loop stable at the 11-25 kHz modes
+  # mode, through a wide notch that keeps the loop stable at the 14 and 25 kHz modes
   # (scanctl/control.py). Designed on the design model alone, for the paper raster, robust to
   # ±2 % on every mode frequency and ±0.5 % on the static gain, stable over ±5 %, by
   #   scanctl tune --scanner configs/scanner-sil.yaml --job configs/jobs/paper-raster.yaml --fresh
