@@ -182,7 +182,7 @@ class Daemon:
     def start(self) -> None:
         # spawn, not fork: the planner process must not inherit a zenoh session or threads
         self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_planner_init, initargs=(self.scanner,))
+                                        initializer=_planner_init, initargs=(self.scanner, os.getpid()))
         self.pool.submit(_plan_in_worker, None).result()  # loaded and ready before we serve
         self.session = open_session(listen=list(self.settings.listen), config_file=self.zenoh_config)
         self.events = self.session.declare_publisher(f"{self.prefix}/events")
@@ -426,9 +426,19 @@ class Daemon:
 _WORKER: dict[str, Any] = {}
 
 
-def _planner_init(scanner: ScannerConfig) -> None:
+def _planner_init(scanner: ScannerConfig, daemon_pid: int) -> None:
     _WORKER["scanner"] = scanner
     _WORKER["design"] = scanner.design_model()
+    threading.Thread(target=_exit_with_daemon, args=(daemon_pid,), name="orphan-watch",
+                     daemon=True).start()
+
+
+def _exit_with_daemon(daemon_pid: int, period_s: float = 0.2) -> None:
+    """In the planner process: end it once the daemon is gone (a SIGKILLed daemon cannot shut
+    its pool down, and a spawned worker would otherwise live on as an orphan)."""
+    while os.getppid() == daemon_pid:
+        time.sleep(period_s)
+    os._exit(0)
 
 
 def _plan_in_worker(job: dict[str, Any] | None):

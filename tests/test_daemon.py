@@ -31,8 +31,37 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def descendants(pid: int) -> set[int]:
+    """Every process below ``pid`` (Linux /proc)."""
+    out: set[int] = set()
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        for task in Path(f"/proc/{p}/task").glob("*"):
+            try:
+                kids = {int(k) for k in (task / "children").read_text().split()}
+            except OSError:
+                continue
+            todo += list(kids - out)
+            out |= kids
+    return out
+
+
+def alive(pids: set[int]) -> set[int]:
+    live = set()
+    for p in pids:
+        try:
+            st = Path(f"/proc/{p}/stat").read_text()
+        except OSError:
+            continue
+        if st.rsplit(")", 1)[1].split()[0] != "Z":  # a zombie has ended
+            live.add(p)
+    return live
+
+
 class DaemonProcess:
-    """``scanctl daemon`` in its own process; always ended by :meth:`stop`."""
+    """``scanctl daemon`` in its own process; always ended by :meth:`stop`, with every process
+    it started (its planner) even when it was killed."""
 
     def __init__(self, results: Path, *extra: str, port: int | None = None):
         self.port = port or free_port()
@@ -53,10 +82,13 @@ class DaemonProcess:
         assert json.loads(line)["ready"] is True
 
     def kill(self, sig=signal.SIGKILL) -> None:
+        self.children = descendants(self.p.pid)
         self.p.send_signal(sig)
         self.p.wait(timeout=30)
 
     def stop(self) -> None:
+        for pid in alive(getattr(self, "children", set())):  # a test failed before they ended
+            os.kill(pid, signal.SIGKILL)
         if self.p.poll() is None:
             self.p.terminate()
             try:
@@ -293,6 +325,17 @@ def test_restart_after_sigkill_accounts_for_every_job(daemon, client, tmp_path):
     assert json.loads((res / "metrics.json").read_text())["state"] == "stopped"
     assert not list(results.glob(".*.partial"))
     assert not (results / running["job_id"]).exists()
+
+
+def test_a_killed_daemon_takes_its_planner_process_with_it(daemon):
+    d = daemon()
+    kids = descendants(d.p.pid)
+    assert kids  # the planner process (and multiprocessing's resource tracker)
+    d.kill(signal.SIGKILL)
+    deadline = time.monotonic() + 5.0  # the planner checks for its daemon every 0.2 s
+    while alive(kids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not alive(kids)
 
 
 def test_access_control_lets_only_one_user_submit(daemon, client, tmp_path):
