@@ -11,6 +11,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 from plant_sim.schema import ConfigError
 
@@ -86,8 +87,8 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
             "generations": d.generations, "evaluations": d.evaluations, "seeded": d.seeded,
         }))
         return 0
-    print(f"# gains for {sc.path.name} and {args.job} at {job.control.rate_hz:g} Hz, designed on "
-          f"its design model only,\n# robust to ±{100 * args.uncertainty:g} % on every mode "
+    print(f"# gains for {sc.path.name}, job {Path(args.job).name}, at {job.control.rate_hz:g} Hz; "
+          f"from the design model only,\n# robust to ±{100 * args.uncertainty:g} % on every mode "
           f"frequency and ±{100 * args.gain_uncertainty:g} % on the static gain "
           f"(stable over ±{100 * args.stability_range:g} %)")
     print(f"# predicted: the loop leaves {100 * worst[0]:.0f} % (x) and {100 * worst[1]:.0f} % (y) "
