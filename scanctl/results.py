@@ -15,16 +15,21 @@ def save_json(path: Path, obj: dict[str, Any]) -> Path:
     return atomic_write(path, lambda fh: fh.write(json.dumps(obj, indent=2).encode()))
 
 
+def active_rms(w: np.ndarray, w_des: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Per-axis RMS of ``w_des - w`` over the active (pixel) samples."""
+    e = (w_des - w)[active]
+    return np.sqrt(np.mean(e**2, axis=0))
+
+
 def tracking_metrics(w: np.ndarray, w_des: np.ndarray, active: np.ndarray) -> dict[str, Any]:
     """RMS and max error against the desired raster over the active (pixel) samples."""
     n = min(len(w), len(active))
     act = active[:n]
-    e = (w_des[:n] - w[:n])[act]
-    if e.size == 0:
+    if not act.any():
         nan = {"x": None, "y": None}
         return {"rms_error_m": nan, "max_error_m": nan}
-    rms = np.sqrt(np.mean(e**2, axis=0))
-    mx = np.max(np.abs(e), axis=0)
+    rms = active_rms(w[:n], w_des[:n], act)
+    mx = np.max(np.abs((w_des[:n] - w[:n])[act]), axis=0)
     return {"rms_error_m": {"x": float(rms[0]), "y": float(rms[1])},
             "max_error_m": {"x": float(mx[0]), "y": float(mx[1])}}
 

@@ -37,8 +37,9 @@ from drivers.sim import ModalPlant
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 
-from .control import ControllerSettings, controller_ss
-from .stability import closed_loop_matrix
+from .control import ControllerSettings
+from .results import active_rms
+from .stability import closed_loop, closed_loop_matrix
 from .tuning import axis_response, controller_response, params_from, settings_from
 
 # search box of settings_from's parameters, per damping law; the notch adds its three
@@ -74,47 +75,16 @@ class LinearPlant:
 def closed_loop_run(plant: LinearPlant, s: ControllerSettings, Ts: float, u_ff: np.ndarray,
                     w_ref: np.ndarray) -> np.ndarray:
     """``w`` of the linear 2dof loop (no noise, no limits) on ``plant``: the same arithmetic as
-    :class:`scanctl.loop.ControlLoop` with :class:`drivers.sim.SimDriver`, as one state update."""
-    Ak, Bk, Ck, Dk = controller_ss(s, Ts)
-    n2, nk = plant.A.shape[0], Ak.shape[0]
-    N = n2 + 2 * nk + 2
-    A = np.zeros((N, N))
-    B = np.zeros((N, 4))  # inputs [u_ff_x, u_ff_y, w_ref_x, w_ref_y]
-    A[:n2, :n2] = plant.A
-    B[:n2, :2] = plant.B
-    for ax in range(2):
-        k, d = slice(n2 + nk * ax, n2 + nk * (ax + 1)), n2 + 2 * nk + ax
-        A[:n2, d] = plant.B[:, ax]  # the delayed feedback output
-        A[k, k] = Ak
-        A[k, :n2] = -np.outer(Bk, plant.C[ax])
-        B[k, 2 + ax] = Bk
-        A[d, k] = Ck
-        A[d, :n2] = -Dk * plant.C[ax]
-        B[d, 2 + ax] = Dk
-    Cw = np.zeros((2, N))
-    Cw[:, :n2] = plant.C
-    x = np.zeros(N)
+    :class:`scanctl.loop.ControlLoop` with :class:`drivers.sim.SimDriver`, as one state update
+    (``ControllerSettings(damping="none")``: the feedforward alone)."""
+    A, B, C = closed_loop(plant.A, plant.B, plant.C, s, Ts)
+    x = np.zeros(A.shape[0])
     Bu = np.hstack([u_ff, w_ref]) @ B.T
     out = np.empty((len(u_ff), 2))
     for n in range(len(u_ff)):
-        out[n] = Cw @ x
+        out[n] = C @ x
         x = A @ x + Bu[n]
     return out
-
-
-def open_loop_run(plant: LinearPlant, u_ff: np.ndarray) -> np.ndarray:
-    x = np.zeros(plant.A.shape[0])
-    Bu = u_ff @ plant.B.T
-    out = np.empty((len(u_ff), 2))
-    for n in range(len(u_ff)):
-        out[n] = plant.C @ x
-        x = plant.A @ x + Bu[n]
-    return out
-
-
-def active_rms(w: np.ndarray, w_des: np.ndarray, active: np.ndarray) -> np.ndarray:
-    e = (w_des - w)[active]
-    return np.sqrt(np.mean(e**2, axis=0))
 
 
 @dataclass
@@ -139,7 +109,9 @@ class JobObjective:
         self.f1 = float(m.f_hz[m.modes_of("x")[0]])
         u, g = self.uncertainty, self.gain_uncertainty
         self.perf = [LinearPlant.of(scaled_model(m, d, gg), self.Ts) for d in (-u, u) for gg in (-g, g)]
-        self.ff_rms = [active_rms(open_loop_run(p, self.u_ff), self.w_des, self.active) for p in self.perf]
+        off = ControllerSettings(damping="none")
+        self.ff_rms = [active_rms(closed_loop_run(p, off, self.Ts, self.u_ff, self.w_ref), self.w_des,
+                                  self.active) for p in self.perf]
         r = self.stability_range
         self.stab = [scaled_model(m, d) for d in (-r, -r / 2, 0.0, r / 2, r)]
         self.f = np.geomspace(2.0, 0.4999 / self.Ts, 6000)

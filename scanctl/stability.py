@@ -25,26 +25,39 @@ class LoopCheck:
     first_mode_damping: float  # damping ratio of the closed-loop pole nearest the first bending mode
 
 
-def closed_loop_matrix(model: ModalModel, s: ControllerSettings, Ts: float) -> np.ndarray:
-    """State matrix of plant (2n) + per axis [controller states (:func:`controller_ss`),
-    delayed output]."""
-    p = ModalPlant(model, Ts)
-    n2 = p.A.shape[0]
+def closed_loop(A_p: np.ndarray, B_p: np.ndarray, C_p: np.ndarray, s: ControllerSettings,
+                Ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The discrete 2dof loop ``x+ = A x + B [u_ff; w_ref]``, ``w = C x`` around the plant
+    ``s+ = A_p s + B_p u``, ``w = C_p s``: plant (2n) + per axis [controller states
+    (:func:`controller_ss`), delayed output]."""
+    n2 = A_p.shape[0]
     Ak, Bk, Ck, Dk = controller_ss(s, Ts)
     nc = Ak.shape[0] + 1
     N = n2 + 2 * nc
     A = np.zeros((N, N))
-    A[:n2, :n2] = p.A
+    B = np.zeros((N, 4))  # inputs [u_ff_x, u_ff_y, w_ref_x, w_ref_y]
+    A[:n2, :n2] = A_p
+    B[:n2, :2] = B_p
     for ax in range(2):
         o = n2 + nc * ax
         k, i_d = slice(o, o + nc - 1), o + nc - 1
-        e_row = -p.C[ax]  # e = -w (reference 0), as a row on the plant state
-        A[:n2, i_d] = p.B[:, ax]  # the plant gets the delayed output
+        A[:n2, i_d] = B_p[:, ax]  # the plant gets the delayed output
+        # the controller sees e = w_ref - C_p s
         A[k, k] = Ak
-        A[k, :n2] = np.outer(Bk, e_row)
+        A[k, :n2] = -np.outer(Bk, C_p[ax])
+        B[k, 2 + ax] = Bk
         A[i_d, k] = Ck
-        A[i_d, :n2] = Dk * e_row
-    return A
+        A[i_d, :n2] = -Dk * C_p[ax]
+        B[i_d, 2 + ax] = Dk
+    C = np.zeros((2, N))
+    C[:, :n2] = C_p
+    return A, B, C
+
+
+def closed_loop_matrix(model: ModalModel, s: ControllerSettings, Ts: float) -> np.ndarray:
+    """State matrix of :func:`closed_loop` around the model under ZOH."""
+    p = ModalPlant(model, Ts)
+    return closed_loop(p.A, p.B, p.C, s, Ts)[0]
 
 
 def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck:

@@ -21,7 +21,8 @@ from scanctl.control import (
 from scanctl.job import load_job
 from scanctl.loop import ControlLoop, LoopSettings
 from scanctl.planner import plan
-from scanctl.robust_tuning import JobObjective, LinearPlant, active_rms, closed_loop_run, scaled_model
+from scanctl.results import active_rms
+from scanctl.robust_tuning import JobObjective, LinearPlant, closed_loop_run, scaled_model
 from scanctl.run import run_job, setup
 from scanctl.scanner import load_scanner
 from scanctl.stability import closed_loop_matrix
