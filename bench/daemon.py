@@ -24,13 +24,13 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from scanctl.client import Client  # noqa: E402
-from scanctl.zsession import open_session  # noqa: E402
+from scanctl.service.client import Client  # noqa: E402
+from scanctl.service.session import open_session  # noqa: E402
 
 TRIVIAL = """
 import sys, time
 sys.path.insert(0, {root!r})
-from scanctl.zsession import open_session
+from scanctl.service.session import open_session
 s = open_session(listen=[{ep!r}])
 q = s.declare_queryable("bench/echo", lambda q: q.reply("bench/echo", b"{{}}"))
 print("ready", flush=True)

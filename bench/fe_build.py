@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from plant_sim import cache  # noqa: E402
-from plant_sim.fem import eigenmodes, reduce_system, saddle  # noqa: E402
-from plant_sim.tube_config import load_tube_config  # noqa: E402
+from plant_sim.fe.fem import eigenmodes, reduce_system, saddle  # noqa: E402
+from plant_sim.fe.tube_config import load_tube_config  # noqa: E402
 
 
 def peak_rss_gib() -> float:

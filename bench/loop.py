@@ -22,10 +22,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivers.sim import ModalPlant, SimDriver  # noqa: E402
+from drivers.sim import SimDriver  # noqa: E402
 from plant_sim.cache import model_from  # noqa: E402
-from scanctl.control import PPF, ControllerSettings, Notch  # noqa: E402
-from scanctl.loop import ControlLoop, LoopSettings  # noqa: E402
+from plant_sim.chain import ModalPlant  # noqa: E402
+from scanctl.feedback.laws import PPF, ControllerSettings, Notch  # noqa: E402
+from scanctl.runtime.loop import ControlLoop, LoopSettings  # noqa: E402
 
 TS = 2e-5
 
@@ -62,7 +63,7 @@ def runtime_rate(model, n: int, clock: str = "lockstep", rate_hz: float = 1 / TS
 def bare_rate(model, n: int) -> float:
     """The runtime's per-tick arithmetic (fused plant update, PI + damping filter per axis,
     clamp, recording of the same channels) written as one plain loop with no objects."""
-    from scanctl.control import filter_discrete, notch_discrete
+    from scanctl.feedback.laws import filter_discrete, notch_discrete
 
     p = ModalPlant(model, TS)
     M, n2 = p.M, p.n2
@@ -172,7 +173,7 @@ def main() -> None:
             })
         pacing[f"{rate // 1000}kHz"] = runs
     out["realtime"] = pacing
-    from scanctl.telemetry import RerunTelemetry
+    from scanctl.runtime.telemetry import RerunTelemetry
 
     tel_out: dict = {"repeats": 3}
     runs: dict[str, list] = {"off": [], "rrd_after_run": [], "live_stream": []}

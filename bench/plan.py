@@ -24,11 +24,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from plant_sim.zoh import simulate  # noqa: E402
-from scanctl.flatness import axis_subsystem  # noqa: E402
-from scanctl.job import load_job, parse_job  # noqa: E402
-from scanctl.planner import axis_plan, plan, step_voltage  # noqa: E402
-from scanctl.scanner import load_scanner  # noqa: E402
-from scanctl.smoothstep import make_step  # noqa: E402
+from scanctl.config.job import load_job, parse_job  # noqa: E402
+from scanctl.config.scanner import load_scanner  # noqa: E402
+from scanctl.planning.flatness import axis_subsystem  # noqa: E402
+from scanctl.planning.planner import axis_plan, plan, step_voltage  # noqa: E402
+from scanctl.planning.smoothstep import make_step  # noqa: E402
 
 TIME_UNIT_S = 1e-3
 

@@ -34,8 +34,8 @@ sys.path.insert(0, str(ROOT))
 
 from drivers.zenoh_driver import ZenohDriver  # noqa: E402
 from drivers.zenoh_embedded import EmbeddedPlant  # noqa: E402
-from drivers.zenoh_settings import ZenohSettings  # noqa: E402
-from drivers.zenoh_wire import encode_command  # noqa: E402
+from plant_sim.sil.link import ZenohSettings  # noqa: E402
+from plant_sim.sil.wire import encode_command  # noqa: E402
 
 TS = 2e-5
 ROUNDS, PER_ROUND, WARMUP = 10, 2000, 500
@@ -135,8 +135,8 @@ def tables(n: int, Ts: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def plant_status(endpoint: str, name: str) -> dict:
-    from drivers.zenoh_session import open_session, session_config
-    from drivers.zenoh_wire import encode_ctl, plant_keys
+    from plant_sim.sil.session import open_session, session_config
+    from plant_sim.sil.wire import encode_ctl, plant_keys
 
     s = open_session(session_config(connect=[endpoint]), endpoint)
     try:
@@ -150,8 +150,8 @@ def loop_run(model: Path, clock: str, rate_hz: float, n: int, spin_s: float = 20
     """The control loop against a plant process: lockstep (PI + damping on), or realtime with
     the plant free-running at ``rate_hz`` and the loop paced at it (feedforward only)."""
     from plant_sim.cache import model_from
-    from scanctl.control import PPF, ControllerSettings
-    from scanctl.loop import ControlLoop, LoopSettings
+    from scanctl.feedback.laws import PPF, ControllerSettings
+    from scanctl.runtime.loop import ControlLoop, LoopSettings
 
     Ts = 1.0 / rate_hz
     G0 = model_from(model).static_gain()[0, 0]
@@ -199,7 +199,7 @@ def realtime(model: Path) -> list[dict]:
 def main() -> None:
     os.environ.setdefault("SCANCTL_CACHE", tempfile.mkdtemp(prefix="sil-bench-"))
     from plant_sim.cache import build_cached
-    from plant_sim.tube_config import load_tube_config
+    from plant_sim.fe.tube_config import load_tube_config
 
     model = build_cached(load_tube_config(ROOT / "configs" / "tube-test.yaml"))[1]
     res = {"lockstep": lockstep(model)}

@@ -11,6 +11,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+__all__ = ["DriverError", "DriverTimeout", "DriverFault", "DriverLimit", "Channel", "ChannelInfo",
+           "Driver"]
+
 
 class DriverError(RuntimeError):
     """Base class of driver errors."""
@@ -30,6 +33,8 @@ class DriverLimit(DriverError):
 
 @dataclass(frozen=True)
 class Channel:
+    """One channel of a driver: its name, unit, symmetric range and calibration."""
+
     name: str
     unit: str
     limit: float  # symmetric range ±limit in `unit`
@@ -38,8 +43,32 @@ class Channel:
 
 @dataclass(frozen=True)
 class ChannelInfo:
+    """What a driver drives and measures: the loop checks it against the scanner when armed."""
+
     outputs: tuple[Channel, Channel]  # u_x, u_y
     inputs: tuple[Channel, Channel]  # w_x, w_y
+
+    def mismatch(self, limit_v: float, amp_gain: float) -> tuple[str, str] | None:
+        """``(field, reason)`` where the channels disagree with the scanner, else ``None``.
+
+        Parameters
+        ----------
+        limit_v : the scanner's ``amplifier.limit_v`` (V).
+        amp_gain : the scanner's ``dac.amp_gain`` (tube volts per commanded volt).
+        """
+        for ch in self.outputs:
+            if ch.unit != "V":
+                return "backend", f"output {ch.name} is in {ch.unit!r}, the loop commands V"
+            if abs(ch.limit - limit_v) > 1e-9 * limit_v:
+                return "amplifier.limit_v", (f"{limit_v:g} V, but the driver's {ch.name} range is "
+                                             f"±{ch.limit:g} V")
+            if abs(ch.calibration - amp_gain) > 1e-9 * amp_gain:
+                return "dac.amp_gain", (f"{amp_gain:g}, but the driver's {ch.name} has "
+                                        f"{ch.calibration:g} tube volts per volt")
+        for ch in self.inputs:
+            if ch.unit != "m":
+                return "backend", f"input {ch.name} is in {ch.unit!r}, the loop tracks m"
+        return None
 
 
 class Driver:
@@ -66,10 +95,16 @@ class Driver:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def prepare(self, ticks: int) -> None:
+        """Get ready for a job of ``ticks`` ticks, before :meth:`open` (e.g. draw its sensor noise
+        at once, so nothing is allocated per tick). The default does nothing."""
+
     def open(self) -> None:
+        """Connect to the backend; the outputs are at 0 V until the first :meth:`write`."""
         self.is_open = True
 
     def close(self) -> None:
+        """Disconnect; the backend holds (or its watchdog drives to) 0 V."""
         self.is_open = False
 
     def read(self, tick: int) -> tuple[float, float]:  # pragma: no cover - interface

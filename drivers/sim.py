@@ -1,228 +1,27 @@
-"""In-process plant: a modal model simulated exactly under zero-order hold.
+"""In-process plant: the simulated plant chain behind the driver interface.
 
-The plant (e.g. the test model) sits behind the same interface as hardware: a DAC with
-``dac_bits`` over ±limit, an amplifier of gain ``amp_gain``, the tube (exact ZOH update of
-every mode per period, :mod:`plant_sim.zoh`), a displacement sensor with seeded Gaussian noise
-and an ADC with ``adc_bits`` over ±``adc_range_m``. That chain is :class:`PlantChain`, which
-the SIL plant process (:mod:`plant_sim.server`) runs too: one arithmetic, the same numbers.
+The plant (e.g. the test model) sits behind the same interface as hardware; the arithmetic is
+:class:`plant_sim.chain.PlantChain`, which the SIL plant process runs too, so the in-process and
+the Zenoh backend give the same numbers.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import numpy as np
-
+from plant_sim.chain import DacSettings, LockstepError, PlantChain, SensorSettings
 from plant_sim.modal import ModalModel
-from plant_sim.schema import check_keys, integer, mapping, number
-from plant_sim.zoh import discretize
 
-from .base import Channel, ChannelInfo, Driver, DriverError
+from .base import Channel, ChannelInfo, Driver, DriverFault
 
-
-@dataclass(frozen=True)
-class SensorSettings:
-    noise_m: float = 0.0  # RMS sensor noise per sample
-    adc_bits: int = 0  # 0: no quantisation
-    adc_range_m: float = 50e-6  # ADC full scale is ±adc_range_m
-    seed: int = 0
-
-
-@dataclass(frozen=True)
-class DacSettings:
-    bits: int = 0  # 0: no quantisation
-    amp_gain: float = 1.0  # tube volts per commanded volt
-
-
-def parse_sensor(raw, field: str = "sensor") -> SensorSettings:
-    """Sensor settings from a scanner config's ``sensor`` section (``None``: defaults)."""
-    if raw is None:
-        return SensorSettings()
-    raw = mapping(raw, field)
-    check_keys(raw, field, set(), {"noise_m", "adc_bits", "adc_range_m", "seed"})
-    d = SensorSettings()
-    return SensorSettings(
-        noise_m=number(raw.get("noise_m", d.noise_m), f"{field}.noise_m", lo=0.0),
-        adc_bits=integer(raw.get("adc_bits", d.adc_bits), f"{field}.adc_bits", lo=0, hi=32),
-        adc_range_m=number(raw.get("adc_range_m", d.adc_range_m), f"{field}.adc_range_m", lo=0.0,
-                           lo_open=True),
-        seed=integer(raw.get("seed", d.seed), f"{field}.seed", lo=0),
-    )
-
-
-def parse_dac(raw, field: str = "dac") -> DacSettings:
-    """DAC settings from a scanner config's ``dac`` section (``None``: defaults)."""
-    if raw is None:
-        return DacSettings()
-    raw = mapping(raw, field)
-    check_keys(raw, field, set(), {"bits", "amp_gain"})
-    d = DacSettings()
-    return DacSettings(
-        bits=integer(raw.get("bits", d.bits), f"{field}.bits", lo=0, hi=32),
-        amp_gain=number(raw.get("amp_gain", d.amp_gain), f"{field}.amp_gain", lo=0.0, lo_open=True),
-    )
-
-
-def quantiser(bits: int, full_scale: float) -> float:
-    """LSB of a bipolar converter with ``bits`` over ±full_scale (0: no quantisation)."""
-    return 0.0 if bits <= 0 else 2.0 * full_scale / 2**bits
-
-
-class ModalPlant:
-    """Exact ZOH update of a modal model, one period per :meth:`step`, allocation-free.
-
-    State and input share one vector ``xu = [s; u]``; one product with
-    ``M = [[A, B], [C A, C B]]`` gives the next state and the next output together, written
-    into the other of two buffers (so input and output never alias), which then becomes the
-    current one.
-    """
-
-    def __init__(self, model: ModalModel, Ts: float):
-        d = discretize(model, Ts)
-        n = d.n_modes
-        # block form on the stacked state [x_1..x_n, v_1..v_n]
-        A = np.zeros((2 * n, 2 * n))
-        idx = np.arange(n)
-        A[idx, idx], A[idx, n + idx] = d.Ad[:, 0, 0], d.Ad[:, 0, 1]
-        A[n + idx, idx], A[n + idx, n + idx] = d.Ad[:, 1, 0], d.Ad[:, 1, 1]
-        B = np.vstack([d.Bd[:, [0]] * d.b, d.Bd[:, [1]] * d.b])  # (2n, 2)
-        C = np.hstack([d.c, np.zeros((2, n))])
-        self.A, self.B, self.C = A, B, C
-        self.M = np.block([[A, B], [C @ A, C @ B]])
-        self.n2 = 2 * n
-        self._buf = (np.zeros(2 * n + 2), np.zeros(2 * n + 2))
-        self._mv = tuple(memoryview(b) for b in self._buf)
-        self.reset()
-
-    def reset(self) -> None:
-        for b in self._buf:
-            b[:] = 0.0
-        self._cur = 0
-        self.wx = self.wy = 0.0
-
-    @property
-    def s(self) -> np.ndarray:
-        return self._buf[self._cur][: self.n2]
-
-    def step(self, ux: float, uy: float) -> None:
-        cur, nxt = self._cur, 1 - self._cur
-        mv = self._mv[cur]
-        mv[self.n2], mv[self.n2 + 1] = ux, uy
-        np.dot(self.M, self._buf[cur], out=self._buf[nxt])
-        out = self._mv[nxt]
-        self.wx, self.wy = out[self.n2], out[self.n2 + 1]
-        self._cur = nxt
-
-
-class LockstepError(DriverError):
-    """A lockstep read or write of a tick other than the one the plant is at."""
-
-
-class PlantChain:
-    """The plant side of one axis pair, one tick at a time: DAC → amplifier → tube → sensor → ADC.
-
-    This is the arithmetic both the in-process :class:`SimDriver` and the SIL plant process
-    (:mod:`plant_sim.server`) run, so the two give the same numbers for the same model, period,
-    seed and job length. Lockstep: :meth:`measure` of tick ``n`` is the output before ``u[n]``
-    acts; :meth:`apply` of tick ``n`` holds ``u[n]`` for one period and moves to tick ``n + 1``.
-
-    Parameters
-    ----------
-    model : the plant's modal model.
-    Ts : period (s).
-    limit_v : DAC full scale, ±limit_v (V).
-    sensor, dac : converter and noise settings; ``sensor.seed`` seeds the noise.
-    """
-
-    def __init__(self, model: ModalModel, Ts: float, limit_v: float,
-                 sensor: SensorSettings = SensorSettings(), dac: DacSettings = DacSettings()):
-        self.model = model
-        self.limit_v = float(limit_v)
-        self.sensor, self.dac = sensor, dac
-        self._dac_lsb = quantiser(dac.bits, limit_v)
-        self._adc_lsb = quantiser(sensor.adc_bits, sensor.adc_range_m)
-        self._gain = dac.amp_gain
-        self._range = sensor.adc_range_m
-        self.set_period(Ts)
-        self.reseed(sensor.seed)
-        self.tick = 0
-
-    def set_period(self, Ts: float) -> None:
-        """Rediscretise the tube for period ``Ts`` (s) and reset its state."""
-        self.Ts = float(Ts)
-        self.plant = ModalPlant(self.model, self.Ts)
-        self.tick = 0
-
-    def reseed(self, seed: int) -> None:
-        """Restart the noise generator from ``seed``; no noise is drawn until :meth:`prepare`."""
-        self.seed = int(seed)
-        self._rng = np.random.default_rng(self.seed)
-        self._noise_list: list = []
-
-    def prepare(self, ticks: int) -> None:
-        """Draw the sensor noise of ticks 0..ticks at once (continuing the generator)."""
-        noise = (self._rng.standard_normal((ticks + 1, 2)) * self.sensor.noise_m
-                 if self.sensor.noise_m > 0 else np.zeros((ticks + 1, 2)))
-        self._noise_list = noise.tolist()
-
-    def extend_noise(self, ticks: int) -> None:
-        """Append noise for ``ticks`` more ticks (a free-running plant past the drawn ones)."""
-        if self.sensor.noise_m > 0:
-            self._noise_list += (self._rng.standard_normal((ticks, 2)) * self.sensor.noise_m).tolist()
-        else:
-            self._noise_list += [[0.0, 0.0]] * ticks
-
-    @property
-    def noise_ticks(self) -> int:
-        return len(self._noise_list)
-
-    def reset(self) -> None:
-        """Tube at rest, tick 0 (the drawn noise stays)."""
-        self.plant.reset()
-        self.tick = 0
-
-    def measure(self, tick: int) -> tuple[float, float]:
-        """ADC reading (m) at ``tick``, which must be the plant's current tick."""
-        if tick != self.tick:
-            raise LockstepError(f"lockstep: read of tick {tick}, plant is at tick {self.tick}")
-        return self.sample()
-
-    def sample(self) -> tuple[float, float]:
-        """ADC reading (m) now: tube output, plus the noise of this tick if drawn, quantised."""
-        wx, wy = self.plant.wx, self.plant.wy
-        tick = self.tick
-        if tick < len(self._noise_list):
-            nx, ny = self._noise_list[tick]
-            wx, wy = wx + nx, wy + ny
-        lsb = self._adc_lsb
-        if lsb:
-            r = self._range
-            wx = min(max(round(wx / lsb) * lsb, -r), r)
-            wy = min(max(round(wy / lsb) * lsb, -r), r)
-        return wx, wy
-
-    def apply(self, tick: int, ux: float, uy: float) -> None:
-        """Hold ``(ux, uy)`` (V, within the limit) for the period of ``tick``, the current tick."""
-        if tick != self.tick:
-            raise LockstepError(f"lockstep: write of tick {tick}, plant is at tick {self.tick}")
-        self.advance(ux, uy)
-
-    def advance(self, ux: float, uy: float) -> None:
-        """One period with ``(ux, uy)`` (V) held: DAC quantisation, amplifier, exact ZOH step."""
-        lsb = self._dac_lsb
-        if lsb:
-            ux, uy = round(ux / lsb) * lsb, round(uy / lsb) * lsb
-        g = self._gain
-        self.plant.step(ux * g, uy * g)
-        self.tick += 1
+__all__ = ["SimDriver"]
 
 
 class SimDriver(Driver):
     """The in-process plant behind the driver interface (lockstep: one period per write)."""
 
     def __init__(self, plant: ModalModel, Ts: float, limit_v: float,
-                 sensor: SensorSettings = SensorSettings(), dac: DacSettings = DacSettings()):
+                 sensor: SensorSettings | None = None, dac: DacSettings | None = None):
         super().__init__(limit_v)
+        sensor, dac = sensor or SensorSettings(), dac or DacSettings()
         self.Ts = float(Ts)
         self.chain = PlantChain(plant, Ts, limit_v, sensor, dac)
         self.plant = self.chain.plant
@@ -241,7 +40,13 @@ class SimDriver(Driver):
         self.chain.reset()
 
     def read(self, tick: int) -> tuple[float, float]:
-        return self.chain.measure(tick)
+        try:
+            return self.chain.measure(tick)
+        except LockstepError as exc:
+            raise DriverFault(str(exc)) from None
 
     def _write(self, tick: int, ux: float, uy: float) -> None:
-        self.chain.apply(tick, ux, uy)
+        try:
+            self.chain.apply(tick, ux, uy)
+        except LockstepError as exc:
+            raise DriverFault(str(exc)) from None

@@ -13,7 +13,7 @@ from a ring buffer, without waiting.
 
 A killed plant's token disappears within milliseconds (its link closes); a frozen one's after
 the plant's lease (``transport/link/tx/lease``, 1000 ms for the plants here). Wire format and
-key expressions: :mod:`drivers.zenoh_wire`; settings: :mod:`drivers.zenoh_settings`.
+key expressions: :mod:`plant_sim.sil.wire`; settings: :mod:`plant_sim.sil.link`.
 """
 
 from __future__ import annotations
@@ -25,12 +25,11 @@ import threading
 import time
 import weakref
 
+from drivers.base import Channel, ChannelInfo, Driver, DriverFault, DriverTimeout
 from plant_sim.schema import ConfigError, choice
-
-from .base import Channel, ChannelInfo, Driver, DriverFault, DriverTimeout
-from .zenoh_session import open_session, session_config
-from .zenoh_settings import ZenohSettings
-from .zenoh_wire import (
+from plant_sim.sil.link import ZenohSettings
+from plant_sim.sil.session import open_session, session_config
+from plant_sim.sil.wire import (
     CLOCKS,
     COMMAND,
     KIND_COMMAND,
@@ -46,6 +45,8 @@ from .zenoh_wire import (
     plant_keys,
     status_name,
 )
+
+__all__ = ["ZenohDriver"]
 
 _pack = COMMAND.pack
 _unpack = MEASUREMENT.unpack

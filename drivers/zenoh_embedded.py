@@ -20,7 +20,9 @@ import time
 import weakref
 from collections.abc import Sequence
 
-from .base import DriverFault, DriverTimeout
+from drivers.base import DriverFault, DriverTimeout
+
+__all__ = ["READY", "free_port", "EmbeddedPlant"]
 
 READY = ": ready: "  # what the plant prints on stderr once it serves
 _running: weakref.WeakSet = weakref.WeakSet()
@@ -86,7 +88,7 @@ class EmbeddedPlant:
     def _spawn(self, endpoint: str) -> None:
         self._ready.clear()
         self._lines.clear()
-        cmd = [sys.executable, "-m", "plant_sim.serve_cmd", *self.args, "--listen", endpoint,
+        cmd = [sys.executable, "-m", "plant_sim.sil.serve_cmd", *self.args, "--listen", endpoint,
                "--exit-with-parent"]
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True, start_new_session=True)

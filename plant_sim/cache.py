@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
-from . import __version__
-from .fem import Progress, build_model
-from .modal import ModalModel, load_model
-from .schema import ConfigError
-from .tube_config import TubeConfig, load_tube_config
+from plant_sim import __version__
+from plant_sim.fe.fem import build_model
+from plant_sim.fe.tube_config import TubeConfig, load_tube_config
+from plant_sim.modal import ModalModel, load_model
+from plant_sim.schema import ConfigError
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MODEL_FORMAT", "cache_dir", "config_hash", "build_cached", "model_from"]
 
 # Bump when the FE code changes what a config produces, so old cache entries are not reused.
 MODEL_FORMAT = "fe-1"
@@ -24,7 +29,7 @@ def config_hash(cfg: TubeConfig) -> str:
     return cfg.content_hash(f"{__version__}/{MODEL_FORMAT}")
 
 
-def build_cached(cfg: TubeConfig, progress: Progress | None = None) -> tuple[ModalModel, Path, bool]:
+def build_cached(cfg: TubeConfig) -> tuple[ModalModel, Path, bool]:
     """Return ``(model, path, cache_hit)``; builds and stores the model on a miss.
 
     A cache entry that cannot be read (truncated, wrong format) is rebuilt, not trusted.
@@ -38,19 +43,18 @@ def build_cached(cfg: TubeConfig, progress: Progress | None = None) -> tuple[Mod
                 return model, path, True
         except ConfigError:
             pass
-        if progress:
-            progress(f"cache entry {path} unreadable or stale: rebuilding")
-    model = build_model(cfg, progress)
+        log.warning("cache entry %s unreadable or stale: rebuilding", path)
+    model = build_model(cfg)
     model.meta["config_hash"] = h
     model.save(path)
     return model, path, False
 
 
-def model_from(source: str | Path, progress: Progress | None = None) -> ModalModel:
+def model_from(source: str | Path) -> ModalModel:
     """A model from a ``.npz`` file, or from a tube YAML (built or taken from the cache)."""
     p = Path(source)
     if p.suffix == ".npz":
         return load_model(p)
     if p.suffix in (".yaml", ".yml"):
-        return build_cached(load_tube_config(p), progress)[0]
+        return build_cached(load_tube_config(p))[0]
     raise ConfigError(str(source), "a model is a .npz file or a tube config .yaml")

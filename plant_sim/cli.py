@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-from .commands import add_model_commands, run_cli
-from .serve_cmd import add_serve_command
+from plant_sim.commands import add_model_commands, run_cli
+from plant_sim.sil.serve_cmd import add_serve_command
+
+__all__ = ["parser", "main"]
 
 
 def parser() -> argparse.ArgumentParser:

@@ -12,10 +12,13 @@ from typing import Any
 
 import numpy as np
 
-from .cache import build_cached, model_from
-from .fem import stderr_progress
-from .modal import ModalModel
-from .tube_config import load_tube_config
+from plant_sim.cache import build_cached, model_from
+from plant_sim.fe.tube_config import load_tube_config
+from plant_sim.modal import ModalModel
+from plant_sim.progress import log_to_stderr
+
+__all__ = ["coupling_db", "model_summary", "print_summary", "cmd_build", "frf_table", "cmd_frf",
+           "add_model_commands", "run_cli"]
 
 
 def coupling_db(gain: np.ndarray) -> float:
@@ -60,7 +63,7 @@ def print_summary(s: dict[str, Any]) -> None:
 
 def cmd_build(args: argparse.Namespace) -> int:
     cfg = load_tube_config(args.config)
-    model, path, hit = build_cached(cfg, None if args.quiet else stderr_progress)
+    model, path, hit = build_cached(cfg)
     if args.output:
         out = Path(args.output)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -88,7 +91,7 @@ def frf_table(model: ModalModel, fmin: float, fmax: float, points: int) -> dict[
 
 
 def cmd_frf(args: argparse.Namespace) -> int:
-    model = model_from(args.model, stderr_progress)
+    model = model_from(args.model)
     tab = frf_table(model, args.fmin, args.fmax, args.points)
     if args.csv:
         with open(args.csv, "w", newline="") as fh:
@@ -135,9 +138,10 @@ def add_model_commands(sub: argparse._SubParsersAction) -> None:
 
 def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     """Parse, dispatch, and turn a config error into one clear line and exit code 2."""
-    from .schema import ConfigError, ServiceError
+    from plant_sim.schema import ConfigError, ServiceError
 
     args = parser.parse_args(argv)
+    log_to_stderr(quiet=getattr(args, "quiet", False))
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:

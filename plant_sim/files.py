@@ -11,6 +11,8 @@ from typing import BinaryIO
 
 import numpy as np
 
+__all__ = ["atomic_write", "save_npz", "read_npz", "shipped_configs"]
+
 
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
     """Write through a temp file in the same folder, fsync, then rename over ``path``."""
@@ -35,7 +37,7 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
 
 def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
     """All arrays of an ``.npz`` (no pickles); a missing or broken file names the file."""
-    from .schema import ConfigError
+    from plant_sim.schema import ConfigError
 
     where = str(path)
     try:
@@ -47,3 +49,21 @@ def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
         if not zipfile.is_zipfile(path):
             raise ConfigError(where, f"not a .npz {what} file (not a zip archive of arrays)") from exc
         raise ConfigError(where, f"not a readable .npz {what} file: {exc}") from exc
+
+
+def shipped_configs() -> Path:
+    """The folder of the configs that ship with the project: tubes, materials, scanners, jobs.
+
+    An installed wheel carries them as package data in ``plant_sim/configs``; in a source
+    checkout (and an editable install) they are the repository's ``configs/``, beside
+    ``plant_sim/``.
+    """
+    here = Path(__file__).resolve().parent
+    tried = (here / "configs", here.parent / "configs")
+    for folder in tried:
+        if (folder / "materials.yaml").is_file():
+            return folder
+    from .schema import ConfigError
+
+    raise ConfigError("configs", "the shipped configs are missing (looked in "
+                      + " and ".join(str(f) for f in tried) + ")")

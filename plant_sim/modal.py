@@ -13,8 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from .files import read_npz, save_npz
-from .schema import ConfigError
+from plant_sim.files import read_npz, save_npz
+from plant_sim.schema import ConfigError
+
+__all__ = ["AXES", "AXIS_TAGS", "ModalModel", "validate_arrays", "load_model"]
 
 AXES = ("x", "y")
 AXIS_TAGS = ("x", "y", "xy", "-")

@@ -8,10 +8,17 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import MISSING, fields
+from dataclasses import field as dc_field
+from pathlib import Path
 from typing import Any
 
 import yaml
+
+__all__ = ["ConfigError", "ServiceError", "join", "mapping", "check_keys", "number", "positive",
+           "integer", "vector", "choice", "load_yaml", "read_yaml", "setting", "parse_section", "real",
+           "whole", "one_of", "flag", "optional", "section", "describe"]
 
 
 class ConfigError(ValueError):
@@ -136,13 +143,99 @@ def load_yaml(text: str, what: str) -> Any:
         raise ConfigError(what, f"not valid YAML: {exc}") from exc
 
 
-def read_yaml(path, what: str) -> Any:
+def read_yaml(path: str | Path, what: str) -> Any:
     """Read and parse a YAML file; an unreadable file or bad YAML names the file."""
-    from pathlib import Path
-
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as exc:
         raise ConfigError(str(path), f"cannot read {what}: {exc.strerror or exc}") from exc
     return load_yaml(text, str(path))
+
+
+# ----- declared sections --------------------------------------------------------------------
+# A config section is a frozen dataclass whose fields are declared once with :func:`setting`:
+# default, how a raw value is checked (the parsers below), and what it means. :func:`parse_section`
+# reads a raw mapping into it: unknown keys, missing required keys and bad values all fail with
+# the dotted field and the reason.
+
+Parse = Callable[[Any, str], Any]
+
+
+def setting(default: Any = MISSING, parse: Parse | None = None, doc: str = "", *,
+            default_factory: Callable[[], Any] | Any = MISSING) -> Any:
+    """A dataclass field of a config section: its default, its check and its meaning.
+
+    Parameters
+    ----------
+    default : the value when the key is absent; leave it out for a required key.
+    parse : ``parse(raw, field) -> value``, raising :class:`ConfigError` naming ``field``;
+        ``None`` takes the raw value as it is.
+    doc : one line for people (units, meaning).
+    default_factory : instead of ``default``, for mutable defaults.
+    """
+    meta = {"parse": parse, "doc": doc}
+    if default_factory is not MISSING:
+        return dc_field(default_factory=default_factory, metadata=meta)
+    return dc_field(default=default, metadata=meta)
+
+
+def parse_section(cls: type, raw: Any, field: str) -> Any:
+    """An instance of the section dataclass ``cls`` from a raw mapping (``None``: defaults).
+
+    Every key must be a declared field; each value goes through its field's ``parse``; a
+    ``check(field)`` method of ``cls``, if any, validates the fields together afterwards.
+    """
+    raw = {} if raw is None else mapping(raw, field)
+    declared = fields(cls)
+    required = {f.name for f in declared if f.default is MISSING and f.default_factory is MISSING}
+    check_keys(raw, field, required, {f.name for f in declared} - required)
+    values = {}
+    for f in declared:
+        if f.name in raw:
+            parse = f.metadata.get("parse")
+            values[f.name] = raw[f.name] if parse is None else parse(raw[f.name], join(field, f.name))
+    obj = cls(**values)
+    check = getattr(obj, "check", None)
+    if check is not None:
+        check(field)
+    return obj
+
+
+def real(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
+         hi_open: bool = False) -> Parse:
+    """Parser of a finite number within optional bounds (see :func:`number`)."""
+    return lambda v, f: number(v, f, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open)
+
+
+def whole(lo: int | None = None, hi: int | None = None) -> Parse:
+    """Parser of an integer within optional bounds (see :func:`integer`)."""
+    return lambda v, f: integer(v, f, lo=lo, hi=hi)
+
+
+def one_of(*options: str) -> Parse:
+    """Parser of one of ``options``."""
+    return lambda v, f: choice(v, f, options)
+
+
+def flag(value: Any, field: str) -> bool:
+    """Parser of ``true`` / ``false``."""
+    if not isinstance(value, bool):
+        raise ConfigError(field, f"must be true or false, got {value!r}")
+    return value
+
+
+def optional(parse: Parse) -> Parse:
+    """Parser that lets ``null`` through and checks anything else with ``parse``."""
+    return lambda v, f: None if v is None else parse(v, f)
+
+
+def section(cls: type) -> Parse:
+    """Parser of a nested section (another declared dataclass)."""
+    return lambda v, f: parse_section(cls, v, f)
+
+
+def describe(cls: type) -> list[dict[str, Any]]:
+    """The declared fields of a section: name, default and meaning (for docs and ``--help``)."""
+    return [{"name": f.name, "default": None if f.default is MISSING else f.default,
+             "doc": f.metadata.get("doc", "")} for f in fields(cls)]

@@ -13,7 +13,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import expm
 
-from .modal import ModalModel
+from plant_sim.modal import ModalModel
+
+__all__ = ["DiscreteModal", "discretize", "simulate"]
 
 
 @dataclass

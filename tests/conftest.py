@@ -27,7 +27,7 @@ def model_cache(tmp_path_factory):
 @pytest.fixture(scope="session")
 def nominal_model(model_cache):
     from plant_sim.cache import build_cached
-    from plant_sim.tube_config import load_tube_config
+    from plant_sim.fe.tube_config import load_tube_config
 
     return build_cached(load_tube_config(CONFIGS / "tube-nominal.yaml"))[0]
 
@@ -35,6 +35,6 @@ def nominal_model(model_cache):
 @pytest.fixture(scope="session")
 def test_model(model_cache):
     from plant_sim.cache import build_cached
-    from plant_sim.tube_config import load_tube_config
+    from plant_sim.fe.tube_config import load_tube_config
 
     return build_cached(load_tube_config(CONFIGS / "tube-test.yaml"))[0]

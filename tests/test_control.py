@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 from drivers.sim import SimDriver
-from scanctl.control import ControllerSettings, Velocity, parse_controller
-from scanctl.job import load_job
-from scanctl.loop import ControlLoop, LoopSettings
-from scanctl.planner import plan
-from scanctl.robust_tuning import JobObjective, scaled_model
-from scanctl.run import run_job, setup
-from scanctl.scanner import load_scanner
-from scanctl.stability import check_loop
-from scanctl.tuning import design_gains, sensitivity
+from scanctl.config.job import load_job
+from scanctl.config.scanner import load_scanner
+from scanctl.feedback.laws import ControllerSettings, Velocity, parse_controller
+from scanctl.feedback.robust_tuning import JobObjective, scaled_model
+from scanctl.feedback.stability import check_loop
+from scanctl.feedback.tuning import design_gains, sensitivity
+from scanctl.planning.planner import plan
+from scanctl.runtime.loop import ControlLoop, LoopSettings
+from scanctl.runtime.run import run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
@@ -26,7 +26,7 @@ TS = 2e-5
 def test_sensitivity_predicts_the_running_loop(nominal_model):
     """|S| from tuning.sensitivity equals the error/reference ratio the real loop produces."""
     sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
-    s = parse_controller(sc.sections["controller"])
+    s = sc.controller
     for f in (120.0, 850.0, 2500.0):
         n = int(0.25 / TS)
         t = np.arange(n) * TS
@@ -64,8 +64,8 @@ def test_scanner_config_gains_keep_the_promises_of_their_design(nominal_model):
     """The shipped gains come from `scanctl tune --job paper-raster.yaml --fresh` (a 4-minute
     search, not rerun here); what their comment promises is checked on the design model's family."""
     sc = load_scanner(CONFIGS / "scanner-sil.yaml")
-    s = parse_controller(sc.sections["controller"])
-    assert parse_controller(load_scanner(CONFIGS / "scanner-nominal.yaml").sections["controller"]) == s
+    s = sc.controller
+    assert load_scanner(CONFIGS / "scanner-nominal.yaml").controller == s
     table = plan(JOB, sc, nominal_model)
     obj = JobObjective(nominal_model, TS, "velocity", table.u_ff, table.w_ref, table.w_des,
                        table.active, uncertainty=0.02, stability_range=0.05, ms_max=2.5)

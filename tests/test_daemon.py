@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import yaml
 
-from scanctl.client import Client, NoReply
+from scanctl.service.client import Client, NoReply
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 JOB = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
@@ -376,12 +376,12 @@ class PlantProcess:
 
     def __init__(self, scanner: Path, port: int):
         self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.p = subprocess.Popen([sys.executable, "-m", "plant_sim.serve_cmd", "--scanner", str(scanner),
+        self.p = subprocess.Popen([sys.executable, "-m", "plant_sim.sil.serve_cmd", "--scanner", str(scanner),
                                    "--listen", self.endpoint], stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL)
 
     def wait_ready(self, timeout=60.0) -> None:
-        from scanctl.zsession import open_session
+        from scanctl.service.session import open_session
 
         s = open_session(connect=[self.endpoint])
         try:
@@ -466,7 +466,7 @@ class SlowDisk:
 
 
 def test_journal_line_is_in_the_kernel_at_once_and_fsynced_by_the_commit_thread(tmp_path, monkeypatch):
-    from scanctl.journal import Journal
+    from scanctl.service.journal import Journal
 
     disk = SlowDisk()
     monkeypatch.setattr(os, "fsync", disk)
@@ -498,7 +498,7 @@ def test_journal_line_is_in_the_kernel_at_once_and_fsynced_by_the_commit_thread(
 
 
 def test_journal_close_syncs_every_line(tmp_path, monkeypatch):
-    from scanctl.journal import Journal
+    from scanctl.service.journal import Journal
 
     disk = SlowDisk(delay_s=0.02)
     monkeypatch.setattr(os, "fsync", disk)
@@ -514,7 +514,7 @@ def test_journal_close_syncs_every_line(tmp_path, monkeypatch):
 
 
 def test_journal_after_a_torn_line_keeps_the_next_entry(tmp_path):
-    from scanctl.journal import Journal
+    from scanctl.service.journal import Journal
 
     path = tmp_path / "journal.jsonl"
     path.write_text('{"job_id": "a", "state": "done"}\n{"job_id": "b", "sta')  # killed mid-write
@@ -529,7 +529,7 @@ def test_job_dict_is_the_deep_asdict():
     """Job.to_dict's shallow copies (the daemon's ack path) equal dataclasses.asdict's."""
     from dataclasses import asdict
 
-    from scanctl.job import parse_job
+    from scanctl.config.job import parse_job
 
     approach = {**JOB, "scan": {**JOB["scan"], "approach_s": 2e-3, "center": [-0.0, 1e-6]}}
     no_planner = {k: v for k, v in JOB.items() if k != "planner"}

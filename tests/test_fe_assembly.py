@@ -5,9 +5,9 @@ import pytest
 from skfem import Basis, BilinearForm, ElementHex2, ElementVector, asm
 from skfem.helpers import ddot, sym_grad, trace
 
-from plant_sim.assembly import assemble
-from plant_sim.mesh import build_tube_mesh
-from plant_sim.tube_config import Mesh, Tube
+from plant_sim.fe.assembly import assemble
+from plant_sim.fe.mesh import build_tube_mesh
+from plant_sim.fe.tube_config import Mesh, Tube
 
 TUBE = Tube(0.02, 0.00635, 0.000635, "PZT-5H", 5.0, (0.0, 0.0))
 
@@ -46,7 +46,7 @@ def test_stiffness_matches_scikit_fem_forms():
 
 
 def test_fe_identities():
-    from plant_sim.tube_config import default_materials_path, load_materials
+    from plant_sim.fe.tube_config import default_materials_path, load_materials
 
     mat = load_materials(default_materials_path())["PZT-5H"]
     tm = build_tube_mesh(TUBE, Mesh(n_theta=24, n_z=3))

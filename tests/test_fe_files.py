@@ -11,9 +11,9 @@ import pytest
 import yaml
 
 import plant_sim.cache as cache
+from plant_sim.fe.tube_config import load_tube_config, parse_tube_config
 from plant_sim.modal import load_model
 from plant_sim.schema import ConfigError
-from plant_sim.tube_config import load_tube_config, parse_tube_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from plant_sim.material import axial_modulus, d31, rotated_voigt
-from plant_sim.tube_config import default_materials_path, load_materials
+from plant_sim.fe.material import axial_modulus, d31, rotated_voigt
+from plant_sim.fe.tube_config import default_materials_path, load_materials
 
 MATS = load_materials(default_materials_path())
 

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from plant_sim.beam import chen_deflection, euler_bernoulli_f1
 from plant_sim.commands import coupling_db
-from plant_sim.fem import build_model
-from plant_sim.tube_config import parse_tube_config
+from plant_sim.fe.beam import chen_deflection, euler_bernoulli_f1
+from plant_sim.fe.fem import build_model
+from plant_sim.fe.tube_config import parse_tube_config
 
 # L/D = 60 / 5.7 = 10.5: slender enough for Euler-Bernoulli (shear costs ~1 % here)
 BARE = {"tube": {"length": 0.060, "outer_diameter": 0.00635, "wall": 0.000635,

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from plant_sim.schema import ConfigError
-from scanctl.job import Job, load_job, parse_job
-from scanctl.scanner import load_scanner, parse_scanner
+from scanctl.config.job import Job, load_job, parse_job
+from scanctl.config.scanner import load_scanner, parse_scanner
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PAPER = CONFIGS / "jobs" / "paper-raster.yaml"
@@ -170,15 +170,12 @@ def test_shipped_scanner_configs():
         # the paper raster needs ~52 V at the 20 µm edge (10 µm / 0.194 µm/V): limits leave room
         assert sc.limit_v >= 100
         assert set(sc.sections) == {"controller", "sensor", "dac", "loop", "backend", "daemon"}
-        # the runtime sections are complete and valid
-        from scanctl.control import parse_controller
-        from scanctl.loop import parse_loop
-        from scanctl.run import parse_dac, parse_sensor
+        # the runtime sections are complete and valid (parsed when the scanner is loaded)
 
-        assert parse_controller(sc.sections["controller"]).damping == "velocity"
-        assert parse_sensor(sc.sections["sensor"]).noise_m > 0
-        assert parse_dac(sc.sections["dac"]).bits > 0
-        assert parse_loop(sc.sections["loop"]).clock == "lockstep"
+        assert sc.controller.damping == "velocity"
+        assert sc.sensor.noise_m > 0
+        assert sc.dac.bits > 0
+        assert sc.loop.clock == "lockstep"
 
 
 def scanner_raw(tmp_path: Path) -> dict:
@@ -201,6 +198,19 @@ def test_scanner_resolves_paths_and_keeps_raw_sections(tmp_path):
     (lambda r: r.pop("amplifier"), "amplifier", "required"),
     (lambda r: r["amplifier"].update(limit_v=0), "amplifier.limit_v", "> 0"),
     (lambda r: r["amplifier"].update(slew_v_per_s="fast"), "amplifier.slew_v_per_s", "number"),
+    # every section is checked when the scanner is loaded, not when a job first uses it
+    (lambda r: r.update(loop={"clock": "fast"}), "loop.clock", "must be one of"),
+    (lambda r: r.update(loop={"ramp_s": 2.0}), "loop.ramp_s", "<= 1"),
+    (lambda r: r.update(sensor={"adc_bits": 40}), "sensor.adc_bits", "<= 32"),
+    (lambda r: r.update(dac={"amp_gain": 0}), "dac.amp_gain", "> 0"),
+    (lambda r: r.update(controller={"notch": {"freq_hz": 9e3, "zeta_zero": 1.0, "zeta_pole": 0.5}}),
+     "controller.notch.zeta_pole", "must exceed zeta_zero"),
+    (lambda r: r.update(controller={"velocity": {"gain": -1}}), "controller.velocity.gain", ">= 0"),
+    (lambda r: r.update(backend={"lease_ms": 5}), "backend.lease_ms", ">= 100"),
+    (lambda r: r.update(backend={"name": "a/b"}), "backend.name", "plant name"),
+    (lambda r: r.update(daemon={"queue_size": 0}), "daemon.queue_size", ">= 1"),
+    (lambda r: r.update(daemon={"listen": 7447}), "daemon.listen", "endpoints"),
+    (lambda r: r.update(daemon={"colour": "red"}), "daemon.colour", "unknown key"),
     (lambda r: r["scanner"].update(design_model="nope.yaml"), "scanner.design_model", "not found"),
     (lambda r: r["scanner"].update(plant_model="m.txt"), "scanner.plant_model", ".npz"),
     (lambda r: r["scanner"].update(name=""), "scanner.name", "non-empty"),

@@ -19,12 +19,12 @@ from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from plant_sim.zoh import simulate
 from scanctl import cli
-from scanctl.flatness import axis_subsystem
-from scanctl.job import load_job, parse_job
-from scanctl.planner import axis_plan, plan, step_voltage
-from scanctl.scanner import load_scanner
-from scanctl.smoothstep import make_step
-from scanctl.table import FeedforwardTable, load_table
+from scanctl.config.job import load_job, parse_job
+from scanctl.config.scanner import load_scanner
+from scanctl.planning.flatness import axis_subsystem
+from scanctl.planning.planner import axis_plan, plan, step_voltage
+from scanctl.planning.smoothstep import make_step
+from scanctl.planning.table import FeedforwardTable, load_table
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PAPER = CONFIGS / "jobs" / "paper-raster.yaml"

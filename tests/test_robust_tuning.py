@@ -9,7 +9,9 @@ import pytest
 
 from drivers.sim import SimDriver
 from plant_sim.schema import ConfigError
-from scanctl.control import (
+from scanctl.config.job import load_job
+from scanctl.config.scanner import load_scanner
+from scanctl.feedback.laws import (
     PPF,
     AxisController,
     ControllerSettings,
@@ -18,15 +20,13 @@ from scanctl.control import (
     controller_ss,
     notch_discrete,
 )
-from scanctl.job import load_job
-from scanctl.loop import ControlLoop, LoopSettings
-from scanctl.planner import plan
-from scanctl.results import active_rms
-from scanctl.robust_tuning import JobObjective, LinearPlant, closed_loop_run, scaled_model
-from scanctl.run import run_job, setup
-from scanctl.scanner import load_scanner
-from scanctl.stability import closed_loop_matrix
-from scanctl.tuning import controller_response
+from scanctl.feedback.robust_tuning import JobObjective, LinearPlant, closed_loop_run, scaled_model
+from scanctl.feedback.stability import closed_loop_matrix
+from scanctl.feedback.tuning import controller_response
+from scanctl.planning.planner import plan
+from scanctl.runtime.loop import ControlLoop, LoopSettings
+from scanctl.runtime.results import active_rms
+from scanctl.runtime.run import run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
@@ -35,9 +35,7 @@ SHIPPED = load_scanner(CONFIGS / "scanner-sil.yaml")
 
 
 def shipped_controller() -> ControllerSettings:
-    from scanctl.control import parse_controller
-
-    return parse_controller(SHIPPED.sections["controller"])
+    return SHIPPED.controller
 
 
 def test_notch_stops_its_centre_and_passes_dc():
@@ -153,7 +151,7 @@ def test_tune_job_flags_are_checked():
 def test_a_search_from_the_present_gains_keeps_them_or_does_better(nominal_model):
     """design_for_job with a tiny budget, started from the shipped gains: the best of its first
     generation is at least those gains, and whatever it returns meets the constraints."""
-    from scanctl.robust_tuning import design_for_job
+    from scanctl.feedback.robust_tuning import design_for_job
 
     table = plan(JOB, SHIPPED, nominal_model)
     shipped = shipped_controller()
@@ -170,7 +168,7 @@ def test_a_search_from_the_present_gains_keeps_them_or_does_better(nominal_model
 
 
 def obj_params(obj, s):
-    from scanctl.tuning import params_from
+    from scanctl.feedback.tuning import params_from
 
     return params_from(s, obj.G0, obj.f1)
 
@@ -182,7 +180,7 @@ def obj_params(obj, s):
     ({"freq_hz": "high"}, "controller.notch.freq_hz", ""),
 ])
 def test_bad_notch_settings_name_their_field(notch, field, reason):
-    from scanctl.control import parse_controller
+    from scanctl.feedback.laws import parse_controller
 
     with pytest.raises(ConfigError) as err:
         parse_controller({"damping": "velocity", "notch": notch})

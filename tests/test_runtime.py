@@ -8,11 +8,11 @@ import pytest
 
 from drivers.sim import SimDriver
 from plant_sim.schema import ConfigError
-from scanctl.control import ControllerSettings
-from scanctl.job import load_job
-from scanctl.run import run_job, setup
-from scanctl.scanner import load_scanner
-from scanctl.stability import check_loop, require_stable
+from scanctl.config.job import load_job
+from scanctl.config.scanner import load_scanner
+from scanctl.feedback.laws import ControllerSettings
+from scanctl.feedback.stability import check_loop, require_stable
+from scanctl.runtime.run import run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -164,7 +164,7 @@ class Slow(SimDriver):
 
 
 def test_overrun_policy_fault_stops_a_late_loop(nominal_model):
-    from scanctl.loop import ControlLoop, LoopSettings
+    from scanctl.runtime.loop import ControlLoop, LoopSettings
 
     Ts = 1e-3
     n = 200
@@ -181,7 +181,7 @@ def test_overrun_policy_fault_stops_a_late_loop(nominal_model):
 def test_cpu_affinity_is_applied_when_permitted(nominal_model):
     import os
 
-    from scanctl.loop import ControlLoop, LoopSettings
+    from scanctl.runtime.loop import ControlLoop, LoopSettings
 
     before = os.sched_getaffinity(0)
     cpu = min(before)

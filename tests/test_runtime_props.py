@@ -8,9 +8,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from plant_sim.schema import ConfigError
-from scanctl.job import parse_job
-from scanctl.run import run_job, setup
-from scanctl.scanner import load_scanner
+from scanctl.config.job import parse_job
+from scanctl.config.scanner import load_scanner
+from scanctl.feedback.laws import parse_controller
+from scanctl.runtime.run import run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SCANNER = load_scanner(CONFIGS / "scanner-sil.yaml")
@@ -34,11 +35,10 @@ def test_outputs_never_exceed_the_range(rng, lines, fast, trans_frac, mode, limi
                  "transition_s": trans_frac * 0.5 / fast},
         "control": {"mode": mode, "rate_hz": 50000},
     })
-    sections = dict(SCANNER.sections)
-    sections["controller"] = {"kp": kp / G0, "ki": ki / G0, "damping": "ppf",
-                              "ppf": {"gain": ppf / G0, "freq_hz": 1100.0, "zeta": 0.5},
-                              "notch": {"freq_hz": notch, "zeta_zero": 0.05, "zeta_pole": 1.0}}
-    sc = replace(SCANNER, limit_v=limit, sections=sections)
+    controller = parse_controller({"kp": kp / G0, "ki": ki / G0, "damping": "ppf",
+                                   "ppf": {"gain": ppf / G0, "freq_hz": 1100.0, "zeta": 0.5},
+                                   "notch": {"freq_hz": notch, "zeta_zero": 0.05, "zeta_pole": 1.0}})
+    sc = replace(SCANNER, limit_v=limit, controller=controller)
     loops = []
     try:
         m = run_job(setup(job, sc), on_loop=loops.append)

@@ -24,8 +24,8 @@ import pytest
 import yaml
 
 from drivers.zenoh_embedded import free_port
-from drivers.zenoh_session import open_session, session_config
-from drivers.zenoh_wire import (
+from plant_sim.sil.session import open_session, session_config
+from plant_sim.sil.wire import (
     MEASUREMENT,
     Status,
     decode_command,
@@ -35,9 +35,9 @@ from drivers.zenoh_wire import (
     encode_measurement,
     plant_keys,
 )
-from scanctl.job import load_job
-from scanctl.run import run_job, setup, sim_driver
-from scanctl.scanner import load_scanner
+from scanctl.config.job import load_job
+from scanctl.config.scanner import load_scanner
+from scanctl.runtime.run import run_job, setup, sim_driver
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PY = sys.executable
@@ -130,7 +130,7 @@ def started(cmd: list[str]):
 def plant(scanner: Path, name: str, *extra: str):
     """A plant process from a scanner config on a free loopback port, until the block ends."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with started([PY, "-m", "plant_sim.serve_cmd", "--scanner", str(scanner), "--name", name,
+    with started([PY, "-m", "plant_sim.sil.serve_cmd", "--scanner", str(scanner), "--name", name,
                   "--listen", endpoint, *extra]) as p:
         p.wait_for(": ready: ", timeout=30)
         yield p, endpoint

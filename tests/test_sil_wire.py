@@ -1,4 +1,4 @@
-"""SIL wire format and the plant's protocol logic, without processes (drivers.zenoh_wire, PlantCore)."""
+"""SIL wire format and the plant's protocol logic, without processes (plant_sim.sil.wire, PlantCore)."""
 
 import json
 import math
@@ -9,8 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.sim import DacSettings, PlantChain, SensorSettings, SimDriver
-from drivers.zenoh_wire import (
+from drivers.sim import SimDriver
+from plant_sim.chain import DacSettings, PlantChain, SensorSettings
+from plant_sim.schema import ConfigError
+from plant_sim.sil.server import PlantCore, ServeOptions
+from plant_sim.sil.wire import (
     COMMAND,
     Status,
     WireError,
@@ -22,8 +25,6 @@ from drivers.zenoh_wire import (
     encode_measurement,
     plant_keys,
 )
-from plant_sim.schema import ConfigError
-from plant_sim.server import PlantCore, ServeOptions
 
 SENSOR = SensorSettings(noise_m=3e-9, adc_bits=18, adc_range_m=50e-6, seed=11)
 DAC = DacSettings(bits=16, amp_gain=1.0)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.integrate import IntegrationWarning, quad
 
-from scanctl.smoothstep import GevreyStep, PolynomialStep, make_step
+from scanctl.planning.smoothstep import GevreyStep, PolynomialStep, make_step
 
 STEPS = [GevreyStep(0.5), GevreyStep(1.0), GevreyStep(2.0), PolynomialStep(3), PolynomialStep(7)]
 IDS = ["gevrey0.5", "gevrey1", "gevrey2", "poly3", "poly7"]

@@ -1,0 +1,216 @@
+"""The tube-assembly config: geometry, material, holder, mesh and modal options (SI units)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from plant_sim.files import shipped_configs
+from plant_sim.schema import (
+    ConfigError,
+    check_keys,
+    choice,
+    integer,
+    load_yaml,
+    mapping,
+    number,
+    positive,
+    read_yaml,
+    vector,
+)
+
+__all__ = ["Tube", "Holder", "Mesh", "TubeConfig", "MATERIAL_KEYS", "default_materials_path",
+           "load_materials", "parse_tube_config", "load_tube_config"]
+
+
+@dataclass(frozen=True)
+class Tube:
+    length: float
+    outer_diameter: float
+    wall: float
+    material: str
+    electrode_gap_deg: float = 5.0
+    eccentricity: tuple[float, float] = (0.0, 0.0)
+    poling: str = "inward"
+
+    @property
+    def r_out(self) -> float:
+        return 0.5 * self.outer_diameter
+
+    @property
+    def r_in(self) -> float:
+        return 0.5 * self.outer_diameter - self.wall
+
+
+@dataclass(frozen=True)
+class Holder:
+    """A rigid sample holder bonded to the top face, carrying the sample.
+
+    The holder is a solid cylinder (``mass``, ``height``, ``diameter``) on the top face; the
+    sample is a cylinder of ``sample_mass`` and ``sample_height`` on the holder. The output
+    point (eq. 8) is the top of the sample on the tube axis.
+    """
+
+    mass: float = 0.0
+    height: float = 0.0
+    diameter: float | None = None
+    sample_mass: float = 0.0
+    sample_height: float = 0.0
+
+
+@dataclass(frozen=True)
+class Mesh:
+    n_theta: int = 24
+    n_z: int = 20
+    n_r: int = 1
+    grading: float = 1.5
+    quad_order: int = 4
+
+
+@dataclass(frozen=True)
+class TubeConfig:
+    tube: Tube
+    holder: Holder | None
+    mesh: Mesh = field(default_factory=Mesh)
+    modes: int = 12
+    damping: float = 0.005
+    material_data: dict[str, float] = field(default_factory=dict)
+    source: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d.pop("source")
+        return d
+
+    def content_hash(self, version: str) -> str:
+        """Hash of everything that determines the model (config, material data, code version)."""
+        blob = json.dumps({"cfg": self.to_dict(), "version": version}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+MATERIAL_KEYS = {
+    "density", "c11", "c12", "c13", "c33", "c44", "c66",
+    "e31", "e33", "e15", "eps11_rel", "eps33_rel",
+}
+
+
+def default_materials_path() -> Path:
+    """The shipped ``materials.yaml`` (see :func:`plant_sim.files.shipped_configs`)."""
+    return shipped_configs() / "materials.yaml"
+
+
+def load_materials(path: Path) -> dict[str, dict[str, float]]:
+    """Read a materials file; every entry must have the full stress-charge set."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError("tube.material", f"cannot read materials file {path}: {exc}") from exc
+    raw = load_yaml(text, str(path))
+    raw = mapping(raw, f"materials({path.name})")
+    out: dict[str, dict[str, float]] = {}
+    for name, entry in raw.items():
+        f = f"materials.{name}"
+        entry = mapping(entry, f)
+        check_keys(entry, f, MATERIAL_KEYS, set())
+        vals = {k: number(v, f"{f}.{k}") for k, v in entry.items()}
+        for k in ("density", "c11", "c33", "c44", "c66", "eps11_rel", "eps33_rel"):
+            positive(vals[k], f"{f}.{k}")
+        out[str(name)] = vals
+    return out
+
+
+def _tube(raw: Any, materials: dict[str, dict[str, float]]) -> Tube:
+    f = "tube"
+    raw = mapping(raw, f)
+    check_keys(
+        raw, f, {"length", "outer_diameter", "wall", "material"},
+        {"electrode_gap_deg", "eccentricity", "poling"},
+    )
+    length = positive(raw["length"], "tube.length")
+    od = positive(raw["outer_diameter"], "tube.outer_diameter")
+    wall = positive(raw["wall"], "tube.wall")
+    if wall >= 0.5 * od:
+        raise ConfigError("tube.wall", f"must be less than the outer radius {0.5 * od:g} m, got {wall:g}")
+    mat = raw["material"]
+    if not isinstance(mat, str) or mat not in materials:
+        known = ", ".join(sorted(materials))
+        raise ConfigError("tube.material", f"unknown material {mat!r} (known: {known})")
+    gap = number(raw.get("electrode_gap_deg", 5.0), "tube.electrode_gap_deg", lo=0.0, hi=30.0, lo_open=True)
+    ecc = vector(raw.get("eccentricity", [0.0, 0.0]), "tube.eccentricity", 2)
+    if math.hypot(*ecc) >= wall:
+        raise ConfigError(
+            "tube.eccentricity",
+            f"offset {math.hypot(*ecc):g} m must be smaller than the wall {wall:g} m",
+        )
+    poling = choice(raw.get("poling", "inward"), "tube.poling", ("inward", "outward"))
+    return Tube(length, od, wall, mat, gap, ecc, poling)
+
+
+def _holder(raw: Any, tube: Tube) -> Holder | None:
+    if raw is None:
+        return None
+    f = "holder"
+    raw = mapping(raw, f)
+    check_keys(raw, f, set(), {"mass", "height", "diameter", "sample_mass", "sample_height"})
+    mass = number(raw.get("mass", 0.0), "holder.mass", lo=0.0)
+    height = number(raw.get("height", 0.0), "holder.height", lo=0.0)
+    diameter = raw.get("diameter")
+    if diameter is not None:
+        diameter = positive(diameter, "holder.diameter")
+    sm = number(raw.get("sample_mass", 0.0), "holder.sample_mass", lo=0.0)
+    sh = number(raw.get("sample_height", 0.0), "holder.sample_height", lo=0.0)
+    if mass + sm <= 0.0:
+        raise ConfigError(
+            "holder", "holder.mass + holder.sample_mass must be > 0 (use holder: null for a bare tube)"
+        )
+    return Holder(mass, height, diameter, sm, sh)
+
+
+def _mesh(raw: Any) -> Mesh:
+    if raw is None:
+        return Mesh()
+    f = "mesh"
+    raw = mapping(raw, f)
+    check_keys(raw, f, set(), {"n_theta", "n_z", "n_r", "grading", "quad_order"})
+    d = Mesh()
+    n_theta = integer(raw.get("n_theta", d.n_theta), "mesh.n_theta", lo=8, hi=256)
+    if n_theta % 4:
+        raise ConfigError(
+            "mesh.n_theta", f"must be a multiple of 4 (one gap element per quadrant edge), got {n_theta}"
+        )
+    return Mesh(
+        n_theta=n_theta,
+        n_z=integer(raw.get("n_z", d.n_z), "mesh.n_z", lo=2, hi=400),
+        n_r=integer(raw.get("n_r", d.n_r), "mesh.n_r", lo=1, hi=8),
+        grading=number(raw.get("grading", d.grading), "mesh.grading", lo=1.0, hi=3.0),
+        quad_order=integer(raw.get("quad_order", d.quad_order), "mesh.quad_order", lo=4, hi=12),
+    )
+
+
+def parse_tube_config(raw: Any, *, materials_path: Path | None = None, source: str = "") -> TubeConfig:
+    """Validate a raw mapping (from YAML) into a :class:`TubeConfig`."""
+    raw = mapping(raw, "")
+    check_keys(raw, "", {"tube"}, {"holder", "mesh", "modes", "damping"})
+    materials = load_materials(materials_path or default_materials_path())
+    tube = _tube(raw["tube"], materials)
+    return TubeConfig(
+        tube=tube,
+        holder=_holder(raw.get("holder"), tube),
+        mesh=_mesh(raw.get("mesh")),
+        modes=integer(raw.get("modes", 12), "modes", lo=1, hi=100),
+        damping=number(raw.get("damping", 0.005), "damping", lo=0.0, hi=0.5),
+        material_data=dict(materials[tube.material]),
+        source=source,
+    )
+
+
+def load_tube_config(path: str | Path) -> TubeConfig:
+    """Read and validate a tube YAML; ``materials.yaml`` beside it wins over the default."""
+    path = Path(path)
+    raw = read_yaml(path, "config")
+    local = path.parent / "materials.yaml"
+    return parse_tube_config(raw, materials_path=local if local.exists() else None, source=path.read_text())

@@ -1,0 +1,94 @@
+"""The ``backend`` section of a scanner config: where the Zenoh SIL plant is and how to reach it.
+
+::
+
+    backend:
+      kind: zenoh             # zenoh | sim: what ``scanctl run`` uses without --backend
+      endpoint: null          # null: start a plant process on a free loopback port (embedded)
+      zenoh_config: null      # Zenoh json5 file (TLS, user/password, ACL); relative to this file
+      name: tube0             # the plant: keys scanctl/plant/<name>/...
+      reply_timeout_s: 0.5    # lockstep: no measurement this long after a command -> DriverTimeout
+      connect_timeout_s: 10   # how long to wait for the plant's liveliness token and reset reply
+      lease_ms: 1000          # transport/link/tx/lease of the session; null keeps the file's
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from plant_sim.schema import ConfigError, one_of, optional, parse_section, real, setting, whole
+
+from .wire import plant_keys
+
+BACKEND_KINDS = ("zenoh", "sim")
+_ENDPOINT = re.compile(r"[a-z][a-z0-9]*/\S+")
+
+__all__ = ["BACKEND_KINDS", "ZenohSettings", "parse_endpoint", "parse_backend", "zenoh_config_path"]
+
+
+def parse_endpoint(value: Any, field: str) -> str:
+    """A Zenoh endpoint ``<protocol>/<address>``, e.g. ``tcp/127.0.0.1:7447``."""
+    if not isinstance(value, str) or not _ENDPOINT.fullmatch(value):
+        raise ConfigError(field, f"must be a Zenoh endpoint like tcp/127.0.0.1:7447, got {value!r}")
+    return value
+
+
+def _plant_name(value: Any, field: str) -> str:
+    try:
+        plant_keys(value)
+    except ConfigError as exc:
+        raise ConfigError(field, exc.reason) from None
+    return value
+
+
+def _file_name(value: Any, field: str) -> str:
+    if not isinstance(value, str | Path) or not str(value):
+        raise ConfigError(field, f"must be a json5 file name, got {value!r}")
+    return str(value)
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """The ``backend`` section of a scanner config (times in s, lease in ms).
+
+    ``endpoint`` ``None`` is the embedded default: the driver starts a plant process itself.
+    ``lease_ms`` ``None`` keeps the lease of the Zenoh config file (Zenoh's default: 10 s).
+    """
+
+    name: str = setting("tube0", _plant_name, "the plant: keys scanctl/plant/<name>/...")
+    endpoint: str | None = setting(None, optional(parse_endpoint),
+                                   "a standing plant's endpoint; null: start one (embedded)")
+    zenoh_config: Path | None = setting(None, optional(_file_name),
+                                        "Zenoh json5 file (TLS, user/password, ACL), relative to the scanner")
+    reply_timeout_s: float = setting(0.5, real(1e-3, 60.0), "lockstep: no measurement this long -> timeout")
+    connect_timeout_s: float = setting(10.0, real(0.1, 600.0), "wait this long for the plant to answer")
+    lease_ms: int | None = setting(1000, optional(whole(100, 3_600_000)),
+                                   "transport/link/tx/lease of the session; null keeps the file's")
+    kind: str | None = setting(None, optional(one_of(*BACKEND_KINDS)),
+                               "zenoh | sim: the backend `scanctl run` uses without --backend")
+
+
+def parse_backend(raw: Any, base: Path | None = None, field: str = "backend"
+                  ) -> tuple[str | None, ZenohSettings]:
+    """``(kind, settings)`` from a scanner config's ``backend`` section.
+
+    ``kind`` (``zenoh`` | ``sim`` | ``None``) is the backend ``scanctl run`` uses when none is
+    given; ``zenoh_config`` is relative to ``base`` (the scanner file's folder).
+    """
+    s = parse_section(ZenohSettings, raw, field)
+    if s.zenoh_config is not None:
+        s = replace(s, zenoh_config=zenoh_config_path(s.zenoh_config, f"{field}.zenoh_config", base))
+    return s.kind, s
+
+
+def zenoh_config_path(value: Any, field: str, base: Path | None = None) -> Path:
+    """An existing Zenoh json5 file, relative to ``base`` when not absolute."""
+    p = Path(_file_name(value, field))
+    if not p.is_absolute() and base is not None:
+        p = base / p
+    if not p.is_file():
+        raise ConfigError(field, f"file not found: {p}")
+    return p.resolve()

@@ -1,0 +1,98 @@
+"""``scanctl plan JOB --scanner SCANNER [-o TABLE.npz] [--json]``: a job to a feedforward table."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scanctl.config.job import load_job
+from scanctl.config.scanner import default_configs_dir, load_scanner
+from scanctl.planning.planner import plan
+from scanctl.planning.table import FeedforwardTable
+
+log = logging.getLogger(__name__)
+
+__all__ = ["add_plan_command", "summary"]
+
+
+def default_scanner() -> Path:
+    return default_configs_dir() / "scanner-sil.yaml"
+
+
+def summary(tab: FeedforwardTable, path: Path, plan_s: float) -> dict[str, Any]:
+    """The ``--json`` object (all SI)."""
+    m = tab.meta
+    ratio = {ax: m["u_peak_v"][ax] / m["u_unc_peak_v"][ax] if m["u_unc_peak_v"][ax] > 0 else None
+             for ax in ("x", "y")}
+    return {
+        "samples": tab.samples,
+        "rate_hz": tab.rate_hz,
+        "duration_s": tab.duration_s,
+        "transition_s": m["transition_s"],
+        "transition_s_requested": m["transition_s_requested"],
+        "approach_s": m["approach_s"],
+        "lines": m["lines"],
+        "active_samples": int(np.count_nonzero(tab.active)),
+        "u_peak_v": m["u_peak_v"],
+        "u_unc_peak_v": m["u_unc_peak_v"],
+        "peak_ratio": ratio,
+        "slew_peak_v_per_s": m["slew_peak_v_per_s"],
+        "limits": m["limits"],
+        "planner": m["planner"],
+        "warnings": m["warnings"],
+        "job_hash": tab.job_hash,
+        "model_hash": tab.model_hash,
+        "plan_s": plan_s,
+        "table_path": str(path),
+    }
+
+
+def print_summary(s: dict[str, Any]) -> None:
+    print(f"table {s['table_path']}")
+    print(f"  {s['lines']} lines, {s['samples']} samples at {s['rate_hz']:g} Hz, "
+          f"{s['duration_s'] * 1e3:.2f} ms ({s['active_samples']} active), planned in "
+          f"{s['plan_s'] * 1e3:.0f} ms")
+    t, tr = s["transition_s"], s["transition_s_requested"]
+    note = "" if t == tr else f" (lengthened from {tr * 1e3:.4g} ms)"
+    print(f"  transition {t * 1e3:.4g} ms{note}, approach {s['approach_s'] * 1e3:.4g} ms")
+    lim = s["limits"]
+    for ax in ("x", "y"):
+        r = s["peak_ratio"][ax]
+        print(f"  u_{ax} peak {s['u_peak_v'][ax]:7.2f} V planned vs {s['u_unc_peak_v'][ax]:7.2f} V "
+              f"uncompensated (ratio {r:.3f}); slew {s['slew_peak_v_per_s'][ax]:.3g} V/s")
+    print(f"  amplifier ±{lim['limit_v']:g} V, {lim['slew_v_per_s']:.3g} V/s")
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    job = load_job(args.job)
+    scanner = load_scanner(args.scanner)
+    model = scanner.design_model()
+    t0 = time.perf_counter()
+    tab = plan(job, scanner, model)
+    plan_s = time.perf_counter() - t0
+    out = Path(args.output) if args.output else Path.cwd() / f"{Path(args.job).stem}.npz"
+    tab.save(out)
+    for w in tab.meta["warnings"]:
+        log.warning("warning: %s", w)
+    s = summary(tab, out.resolve(), plan_s)
+    if args.json:
+        print(json.dumps(s))
+    else:
+        print_summary(s)
+    return 0
+
+
+def add_plan_command(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plan", help="plan the feedforward table of a raster job (paper §3)")
+    p.add_argument("job", help="scan job YAML (or JSON)")
+    p.add_argument("--scanner", default=str(default_scanner()),
+                   help="scanner config YAML (default: configs/scanner-sil.yaml)")
+    p.add_argument("-o", "--output", help="table .npz to write (default: ./JOB.npz)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_plan)

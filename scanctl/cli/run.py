@@ -1,0 +1,99 @@
+"""``scanctl run``: plan and run one scan job against a backend, save results, print metrics."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from drivers.base import DriverError
+from plant_sim.cache import model_from
+from scanctl.config.job import MODES, load_job
+from scanctl.config.scanner import default_configs_dir, load_scanner
+from scanctl.runtime.backends import BACKENDS, DEFAULT_BACKEND, driver_factory
+from scanctl.runtime.run import run_job, setup
+
+__all__ = ["add_run_command", "cmd_run", "print_run", "default_results_dir"]
+
+
+def default_results_dir(job_hash: str) -> Path:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    return Path("results") / f"{stamp}-{job_hash}"
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    job = load_job(args.job or default_configs_dir() / "jobs" / "paper-raster.yaml")
+    if args.mode:
+        job = replace(job, control=replace(job.control, mode=args.mode))
+    scanner = load_scanner(args.scanner or default_configs_dir() / "scanner-sil.yaml")
+    s = setup(job, scanner, clock=args.clock)
+    telemetry = None
+    if args.rrd or args.viewer:
+        from scanctl.runtime.telemetry import RerunTelemetry
+
+        plant = model_from(scanner.plant_model_path) if scanner.plant_model_path else None
+        telemetry = RerunTelemetry(args.rrd, args.viewer, design=s.design, plant=plant)
+    out = Path(args.results) if args.results else default_results_dir(job.hash())
+    factory = driver_factory(args.backend, scanner.backend_kind, endpoint=args.plant_endpoint,
+                             zenoh_config=args.zenoh_config, name=args.plant_name)
+    try:
+        m = run_job(s, factory, results_dir=out, telemetry=telemetry)
+    except DriverError as exc:  # the backend could not be opened: nothing ran, nothing to ramp
+        if args.json:
+            print(json.dumps({"state": "faulted", "reason": "fault", "error": str(exc)}))
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(m))
+    else:
+        print_run(m)
+    if m["error"]:
+        print(f"error: {m['error']}", file=sys.stderr)
+    return 0 if m["state"] == "stopped" and m["reason"] == "done" else 1
+
+
+def print_run(m: dict) -> None:
+    nm = lambda d: f"x {d['x'] * 1e9:8.2f} nm   y {d['y'] * 1e9:8.2f} nm"  # noqa: E731
+    v = lambda d: f"x {d['x']:8.3f} V    y {d['y']:8.3f} V"  # noqa: E731
+    print(f"{m['mode']} run, {m['clock']} clock at {m['rate_hz']:g} Hz: {m['state']} ({m['reason']})"
+          + (f": {m['error']}" if m["error"] else ""))
+    print(f"  ticks          {m['ticks']} of {m['ticks_planned']}  ({m['ticks_per_s']:.0f} ticks/s)")
+    print(f"  RMS error      {nm(m['rms_error_m'])}   (active samples vs the desired raster)")
+    print(f"  max error      {nm(m['max_error_m'])}")
+    print(f"  RMS u_ff       {v(m['u_ff_rms_v'])}")
+    print(f"  RMS u_fb       {v(m['u_fb_rms_v'])}")
+    if m["clock"] == "realtime":
+        lat = m["lateness_us"]
+        print(f"  lateness       p50 {lat['p50']:.1f} µs  p99 {lat['p99']:.1f} µs  max {lat['max']:.1f} µs, "
+              f"{m['overruns']} overruns")
+    if m["clamps"]:
+        print(f"  clamps         {m['clamps']} commands clamped to the amplifier range")
+    print(f"  results        {m['result_path']}")
+
+
+def add_run_command(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="plan and run a scan job (against a plant process on Zenoh by default)")
+    p.add_argument("job", nargs="?", default=None,
+                   help="job YAML (default: the shipped configs/jobs/paper-raster.yaml)")
+    p.add_argument("--scanner", default=None,
+                   help="scanner YAML (default: the shipped configs/scanner-sil.yaml)")
+    p.add_argument("--backend", choices=sorted(BACKENDS), default=None,
+                   help=f"zenoh: plant process (SIL); sim: in-process plant "
+                        f"(default: the scanner's backend.kind, else {DEFAULT_BACKEND})")
+    p.add_argument("--plant-endpoint", help="zenoh: use the plant running at this endpoint, e.g. "
+                   "tcp/127.0.0.1:7447 (default: start one on a free loopback port)")
+    p.add_argument("--plant-name", help="zenoh: the plant's name (default: the scanner's backend.name)")
+    p.add_argument("--zenoh-config", help="zenoh: Zenoh json5 config (TLS, user/password, access control)")
+    p.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+                   help="override the scanner's loop.clock")
+    p.add_argument("--mode", choices=MODES, default=None, help="override the job's control.mode")
+    p.add_argument("--rrd", help="save a Rerun recording here")
+    p.add_argument("--viewer", nargs="?", const="spawn", default=None,
+                   help="stream to a Rerun viewer: spawn one, or give its gRPC URL")
+    p.add_argument("--results", help="results directory (default results/<time>-<job hash>)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    p.set_defaults(func=cmd_run)

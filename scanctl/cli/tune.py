@@ -1,0 +1,151 @@
+"""``scanctl tune``: design PI + damping gains for a scanner from its design model.
+
+Without ``--job``, :func:`scanctl.feedback.tuning.design_gains` shapes ``|S|`` over generic bands; with
+``--job``, :func:`scanctl.feedback.robust_tuning.design_for_job` designs for that job's planned tables,
+robust to a frequency error of ``±--uncertainty`` (never looking at the plant model).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+from plant_sim.schema import ConfigError
+from scanctl.config.scanner import default_configs_dir, load_scanner
+from scanctl.feedback.tuning import design_gains
+
+log = logging.getLogger(__name__)
+
+__all__ = ["add_tune_command"]
+
+
+def controller_yaml(d) -> str:
+    s = d.settings
+    lines = ["controller:", f"  kp: {s.kp:.6g}          # V/m", f"  ki: {s.ki:.6g}      # V/(m s)",
+             f"  damping: {s.damping}"]
+    if s.damping == "velocity":
+        v = s.velocity
+        lines += ["  velocity:", f"    gain: {v.gain:.6g}        # V s/m",
+                  f"    cutoff_hz: {v.cutoff_hz:.6g}", f"    zeta: {v.zeta:.6g}"]
+    elif s.damping == "ppf":
+        p = s.ppf
+        lines += ["  ppf:", f"    gain: {p.gain:.6g}        # V/m", f"    freq_hz: {p.freq_hz:.6g}",
+                  f"    zeta: {p.zeta:.6g}"]
+    n = s.notch
+    if n.freq_hz > 0 and s.damping != "none":
+        lines += ["  notch:                  # band-stop on the damping path",
+                  f"    freq_hz: {n.freq_hz:.6g}", f"    zeta_zero: {n.zeta_zero:.6g}",
+                  f"    zeta_pole: {n.zeta_pole:.6g}"]
+    return "\n".join(lines)
+
+
+def settings_json(s) -> dict:
+    return {"kp": s.kp, "ki": s.ki, "damping": s.damping, "velocity": vars(s.velocity),
+            "ppf": vars(s.ppf), "notch": vars(s.notch)}
+
+
+def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
+    from scanctl.config.job import load_job
+    from scanctl.feedback.robust_tuning import design_for_job
+    from scanctl.planning.planner import plan
+
+    for name, v, lo, hi in (("--uncertainty", args.uncertainty, 0.0, 0.2),
+                            ("--stability-range", args.stability_range, args.uncertainty, 0.5)):
+        if not lo < v <= hi:
+            raise ConfigError(name, f"must be in ({lo:g}, {hi:g}], got {v:g}")
+    if not 0.0 <= args.gain_uncertainty <= 0.2:
+        raise ConfigError("--gain-uncertainty", f"must be in [0, 0.2], got {args.gain_uncertainty:g}")
+    for name, v in (("--maxiter", args.maxiter), ("--workers", args.workers)):
+        if v < 1:
+            raise ConfigError(name, f"must be at least 1, got {v}")
+    job = load_job(args.job)
+    Ts = 1.0 / job.control.rate_hz
+    table = plan(job, sc, model)
+    t0 = time.perf_counter()
+
+    def progress(gen: int, best: float) -> None:
+        log.info("generation %d/%d: best cost %.4f (%.0f s)", gen, args.maxiter, best,
+                 time.perf_counter() - t0)
+
+    d = design_for_job(model, Ts, table.u_ff, table.w_ref, table.w_des, table.active,
+                       args.damping, not args.no_notch, args.uncertainty, args.stability_range,
+                       args.gain_uncertainty,
+                       args.ms_max if args.ms_max is not None else 2.5, args.maxiter,
+                       seed=args.seed, workers=args.workers, progress=progress,
+                       start=None if args.fresh else sc.controller)
+    G0 = float(model.static_gain()[0, 0])
+    s = d.settings
+    worst = d.ratios.max(axis=0)
+    if args.json:
+        print(json.dumps({
+            "controller": settings_json(s), "kp_g0": s.kp * G0, "ki_g0_rad_s": s.ki * G0,
+            "s_max": d.s_max, "cost": d.cost, "rate_hz": job.control.rate_hz, "job": str(args.job),
+            "uncertainty": args.uncertainty, "gain_uncertainty": args.gain_uncertainty,
+            "stability_range": args.stability_range,
+            "predicted_ratio": {"x": float(worst[0]), "y": float(worst[1])},
+            "generations": d.generations, "evaluations": d.evaluations, "seeded": d.seeded,
+        }))
+        return 0
+    print(f"# gains for {sc.path.name}, job {Path(args.job).name}, at {job.control.rate_hz:g} Hz; "
+          f"from the design model only,\n# robust to ±{100 * args.uncertainty:g} % on every mode "
+          f"frequency and ±{100 * args.gain_uncertainty:g} % on the static gain "
+          f"(stable over ±{100 * args.stability_range:g} %)")
+    print(f"# predicted: the loop leaves {100 * worst[0]:.0f} % (x) and {100 * worst[1]:.0f} % (y) "
+          f"of the feedforward's error at worst; |S| max {d.s_max:.2f}")
+    if not d.seeded and not args.fresh:
+        print("# (the scanner's present gains were outside the search box: searched from scratch)")
+    print(controller_yaml(d))
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    sc = load_scanner(args.scanner)
+    model = sc.design_model()
+    if args.job is not None:
+        return cmd_tune_job(args, sc, model)
+    d = design_gains(model, 1.0 / args.rate, args.damping,
+                     ms_max=args.ms_max if args.ms_max is not None else 2.0)
+    G0 = float(model.static_gain()[0, 0])
+    if args.json:
+        s = d.settings
+        print(json.dumps({
+            "controller": settings_json(s),
+            "kp_g0": s.kp * G0, "ki_g0_rad_s": s.ki * G0, "s_max": d.s_max,
+            "s_band_mean": d.s_band, "s_low_mean": d.s_low, "spectral_radius": d.spectral_radius,
+            "rate_hz": args.rate,
+        }))
+        return 0
+    print(f"# gains for {sc.path.name} at {args.rate:g} Hz, designed on its design model only")
+    print(f"# |S| max {d.s_max:.2f}; mean |S| around the first mode {d.s_band:.3f}, "
+          f"below 100 Hz {d.s_low:.3f}; spectral radius {d.spectral_radius:.6f}")
+    print(controller_yaml(d))
+    return 0
+
+
+def add_tune_command(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("tune", help="design PI + damping gains from the scanner's design model")
+    p.add_argument("--scanner", default=str(default_configs_dir() / "scanner-sil.yaml"))
+    p.add_argument("--rate", type=float, default=50000.0,
+                   help="control rate, Hz (with --job: the job's rate)")
+    p.add_argument("--damping", choices=("velocity", "ppf", "none"), default="velocity")
+    p.add_argument("--ms-max", type=float, default=None,
+                   help="maximum sensitivity |S|_inf allowed (default 2; 2.5 with --job)")
+    p.add_argument("--job", default=None,
+                   help="design for this job's planned tables, robust to --uncertainty")
+    p.add_argument("--uncertainty", type=float, default=0.02,
+                   help="with --job: relative mode-frequency error designed for (default 0.02)")
+    p.add_argument("--gain-uncertainty", type=float, default=0.005,
+                   help="with --job: relative static-gain error designed for (default 0.005)")
+    p.add_argument("--stability-range", type=float, default=0.05,
+                   help="with --job: stay stable for frequency errors up to this (default 0.05)")
+    p.add_argument("--no-notch", action="store_true", help="with --job: no notch on the damping path")
+    p.add_argument("--maxiter", type=int, default=60, help="with --job: generations of the search")
+    p.add_argument("--seed", type=int, default=2, help="with --job: seed of the search")
+    p.add_argument("--workers", type=int, default=1, help="with --job: processes for the search")
+    p.add_argument("--fresh", action="store_true",
+                   help="with --job: do not start the search from the scanner's present gains")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_tune)

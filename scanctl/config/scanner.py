@@ -1,0 +1,127 @@
+"""The scanner config (``configs/scanner-*.yaml``): what the instrument is, not what to scan.
+
+::
+
+    scanner:
+      name: tube0
+      design_model: tube-nominal.yaml   # relative to this file: tube YAML or model .npz
+      plant_model: tube-test.yaml       # what the SIL plant simulates (never seen by the planner)
+    amplifier:
+      limit_v: 150.0                    # output range ±limit_v
+      slew_v_per_s: 2.0e6
+    controller: {...}                   # scanctl.feedback.laws.ControllerSettings
+    sensor: {...}                       # plant_sim.chain.SensorSettings
+    dac: {...}                          # plant_sim.chain.DacSettings
+    loop: {...}                         # scanctl.runtime.loop.LoopSettings
+    backend: {...}                      # plant_sim.sil.link.ZenohSettings
+    daemon: {...}                       # scanctl.service.settings.DaemonSettings
+
+Every section is declared once, in the module that uses it, and the whole file is checked when
+it is loaded: a bad key anywhere fails at once with its dotted name and the reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from plant_sim.chain import DacSettings, SensorSettings, parse_dac, parse_sensor
+from plant_sim.files import shipped_configs
+from plant_sim.modal import ModalModel
+from plant_sim.schema import ConfigError, check_keys, mapping, positive, read_yaml
+from plant_sim.sil.link import ZenohSettings, parse_backend
+from scanctl.feedback.laws import ControllerSettings, parse_controller
+from scanctl.runtime.loop import LoopSettings, parse_loop
+from scanctl.service.settings import DaemonSettings, parse_daemon
+
+__all__ = ["SECTIONS", "ScannerConfig", "default_configs_dir", "parse_scanner", "load_scanner"]
+
+SECTIONS = ("controller", "sensor", "dac", "loop", "backend", "daemon")
+
+
+def default_configs_dir() -> Path:
+    """The shipped ``configs/`` (the repository's, or the installed package's copy)."""
+    return shipped_configs()
+
+
+@dataclass(frozen=True)
+class ScannerConfig:
+    """A loaded, fully checked scanner config; model paths are absolute.
+
+    ``sections`` keeps the raw mapping of each optional section as written (for provenance
+    and for tools that rewrite a config); the typed fields are what the runtime uses.
+    """
+
+    name: str
+    path: Path
+    design_model_path: Path
+    plant_model_path: Path | None
+    limit_v: float
+    slew_v_per_s: float
+    controller: ControllerSettings = field(default_factory=ControllerSettings)
+    sensor: SensorSettings = field(default_factory=SensorSettings)
+    dac: DacSettings = field(default_factory=DacSettings)
+    loop: LoopSettings = field(default_factory=LoopSettings)
+    backend: ZenohSettings = field(default_factory=ZenohSettings)
+    daemon: DaemonSettings = field(default_factory=DaemonSettings)
+    sections: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def backend_kind(self) -> str | None:
+        """``backend.kind``: the backend ``scanctl run`` uses when none is given."""
+        return self.backend.kind
+
+    def design_model(self) -> ModalModel:
+        """The design model (built or taken from the model cache)."""
+        from plant_sim.cache import model_from
+
+        return model_from(self.design_model_path)
+
+
+def _model_path(raw: Any, field_: str, base: Path) -> Path:
+    if not isinstance(raw, str) or not raw:
+        raise ConfigError(field_, f"must be a file name, got {raw!r}")
+    p = Path(raw)
+    p = (p if p.is_absolute() else base / p).resolve()
+    if p.suffix not in (".yaml", ".yml", ".npz"):
+        raise ConfigError(field_, f"must be a tube config .yaml or a model .npz, got {raw!r}")
+    if not p.is_file():
+        raise ConfigError(field_, f"file not found: {p}")
+    return p
+
+
+def parse_scanner(raw: Any, path: str | Path) -> ScannerConfig:
+    """Validate a raw mapping, every section; model paths are resolved relative to ``path``'s folder."""
+    raw = mapping(raw, "")
+    check_keys(raw, "", {"scanner", "amplifier"}, set(SECTIONS))
+    base = Path(path).resolve().parent
+    sc = mapping(raw["scanner"], "scanner")
+    check_keys(sc, "scanner", {"name", "design_model"}, {"plant_model"})
+    name = sc["name"]
+    if not isinstance(name, str) or not name:
+        raise ConfigError("scanner.name", f"must be a non-empty string, got {name!r}")
+    design = _model_path(sc["design_model"], "scanner.design_model", base)
+    plant = sc.get("plant_model")
+    plant = None if plant is None else _model_path(plant, "scanner.plant_model", base)
+    amp = mapping(raw["amplifier"], "amplifier")
+    check_keys(amp, "amplifier", {"limit_v", "slew_v_per_s"}, set())
+    limit = positive(amp["limit_v"], "amplifier.limit_v")
+    slew = positive(amp["slew_v_per_s"], "amplifier.slew_v_per_s")
+    sections = {key: {} if raw.get(key) is None else dict(mapping(raw[key], key)) for key in SECTIONS}
+    _, backend = parse_backend(raw.get("backend"), base)
+    return ScannerConfig(
+        name, Path(path).resolve(), design, plant, limit, slew,
+        controller=parse_controller(raw.get("controller")),
+        sensor=parse_sensor(raw.get("sensor")),
+        dac=parse_dac(raw.get("dac")),
+        loop=parse_loop(raw.get("loop")),
+        backend=backend,
+        daemon=parse_daemon(raw.get("daemon"), base),
+        sections=sections,
+    )
+
+
+def load_scanner(path: str | Path) -> ScannerConfig:
+    """Read and validate a scanner config file."""
+    return parse_scanner(read_yaml(path, "scanner config"), path)

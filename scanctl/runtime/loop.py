@@ -1,0 +1,301 @@
+"""The fixed-period control loop (paper Fig. 3; DESIGN.md §4).
+
+One cycle every period Ts, in this order: **read** (driver) → **update** (reference from the
+table, error, PI + damping, saturation with anti-windup) → **write** (driver) → record.
+Lifecycle ``configured → armed → running → stopped | faulted``; every stop (end, cancel,
+fault, Ctrl-C) ramps the outputs to zero. All per-tick storage is allocated in :meth:`arm`;
+the garbage collector is frozen while the job runs.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+
+from drivers.base import Driver, DriverError
+from plant_sim.schema import one_of, optional, parse_section, real, setting, whole
+from scanctl.feedback.laws import AxisController, ControllerSettings
+
+__all__ = ["State", "LoopSettings", "parse_loop", "Recording", "RunOutcome", "apply_sched",
+           "restore_sched", "ControlLoop"]
+
+
+class State(StrEnum):
+    CONFIGURED = "configured"
+    ARMED = "armed"
+    RUNNING = "running"
+    STOPPED = "stopped"
+    FAULTED = "faulted"
+
+
+@dataclass(frozen=True)
+class LoopSettings:
+    """The scanner config's ``loop`` section: clock, stop ramp, overrun policy, scheduling."""
+
+    clock: str = setting("lockstep", one_of("lockstep", "realtime"),
+                         "lockstep: virtual time; realtime: the wall clock paces every tick")
+    ramp_s: float = setting(2e-3, real(0.0, 1.0), "ramp of the outputs to zero at every stop, s")
+    overrun_policy: str = setting("continue", one_of("continue", "fault"),
+                                  "what a tick later than one period does")
+    max_overruns: int = setting(100, whole(lo=0), "with policy fault: fault past this many late ticks")
+    spin_s: float = setting(200e-6, real(0.0, 0.1),
+                            "realtime: sleep until this long before a deadline, then spin, s")
+    cpu: int | None = setting(None, optional(whole(lo=0)), "pin the loop thread to this CPU when permitted")
+    fifo_priority: int | None = setting(None, optional(whole(1, 99)), "SCHED_FIFO priority when permitted")
+
+
+def parse_loop(raw: Any, field_: str = "loop") -> LoopSettings:
+    """Loop settings from a scanner config's ``loop`` section (``None``: defaults)."""
+    return parse_section(LoopSettings, raw, field_)
+
+
+@dataclass
+class Recording:
+    """Per-tick channels, preallocated for the job plus the final ramp."""
+
+    t: np.ndarray
+    w_ref: np.ndarray
+    w: np.ndarray
+    u_ff: np.ndarray
+    u_fb: np.ndarray
+    u: np.ndarray
+    lateness: np.ndarray
+    n: int = 0  # ticks recorded so far
+
+    @classmethod
+    def allocate(cls, ticks: int) -> Recording:
+        z2 = lambda: np.zeros((ticks, 2))  # noqa: E731
+        return cls(np.zeros(ticks), z2(), z2(), z2(), z2(), z2(), np.zeros(ticks))
+
+    def trimmed(self) -> dict[str, np.ndarray]:
+        n = self.n
+        return {k: getattr(self, k)[:n] for k in ("t", "w_ref", "w", "u_ff", "u_fb", "u", "lateness")}
+
+
+@dataclass
+class RunOutcome:
+    state: State
+    reason: str  # done | cancelled | interrupted | fault: ...
+    ticks: int  # ticks of the job proper (without the ramp)
+    elapsed_s: float
+    overruns: int
+    clamps: int
+    error: str | None = None
+    sched: dict = field(default_factory=dict)
+
+
+def apply_sched(s: LoopSettings) -> tuple[dict, dict]:
+    """CPU affinity and SCHED_FIFO for the calling thread when permitted.
+
+    Returns what was applied (for the metrics) and what to restore afterwards.
+    """
+    out: dict = {"cpu": None, "fifo_priority": None}
+    restore: dict = {}
+    if s.cpu is not None and hasattr(os, "sched_setaffinity"):
+        try:
+            restore["affinity"] = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {s.cpu})
+            out["cpu"] = s.cpu
+        except OSError as exc:
+            out["cpu_error"] = str(exc)
+    if s.fifo_priority is not None and hasattr(os, "sched_setscheduler"):
+        try:
+            restore["policy"] = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(s.fifo_priority))
+            out["fifo_priority"] = s.fifo_priority
+        except OSError as exc:
+            out["fifo_error"] = str(exc)
+    return out, restore
+
+
+def restore_sched(restore: dict) -> None:
+    try:
+        if "affinity" in restore:
+            os.sched_setaffinity(0, restore["affinity"])
+        if "policy" in restore:
+            os.sched_setscheduler(0, *restore["policy"])
+    except OSError:
+        pass
+
+
+class ControlLoop:
+    """Plays a feedforward table against a driver with the feedback of ``mode``.
+
+    Parameters
+    ----------
+    driver : the backend (already constructed, not yet open).
+    Ts : the period (s).
+    u_ff, w_ref : (N, 2) feedforward voltage and reference the loop plays and tracks.
+    mode : uncompensated | feedforward | feedback | 2dof (the tables passed are the ones for
+        the mode: the caller picks u_unc / u_ff / zeros and w_ref / w_des).
+    """
+
+    def __init__(self, driver: Driver, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
+                 feedback: bool, controller: ControllerSettings, settings: LoopSettings):
+        self.driver = driver
+        self.Ts = float(Ts)
+        self.u_ff = np.ascontiguousarray(u_ff, float)
+        self.w_ref = np.ascontiguousarray(w_ref, float)
+        self.feedback = feedback
+        self.controller = controller
+        self.settings = settings
+        self.state = State.CONFIGURED
+        self.cancel_event = threading.Event()
+        self.interrupted = False
+        self.rec: Recording | None = None
+
+    def arm(self) -> None:
+        if self.state is not State.CONFIGURED:
+            raise RuntimeError(f"arm() in state {self.state.value}")
+        N = self.u_ff.shape[0]
+        self.n_ramp = max(1, int(round(self.settings.ramp_s / self.Ts)))
+        self.rec = Recording.allocate(N + self.n_ramp + 1)
+        self.cx = AxisController(self.controller, self.Ts)
+        self.cy = AxisController(self.controller, self.Ts)
+        self._uff = self.u_ff.tolist()
+        self._ref = self.w_ref.tolist()
+        self.driver.prepare(N + self.n_ramp + 1)
+        self.driver.open()
+        self.state = State.ARMED
+
+    def cancel(self) -> None:
+        self.cancel_event.set()
+
+    def run(self, progress: Callable[[int, int], None] | None = None) -> RunOutcome:
+        if self.state is not State.ARMED:
+            raise RuntimeError(f"run() in state {self.state.value}")
+        sched, restore = apply_sched(self.settings)
+        # Ctrl-C becomes a stop request checked between ticks, so it can never land half way
+        # through a tick or during the ramp to zero (only possible from the main thread)
+        old_handler = None
+        if threading.current_thread() is threading.main_thread():
+            old_handler = signal.signal(signal.SIGINT, self._on_sigint)
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        self.state = State.RUNNING
+        try:
+            outcome = self._cycle(progress)
+        finally:
+            gc.enable()
+            gc.unfreeze()
+            if old_handler is not None:
+                signal.signal(signal.SIGINT, old_handler)
+            restore_sched(restore)
+        outcome.sched = sched
+        return outcome
+
+    def _on_sigint(self, signum, frame) -> None:
+        self.interrupted = True
+        self.cancel_event.set()
+
+    def _cycle(self, progress) -> RunOutcome:
+        drv, rec, Ts = self.driver, self.rec, self.Ts
+        N = len(self._uff)
+        uff, ref = self._uff, self._ref
+        cx, cy = self.cx, self.cy
+        fb = self.feedback
+        realtime = self.settings.clock == "realtime"
+        spin = self.settings.spin_s
+        fault_after = self.settings.max_overruns if self.settings.overrun_policy == "fault" else -1
+        cancel = self.cancel_event
+        # flat memoryviews: storing a Python float through them costs a third of ndarray[n, i]
+        r_t, r_late = memoryview(rec.t), memoryview(rec.lateness)
+        r_ref, r_w, r_ff, r_fb, r_u = (memoryview(a.reshape(-1))
+                                       for a in (rec.w_ref, rec.w, rec.u_ff, rec.u_fb, rec.u))
+        step_progress = max(1, N // 20)
+        sat_x = sat_y = 0.0
+        overruns = 0
+        reason, error = "done", None
+        n = 0
+        perf, sleep = time.perf_counter, time.sleep
+        t0 = perf()
+        try:
+            while n < N:
+                if realtime:
+                    deadline = t0 + n * Ts
+                    now = perf()
+                    if deadline - now > spin:
+                        sleep(deadline - now - spin)
+                    while perf() < deadline:
+                        pass
+                    late = perf() - deadline
+                    if late > Ts:
+                        overruns += 1
+                        if 0 <= fault_after < overruns:
+                            raise DriverError(f"overrun policy: {overruns} ticks later than one period")
+                    r_late[n] = late
+                # read
+                wx, wy = drv.read(n)
+                # update
+                rx, ry = ref[n]
+                fx, fy = uff[n]
+                if fb:
+                    bx = cx.update(rx - wx, sat_x)
+                    by = cy.update(ry - wy, sat_y)
+                else:
+                    bx = by = 0.0
+                ux, uy = fx + bx, fy + by
+                # write
+                sx, sy = drv.write(n, ux, uy)
+                sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
+                sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
+                # record
+                r_t[n] = n * Ts
+                k = 2 * n
+                r_ref[k], r_ref[k + 1] = rx, ry
+                r_w[k], r_w[k + 1] = wx, wy
+                r_ff[k], r_ff[k + 1] = fx, fy
+                r_fb[k], r_fb[k + 1] = bx, by
+                r_u[k], r_u[k + 1] = sx, sy
+                n += 1
+                rec.n = n
+                if cancel.is_set():
+                    reason = "interrupted" if self.interrupted else "cancelled"
+                    break
+                if progress is not None and n % step_progress == 0:
+                    progress(n, N)
+        except KeyboardInterrupt:
+            reason = "interrupted"
+        except DriverError as exc:
+            reason, error = "fault", str(exc)
+        elapsed = perf() - t0
+        ticks = n
+        self._ramp_down(n, error is not None)
+        self.state = State.FAULTED if error else State.STOPPED
+        return RunOutcome(self.state, reason, ticks, elapsed, overruns, self.driver.clamps, error)
+
+    def _ramp_down(self, n: int, faulted: bool) -> None:
+        """Ramp the last command linearly to zero over ``ramp_s``, still one tick per period."""
+        drv, rec = self.driver, self.rec
+        ux0, uy0 = drv.last_command
+        try:
+            if not faulted:
+                for k in range(1, self.n_ramp + 1):
+                    a = 1.0 - k / self.n_ramp
+                    wx, wy = drv.read(n)
+                    sx, sy = drv.write(n, a * ux0, a * uy0)
+                    rec.t[n] = n * self.Ts
+                    rec.w[n] = wx, wy
+                    rec.u[n] = sx, sy
+                    n += 1
+                    rec.n = n
+            else:
+                drv.write(n, 0.0, 0.0)
+        except DriverError:
+            pass  # the backend is gone: its own watchdog drives the tube to zero
+        finally:
+            try:
+                drv.close()
+            except DriverError:
+                pass
+

@@ -1,0 +1,55 @@
+"""The scanner config's ``daemon`` section: where the job service listens and keeps results.
+
+::
+
+    daemon:
+      listen: [tcp/127.0.0.1:7447]   # Zenoh endpoints the daemon listens on
+      results_dir: results           # relative to the scanner file
+      queue_size: 16                 # queued jobs at most; one more is an error reply
+      state_hz: 20                   # decimated live telemetry on scanctl/<s>/state (0: none)
+      rrd: true                      # a Rerun recording with every job's results
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from plant_sim.schema import ConfigError, flag, parse_section, real, setting, whole
+
+__all__ = ["DEFAULT_ENDPOINT", "DaemonSettings", "parse_daemon"]
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def _endpoints(value: Any, field: str) -> tuple[str, ...]:
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, list | tuple) or not all(isinstance(e, str) and "/" in e for e in value):
+        raise ConfigError(field, f"must be zenoh endpoints like {DEFAULT_ENDPOINT}, got {value!r}")
+    return tuple(value)
+
+
+def _folder(value: Any, field: str) -> Path:
+    if not isinstance(value, str | Path) or not str(value):
+        raise ConfigError(field, f"must be a folder name, got {value!r}")
+    return Path(value)
+
+
+@dataclass(frozen=True)
+class DaemonSettings:
+    """The ``daemon`` section (``results_dir`` resolved against the scanner file's folder)."""
+
+    listen: tuple[str, ...] = setting((DEFAULT_ENDPOINT,), _endpoints, "Zenoh endpoints to listen on")
+    results_dir: Path = setting(Path("results"), _folder, "results folder, relative to the scanner file")
+    queue_size: int = setting(16, whole(1, 10000), "queued jobs at most")
+    state_hz: float = setting(20.0, real(0.0, 1000.0), "rate of the live state on scanctl/<s>/state")
+    rrd: bool = setting(True, flag, "save a Rerun recording with every job's results")
+
+
+def parse_daemon(raw: Any, base: Path) -> DaemonSettings:
+    """The ``daemon`` section; a relative ``results_dir`` is taken from ``base``."""
+    d = parse_section(DaemonSettings, raw, "daemon")
+    rd = d.results_dir if d.results_dir.is_absolute() else base / d.results_dir
+    return replace(d, results_dir=rd.resolve())
