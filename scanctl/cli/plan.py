@@ -70,6 +70,7 @@ def print_summary(s: dict[str, Any]) -> None:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
+    args.job = args.job or str(default_configs_dir() / "jobs" / "paper-raster.yaml")
     job = load_job(args.job)
     scanner = load_scanner(args.scanner)
     model = scanner.design_model()
@@ -90,7 +91,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 def add_plan_command(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plan", help="plan the feedforward table of a raster job (paper §3)")
-    p.add_argument("job", help="scan job YAML (or JSON)")
+    p.add_argument("job", nargs="?", default=None,
+                   help="scan job YAML or JSON (default: the shipped configs/jobs/paper-raster.yaml)")
     p.add_argument("--scanner", default=str(default_scanner()),
                    help="scanner config YAML (default: configs/scanner-sil.yaml)")
     p.add_argument("-o", "--output", help="table .npz to write (default: ./JOB.npz)")

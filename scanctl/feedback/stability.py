@@ -63,6 +63,8 @@ def closed_loop_matrix(model: ModalModel, s: ControllerSettings, Ts: float) -> n
 
 
 def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck:
+    """The discrete closed loop of both axes on ``model`` (ZOH, one-sample delay, controller
+    ``s`` at period ``Ts``): its spectral radius and the damping it gives the first mode."""
     A = closed_loop_matrix(model, s, Ts)
     if s.ki == 0.0:  # an unused integrator is a pole at 1 outside the loop: leave it out
         n2, nc = 2 * model.n_modes, (A.shape[0] - 2 * model.n_modes) // 2

@@ -134,9 +134,11 @@ class ControlLoop:
     ----------
     driver : the backend (already constructed, not yet open).
     Ts : the period (s).
-    u_ff, w_ref : (N, 2) feedforward voltage and reference the loop plays and tracks.
-    mode : uncompensated | feedforward | feedback | 2dof (the tables passed are the ones for
-        the mode: the caller picks u_unc / u_ff / zeros and w_ref / w_des).
+    u_ff, w_ref : (N, 2) feedforward voltage and reference the loop plays and tracks (the
+        caller picks them for the mode: u_unc / u_ff / zeros and w_ref / w_des).
+    feedback : close the PI + damping loops (``feedback`` and ``2dof`` modes).
+    controller : the controller of each axis.
+    settings : clock, stop ramp, overrun policy, scheduling.
     """
 
     def __init__(self, driver: Driver, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,

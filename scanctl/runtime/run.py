@@ -81,6 +81,7 @@ def mode_tables(table, mode: str) -> tuple[np.ndarray, np.ndarray, bool]:
 
 
 def sim_driver(s: RunSetup, Ts: float) -> SimDriver:
+    """Driver factory of the ``sim`` backend: the scanner's plant model, in process."""
     if s.scanner.plant_model_path is None:
         raise ConfigError("scanner.plant_model", "the sim backend needs a plant model")
     plant = model_from(s.scanner.plant_model_path)

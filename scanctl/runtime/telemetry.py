@@ -72,7 +72,10 @@ class RerunTelemetry:
     ----------
     rrd : path of the recording to save, or None.
     viewer : None, ``"spawn"`` (start a viewer) or a gRPC URL of a running viewer.
-    period_s : how often the background thread sends a batch.
+    period_s : how often the background thread sends a batch (s).
+    design, plant : the design and plant models, whose FRFs go into the recording (optional).
+    live : stream batches while the loop runs (default: only when a viewer is given; a file
+        alone is written after the loop, so it costs the loop nothing).
     """
 
     def __init__(self, rrd: str | Path | None = None, viewer: str | None = None,

@@ -1,0 +1,254 @@
+"""The house keeps its plan: one-way imports, a public API with honest docstrings, an installable
+package, and the public contracts (``--json`` keys) unchanged."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import inspect
+import json
+import os
+import re
+import subprocess
+import sys
+import venv
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+PACKAGES = ("plant_sim", "drivers", "scanctl")
+# what each package may import from the project: the stack plant_sim <- drivers <- scanctl
+ALLOWED = {"plant_sim": {"plant_sim"}, "drivers": {"plant_sim", "drivers"},
+           "scanctl": {"plant_sim", "drivers", "scanctl"}}
+
+
+def modules() -> list[tuple[str, Path]]:
+    out = []
+    for pkg in PACKAGES:
+        for path in sorted((REPO / pkg).rglob("*.py")):
+            rel = path.relative_to(REPO).with_suffix("")
+            name = ".".join(rel.parts).removesuffix(".__init__")
+            out.append((name, path))
+    return out
+
+
+def imported(tree: ast.AST, module: str, is_pkg: bool) -> list[tuple[int, str]]:
+    """Every module an ``import`` names (relative ones resolved), with its line."""
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module.split(".") if is_pkg else module.split(".")[:-1]
+                base = base[: len(base) - node.level + 1]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module or ""
+            found.append((node.lineno, name))
+    return found
+
+
+def test_imports_run_one_way():
+    bad = []
+    for name, path in modules():
+        top = name.split(".")[0]
+        tree = ast.parse(path.read_text())
+        for line, target in imported(tree, name, path.name == "__init__.py"):
+            root = target.split(".")[0]
+            if root in PACKAGES and root not in ALLOWED[top]:
+                bad.append(f"{path.relative_to(REPO)}:{line} imports {target}")
+    assert not bad, "imports against the stack plant_sim <- drivers <- scanctl:\n" + "\n".join(bad)
+
+
+def test_the_import_checker_sees_a_violation():
+    tree = ast.parse("from scanctl.runtime.loop import ControlLoop\nfrom ..modal import ModalModel\n")
+    names = [t for _, t in imported(tree, "plant_sim.sil.server", False)]
+    assert names == ["scanctl.runtime.loop", "plant_sim.modal"]
+
+
+def test_every_module_declares_its_public_names():
+    missing, dangling = [], []
+    for name, path in modules():
+        if path.name == "__main__.py":
+            continue
+        mod = importlib.import_module(name)
+        if not hasattr(mod, "__all__"):
+            missing.append(name)
+            continue
+        dangling += [f"{name}.{n}" for n in mod.__all__ if not hasattr(mod, n)]
+    assert not missing, f"modules without __all__: {missing}"
+    assert not dangling, f"names in __all__ that do not exist: {dangling}"
+
+
+def test_import_scanctl_stays_light():
+    code = ("import sys, scanctl, plant_sim, drivers; "
+            "heavy = [m for m in ('zenoh', 'rerun', 'skfem', 'scipy') if m in sys.modules]; "
+            "print(heavy); scanctl.load_job; print(set(dir(scanctl)) >= set(scanctl.__all__) - {'__version__'})")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.split() == ["[]", "True"], r.stdout
+    with pytest.raises(AttributeError, match="no attribute 'nonsense'"):
+        import scanctl
+
+        scanctl.nonsense  # noqa: B018
+
+
+_SECTION = re.compile(r"^\s*Parameters\s*\n\s*-{3,}\s*\n(?P<body>.*?)(?:\n\s*\n\s*\w[\w ]*\n\s*-{3,}|\Z)",
+                      re.S | re.M)
+_PARAM = re.compile(r"^(?P<indent>\s*)(?P<names>\*{0,2}[A-Za-z_][\w, *]*?)\s*:", re.M)
+
+
+def documented_parameters(doc: str) -> list[str] | None:
+    """The names a numpydoc ``Parameters`` section documents (``None``: no such section)."""
+    m = _SECTION.search(doc)
+    if m is None:
+        return None
+    body = m.group("body")
+    indents = [len(p.group("indent")) for p in _PARAM.finditer(body)]
+    if not indents:
+        return []
+    base = min(indents)
+    names = []
+    for p in _PARAM.finditer(body):
+        if len(p.group("indent")) == base:
+            names += [n.strip().lstrip("*") for n in p.group("names").split(",")]
+    return names
+
+
+def public_callables():
+    for name, path in modules():
+        if path.name == "__main__.py":
+            continue
+        mod = importlib.import_module(name)
+        for attr in getattr(mod, "__all__", ()):
+            obj = getattr(mod, attr)
+            if getattr(obj, "__module__", None) != name:
+                continue  # documented where it is defined
+            if inspect.isclass(obj):
+                yield f"{name}.{attr}", obj, obj.__init__ if "__init__" in vars(obj) else None
+                for meth_name, meth in vars(obj).items():
+                    if inspect.isfunction(meth) and not meth_name.startswith("_"):
+                        yield f"{name}.{attr}.{meth_name}", meth, meth
+            elif inspect.isfunction(obj):
+                yield f"{name}.{attr}", obj, obj
+
+
+def test_docstring_parameters_match_signatures():
+    wrong = []
+    for qual, obj, func in public_callables():
+        doc = inspect.getdoc(obj) or ""
+        names = documented_parameters(doc)
+        if names is None or func is None:
+            continue
+        params = [p for p in inspect.signature(func).parameters.values()
+                  if p.name not in ("self", "cls") and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+        if set(names) != {p.name for p in params}:
+            wrong.append(f"{qual}: documents {sorted(names)}, takes {sorted(p.name for p in params)}")
+    assert not wrong, "docstrings that do not match their signatures:\n" + "\n".join(wrong)
+
+
+def test_the_docstring_checker_catches_a_stale_parameter():
+    doc = """Do it.
+
+    Parameters
+    ----------
+    driver : the backend.
+    mode : uncompensated | feedforward
+        (a parameter the function no longer takes)
+
+    Returns
+    -------
+    x : float
+    """
+    assert documented_parameters(doc) == ["driver", "mode"]
+
+
+def test_the_public_api_has_docstrings():
+    import scanctl
+
+    undocumented = [n for n in scanctl.__all__ if n != "__version__"
+                    and callable(getattr(scanctl, n)) and not inspect.getdoc(getattr(scanctl, n))]
+    assert not undocumented, undocumented
+
+
+# ----- public contracts: the README tour's --json keys (extend freely, never drop one) ---------
+
+TOUR_KEYS = {
+    "model build": {"axis", "b", "build_s", "c", "cached", "config_hash", "coupling_db", "dofs", "f_hz",
+                    "model_path", "static_gain_m_per_v", "static_gain_modal_m_per_v", "zeta"},
+    "model frf": {"f_hz", "model", "x_to_x", "x_to_y"},
+    "plan": {"active_samples", "approach_s", "duration_s", "job_hash", "limits", "lines", "model_hash",
+             "peak_ratio", "plan_s", "planner", "rate_hz", "samples", "slew_peak_v_per_s", "table_path",
+             "transition_s", "transition_s_requested", "u_peak_v", "u_unc_peak_v", "warnings"},
+    "run": {"clamps", "clock", "elapsed_s", "error", "final_command_v", "job_hash", "lateness_us",
+            "loop_check", "max_error_m", "mode", "overruns", "plan_s", "rate_hz", "reason", "result_path",
+            "rms_error_m", "sched", "state", "ticks", "ticks_per_s", "ticks_planned", "u_fb_rms_v",
+            "u_ff_rms_v", "u_peak_v"},
+    "tune": {"controller", "ki_g0_rad_s", "kp_g0", "rate_hz", "s_band_mean", "s_low_mean", "s_max",
+             "spectral_radius"},
+}
+
+
+def scanctl_json(*args: str, cwd: Path, python: str = sys.executable) -> dict:
+    r = subprocess.run([python, "-m", "scanctl.cli", *args, "--json"], cwd=cwd, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout)
+
+
+def test_the_tour_keeps_its_json_keys(tmp_path, model_cache):
+    c = REPO / "configs"
+    got = {
+        "model build": scanctl_json("model", "build", str(c / "tube-nominal.yaml"), "-q", cwd=tmp_path),
+        "model frf": scanctl_json("model", "frf", str(c / "tube-test.yaml"), cwd=tmp_path),
+        "plan": scanctl_json("plan", str(c / "jobs" / "paper-raster.yaml"), "-o", str(tmp_path / "t.npz"),
+                             cwd=tmp_path),
+        "run": scanctl_json("run", "--backend", "sim", "-q", "--results", str(tmp_path / "r"), cwd=tmp_path),
+        "tune": scanctl_json("tune", cwd=tmp_path),
+    }
+    for cmd, keys in TOUR_KEYS.items():
+        assert keys <= set(got[cmd]), f"scanctl {cmd} --json lost {sorted(keys - set(got[cmd]))}"
+
+
+# ----- an installed wheel works from anywhere --------------------------------------------------
+
+@pytest.mark.slow
+def test_a_built_wheel_installs_and_runs_from_any_folder(tmp_path, model_cache):
+    """``pip install`` of the wheel (not editable) into a fresh venv, then ``scanctl plan`` and
+    ``scanctl run --backend sim`` on the shipped defaults from an empty folder.
+
+    The fresh venv sees the dependencies of the test venv through a ``.pth`` line (no download),
+    but not its editable scanctl: a ``.pth`` path line adds a folder to ``sys.path`` without
+    running the ``.pth`` files in it, so the editable finder never loads.
+    """
+    wheels = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps",
+                    "-w", str(wheels), str(REPO)], check=True, capture_output=True, timeout=300)
+    (wheel,) = wheels.glob("scanctl-*.whl")
+    env_dir = tmp_path / "venv"
+    venv.EnvBuilder(with_pip=True).create(env_dir)
+    py = str(env_dir / "bin" / "python")
+    site = subprocess.run([py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                          capture_output=True, text=True, check=True).stdout.strip()
+    deps = [p for p in sys.path if p.endswith("site-packages")]
+    Path(site, "test-deps.pth").write_text("\n".join(deps) + "\n")
+    subprocess.run([py, "-m", "pip", "install", "-q", "--no-deps", "--no-index", str(wheel)], check=True,
+                   capture_output=True, timeout=300)
+    work = tmp_path / "elsewhere"
+    work.mkdir()
+    env = {**os.environ, "PYTHONPATH": ""}
+    where = subprocess.run([py, "-c", "import scanctl, plant_sim.files as f; "
+                            "print(scanctl.__file__); print(f.shipped_configs())"],
+                           cwd=work, capture_output=True, text=True, check=True, env=env).stdout.split()
+    assert where[0].startswith(str(env_dir)) and where[1].startswith(str(env_dir)), where
+    scanctl_bin = str(env_dir / "bin" / "scanctl")
+    r = subprocess.run([scanctl_bin, "plan", "--json"], cwd=work, capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads(r.stdout)["lines"] == 16 and (work / "paper-raster.npz").is_file()
+    r = subprocess.run([scanctl_bin, "run", "--backend", "sim", "--json", "-q"], cwd=work,
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    m = json.loads(r.stdout)
+    assert m["reason"] == "done" and (work / m["result_path"] / "run.npz").is_file()
