@@ -225,6 +225,15 @@ def flag(value: Any, field: str) -> bool:
     return value
 
 
+def path_name(what: str) -> Parse:
+    """Parser of a non-empty file or folder name (``what`` says which, in the error)."""
+    def parse(value: Any, field: str) -> Path:
+        if not isinstance(value, str | Path) or not str(value):
+            raise ConfigError(field, f"must be a {what} name, got {value!r}")
+        return Path(value)
+    return parse
+
+
 def optional(parse: Parse) -> Parse:
     """Parser that lets ``null`` through and checks anything else with ``parse``."""
     return lambda v, f: None if v is None else parse(v, f)

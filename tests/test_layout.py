@@ -85,7 +85,8 @@ def test_every_module_declares_its_public_names():
 def test_import_scanctl_stays_light():
     code = ("import sys, scanctl, plant_sim, drivers; "
             "heavy = [m for m in ('zenoh', 'rerun', 'skfem', 'scipy') if m in sys.modules]; "
-            "print(heavy); scanctl.load_job; print(set(dir(scanctl)) >= set(scanctl.__all__) - {'__version__'})")
+            "print(heavy); scanctl.load_job; "
+            "print(set(dir(scanctl)) >= set(scanctl.__all__) - {'__version__'})")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.split() == ["[]", "True"], r.stdout
     with pytest.raises(AttributeError, match="no attribute 'nonsense'"):

@@ -206,3 +206,36 @@ def test_cpu_affinity_is_applied_when_permitted(nominal_model):
         assert os.sched_getaffinity(0) == before  # and given back afterwards
     finally:
         os.sched_setaffinity(0, before)
+
+
+class Misreported(SimDriver):
+    """A backend whose channels disagree with the scanner: another range or amplifier gain."""
+
+    writes = 0
+
+    def __init__(self, *a, limit_scale: float = 1.0, gain_scale: float = 1.0, **k):
+        super().__init__(*a, **k)
+        from drivers.base import Channel, ChannelInfo
+
+        o = self.info.outputs[0]
+        ch = lambda n: Channel(n, "V", o.limit * limit_scale, o.calibration * gain_scale)  # noqa: E731
+        self.info = ChannelInfo((ch("u_x"), ch("u_y")), self.info.inputs)
+
+    def _write(self, tick, ux, uy):
+        Misreported.writes += 1
+        super()._write(tick, ux, uy)
+
+
+@pytest.mark.parametrize("scales, field", [((2.0, 1.0), "amplifier.limit_v"), ((1.0, 3.0), "dac.amp_gain")])
+def test_a_driver_that_disagrees_with_the_scanner_is_refused_before_any_write(scales, field):
+    sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
+    s = setup(with_mode(JOB, "feedforward"), sc)
+    factory = lambda s, Ts: Misreported(s.design, Ts, sc.limit_v, s.sensor, s.dac,  # noqa: E731
+                                        limit_scale=scales[0], gain_scale=scales[1])
+    Misreported.writes = 0
+    with pytest.raises(ConfigError) as err:
+        run_job(s, factory)
+    assert err.value.field == field and Misreported.writes == 0
+    # the same driver with honest channels runs
+    honest = lambda s, Ts: Misreported(s.design, Ts, sc.limit_v, s.sensor, s.dac)  # noqa: E731
+    assert run_job(s, honest)["reason"] == "done" and Misreported.writes > 0

@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from plant_sim.schema import ConfigError, one_of, optional, parse_section, real, setting, whole
+from plant_sim.schema import ConfigError, one_of, optional, parse_section, path_name, real, setting, whole
 
 from .wire import plant_keys
 
@@ -44,10 +44,7 @@ def _plant_name(value: Any, field: str) -> str:
     return value
 
 
-def _file_name(value: Any, field: str) -> str:
-    if not isinstance(value, str | Path) or not str(value):
-        raise ConfigError(field, f"must be a json5 file name, got {value!r}")
-    return str(value)
+_json5_file = path_name("json5 file")
 
 
 @dataclass(frozen=True)
@@ -61,7 +58,7 @@ class ZenohSettings:
     name: str = setting("tube0", _plant_name, "the plant: keys scanctl/plant/<name>/...")
     endpoint: str | None = setting(None, optional(parse_endpoint),
                                    "a standing plant's endpoint; null: start one (embedded)")
-    zenoh_config: Path | None = setting(None, optional(_file_name),
+    zenoh_config: Path | None = setting(None, optional(_json5_file),
                                         "Zenoh json5 file (TLS, user/password, ACL), relative to the scanner")
     reply_timeout_s: float = setting(0.5, real(1e-3, 60.0), "lockstep: no measurement this long -> timeout")
     connect_timeout_s: float = setting(10.0, real(0.1, 600.0), "wait this long for the plant to answer")
@@ -86,7 +83,7 @@ def parse_backend(raw: Any, base: Path | None = None, field: str = "backend"
 
 def zenoh_config_path(value: Any, field: str, base: Path | None = None) -> Path:
     """An existing Zenoh json5 file, relative to ``base`` when not absolute."""
-    p = Path(_file_name(value, field))
+    p = _json5_file(value, field)
     if not p.is_absolute() and base is not None:
         p = base / p
     if not p.is_file():

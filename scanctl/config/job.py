@@ -31,13 +31,16 @@ from typing import Any
 from plant_sim.schema import (
     ConfigError,
     check_keys,
-    choice,
-    integer,
+    flag,
     mapping,
-    number,
-    positive,
+    one_of,
+    optional,
+    parse_section,
     read_yaml,
+    real,
+    setting,
     vector,
+    whole,
 )
 
 __all__ = ["MODES", "STEPS", "MAX_SAMPLES", "Scan", "Control", "Planner", "Job", "parse_job",
@@ -49,34 +52,66 @@ STEPS = ("gevrey", "polynomial")
 MAX_SAMPLES = 50_000_000
 
 
+def _pair(positive_only: bool):
+    def parse(value: Any, field_: str) -> tuple[float, float]:
+        v = vector(value, field_, 2)
+        if positive_only:
+            for i, r in enumerate(v):
+                if not r > 0:
+                    raise ConfigError(f"{field_}[{i}]", f"must be > 0, got {r:g}")
+        return v
+    return parse
+
+
+def _damped(value: Any, field_: str) -> bool | str:
+    if not (isinstance(value, bool) or value == "auto"):
+        raise ConfigError(field_, f"must be true, false or auto, got {value!r}")
+    return value
+
+
+_POSITIVE = real(lo=0.0, lo_open=True)
+
+
 @dataclass(frozen=True)
 class Scan:
-    range: tuple[float, float]
-    lines: int
-    fast_axis_hz: float
-    transition_s: float
-    center: tuple[float, float] = (0.0, 0.0)
-    approach_s: float | None = None
+    """The job's ``scan`` section: the raster (SI units)."""
+
+    range: tuple[float, float] = setting(parse=_pair(True), doc="full range x (slow) and y (fast), m")
+    lines: int = setting(parse=whole(lo=2), doc="number of x positions")
+    fast_axis_hz: float = setting(parse=_POSITIVE, doc="triangle frequency of y, Hz")
+    transition_s: float = setting(parse=_POSITIVE, doc="each x step / y velocity reversal, s")
+    center: tuple[float, float] = setting((0.0, 0.0), _pair(False), "centre of the raster, m")
+    approach_s: float | None = setting(None, optional(_POSITIVE), "move from rest to the start and back, s")
 
     @property
     def line_s(self) -> float:
         """Duration of one line, ``1/(2 f)``."""
         return 0.5 / self.fast_axis_hz
 
+    def check(self, field_: str) -> None:
+        if self.transition_s >= self.line_s:
+            raise ConfigError(f"{field_}.transition_s",
+                              f"{self.transition_s:g} s is not shorter than a line (1/(2·fast_axis_hz) = "
+                              f"{self.line_s:g} s): no constant-velocity section left")
+
 
 @dataclass(frozen=True)
 class Control:
-    mode: str
-    rate_hz: float
+    """The job's ``control`` section: which of the paper's four cases, at which rate."""
+
+    mode: str = setting(parse=one_of(*MODES), doc="uncompensated | feedforward | feedback | 2dof")
+    rate_hz: float = setting(parse=_POSITIVE, doc="control rate, Hz")
 
 
 @dataclass(frozen=True)
 class Planner:
-    modes: int = 3
-    sigma: float = 1.0
-    step: str = "gevrey"
-    damped: bool | str = "auto"
-    residual: bool = True
+    """The job's optional ``planner`` section."""
+
+    modes: int = setting(3, whole(1, 20), "subsystem order m per axis (eq. 11)")
+    sigma: float = setting(1.0, real(0.0, 10.0, lo_open=True), "Gevrey exponent of eq. (14)")
+    step: str = setting("gevrey", one_of(*STEPS), "gevrey | polynomial")
+    damped: bool | str = setting("auto", _damped, "auto | true | false: plan with the modal damping")
+    residual: bool = setting(True, flag, "quasi-static correction for the truncated modes")
 
 
 @dataclass(frozen=True)
@@ -103,60 +138,6 @@ class Job:
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def _boolean(value: Any, field_: str) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(field_, f"must be true or false, got {type(value).__name__} {value!r}")
-    return value
-
-
-def _scan(raw: Any) -> Scan:
-    f = "scan"
-    raw = mapping(raw, f)
-    check_keys(raw, f, {"range", "lines", "fast_axis_hz", "transition_s"}, {"center", "approach_s"})
-    rng = vector(raw["range"], "scan.range", 2)
-    for i, r in enumerate(rng):
-        if not r > 0:
-            raise ConfigError(f"scan.range[{i}]", f"must be > 0, got {r:g}")
-    center = vector(raw.get("center", [0.0, 0.0]), "scan.center", 2)
-    lines = integer(raw["lines"], "scan.lines", lo=2)
-    f_hz = positive(raw["fast_axis_hz"], "scan.fast_axis_hz")
-    trans = positive(raw["transition_s"], "scan.transition_s")
-    line_s = 0.5 / f_hz
-    if trans >= line_s:
-        raise ConfigError("scan.transition_s", f"{trans:g} s is not shorter than a line "
-                          f"(1/(2·fast_axis_hz) = {line_s:g} s): no constant-velocity section left")
-    approach = raw.get("approach_s")
-    if approach is not None:
-        approach = positive(approach, "scan.approach_s")
-    return Scan(rng, lines, f_hz, trans, center, approach)
-
-
-def _control(raw: Any) -> Control:
-    f = "control"
-    raw = mapping(raw, f)
-    check_keys(raw, f, {"mode", "rate_hz"}, set())
-    return Control(choice(raw["mode"], "control.mode", MODES), positive(raw["rate_hz"], "control.rate_hz"))
-
-
-def _planner(raw: Any) -> Planner:
-    if raw is None:
-        return Planner()
-    f = "planner"
-    raw = mapping(raw, f)
-    check_keys(raw, f, set(), {"modes", "sigma", "step", "damped", "residual"})
-    d = Planner()
-    damped = raw.get("damped", d.damped)
-    if not (isinstance(damped, bool) or damped == "auto"):
-        raise ConfigError("planner.damped", f"must be true, false or auto, got {damped!r}")
-    return Planner(
-        modes=integer(raw.get("modes", d.modes), "planner.modes", lo=1, hi=20),
-        sigma=number(raw.get("sigma", d.sigma), "planner.sigma", lo=0.0, hi=10.0, lo_open=True),
-        step=choice(raw.get("step", d.step), "planner.step", STEPS),
-        damped=damped,
-        residual=_boolean(raw.get("residual", d.residual), "planner.residual"),
-    )
-
-
 def parse_job(raw: Any) -> Job:
     """Validate a raw mapping (from YAML or a JSON message) into a :class:`Job`.
 
@@ -169,9 +150,9 @@ def parse_job(raw: Any) -> Job:
     """
     raw = mapping(raw, "job")
     check_keys(raw, "", {"scan", "control"}, {"planner"})
-    scan = _scan(raw["scan"])
-    control = _control(raw["control"])
-    planner = _planner(raw.get("planner"))
+    scan = parse_section(Scan, raw["scan"], "scan")
+    control = parse_section(Control, raw["control"], "control")
+    planner = parse_section(Planner, raw.get("planner"), "planner")
     samples_per_line = scan.line_s * control.rate_hz
     if samples_per_line < 4:
         raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives {samples_per_line:.2g} "

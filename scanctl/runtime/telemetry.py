@@ -10,6 +10,7 @@ nothing. Units in the viewer are for people: positions in µm, errors in nm, vol
 
 from __future__ import annotations
 
+import logging
 import threading
 from pathlib import Path
 
@@ -18,6 +19,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from plant_sim.modal import ModalModel
+
+log = logging.getLogger(__name__)
 
 __all__ = ["TIMELINE", "SERIES", "spawn_viewer", "blueprint", "RerunTelemetry"]
 
@@ -151,9 +154,7 @@ class RerunTelemetry:
             self.log_raster()
             self.rec.flush(timeout_sec=10.0)
         except Exception as exc:  # noqa: BLE001 - results are saved whatever the viewer does
-            import sys
-
-            print(f"warning: telemetry not delivered: {exc}", file=sys.stderr)
+            log.warning("warning: telemetry not delivered: %s", exc)
 
     def log_raster(self) -> None:
         rec = self.loop.rec

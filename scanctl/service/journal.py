@@ -14,12 +14,14 @@ from __future__ import annotations
 
 import collections
 import json
+import logging
 import os
-import sys
 import threading
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+log = logging.getLogger(__name__)
 
 __all__ = ["TERMINAL", "Journal"]
 
@@ -27,7 +29,7 @@ TERMINAL = ("done", "failed", "cancelled")
 
 
 def _report(msg: str) -> None:
-    print(f"journal: {msg}", file=sys.stderr, flush=True)
+    log.error("journal: %s", msg)
 
 
 _ENCODE = json.JSONEncoder(sort_keys=True).encode  # as json.dumps(entry, sort_keys=True)

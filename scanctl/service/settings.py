@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from plant_sim.schema import ConfigError, flag, parse_section, real, setting, whole
+from plant_sim.schema import ConfigError, flag, parse_section, path_name, real, setting, whole
 
 __all__ = ["DEFAULT_ENDPOINT", "DaemonSettings", "parse_daemon"]
 
@@ -31,18 +31,13 @@ def _endpoints(value: Any, field: str) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _folder(value: Any, field: str) -> Path:
-    if not isinstance(value, str | Path) or not str(value):
-        raise ConfigError(field, f"must be a folder name, got {value!r}")
-    return Path(value)
-
-
 @dataclass(frozen=True)
 class DaemonSettings:
     """The ``daemon`` section (``results_dir`` resolved against the scanner file's folder)."""
 
     listen: tuple[str, ...] = setting((DEFAULT_ENDPOINT,), _endpoints, "Zenoh endpoints to listen on")
-    results_dir: Path = setting(Path("results"), _folder, "results folder, relative to the scanner file")
+    results_dir: Path = setting(Path("results"), path_name("folder"),
+                                "results folder, relative to the scanner file")
     queue_size: int = setting(16, whole(1, 10000), "queued jobs at most")
     state_hz: float = setting(20.0, real(0.0, 1000.0), "rate of the live state on scanctl/<s>/state")
     rrd: bool = setting(True, flag, "save a Rerun recording with every job's results")
