@@ -17,7 +17,7 @@ log = logging.getLogger(__name__)
 __all__ = ["MODEL_FORMAT", "cache_dir", "config_hash", "build_cached", "model_from"]
 
 # Bump when the FE code changes what a config produces, so old cache entries are not reused.
-MODEL_FORMAT = "fe-1"
+MODEL_FORMAT = "fe-2"  # fe-2: the residual static compliance d_static
 
 
 def cache_dir() -> Path:

@@ -61,7 +61,9 @@ class ModalPlant:
     State and input share one vector ``xu = [s; u]``; one product with
     ``M = [[A, B], [C A, C B]]`` gives the next state and the next output together, written
     into the other of two buffers (so input and output never alias), which then becomes the
-    current one.
+    current one. A model with residual static compliance ``D`` carries the held input in its
+    state, ``s = [x; v; u_held]``, so ``w = C s`` includes ``D u_held`` and ``(A, B, C)``
+    stay the whole plant for the loop check.
     """
 
     def __init__(self, model: ModalModel, Ts: float):
@@ -74,10 +76,14 @@ class ModalPlant:
         A[n + idx, idx], A[n + idx, n + idx] = d.Ad[:, 1, 0], d.Ad[:, 1, 1]
         B = np.vstack([d.Bd[:, [0]] * d.b, d.Bd[:, [1]] * d.b])  # (2n, 2)
         C = np.hstack([d.c, np.zeros((2, n))])
+        if np.any(d.d != 0):  # the held input as two more states, seen through D
+            A = np.block([[A, np.zeros((2 * n, 2))], [np.zeros((2, 2 * n + 2))]])
+            B = np.vstack([B, np.eye(2)])
+            C = np.hstack([C, d.d])
         self.A, self.B, self.C = A, B, C
         self.M = np.block([[A, B], [C @ A, C @ B]])
-        self.n2 = 2 * n
-        self._buf = (np.zeros(2 * n + 2), np.zeros(2 * n + 2))
+        self.n2 = A.shape[0]
+        self._buf = (np.zeros(self.n2 + 2), np.zeros(self.n2 + 2))
         self._mv = tuple(memoryview(b) for b in self._buf)
         self.reset()
 

@@ -28,7 +28,7 @@ def coupling_db(gain: np.ndarray) -> float:
 
 
 def model_summary(model: ModalModel, path: Path, cached: bool) -> dict[str, Any]:
-    g_fe, g_mod = model.static_gain_fe, model.static_gain()
+    g_fe, g_mod = model.static_gain_fe, model.modal_static_gain()
     return {
         "f_hz": model.f_hz.tolist(),
         "axis": list(model.axis),

@@ -1,7 +1,13 @@
 """The modal model of eq. (10)–(11): what every other part of the project reads.
 
-``x_k'' + 2 zeta_k omega_k x_k' + omega_k^2 x_k = b_k^T u``, ``w = C x``, with M-normalised
-modes, inputs ``u = (u_x, u_y)`` in V and outputs ``w = (w_x, w_y)`` in m.
+``x_k'' + 2 zeta_k omega_k x_k' + omega_k^2 x_k = b_k^T u``, ``w = C x + D u``, with
+M-normalised modes, inputs ``u = (u_x, u_y)`` in V and outputs ``w = (w_x, w_y)`` in m.
+
+``D`` (``d_static``) is the residual static compliance of the modes the truncation dropped (the
+static correction, or mode-acceleration method: Craig & Kurdila, *Fundamentals of Structural
+Dynamics*, 2006, §14.4; Dickens, Nakagawa & Wittbrodt, Comput. Struct. 62:985, 1997):
+``D = G_FE - sum_k c_k b_k^T / omega_k^2``, so the model's static gain is the full FE's.
+The dropped modes lie far above every frequency the loop drives, so they answer quasi-statically.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ class ModalModel:
     axis: tuple[str, ...]  # (n,) which input excites each mode: x, y, xy or -
     static_gain_fe: np.ndarray = field(default_factory=lambda: np.full((2, 2), np.nan))
     meta: dict[str, Any] = field(default_factory=dict)
+    d_static: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))  # residual compliance, m/V
 
     def __post_init__(self) -> None:
         validate_arrays(self, "model")
@@ -43,20 +50,33 @@ class ModalModel:
     def f_hz(self) -> np.ndarray:
         return self.omega_rad_s / (2 * np.pi)
 
-    def static_gain(self) -> np.ndarray:
-        """(2, 2) static gain of the truncated model, ``C diag(1/omega^2) b`` (m/V)."""
+    def modal_static_gain(self) -> np.ndarray:
+        """(2, 2) static gain of the retained modes alone, ``C diag(1/omega^2) b`` (m/V)."""
         return (self.c / self.omega_rad_s**2) @ self.b
+
+    def static_gain(self) -> np.ndarray:
+        """(2, 2) static gain of the model, retained modes plus residual compliance (m/V)."""
+        return self.modal_static_gain() + self.d_static
 
     def frf(self, f_hz: np.ndarray) -> np.ndarray:
         """(len(f), 2, 2) complex frequency response ``w/u`` at frequencies ``f_hz``."""
         w = 2 * np.pi * np.asarray(f_hz, float)[:, None]
         den = self.omega_rad_s**2 - w**2 + 2j * self.zeta * self.omega_rad_s * w  # (F, n)
-        return np.einsum("in,fn,nj->fij", self.c, 1.0 / den, self.b)
+        return np.einsum("in,fn,nj->fij", self.c, 1.0 / den, self.b) + self.d_static
 
     def with_damping(self, zeta: float | np.ndarray) -> ModalModel:
+        """The same model with modal damping ``zeta`` (one value, or one per mode)."""
         z = np.broadcast_to(np.asarray(zeta, float), self.omega_rad_s.shape).copy()
         return ModalModel(self.omega_rad_s, self.b, self.c, z, self.axis,
-                          self.static_gain_fe, dict(self.meta))
+                          self.static_gain_fe, dict(self.meta), self.d_static)
+
+    def with_residual(self) -> ModalModel:
+        """The same modes with ``d_static`` set so the static gain is the full FE's
+        (``static_gain_fe``); a model without an FE gain is returned unchanged."""
+        if not np.all(np.isfinite(self.static_gain_fe)):
+            return self
+        return ModalModel(self.omega_rad_s, self.b, self.c, self.zeta, self.axis, self.static_gain_fe,
+                          dict(self.meta), self.static_gain_fe - self.modal_static_gain())
 
     def modes_of(self, axis: str) -> np.ndarray:
         """Indices (ascending frequency) of the modes tagged with ``axis``."""
@@ -72,6 +92,7 @@ class ModalModel:
             "axis": np.array(self.axis, dtype="U2"),
             "f_hz": self.f_hz,
             "static_gain_fe": self.static_gain_fe,
+            "d_static": self.d_static,
             "meta": np.array(json.dumps(self.meta, sort_keys=True)),
         }
         return save_npz(path, arrays)
@@ -95,6 +116,10 @@ def validate_arrays(m: ModalModel, where: str) -> None:
             raise ConfigError(f"{where}.{name}", "contains NaN or inf")
     if np.any(np.asarray(m.zeta) < 0) or np.any(np.asarray(m.zeta) >= 1):
         raise ConfigError(f"{where}.zeta", "damping ratios must be in [0, 1)")
+    d = np.asarray(m.d_static, float)
+    if d.shape != (2, 2) or not np.all(np.isfinite(d)):
+        raise ConfigError(f"{where}.d_static", f"must be a finite (2, 2) array, got shape {d.shape}")
+    m.d_static = d
     if len(m.axis) != n or any(a not in AXIS_TAGS for a in m.axis):
         raise ConfigError(f"{where}.axis", f"must list {n} tags from {AXIS_TAGS}, got {list(m.axis)}")
     m.omega_rad_s = om
@@ -116,8 +141,9 @@ def load_model(path: str | Path) -> ModalModel:
         except json.JSONDecodeError as exc:
             raise ConfigError(f"{where}:meta", f"not valid JSON: {exc}") from exc
     gain = data.get("static_gain_fe", np.full((2, 2), np.nan))
+    d = data.get("d_static", np.zeros((2, 2)))  # files before the static correction: none
     try:
         return ModalModel(data["omega_rad_s"], data["b"], data["c"], data["zeta"],
-                          tuple(data["axis"].tolist()), np.asarray(gain, float), meta)
+                          tuple(data["axis"].tolist()), np.asarray(gain, float), meta, np.asarray(d, float))
     except ConfigError as exc:
         raise ConfigError(f"{where}:{exc.field.split('.', 1)[-1]}", exc.reason) from exc

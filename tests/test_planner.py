@@ -346,9 +346,9 @@ def test_tight_voltage_limit_lengthens_the_transition(paper_job, paper_table, sc
 
 
 def test_impossible_jobs_are_refused_with_numbers(paper_job, scanner, model):
-    with pytest.raises(ConfigError) as exc:  # the 10 µm edge needs 51.7 V at 0.1932 µm/V
+    with pytest.raises(ConfigError) as exc:  # the 10 µm edge needs 51.6 V at 0.1938 µm/V (the full FE gain)
         plan(paper_job, dataclasses.replace(scanner, limit_v=40.0), model)
-    assert exc.value.field == "scan.range" and "51.7 V" in exc.value.reason and "±40 V" in exc.value.reason
+    assert exc.value.field == "scan.range" and "51.6 V" in exc.value.reason and "±40 V" in exc.value.reason
     ramp = 20e-6 / 2e-3 / model.static_gain()[1, 1]  # 10 mm/s at 0.1932 µm/V = 5.2e4 V/s
     with pytest.raises(ConfigError) as exc:
         plan(paper_job, dataclasses.replace(scanner, slew_v_per_s=4e4), model)

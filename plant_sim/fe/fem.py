@@ -246,4 +246,5 @@ def build_model(cfg: TubeConfig, progress: Progress | None = None) -> ModalModel
         "source_config": cfg.source,
     }
     say(f"done in {build_s:.1f} s")
-    return ModalModel(omega, b, c, np.full(omega.size, cfg.damping), tag_axes(b), gain_fe, meta)
+    model = ModalModel(omega, b, c, np.full(omega.size, cfg.damping), tag_axes(b), gain_fe, meta)
+    return model.with_residual()  # the dropped modes' static compliance, d_static

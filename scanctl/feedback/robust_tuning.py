@@ -57,7 +57,8 @@ INFEASIBLE = 5.0  # cost floor of a design outside the constraints (a feasible o
 
 def scaled_model(m: ModalModel, d: float, g: float = 0.0) -> ModalModel:
     """The design model with every frequency ``× (1 + d)`` and the static gain ``× (1 + g)``."""
-    return dataclasses.replace(m, omega_rad_s=m.omega_rad_s * (1 + d), b=m.b * (1 + d) ** 2 * (1 + g))
+    return dataclasses.replace(m, omega_rad_s=m.omega_rad_s * (1 + d), b=m.b * (1 + d) ** 2 * (1 + g),
+                               d_static=m.d_static * (1 + g))
 
 
 @dataclass(frozen=True)

@@ -67,7 +67,8 @@ def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck
     ``s`` at period ``Ts``): its spectral radius and the damping it gives the first mode."""
     A = closed_loop_matrix(model, s, Ts)
     if s.ki == 0.0:  # an unused integrator is a pole at 1 outside the loop: leave it out
-        n2, nc = 2 * model.n_modes, (A.shape[0] - 2 * model.n_modes) // 2
+        n2 = ModalPlant(model, Ts).n2
+        nc = (A.shape[0] - n2) // 2
         keep = np.setdiff1d(np.arange(A.shape[0]), [n2, n2 + nc])
         A = A[np.ix_(keep, keep)]
     lam = np.linalg.eigvals(A)

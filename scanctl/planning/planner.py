@@ -62,14 +62,23 @@ class AxisPlan:
         return max(self.u_poly.size, self.w_poly.size) - 1
 
 
-def axis_plan(sub: AxisSubsystem, residual: bool = True) -> AxisPlan:
-    """Combine eq. (12)–(13) with the static scaling and ramp correction into two polynomials."""
+def axis_plan(sub: AxisSubsystem, residual: bool = True, lead_s: float = 0.0) -> AxisPlan:
+    """Combine eq. (12)–(13) with the static scaling and ramp correction into two polynomials.
+
+    Parameters
+    ----------
+    sub : the axis subsystem (eq. 11).
+    residual : the modes not retained answer quasi-statically (``G_res``).
+    lead_s : ``u`` gets ``lead_s u'`` more (s; see :func:`axis_plans`), 0: none.
+    """
     w = sub.n_w()
+    u = sub.d_u()
     if residual:
-        w = P.polyadd(w, sub.residual_gain * sub.d_u())
+        w = P.polyadd(w, sub.residual_gain * u)
+        u = P.polyadd(u, lead_s * P.polymulx(u))
     kappa = float(w[1] / w[0]) if w.size > 1 else 0.0
     flat = np.array([1.0, -kappa]) / sub.static_gain_full  # y* = flat(s) z
-    return AxisPlan(sub, P.polymul(sub.d_u(), flat), P.polymul(w, flat), kappa, residual)
+    return AxisPlan(sub, P.polymul(u, flat), P.polymul(w, flat), kappa, residual)
 
 
 def resolve_damped(setting: bool | str, model: ModalModel) -> bool:
@@ -85,7 +94,7 @@ def model_hash(model: ModalModel) -> str:
     if isinstance(h, str) and h:
         return h
     sha = hashlib.sha256()
-    for a in (model.omega_rad_s, model.b, model.c, model.zeta):
+    for a in (model.omega_rad_s, model.b, model.c, model.zeta, model.d_static):
         sha.update(np.ascontiguousarray(a, float).tobytes())
     sha.update(",".join(model.axis).encode())
     return sha.hexdigest()[:16]
@@ -172,14 +181,25 @@ def _sampling_warnings(job: Job, plans: dict[str, AxisPlan], T: float) -> list[s
 _PLANS_CACHE: dict[tuple, dict[str, AxisPlan]] = {}
 
 
-def axis_plans(model: ModalModel, modes: int, damped: bool, residual: bool) -> dict[str, AxisPlan]:
-    """Both axes' operators, memoised per model and settings (a model never changes in place)."""
-    key = (id(model), model_hash(model), modes, damped, residual)
+def axis_plans(model: ModalModel, modes: int, damped: bool, residual: bool, Ts: float = 0.0
+               ) -> dict[str, AxisPlan]:
+    """Both axes' operators, memoised per model and settings (a model never changes in place).
+
+    With ``Ts`` the residual static compliance ``D`` (:attr:`ModalModel.d_static`) gets its ZOH
+    correction: ``D`` answers at once to the sample held *before* a tick, ``Ts/2`` behind the
+    ``t + Ts/2`` at which u is evaluated, so u leads by ``(D / G_full) Ts/2`` (on a ramp this
+    cancels ``D u' Ts/2``: 0.27 nm on the paper raster's y at 50 kHz). The retained and the
+    other modelled modes are dynamic and handled by the plan itself.
+    """
+    key = (id(model), model_hash(model), modes, damped, residual, Ts)
     if key not in _PLANS_CACHE:
         if len(_PLANS_CACHE) > 64:
             _PLANS_CACHE.clear()
-        _PLANS_CACHE[key] = {ax: axis_plan(axis_subsystem(model, ax, modes, damped=damped), residual)
-                             for ax in AXES}
+        out = {}
+        for i, ax in enumerate(AXES):
+            sub = axis_subsystem(model, ax, modes, damped=damped)
+            out[ax] = axis_plan(sub, residual, model.d_static[i, i] / sub.static_gain_full * 0.5 * Ts)
+        _PLANS_CACHE[key] = out
     return _PLANS_CACHE[key]
 
 
@@ -217,10 +237,10 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
     """
     pl = job.planner
     damped = resolve_damped(pl.damped, model)
-    plans = axis_plans(model, pl.modes, damped, pl.residual)
-    step = make_step(pl.step, pl.sigma, pl.modes)
     rate = job.control.rate_hz
     Ts = 1.0 / rate
+    plans = axis_plans(model, pl.modes, damped, pl.residual, Ts)
+    step = make_step(pl.step, pl.sigma, pl.modes)
     _static_checks(job, plans, scanner)
 
     T_req = job.scan.transition_s
