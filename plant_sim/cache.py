@@ -12,7 +12,7 @@ from .schema import ConfigError
 from .tube_config import TubeConfig, load_tube_config
 
 # Bump when the FE code changes what a config produces, so old cache entries are not reused.
-MODEL_FORMAT = "fe-1"
+MODEL_FORMAT = "fe-2"  # fe-2: electrode rotation, quadrant offsets, drive imbalance
 
 
 def cache_dir() -> Path:

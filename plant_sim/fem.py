@@ -59,6 +59,35 @@ def _top_weights(tm, top_nodes: np.ndarray) -> np.ndarray:
     return w[top_nodes] / w[top_nodes].sum()
 
 
+def electrode_patterns(n_nodes: int, elec: dict[str, np.ndarray],
+                       imbalance: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Electrode potentials per unit input, the two columns that define ``beta`` (eq. 7).
+
+    Twin-electrode drive with amplifier gain mismatch ``(dx, dy)``: column 0 (``u_x = 1 V``)
+    puts ``1 + dx`` on x+ and ``-(1 - dx)`` on x-, column 1 likewise on y+ / y-; a perfect
+    drive (``d = 0``) is +-1. The mismatch is the differential drive plus a common mode
+    ``d`` on both electrodes of the axis.
+
+    Parameters
+    ----------
+    n_nodes : int
+        Potential DOFs (one per node).
+    elec : dict
+        Node indices of the electrodes ``x+``, ``x-``, ``y+``, ``y-``.
+    imbalance : (float, float)
+        ``(dx, dy)``, dimensionless.
+
+    Returns
+    -------
+    (n_nodes, 2) array of potentials in V per V of input.
+    """
+    dx, dy = imbalance
+    pattern = np.zeros((n_nodes, 2))
+    pattern[elec["x+"], 0], pattern[elec["x-"], 0] = 1.0 + dx, -(1.0 - dx)
+    pattern[elec["y+"], 1], pattern[elec["y-"], 1] = 1.0 + dy, -(1.0 - dy)
+    return pattern
+
+
 def reduce_system(cfg: TubeConfig, progress: Progress | None = None) -> Reduced:
     say = progress or (lambda _m: None)
     tube = cfg.tube
@@ -102,9 +131,7 @@ def reduce_system(cfg: TubeConfig, progress: Progress | None = None) -> Reduced:
             raise RuntimeError("electrode nodes overlap ground or another electrode")
         role[idx] = 2
     interior = np.flatnonzero(role == 0)
-    pattern = np.zeros((n, 2))  # twin-electrode mode: +u on the + quadrant, -u on the - one
-    pattern[elec["x+"], 0], pattern[elec["x-"], 0] = 1.0, -1.0
-    pattern[elec["y+"], 1], pattern[elec["y-"], 1] = 1.0, -1.0
+    pattern = electrode_patterns(n, elec, tube.drive_imbalance)
     # Scale the potentials so the saddle blocks are of one magnitude (K_uu ~ 1e10 N/m,
     # K_phiphi ~ 1e-8 F): unscaled, LU loses ~7 digits and breaks the x/y symmetry at 1e-6.
     alpha = np.sqrt(np.abs(Ks.diagonal()).mean() / np.abs(fe.K_pp.diagonal()).mean())

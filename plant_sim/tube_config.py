@@ -1,4 +1,40 @@
-"""The tube-assembly config: geometry, material, holder, mesh and modal options (SI units)."""
+"""The tube-assembly config: geometry, material, holder, mesh and modal options (SI units).
+
+Keys of ``tube`` (lengths in m, angles in degrees):
+
+``length``, ``outer_diameter``, ``wall``, ``material``
+    Geometry of the tube and its name in ``materials.yaml``.
+``electrode_gap_deg``
+    Width of each of the four unelectroded gaps between the quadrant electrodes (default 5).
+``eccentricity``
+    ``[ex, ey]`` offset of the inner bore from the outer cylinder's axis, in the lab (sensor)
+    frame. In twin-electrode drive its x->y coupling is second order (~ ex ey / (2 h^2)).
+``poling``
+    ``inward`` (default) or ``outward``.
+
+Imperfections that couple x and y at first order (all default to a perfect tube):
+
+``electrode_rotation_deg``
+    Angle of the whole electrode pattern (all four quadrants together) relative to the lab
+    x-y frame in which the bore offset, the clamp and the output (the sensor) are given,
+    counter-clockwise about +z. A pattern rotated by ``a`` bends a symmetric tube along ``a``:
+    x->y coupling ``tan(a)``. Within +-10 deg (a misalignment, not a different tube).
+``quadrant_offsets_deg``
+    ``[x+, y+, x-, y-]`` extra angular shift of each quadrant's centre (counter-clockwise),
+    added to the rotation: a quadrant mislaid on the tube. Each within +-10 deg, and every gap
+    between neighbouring quadrants (``electrode_gap_deg`` + offset of the next quadrant -
+    offset of this one) must stay > 0: quadrants may not touch or overlap.
+``drive_imbalance``
+    ``[dx, dy]`` gain mismatch of the two amplifiers of each axis: electrode x+ gets
+    ``(1 + dx) u_x`` and x- gets ``-(1 - dx) u_x`` (likewise y). That is the twin-electrode
+    drive plus a common-mode voltage ``dx u_x`` on both x electrodes, which in a symmetric tube
+    only extends it axially; with a bore offset the thinner wall side wins and the tube bends
+    towards it (first order in ``dx`` times the offset). Each within [-1, 1] (1: only x+ driven,
+    at twice the gain).
+
+The electrode pattern is modelled in the FE mesh (the element edges in theta fall on the
+rotated gaps) and the imbalance in the electrode input patterns (:mod:`plant_sim.fem`).
+"""
 
 from __future__ import annotations
 
@@ -22,6 +58,8 @@ from .schema import (
     vector,
 )
 
+QUADRANTS = ("x+", "y+", "x-", "y-")  # counter-clockwise from +x: the order of quadrant_offsets_deg
+
 
 @dataclass(frozen=True)
 class Tube:
@@ -32,6 +70,9 @@ class Tube:
     electrode_gap_deg: float = 5.0
     eccentricity: tuple[float, float] = (0.0, 0.0)
     poling: str = "inward"
+    electrode_rotation_deg: float = 0.0
+    quadrant_offsets_deg: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    drive_imbalance: tuple[float, float] = (0.0, 0.0)
 
     @property
     def r_out(self) -> float:
@@ -40,6 +81,19 @@ class Tube:
     @property
     def r_in(self) -> float:
         return 0.5 * self.outer_diameter - self.wall
+
+    def electrode_centres(self) -> dict[str, float]:
+        """Lab-frame angle (rad) of each quadrant electrode's centre.
+
+        Nominal (x+ 0, y+ pi/2, x- pi, y- 3 pi/2) plus ``electrode_rotation_deg`` plus the
+        quadrant's own ``quadrant_offsets_deg``; every electrode spans
+        ``pi/2 - electrode_gap_deg`` about its centre.
+        """
+        rot = math.radians(self.electrode_rotation_deg)
+        return {
+            name: 0.5 * math.pi * q + rot + math.radians(off)
+            for q, (name, off) in enumerate(zip(QUADRANTS, self.quadrant_offsets_deg, strict=True))
+        }
 
 
 @dataclass(frozen=True)
@@ -88,6 +142,8 @@ class TubeConfig:
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+MAX_MISALIGN_DEG = 10.0  # a misaligned electrode pattern, not a differently designed tube
+
 MATERIAL_KEYS = {
     "density", "c11", "c12", "c13", "c33", "c44", "c66",
     "e31", "e33", "e15", "eps11_rel", "eps33_rel",
@@ -123,7 +179,8 @@ def _tube(raw: Any, materials: dict[str, dict[str, float]]) -> Tube:
     raw = mapping(raw, f)
     check_keys(
         raw, f, {"length", "outer_diameter", "wall", "material"},
-        {"electrode_gap_deg", "eccentricity", "poling"},
+        {"electrode_gap_deg", "eccentricity", "poling", "electrode_rotation_deg",
+         "quadrant_offsets_deg", "drive_imbalance"},
     )
     length = positive(raw["length"], "tube.length")
     od = positive(raw["outer_diameter"], "tube.outer_diameter")
@@ -142,7 +199,23 @@ def _tube(raw: Any, materials: dict[str, dict[str, float]]) -> Tube:
             f"offset {math.hypot(*ecc):g} m must be smaller than the wall {wall:g} m",
         )
     poling = choice(raw.get("poling", "inward"), "tube.poling", ("inward", "outward"))
-    return Tube(length, od, wall, mat, gap, ecc, poling)
+    rot = number(raw.get("electrode_rotation_deg", 0.0), "tube.electrode_rotation_deg",
+                 lo=-MAX_MISALIGN_DEG, hi=MAX_MISALIGN_DEG)
+    offs = vector(raw.get("quadrant_offsets_deg", [0.0] * 4), "tube.quadrant_offsets_deg", 4)
+    for q, (name, o) in enumerate(zip(QUADRANTS, offs, strict=True)):
+        number(o, f"tube.quadrant_offsets_deg[{q}]", lo=-MAX_MISALIGN_DEG, hi=MAX_MISALIGN_DEG)
+        nxt = QUADRANTS[(q + 1) % 4]
+        g = gap + offs[(q + 1) % 4] - o
+        if g <= 0.0:
+            raise ConfigError(
+                "tube.quadrant_offsets_deg",
+                f"the gap between {name} and {nxt} would be {g:g} deg (electrode_gap_deg {gap:g} "
+                f"+ {offs[(q + 1) % 4]:g} - {o:g}); it must stay > 0: quadrants may not touch or overlap",
+            )
+    imb = vector(raw.get("drive_imbalance", [0.0, 0.0]), "tube.drive_imbalance", 2)
+    for i, d in enumerate(imb):
+        number(d, f"tube.drive_imbalance[{i}]", lo=-1.0, hi=1.0)
+    return Tube(length, od, wall, mat, gap, ecc, poling, rot, offs, imb)
 
 
 def _holder(raw: Any, tube: Tube) -> Holder | None:
