@@ -130,7 +130,8 @@ def timoshenko_parameters(cfg: TubeConfig) -> dict[str, float]:
             "rho": m["density"], "L": cfg.tube.length}
 
 
-def timoshenko_frequency_function(cfg: TubeConfig, body: TipBody | None = None):
+def timoshenko_frequency_function(cfg: TubeConfig, body: TipBody | None = None, *,
+                                  rotary_inertia: bool = True):
     """``D(omega)``: zero at the bending eigenfrequencies of the clamped-free Timoshenko tube.
 
     Deflection w(x) and section rotation psi(x) obey, at angular frequency omega
@@ -151,19 +152,26 @@ def timoshenko_frequency_function(cfg: TubeConfig, body: TipBody | None = None):
     The ODE has constant coefficients, so the state ``(w, psi, w', psi')`` at L is
     ``expm(A L)`` times its value at 0, where only ``w'(0)``, ``psi'(0)`` are free: the two
     boundary conditions at L are a 2x2 system whose determinant is ``D(omega)``.
+
+    ``rotary_inertia=False`` drops the ``rho I`` term (Han et al.'s shear beam); with a very
+    stiff shear modulus as well the equations become Euler–Bernoulli's (a check of the
+    boundary conditions against :func:`tip_mass_root`).
     """
     p = timoshenko_parameters(cfg)
     b = body or TipBody()
-    kGA, EI, rhoA, rhoI, L = p["k"] * p["G"] * p["A"], p["E"] * p["I"], p["rho"] * p["A"], \
-        p["rho"] * p["I"], p["L"]
+    kGA, EI = p["k"] * p["G"] * p["A"], p["E"] * p["I"]
+    rhoA, L = p["rho"] * p["A"], p["L"]
+    rhoI = p["rho"] * p["I"] if rotary_inertia else 0.0
 
     def D(omega: float) -> float:
         w2 = omega * omega
+        # state (w, psi, w', psi'): w'' = psi' - omega^2 rho A w / kGA,
+        # psi'' = (-kGA (w' - psi) - omega^2 rho I psi) / EI
         A = np.array([
             [0.0, 0.0, 1.0, 0.0],
             [0.0, 0.0, 0.0, 1.0],
-            [-w2 * rhoA / kGA, 0.0, 0.0, 1.0],  # w'' = psi' - omega^2 rho A w / kGA
-            [0.0, (kGA - w2 * rhoI) / EI, -kGA / EI, 0.0],  # psi'' = (-kGA (w' - psi) - omega^2 rho I psi) / EI
+            [-w2 * rhoA / kGA, 0.0, 0.0, 1.0],
+            [0.0, (kGA - w2 * rhoI) / EI, -kGA / EI, 0.0],
         ])
         wL, pL, dwL, dpL = expm(A * L)[:, 2:]
         tip = wL + b.offset * pL
@@ -174,21 +182,23 @@ def timoshenko_frequency_function(cfg: TubeConfig, body: TipBody | None = None):
     return D
 
 
-def timoshenko_f1(cfg: TubeConfig, body: TipBody | None = None) -> float:
+def timoshenko_f1(cfg: TubeConfig, body: TipBody | None = None, *, rotary_inertia: bool = True) -> float:
     """First bending frequency (Hz) of the clamped-free Timoshenko tube with a tip body.
 
     Solves ``D(omega) = 0`` (:func:`timoshenko_frequency_function`) numerically: the first
-    sign change on a grid up to 3x the bare Euler–Bernoulli frequency, refined by Brent's
-    method. ``body=None`` is a bare tube; use :func:`holder_body` for the config's holder.
+    sign change on a grid (steps of 0.5 %) up to just above the bare Euler–Bernoulli frequency,
+    which bounds it (shear, rotary inertia and a tip body only lower it: Rayleigh's
+    principle), refined by Brent's method. ``body=None`` is a bare tube; use
+    :func:`holder_body` for the config's holder.
     """
-    D = timoshenko_frequency_function(cfg, body)
+    D = timoshenko_frequency_function(cfg, body, rotary_inertia=rotary_inertia)
     w_eb = 2 * np.pi * euler_bernoulli_f1(cfg)
-    grid = w_eb * np.linspace(0.01, 3.0, 600)
+    grid = w_eb * np.linspace(0.005, 1.02, 204)  # 2 % above the bound: a root at it is found
     vals = [D(w) for w in grid]
     for a, b, fa, fb in zip(grid[:-1], grid[1:], vals[:-1], vals[1:], strict=True):
         if fa * fb < 0:
             return float(brentq(D, a, b, xtol=1e-9 * a) / (2 * np.pi))
-    raise ValueError("no Timoshenko bending root below 3x the bare Euler-Bernoulli frequency")
+    raise ValueError("no Timoshenko bending root below the bare Euler-Bernoulli frequency")
 
 
 def chen_deflection(cfg: TubeConfig, volts: float = 1.0) -> float:
