@@ -202,8 +202,9 @@ def _tube(raw: Any, materials: dict[str, dict[str, float]]) -> Tube:
     rot = number(raw.get("electrode_rotation_deg", 0.0), "tube.electrode_rotation_deg",
                  lo=-MAX_MISALIGN_DEG, hi=MAX_MISALIGN_DEG)
     offs = vector(raw.get("quadrant_offsets_deg", [0.0] * 4), "tube.quadrant_offsets_deg", 4)
-    for q, (name, o) in enumerate(zip(QUADRANTS, offs, strict=True)):
+    for q, o in enumerate(offs):
         number(o, f"tube.quadrant_offsets_deg[{q}]", lo=-MAX_MISALIGN_DEG, hi=MAX_MISALIGN_DEG)
+    for q, (name, o) in enumerate(zip(QUADRANTS, offs, strict=True)):
         nxt = QUADRANTS[(q + 1) % 4]
         g = gap + offs[(q + 1) % 4] - o
         if g <= 0.0:
