@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import yaml
 
 from plant_sim.material import axial_modulus, d31, rotated_voigt
 from plant_sim.tube_config import default_materials_path, load_materials
@@ -40,3 +41,14 @@ def test_inward_poling_flips_piezo_sign_only():
     np.testing.assert_allclose(Ci, Co, atol=1e-6 * abs(Co).max())
     np.testing.assert_allclose(Ei, -Eo, atol=1e-9 * abs(Eo).max())
     np.testing.assert_allclose(Pi, Po, atol=1e-9 * abs(Po).max())
+
+
+def test_materials_file_reads_as_floats_with_plain_safe_load():
+    # YAML 1.1 (PyYAML's safe_load) reads 12.72e10 as a string; the file must not rely on the
+    # project's lenient loader
+    raw = yaml.safe_load(default_materials_path().read_text())
+    for name, entry in raw.items():
+        for key, value in entry.items():
+            assert type(value) is float, f"{name}.{key} = {value!r} is {type(value).__name__}"
+    assert raw["PZT-5H"]["c11"] == 1.272e11
+    assert load_materials(default_materials_path()) == raw
