@@ -4,11 +4,11 @@
 # aligned with the sensor's x-y frame, equal drive of opposite electrodes (static x->y coupling
 # -220 dB, numerical zero).
 #
-# Holder and sample are 6.1 mm in diameter (they sit on the 5.08..6.35 mm annulus of the top):
-#   holder 0.68 g, 6.1 x 3 mm: 7.76 g/cm^3, a steel puck (AISI 430 magnetic stainless, 7.74);
-#   sample 0.5 g, 6.1 x 1 mm:  17.1 g/cm^3, tungsten heavy alloy (90W-7Ni-3Fe, 16.9..17.2).
-# (Until fe-2 they were 6.35 mm across, which made 7.2 and 15.8 g/cm^3; the same masses at 6.1 mm
-# raise f1 by 0.004 %, 848.08 -> 848.11 Hz: only the bodies' own rotary inertia changes.)
+# Holder and sample are cylinders of the tube's outer diameter, 6.35 mm; their masses fit:
+#   holder 0.68 g, 6.35 x 3 mm: 7.16 g/cm^3, grey cast iron (7.1..7.2) or zinc (7.13); not
+#     aluminium (2.70: 0.26 g) nor steel (7.85: 0.75 g). A steel puck of the same mass would be
+#     6.1 mm across (f1 +0.004 %, f3 +0.08 %).
+#   sample 0.5 g, 6.35 x 1 mm: 15.8 g/cm^3, tungsten carbide (15.6..15.8).
 tube:
   length: 0.050
   outer_diameter: 0.00635
@@ -17,10 +17,9 @@ tube:
   electrode_gap_deg: 5
   eccentricity: [0.0, 0.0]
 holder:
-  mass: 0.00068          # kg, holder body (steel)
+  mass: 0.00068          # kg, holder body (cast iron)
   height: 0.003          # m
-  diameter: 0.0061       # m, holder and sample
-  sample_mass: 0.0005    # kg (tungsten heavy alloy)
+  sample_mass: 0.0005    # kg (tungsten carbide)
   sample_height: 0.001   # m; the output point is the top of the sample, on the axis
 mesh: {n_theta: 24, n_z: 20, n_r: 1}
 modes: 12

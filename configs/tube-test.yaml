@@ -14,8 +14,8 @@
 # The y->x coupling is -31.6 dB (the rotation turns y the other way; the x- quadrant does not act
 # on y).
 #
-# Holder and sample 6.1 mm in diameter: holder 0.68 g x 3 mm is steel (7.76 g/cm^3); the test
-# sample 0.56 g x 1 mm is 19.2 g/cm^3, tungsten (19.25) or gold (19.3).
+# Holder as in tube-nominal.yaml (0.68 g of cast iron, 6.35 x 3 mm); the test sample, 0.56 g in
+# 6.35 x 1 mm, is 17.7 g/cm^3: a tungsten heavy alloy (92.5-95 % W, 17.5..18.0).
 tube:
   length: 0.050
   outer_diameter: 0.00635
@@ -27,10 +27,9 @@ tube:
   quadrant_offsets_deg: [0.0, 0.0, 0.5, 0.0]   # [x+, y+, x-, y-]: the x- electrode mislaid
   drive_imbalance: [0.02, 0.02]            # x+ gets (1 + 0.02) u_x, x- gets -(1 - 0.02) u_x
 holder:
-  mass: 0.00068          # kg, holder body (steel)
+  mass: 0.00068          # kg, holder body (cast iron)
   height: 0.003          # m
-  diameter: 0.0061       # m, holder and sample
-  sample_mass: 0.00056   # kg (nominal 0.0005; tungsten)
+  sample_mass: 0.00056   # kg (nominal 0.0005; tungsten heavy alloy)
   sample_height: 0.001   # m; the output point is the top of the sample, on the axis
 mesh: {n_theta: 24, n_z: 20, n_r: 1}
 modes: 12

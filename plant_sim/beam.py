@@ -188,8 +188,21 @@ def timoshenko_f1(cfg: TubeConfig, body: TipBody | None = None, *, rotary_inerti
     Solves ``D(omega) = 0`` (:func:`timoshenko_frequency_function`) numerically: the first
     sign change on a grid (steps of 0.5 %) up to just above the bare Euler–Bernoulli frequency,
     which bounds it (shear, rotary inertia and a tip body only lower it: Rayleigh's
-    principle), refined by Brent's method. ``body=None`` is a bare tube; use
-    :func:`holder_body` for the config's holder.
+    principle), refined by Brent's method.
+
+    Parameters
+    ----------
+    cfg : TubeConfig
+        Tube geometry and material (the holder is not read: pass it as ``body``).
+    body : TipBody, optional
+        Rigid body on the top; ``None`` is a bare tube, :func:`holder_body` the config's holder.
+    rotary_inertia : bool
+        Keep the ``rho I`` term of the section (Timoshenko); ``False`` is the shear beam.
+
+    Returns
+    -------
+    float
+        First bending frequency, Hz (843.05 Hz for ``configs/tube-nominal.yaml``).
     """
     D = timoshenko_frequency_function(cfg, body, rotary_inertia=rotary_inertia)
     w_eb = 2 * np.pi * euler_bernoulli_f1(cfg)
@@ -263,6 +276,20 @@ def beam_static_gain(cfg: TubeConfig, n_gauss: int = 64) -> np.ndarray:
     The output point moves by ``-kappa (L^2 / 2 + L H)``, H the height of the output point
     above the tube top (the rigid holder turns with the top's slope). Only the ratio of the
     entries (the coupling) is used as a reference; the magnitude is Chen-like.
+
+    Parameters
+    ----------
+    cfg : TubeConfig
+        Tube (geometry, bore offset, electrode pattern, drive imbalance, poling), material
+        (``d31`` only) and holder (height of the output point).
+    n_gauss : int
+        Gauss–Legendre points per electrode arc.
+
+    Returns
+    -------
+    (2, 2) array
+        ``w = G u``, m/V: columns u_x, u_y; rows w_x, w_y. For ``configs/tube-test.yaml``'s
+        30 um bore offset alone, ``|G_yx| / |G_xx|`` is -58.39 dB.
     """
     t = cfg.tube
     ro, ri = t.r_out, t.r_in

@@ -116,7 +116,7 @@ def test_timoshenko_reference_reduces_to_euler_bernoulli(mass, inertia):
 
 def test_nominal_assembly_vs_timoshenko(nominal_model):
     # the holder and sample as one rigid body whose centre of mass is 2.35 mm above the top:
-    # Timoshenko 843.08 Hz, FE 848.11 Hz (+0.60 %, the bare tube's +0.6 %); bound +-0.3 points
+    # Timoshenko 843.05 Hz, FE 848.08 Hz (+0.60 %, the bare tube's +0.6 %); bound +-0.3 points
     cfg = load_tube_config(CONFIGS / "tube-nominal.yaml")
     f_t = timoshenko_f1(cfg, holder_body(cfg))
     assert f_t == pytest.approx(843.0, abs=0.5)
