@@ -17,7 +17,7 @@ log = logging.getLogger(__name__)
 __all__ = ["MODEL_FORMAT", "cache_dir", "config_hash", "build_cached", "model_from"]
 
 # Bump when the FE code changes what a config produces, so old cache entries are not reused.
-MODEL_FORMAT = "fe-2"  # fe-2: the residual static compliance d_static
+MODEL_FORMAT = "fe-2"  # fe-2: residual static compliance; electrode rotation, offsets, imbalance
 
 
 def cache_dir() -> Path:

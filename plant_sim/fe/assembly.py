@@ -29,6 +29,7 @@ from plant_sim.fe.mesh import TubeMesh
 __all__ = ["FEBlocks", "strain_matrix", "assemble"]
 
 
+
 @dataclass
 class FEBlocks:
     K_uu: sp.csr_matrix

@@ -16,6 +16,7 @@ __all__ = ["rigid_tie", "skew", "cylinder_inertia", "rigid_mass_matrix", "sample
            "structural_map"]
 
 
+
 def rigid_tie(points: np.ndarray, centre: np.ndarray) -> np.ndarray:
     """(3 n, 6) map from rigid DOFs (u_c, omega) to displacements of ``points`` (3, n)."""
     d = points - centre[:, None]

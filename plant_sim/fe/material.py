@@ -10,6 +10,7 @@ import numpy as np
 __all__ = ["EPS0", "VOIGT", "VOIGT_PAIRS", "voigt_matrices", "to_tensors", "d31", "axial_modulus",
            "radial_frames", "rotated_voigt"]
 
+
 EPS0 = 8.8541878128e-12  # F/m
 
 # Voigt index of the symmetric pair (i, j), order (11, 22, 33, 23, 13, 12).
