@@ -6,6 +6,5 @@ modal truncation (:mod:`.fem`); :mod:`.beam` holds the closed-form references th
 against.
 """
 
-__all__ = []
 
 __all__: list[str] = []

@@ -11,9 +11,7 @@ degenerate x/y bending pairs rotated so that each mode is excited by one axis.
 from __future__ import annotations
 
 import logging
-import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,19 +26,14 @@ from plant_sim.fe.mesh import build_tube_mesh
 from plant_sim.fe.tube_config import TubeConfig
 from plant_sim.modal import ModalModel
 
-__all__ = ["DEGENERATE_RTOL", "TAG_RATIO", "stderr_progress", "Reduced", "electrode_patterns",
+__all__ = ["DEGENERATE_RTOL", "TAG_RATIO", "Reduced", "electrode_patterns",
            "reduce_system", "saddle", "input_matrix", "static_deflection", "eigenmodes", "align_pairs",
            "tag_axes", "build_model"]
 
 
-Progress = Callable[[str], None]
 log = logging.getLogger(__name__)
 DEGENERATE_RTOL = 1e-7  # a pair this close is one eigenspace (mesh symmetry), not a split pair
 TAG_RATIO = 10.0  # a mode is tagged with an axis when that input excites it 10x more
-
-
-def stderr_progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 @dataclass
@@ -95,8 +88,8 @@ def electrode_patterns(n_nodes: int, elec: dict[str, np.ndarray],
     return pattern
 
 
-def reduce_system(cfg: TubeConfig, progress: Progress | None = None) -> Reduced:
-    say = progress or log.info
+def reduce_system(cfg: TubeConfig) -> Reduced:
+    say = log.info
     tube = cfg.tube
     tm = build_tube_mesh(tube, cfg.mesh)
     n_el = tm.mesh.t.shape[1]
@@ -235,11 +228,11 @@ def tag_axes(b: np.ndarray) -> tuple[str, ...]:
     return tuple(tags)
 
 
-def build_model(cfg: TubeConfig, progress: Progress | None = None) -> ModalModel:
+def build_model(cfg: TubeConfig) -> ModalModel:
     """Build the modal model of a tube config (uncached; see :mod:`plant_sim.cache`)."""
-    say = progress or log.info
+    say = log.info
     t0 = time.perf_counter()
-    r = reduce_system(cfg, say)
+    r = reduce_system(cfg)
     t_asm = time.perf_counter() - t0
     nsad = r.Ks.shape[0] + r.Kii.shape[0]
     say(f"factorising saddle matrix ({nsad} DOFs, {r.Kii.shape[0]} condensed potentials)")
