@@ -111,9 +111,11 @@ def test_the_objective_refuses_what_its_constraints_exclude(nominal_model):
     shipped = shipped_controller()
     obj = objective(2.5)
     assert obj.s_max(shipped) > 2.0  # so a 2.0 bound must refuse it
-    # an aggressive design an unconstrained search found (|S| 3.6): stable on the design model,
-    # unstable with every mode 3 % stiffer; refused on stability alone when |S| is not bounded
-    p = np.array([0.01637, 46.48, 1.0676, 3.5073, 0.02232, 0.32878 * 25e3 / 848.1, 0.023549, 0.92925])
+    # an aggressive design an unconstrained search found (|S| 3.6), its velocity gain 10 % up: stable
+    # on the design model, unstable with every mode 3 % stiffer (spectral radius 0.99907 against
+    # 1.00107; the found design itself turned stable there once the residual compliance D was in
+    # the design model); refused on stability alone when |S| is not bounded
+    p = np.array([0.01637, 46.48, 1.1744, 3.5073, 0.02232, 0.32878 * 25e3 / 848.1, 0.023549, 0.92925])
     loose = objective(50.0)
     s = loose.settings(p)
     rho = lambda m: np.abs(np.linalg.eigvals(closed_loop_matrix(m, s, TS))).max()  # noqa: E731

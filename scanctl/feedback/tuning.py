@@ -27,7 +27,8 @@ __all__ = ["axis_response", "controller_response", "sensitivity", "params_from",
 
 
 def axis_response(model: ModalModel, Ts: float, f_hz: np.ndarray, axis: int = 0) -> np.ndarray:
-    """``G(e^{j w Ts})`` of the ZOH-sampled own-axis response (w[n] from u held over n-1..n)."""
+    """``G(e^{j w Ts})`` of the ZOH-sampled own-axis response (w[n] from u held over n-1..n),
+    the residual compliance ``D`` included (it answers to the held sample: ``D z^-1``)."""
     d = discretize(model, Ts)
     z = np.exp(2j * np.pi * np.asarray(f_hz) * Ts)
     G = np.zeros(z.shape, complex)
@@ -36,7 +37,7 @@ def axis_response(model: ModalModel, Ts: float, f_hz: np.ndarray, axis: int = 0)
         den = z * z - np.trace(A) * z + np.linalg.det(A)
         num = B[0] * z + (A[0, 1] * B[1] - A[1, 1] * B[0])
         G += d.c[axis, k] * d.b[k, axis] * num / den
-    return G
+    return G + d.d[axis, axis] / z
 
 
 def controller_response(s: ControllerSettings, Ts: float, f_hz: np.ndarray) -> np.ndarray:
