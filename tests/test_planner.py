@@ -433,3 +433,64 @@ def test_cli_plan_human_and_errors(tmp_path, capsys):
                    "-o", str(tmp_path / "b.npz")])
     assert rc == 2
     assert "error: scan.lines: must be >= 2" in capsys.readouterr().err
+
+
+# ----- scan.range means the image (issue 11 §3) ------------------------------------------------
+
+RASTERS = [  # (range x, range y) m, lines, fast axis Hz, transition as a fraction of a line
+    ((20e-6, 20e-6), 16, 250.0, 0.25), ((5e-6, 5e-6), 8, 1000.0, 0.2), ((40e-6, 30e-6), 32, 100.0, 0.1),
+    ((10e-6, 30e-6), 12, 500.0, 0.4),
+]
+
+
+@pytest.mark.parametrize("rng, lines, fast, frac", RASTERS)
+def test_the_range_is_the_imaged_region(rng, lines, fast, frac, scanner, model):
+    """By default the constant-velocity samples (where pixels are taken) span exactly the range
+    asked on both axes; the y turnarounds lie outside it. With ``range_mode: path`` the range is
+    the sharp triangle's and the image is ``1 - T/T_l`` of it on y (the paper's meaning)."""
+    job = parse_job({"scan": {"range": list(rng), "lines": lines, "fast_axis_hz": fast,
+                              "transition_s": frac * 0.5 / fast},
+                     "control": {"mode": "feedforward", "rate_hz": 50000}})
+    assert job.scan.range_mode == "image"
+    tab = plan(job, scanner, model)
+    a = tab.active
+    span = tab.w_des[a].max(axis=0) - tab.w_des[a].min(axis=0)
+    # the image's edges are samples on the ramp: the first active sample lies up to one sample
+    # (v Ts) inside the exact edge
+    v = tab.meta["v_fast_m_per_s"]
+    np.testing.assert_allclose(span[0], rng[0], rtol=1e-12)
+    assert rng[1] - v / tab.rate_hz <= span[1] <= rng[1] * (1 + 1e-12)
+    assert tab.meta["active_range_m"]["y"] == pytest.approx(span[1], rel=1e-12)
+    assert tab.meta["turnaround_peak_m"] > 0.5 * rng[1] and tab.meta["peak_excursion_m"]["y"] > 0.5 * rng[1]
+    T = tab.meta["transition_s"]  # as planned (lengthened if the amplifier asked for it)
+    assert v == pytest.approx(rng[1] / (0.5 / fast - T), rel=1e-12)
+    path = plan(variant(job, scan__range_mode="path"), scanner, model)
+    span_p = path.w_des[path.active].max(axis=0) - path.w_des[path.active].min(axis=0)
+    image_p = rng[1] * (1 - 2 * fast * path.meta["transition_s"])
+    assert image_p - path.meta["v_fast_m_per_s"] / tab.rate_hz <= span_p[1] <= image_p * (1 + 1e-12)
+    assert path.meta["turnaround_peak_m"] < 0.5 * rng[1]
+
+
+def test_the_paper_raster_keeps_its_path_meaning(paper_table):
+    """``configs/jobs/paper-raster.yaml`` asks ``range_mode: path``: 20 µm is the triangle's, the
+    0.5 ms reversals leave a 15 µm image and turnarounds at 9.15 µm (the issue's 9.16 µm, taken
+    between samples)."""
+    m = paper_table.meta
+    assert m["range_mode"] == "path"
+    assert m["active_range_m"]["x"] == pytest.approx(20e-6, rel=1e-12)
+    assert m["active_range_m"]["y"] == pytest.approx(15e-6, abs=2 * m["v_fast_m_per_s"] / paper_table.rate_hz)
+    assert m["turnaround_peak_m"] == pytest.approx(9.16e-6, abs=0.02e-6)
+
+
+def test_an_image_whose_turnarounds_do_not_fit_is_refused_with_the_numbers(scanner, model):
+    """150 V at 0.194 µm/V reach 29 µm from the centre: a 50 µm image passes the edge check (25 µm)
+    but its turnarounds need more, whatever the transition."""
+    job = parse_job({"scan": {"range": [10e-6, 50e-6], "lines": 4, "fast_axis_hz": 100.0,
+                              "transition_s": 1.0e-3},
+                     "control": {"mode": "feedforward", "rate_hz": 20000}})
+    with pytest.raises(ConfigError) as exc:
+        plan(job, scanner, model)
+    assert exc.value.field == "scan.range" and "turnarounds" in exc.value.reason
+    assert "±150 V" in exc.value.reason and "range_mode: path" in exc.value.reason
+    path = plan(variant(job, scan__range_mode="path"), scanner, model)  # the same range as a path fits
+    assert path.meta["u_peak_v"]["y"] <= 150.0

@@ -1,11 +1,15 @@
 # The raster of paper §4.2: 250 Hz triangle on y (one line every 2 ms), an x step at each
 # reversal, 20 µm × 20 µm, 16 lines, 0.5 ms transitions, 2DOF control at 50 kHz.
+# range_mode: path keeps the paper's meaning: 20 µm is the sharp triangle's range; the 0.5 ms
+# velocity reversals round its corners, so the imaged (constant-velocity) y span is 15 µm and the
+# turnarounds peak at 9.16 µm from the centre. Without it a job's range is the image itself.
 scan:
   range: [20.0e-6, 20.0e-6]   # m, full range x (slow, staircase) and y (fast, triangle)
   center: [0.0, 0.0]          # m
   lines: 16
   fast_axis_hz: 250
   transition_s: 0.5e-3
+  range_mode: path
 control:
   mode: 2dof
   rate_hz: 50000

@@ -46,6 +46,10 @@ def summary(tab: FeedforwardTable, path: Path, plan_s: float) -> dict[str, Any]:
         "limits": m["limits"],
         "planner": m["planner"],
         "warnings": m["warnings"],
+        "range_mode": m["range_mode"],
+        "active_range_m": m["active_range_m"],
+        "peak_excursion_m": m["peak_excursion_m"],
+        "turnaround_peak_m": m["turnaround_peak_m"],
         "job_hash": tab.job_hash,
         "model_hash": tab.model_hash,
         "plan_s": plan_s,
@@ -61,6 +65,10 @@ def print_summary(s: dict[str, Any]) -> None:
     t, tr = s["transition_s"], s["transition_s_requested"]
     note = "" if t == tr else f" (lengthened from {tr * 1e3:.4g} ms)"
     print(f"  transition {t * 1e3:.4g} ms{note}, approach {s['approach_s'] * 1e3:.4g} ms")
+    a, p = s["active_range_m"], s["peak_excursion_m"]
+    print(f"  image {a['x'] * 1e6:.4g} × {a['y'] * 1e6:.4g} µm (range_mode {s['range_mode']}); y "
+          f"turnarounds peak at ±{s['turnaround_peak_m'] * 1e6:.4g} µm, the run-up starts at "
+          f"±{p['y'] * 1e6:.4g} µm")
     lim = s["limits"]
     for ax in ("x", "y"):
         r = s["peak_ratio"][ax]

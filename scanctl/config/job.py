@@ -9,6 +9,9 @@ A job knows nothing of the instrument (limits, gains and models are in the scann
       fast_axis_hz: 250            # triangle frequency of y: one line every 1/(2 f) s
       transition_s: 0.5e-3         # each x step / y velocity reversal, < one line
       approach_s: 5.0e-3           # optional: move from rest to the start corner and back
+      range_mode: image            # image (default): range is the imaged, constant-velocity
+                                   # region, the y turnarounds lie outside it; path: range is
+                                   # the sharp triangle's (the paper's), the image is smaller
     control:
       mode: 2dof                   # uncompensated | feedforward | feedback | 2dof
       rate_hz: 50000
@@ -43,10 +46,11 @@ from plant_sim.schema import (
     whole,
 )
 
-__all__ = ["MODES", "STEPS", "MAX_SAMPLES", "Scan", "Control", "Planner", "Job", "parse_job",
+__all__ = ["MODES", "RANGE_MODES", "STEPS", "MAX_SAMPLES", "Scan", "Control", "Planner", "Job", "parse_job",
            "load_job"]
 
 MODES = ("uncompensated", "feedforward", "feedback", "2dof")
+RANGE_MODES = ("image", "path")
 STEPS = ("gevrey", "polynomial")
 # A table longer than this is almost certainly a unit mistake (and would need > 2 GB).
 MAX_SAMPLES = 50_000_000
@@ -82,11 +86,25 @@ class Scan:
     transition_s: float = setting(parse=_POSITIVE, doc="each x step / y velocity reversal, s")
     center: tuple[float, float] = setting((0.0, 0.0), _pair(False), "centre of the raster, m")
     approach_s: float | None = setting(None, optional(_POSITIVE), "move from rest to the start and back, s")
+    range_mode: str = setting("image", one_of(*RANGE_MODES),
+                              "image: range is the imaged region; path: the sharp triangle's")
 
     @property
     def line_s(self) -> float:
         """Duration of one line, ``1/(2 f)``."""
         return 0.5 / self.fast_axis_hz
+
+    def path_range(self, transition_s: float) -> tuple[float, float]:
+        """The full range (x, y) of the sharp raster the transitions round off (m).
+
+        With ``range_mode: image`` the constant-velocity part of each line, ``T_l - T`` long,
+        spans the asked y range, so the triangle's velocity is ``R_y / (T_l - T)`` and its sharp
+        range ``R_y T_l / (T_l - T)``; the x lines are the image's rows either way.
+        """
+        rx, ry = self.range
+        if self.range_mode == "image":
+            ry = ry * self.line_s / (self.line_s - transition_s)
+        return rx, ry
 
     def check(self, field_: str) -> None:
         if self.transition_s >= self.line_s:

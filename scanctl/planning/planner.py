@@ -109,7 +109,7 @@ def step_voltage(ap: AxisPlan, step: SmoothStep, delta_w: float, duration_s: flo
 
 def _raster(job: Job, T: float, Ta: float) -> Raster:
     s = job.scan
-    return build_raster(s.range, s.center, s.lines, s.fast_axis_hz, T, Ta)
+    return build_raster(s.path_range(T), s.center, s.lines, s.fast_axis_hz, T, Ta)
 
 
 def _default_approach(job: Job, T: float) -> float:
@@ -120,16 +120,23 @@ def _default_approach(job: Job, T: float) -> float:
 def _static_checks(job: Job, plans: dict[str, AxisPlan], scanner: ScannerConfig) -> None:
     """Limits that no transition time can fix: rest voltages and the fast-axis ramp slope."""
     s = job.scan
+    path = s.path_range(s.transition_s)
     for i, ax in enumerate(AXES):
         g = plans[ax].sub.static_gain_full
-        reach = abs(s.center[i]) + 0.5 * s.range[i]
+        reach = abs(s.center[i]) + 0.5 * path[i]
         need = reach / abs(g)
+        if need > scanner.limit_v and ax == "y" and s.range_mode == "image" and path[1] > s.range[1]:
+            raise ConfigError("scan.range", (
+                f"the {1e6 * s.range[1]:.4g} µm image's y turnarounds reach {1e6 * reach:.4g} µm from "
+                f"rest and need {need:.1f} V at the static gain {abs(g) * 1e6:.4g} µm/V, beyond the "
+                f"amplifier's ±{scanner.limit_v:g} V with {s.transition_s * 1e3:.4g} ms transitions: "
+                f"ask a smaller range, shorter transitions, or range_mode: path"))
         if need > scanner.limit_v:
             fld = "scan.center" if abs(s.center[i]) / abs(g) > scanner.limit_v else "scan.range"
             raise ConfigError(fld, f"the {ax} edge at {reach * 1e6:.3g} µm from rest needs "
                               f"{need:.1f} V at the static gain {abs(g) * 1e6:.4g} µm/V, beyond the "
                               f"amplifier's ±{scanner.limit_v:g} V")
-    ramp = s.range[1] / s.line_s / abs(plans["y"].sub.static_gain_full)
+    ramp = s.path_range(s.transition_s)[1] / s.line_s / abs(plans["y"].sub.static_gain_full)
     if ramp > scanner.slew_v_per_s:
         raise ConfigError("scan.fast_axis_hz", f"the y ramp alone needs {ramp:.3g} V/s, beyond "
                           f"the amplifier slew rate {scanner.slew_v_per_s:.3g} V/s")
@@ -152,6 +159,29 @@ def _check(u: np.ndarray, kinds: np.ndarray, rate: float, scanner: ScannerConfig
     in_approach = np.isin(kinds, APPROACH_KINDS)
     return _Check(np.abs(u).max(axis=0), du.max(axis=0),
                   bool(np.any(bad & ~in_approach)), bool(np.any(bad & in_approach)))
+
+
+def _active_range(w_des: np.ndarray, active: np.ndarray) -> dict[str, float]:
+    """Full span (x, y) of the desired raster on the constant-velocity samples: the image (m)."""
+    w = w_des[active]
+    span = w.max(axis=0) - w.min(axis=0) if w.size else np.zeros(2)
+    return dict(zip(AXES, map(float, span), strict=True))
+
+
+def _excursion(job: Job, raster: Raster, t: np.ndarray, step: SmoothStep,
+               plans: dict[str, AxisPlan], kinds: tuple[str, ...] | None = None) -> np.ndarray:
+    """Largest distance (x, y) of the planned output from the scan centre (m): while scanning
+    (the approach and return left out; the run-up starts from rest at the sharp corner), or
+    only within the windows of ``kinds`` (e.g. ``("reversal",)``: the turnarounds)."""
+    out = np.zeros(2)
+    for i, (ax, tr) in enumerate(zip(AXES, (raster.x, raster.y), strict=True)):
+        k = tr.kinds(t)
+        sel = (~np.isin(k, APPROACH_KINDS) if kinds is None else np.isin(k, kinds))
+        sel &= (t >= raster.t0 - raster.transition_s)
+        sel &= t <= raster.t0 + raster.lines * raster.line_s + raster.transition_s
+        w = apply(plans[ax].w_poly, tr.evaluate(t[sel], plans[ax].order, step))
+        out[i] = np.abs(w - job.scan.center[i]).max(initial=0.0)
+    return out
 
 
 def _sampling_warnings(job: Job, plans: dict[str, AxisPlan], T: float) -> list[str]:
@@ -261,6 +291,17 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
             break
         iterations += 1
         if chk.scan_bad:
+            reach_v = (abs(job.scan.center[1]) + 0.5 * job.scan.path_range(T)[1]) / abs(
+                plans["y"].sub.static_gain_full)
+            if job.scan.range_mode == "image" and reach_v > scanner.limit_v:
+                # the y run-up starts from rest at the sharp corner: no transition gets it closer,
+                # and a longer one only pushes an image's corners further out
+                ex = _excursion(job, raster, t, step, plans)
+                raise ConfigError("scan.range", (
+                    f"the {1e6 * job.scan.range[1]:.4g} µm image's y turnarounds reach "
+                    f"{1e6 * ex[1]:.4g} µm from the centre and need {reach_v:.1f} V, beyond "
+                    f"the amplifier's ±{scanner.limit_v:g} V with {T * 1e3:.4g} ms transitions: "
+                    f"ask a smaller range, shorter transitions, or range_mode: path"))
             if T >= T_max:
                 raise ConfigError("scan.transition_s", (
                     f"no transition up to {T_max * 1e3:.4g} ms (the longest that leaves pixels in a "
@@ -299,7 +340,11 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
         "lines": raster.lines,
         "t0_s": raster.t0,
         "x_positions_m": raster.x_positions.tolist(),
-        "v_fast_m_per_s": job.scan.range[1] / raster.line_s,
+        "v_fast_m_per_s": job.scan.path_range(T)[1] / raster.line_s,
+        "range_mode": job.scan.range_mode,
+        "active_range_m": _active_range(w_des, raster.active(t)),
+        "peak_excursion_m": dict(zip(AXES, map(float, _excursion(job, raster, t, step, plans)), strict=True)),
+        "turnaround_peak_m": float(_excursion(job, raster, t, step, plans, ("reversal",))[1]),
         "mode": job.control.mode,
         "planner": {"modes": pl.modes, "sigma": pl.sigma, "step": pl.step, "damped": damped,
                     "residual": pl.residual},
