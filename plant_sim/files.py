@@ -11,15 +11,29 @@ from typing import BinaryIO
 
 import numpy as np
 
-__all__ = ["atomic_write", "save_npz", "read_npz", "shipped_configs"]
+__all__ = ["UMASK", "atomic_write", "save_npz", "read_npz", "shipped_configs"]
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+UMASK = _umask()  # read once: os.umask can only be read by setting it
 
 
 def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
-    """Write through a temp file in the same folder, fsync, then rename over ``path``."""
+    """Write through a temp file in the same folder, fsync, then rename over ``path``.
+
+    The file gets the mode an ordinary ``open`` would give it (0666 less the umask, so 0644 as
+    usual), not the temp file's private 0600.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~UMASK)
         with os.fdopen(fd, "wb") as fh:
             write(fh)
             fh.flush()

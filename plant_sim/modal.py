@@ -70,6 +70,14 @@ class ModalModel:
         return ModalModel(self.omega_rad_s, self.b, self.c, z, self.axis,
                           self.static_gain_fe, dict(self.meta), self.d_static)
 
+    def with_input_gain(self, gain: float) -> ModalModel:
+        """The model seen from ``gain`` × its input: an amplifier of gain ``gain`` in front
+        (commanded volts in, tube volts ``gain`` × u at the electrodes). ``gain == 1``: itself."""
+        if gain == 1.0:
+            return self
+        return ModalModel(self.omega_rad_s, self.b * gain, self.c, self.zeta, self.axis,
+                          self.static_gain_fe * gain, dict(self.meta), self.d_static * gain)
+
     def with_residual(self) -> ModalModel:
         """The same modes with ``d_static`` set so the static gain is the full FE's
         (``static_gain_fe``); a model without an FE gain is returned unchanged."""

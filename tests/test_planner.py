@@ -291,7 +291,7 @@ def test_modes_3_to_4_and_why_not_5(paper_job, scanner, model):
     assert np.all(du < 0.02)
     assert abs(e4[0] - e3[0]) < 0.1 * e3[0]
     assert max(e3[1], e4[1]) < 1e-5 * paper_job.scan.range[1]
-    assert any("ω·Ts = 3.19" in w for w in t4.meta["warnings"])  # mode 4 flagged
+    assert any("ω·Ts = 3.19" in w for w in t4.meta["notes"])  # mode 4 flagged
     with pytest.raises(ConfigError) as exc:
         plan(variant(paper_job, planner__modes=5), scanner, model)
     assert exc.value.field == "planner.modes"
@@ -380,11 +380,12 @@ def test_long_job_lands_on_its_planned_values(paper_job, scanner, model):
 
 def test_sampling_warnings(paper_job, scanner, model):
     short = plan(variant(paper_job, scan__transition_s=0.3e-3), scanner, model)
-    assert any("15.0 samples" in w for w in short.meta["warnings"])
+    assert any("15.0 samples" in w for w in short.meta["notes"])
     fast = plan(variant(paper_job, control__rate_hz=200000), scanner, model)
-    assert fast.meta["warnings"] == []  # ω3·Ts = 0.45 at 200 kHz, 100 samples per transition
+    # ω3·Ts = 0.45 at 200 kHz, 100 samples per transition
+    assert fast.meta["notes"] == [] == fast.meta["warnings"]
     slow = plan(paper_job, scanner, model)
-    assert any("14299 Hz" in w and "ω·Ts = 1.80" in w for w in slow.meta["warnings"])
+    assert any("14299 Hz" in w and "ω·Ts = 1.80" in w for w in slow.meta["notes"])
 
 
 def test_single_step_is_rest_to_rest(model):
@@ -426,7 +427,14 @@ def test_cli_plan_human_and_errors(tmp_path, capsys):
     assert rc == 0
     cap = capsys.readouterr()
     assert "transition 0.5 ms" in cap.out and "uncompensated (ratio" in cap.out
-    assert "warning:" in cap.err
+    # the sampling notes of the shipped job (9.5 nm result) are debug notes, not warnings that
+    # cry wolf; a plan the planner changed says so
+    assert "warning:" not in cap.err
+    tight = tmp_path / "tight.yaml"
+    tight.write_text(PAPER.read_text().replace("transition_s: 0.5e-3", "transition_s: 0.1e-3"))
+    assert cli.main(["plan", str(tight), "--scanner", str(CONFIGS / "scanner-nominal.yaml"),
+                     "-o", str(tmp_path / "t2.npz")]) == 0
+    assert "warning: transition lengthened from 0.1 ms" in capsys.readouterr().err
     bad = tmp_path / "bad.yaml"
     bad.write_text(PAPER.read_text().replace("lines: 16", "lines: 1"))
     rc = cli.main(["plan", str(bad), "--scanner", str(CONFIGS / "scanner-nominal.yaml"),

@@ -60,7 +60,8 @@ from plant_sim.schema import (
 )
 
 __all__ = ["QUADRANTS", "Tube", "Holder", "Mesh", "TubeConfig", "MAX_MISALIGN_DEG", "MATERIAL_KEYS",
-           "default_materials_path", "load_materials", "parse_tube_config", "load_tube_config"]
+           "TUBE_LENGTH_M", "TUBE_DIAMETER_M", "TUBE_WALL_M", "plausible", "default_materials_path",
+           "load_materials", "parse_tube_config", "load_tube_config"]
 
 QUADRANTS = ("x+", "y+", "x-", "y-")  # counter-clockwise from +x: the order of quadrant_offsets_deg
 
@@ -179,6 +180,22 @@ def load_materials(path: Path) -> dict[str, dict[str, float]]:
     return out
 
 
+# What a piezo tube of a scanning probe microscope can be (catalogue tubes are 10-100 mm long,
+# 2-20 mm across, walls of 0.3-2 mm): a value outside these by a factor of 10 is a unit mistake.
+TUBE_LENGTH_M = (1e-3, 0.5)
+TUBE_DIAMETER_M = (0.2e-3, 0.2)
+TUBE_WALL_M = (20e-6, 20e-3)
+
+
+def plausible(value: Any, field: str, lo: float, hi: float) -> float:
+    """A positive length within ``[lo, hi]`` m; outside, the error says configs are in SI units."""
+    x = positive(value, field)
+    if not lo <= x <= hi:
+        raise ConfigError(field, f"{x:g} m is not a plausible size for a tube scanner ({lo:g} to {hi:g} m): "
+                          f"configs are in SI units (m, not mm: 30 mm is 0.030)")
+    return x
+
+
 def _tube(raw: Any, materials: dict[str, dict[str, float]]) -> Tube:
     f = "tube"
     raw = mapping(raw, f)
@@ -187,9 +204,9 @@ def _tube(raw: Any, materials: dict[str, dict[str, float]]) -> Tube:
         {"electrode_gap_deg", "eccentricity", "poling", "electrode_rotation_deg",
          "quadrant_offsets_deg", "drive_imbalance"},
     )
-    length = positive(raw["length"], "tube.length")
-    od = positive(raw["outer_diameter"], "tube.outer_diameter")
-    wall = positive(raw["wall"], "tube.wall")
+    length = plausible(raw["length"], "tube.length", *TUBE_LENGTH_M)
+    od = plausible(raw["outer_diameter"], "tube.outer_diameter", *TUBE_DIAMETER_M)
+    wall = plausible(raw["wall"], "tube.wall", *TUBE_WALL_M)
     if wall >= 0.5 * od:
         raise ConfigError("tube.wall", f"must be less than the outer radius {0.5 * od:g} m, got {wall:g}")
     mat = raw["material"]

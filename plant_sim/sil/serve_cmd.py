@@ -35,8 +35,10 @@ def _scanner_defaults(path: str) -> dict:
     amp = mapping(raw.get("amplifier", {}), "amplifier")
     limit = number(amp.get("limit_v", 150.0), "amplifier.limit_v", lo=0.0, lo_open=True)
     _, backend = parse_backend(raw.get("backend"), base)
-    return {"model": str(model.resolve()), "limit_v": limit,
-            "sensor": parse_sensor(raw.get("sensor")), "dac": parse_dac(raw.get("dac")),
+    dac = parse_dac(raw.get("dac"))
+    # the amplifier's range is at the tube; the plant takes the commands in front of it
+    return {"model": str(model.resolve()), "limit_v": limit / dac.amp_gain,
+            "sensor": parse_sensor(raw.get("sensor")), "dac": dac,
             "name": backend.name, "lease_ms": backend.lease_ms, "zenoh_config": backend.zenoh_config}
 
 

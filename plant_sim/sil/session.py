@@ -15,6 +15,7 @@ from pathlib import Path
 import zenoh
 
 from plant_sim.schema import ConfigError
+from plant_sim.sil.link import parse_endpoint
 
 __all__ = ["DEFAULT_LISTEN", "ZENOH_OPEN_TIMEOUT_MS", "OPEN_TIMEOUT_MS", "session_config",
            "open_session"]
@@ -40,6 +41,8 @@ def session_config(*, listen: Sequence[str] | None = None, connect: Sequence[str
         file's (Zenoh's default is 10 000 ms).
     field : the config field named in errors.
     """
+    for e in [*(listen or ()), *connect]:
+        parse_endpoint(e, "endpoint")  # a missing tcp/ would end in Zenoh's own error
     if config_file:
         try:
             text = Path(config_file).read_text()

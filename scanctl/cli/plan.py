@@ -46,6 +46,7 @@ def summary(tab: FeedforwardTable, path: Path, plan_s: float) -> dict[str, Any]:
         "limits": m["limits"],
         "planner": m["planner"],
         "warnings": m["warnings"],
+        "notes": m["notes"],
         "range_mode": m["range_mode"],
         "active_range_m": m["active_range_m"],
         "peak_excursion_m": m["peak_excursion_m"],
@@ -89,6 +90,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
     tab.save(out)
     for w in tab.meta["warnings"]:
         log.warning("warning: %s", w)
+    for note in tab.meta["notes"]:
+        log.debug("note: %s", note)
     s = summary(tab, out.resolve(), plan_s)
     if args.json:
         print(json.dumps(s))

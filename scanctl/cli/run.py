@@ -11,6 +11,7 @@ from pathlib import Path
 
 from drivers.base import DriverError
 from plant_sim.cache import model_from
+from plant_sim.schema import ConfigError
 from scanctl.config.job import MODES, load_job
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.runtime.backends import BACKENDS, DEFAULT_BACKEND, driver_factory
@@ -19,9 +20,49 @@ from scanctl.runtime.run import run_job, setup
 __all__ = ["add_run_command", "cmd_run", "print_run", "default_results_dir"]
 
 
+EXIT_DONE, EXIT_FAILED, EXIT_SATURATED = 0, 1, 4  # 2: bad input, 3: a service did not answer
+
+
 def default_results_dir(job_hash: str) -> Path:
+    """``results/<UTC time>-<job hash>``, with ``-2``, ``-3``, … when that folder exists."""
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-    return Path("results") / f"{stamp}-{job_hash}"
+    base = Path("results") / f"{stamp}-{job_hash}"
+    out, k = base, 1
+    while out.exists():
+        k += 1
+        out = base.with_name(f"{base.name}-{k}")
+    return out
+
+
+def writable_file(value: str, flag: str) -> Path:
+    """A file the run may create: its folder is a folder (or can be made), it is not a folder."""
+    p = Path(value)
+    if p.is_dir():
+        raise ConfigError(flag, f"{p} is a folder, give a file name")
+    for parent in [p.parent, *p.parent.parents]:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(flag, f"cannot create {p}: {parent} is a file, not a folder")
+            break
+    return p
+
+
+def results_folder(value: str | None, job_hash: str, force: bool) -> Path:
+    """The results folder, checked before anything runs: a file there, or an earlier run's results,
+    are refused (``--force`` overwrites a results folder)."""
+    if value is None:
+        return default_results_dir(job_hash)
+    p = Path(value)
+    for parent in [p, *p.parents]:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError("--results", f"{parent} is a file, not a folder: the results would "
+                                  f"have nowhere to go")
+            break
+    if p.is_dir() and any(p.iterdir()) and not force:
+        raise ConfigError("--results", f"{p} already holds files (an earlier run?): give another folder, "
+                          f"or --force to overwrite its results")
+    return p
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -29,6 +70,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.mode:
         job = replace(job, control=replace(job.control, mode=args.mode))
     scanner = load_scanner(args.scanner or default_configs_dir() / "scanner-sil.yaml")
+    out = results_folder(args.results, job.hash(), args.force)  # checked before anything runs
+    if args.rrd:
+        writable_file(args.rrd, "--rrd")
     s = setup(job, scanner, clock=args.clock)
     telemetry = None
     if args.rrd or args.viewer:
@@ -36,7 +80,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         plant = model_from(scanner.plant_model_path) if scanner.plant_model_path else None
         telemetry = RerunTelemetry(args.rrd, args.viewer, design=s.design, plant=plant)
-    out = Path(args.results) if args.results else default_results_dir(job.hash())
     factory = driver_factory(args.backend, scanner.backend_kind, endpoint=args.plant_endpoint,
                              zenoh_config=args.zenoh_config, name=args.plant_name)
     try:
@@ -45,18 +88,34 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps({"state": "faulted", "reason": "fault", "error": str(exc)}))
         print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_FAILED
     if args.json:
         print(json.dumps(m))
     else:
         print_run(m)
+    return exit_code(m)
+
+
+def exit_code(m: dict) -> int:
+    """0: done and clean; 1: faulted, cancelled or interrupted; 4: done, but the outputs saturated."""
     if m["error"]:
         print(f"error: {m['error']}", file=sys.stderr)
-    return 0 if m["state"] == "stopped" and m["reason"] == "done" else 1
+    if not (m["state"] == "stopped" and m["reason"] == "done"):
+        return EXIT_FAILED
+    if m.get("saturated"):
+        print(f"error: the outputs saturated ({m['clamps']} clamps): the scan is not the planned one",
+              file=sys.stderr)
+        return EXIT_SATURATED
+    return EXIT_DONE
+
+
+def _nm(v: float | None) -> str:
+    return "     n/a" if v is None else f"{v * 1e9:8.2f}"
 
 
 def print_run(m: dict) -> None:
-    nm = lambda d: f"x {d['x'] * 1e9:8.2f} nm   y {d['y'] * 1e9:8.2f} nm"  # noqa: E731
+    """The run's summary for people (never fails on a partial run: a value it lacks is n/a)."""
+    nm = lambda d: f"x {_nm(d['x'])} nm   y {_nm(d['y'])} nm"  # noqa: E731
     v = lambda d: f"x {d['x']:8.3f} V    y {d['y']:8.3f} V"  # noqa: E731
     print(f"{m['mode']} run, {m['clock']} clock at {m['rate_hz']:g} Hz: {m['state']} ({m['reason']})"
           + (f": {m['error']}" if m["error"] else ""))
@@ -69,8 +128,18 @@ def print_run(m: dict) -> None:
         lat = m["lateness_us"]
         print(f"  lateness       p50 {lat['p50']:.1f} µs  p99 {lat['p99']:.1f} µs  max {lat['max']:.1f} µs, "
               f"{m['overruns']} overruns")
-    if m["clamps"]:
-        print(f"  clamps         {m['clamps']} commands clamped to the amplifier range")
+    pl = m.get("planner") or {}
+    if pl.get("transition_s") and pl.get("transition_s_requested") and \
+            pl["transition_s"] != pl["transition_s_requested"]:
+        print(f"  planner        transition lengthened from {pl['transition_s_requested'] * 1e3:.4g} ms to "
+              f"{pl['transition_s'] * 1e3:.4g} ms to fit the amplifier")
+    sat = m.get("saturation") or {}
+    if m["clamps"] or sat.get("saturated"):
+        t = sat.get("time_at_limit_s", {"x": 0.0, "y": 0.0})
+        print(f"  SATURATED      {m['clamps']} commands clamped to the amplifier range; at the limit "
+              f"{t['x'] * 1e3:.3g} ms (x), {t['y'] * 1e3:.3g} ms (y)")
+    if m.get("ramp_ticks"):
+        print(f"  stop ramp      {m['ramp_ticks']} ticks to 0 V; last command {m['final_command_v']} V")
     print(f"  results        {m['result_path']}")
 
 
@@ -94,6 +163,8 @@ def add_run_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--viewer", nargs="?", const="spawn", default=None,
                    help="stream to a Rerun viewer: spawn one, or give its gRPC URL")
     p.add_argument("--results", help="results directory (default results/<time>-<job hash>)")
+    p.add_argument("--force", action="store_true",
+                   help="overwrite the results in an existing --results folder")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_run)

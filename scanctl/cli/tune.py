@@ -70,13 +70,14 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
         log.info("generation %d/%d: best cost %.4f (%.0f s)", gen, args.maxiter, best,
                  time.perf_counter() - t0)
 
-    d = design_for_job(model, Ts, table.u_ff, table.w_ref, table.w_des, table.active,
+    loop_model = model.with_input_gain(sc.amp_gain)  # the loop commands the DAC, before the amplifier
+    d = design_for_job(loop_model, Ts, table.u_ff, table.w_ref, table.w_des, table.active,
                        args.damping, not args.no_notch, args.uncertainty, args.stability_range,
                        args.gain_uncertainty,
                        args.ms_max if args.ms_max is not None else 2.5, args.maxiter,
                        seed=args.seed, workers=args.workers, progress=progress,
                        start=None if args.fresh else sc.controller)
-    G0 = float(model.static_gain()[0, 0])
+    G0 = float(loop_model.static_gain()[0, 0])
     s = d.settings
     worst = d.ratios.max(axis=0)
     if args.json:
@@ -106,9 +107,10 @@ def cmd_tune(args: argparse.Namespace) -> int:
     model = sc.design_model()
     if args.job is not None:
         return cmd_tune_job(args, sc, model)
-    d = design_gains(model, 1.0 / args.rate, args.damping,
+    loop_model = model.with_input_gain(sc.amp_gain)
+    d = design_gains(loop_model, 1.0 / args.rate, args.damping,
                      ms_max=args.ms_max if args.ms_max is not None else 2.0)
-    G0 = float(model.static_gain()[0, 0])
+    G0 = float(loop_model.static_gain()[0, 0])
     if args.json:
         s = d.settings
         print(json.dumps({

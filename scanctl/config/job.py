@@ -46,8 +46,8 @@ from plant_sim.schema import (
     whole,
 )
 
-__all__ = ["MODES", "RANGE_MODES", "STEPS", "MAX_SAMPLES", "Scan", "Control", "Planner", "Job", "parse_job",
-           "load_job"]
+__all__ = ["MODES", "RANGE_MODES", "MAX_RANGE_M", "STEPS", "MAX_SAMPLES", "Scan", "Control",
+           "Planner", "Job", "parse_job", "load_job"]
 
 MODES = ("uncompensated", "feedforward", "feedback", "2dof")
 RANGE_MODES = ("image", "path")
@@ -56,13 +56,20 @@ STEPS = ("gevrey", "polynomial")
 MAX_SAMPLES = 50_000_000
 
 
+# A tube scanner's lateral range is at most ~0.2 mm; a flexure stage's a few mm: a scan beyond
+# this is a unit mistake (µm typed where m are meant, or mm for m).
+MAX_RANGE_M = 0.01
+
+
 def _pair(positive_only: bool):
     def parse(value: Any, field_: str) -> tuple[float, float]:
         v = vector(value, field_, 2)
-        if positive_only:
-            for i, r in enumerate(v):
-                if not r > 0:
-                    raise ConfigError(f"{field_}[{i}]", f"must be > 0, got {r:g}")
+        for i, r in enumerate(v):
+            if positive_only and not r > 0:
+                raise ConfigError(f"{field_}[{i}]", f"must be > 0, got {r:g}")
+            if abs(r) > MAX_RANGE_M:
+                raise ConfigError(f"{field_}[{i}]", f"{r:g} m is beyond any scanner ({MAX_RANGE_M:g} m): "
+                                  f"configs are in SI units (20 µm is 20.0e-6)")
         return v
     return parse
 

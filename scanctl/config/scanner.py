@@ -68,6 +68,16 @@ class ScannerConfig:
     sections: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
+    def amp_gain(self) -> float:
+        """Tube volts per commanded volt (``dac.amp_gain``)."""
+        return self.dac.amp_gain
+
+    @property
+    def command_limit_v(self) -> float:
+        """The commanded range that gives the amplifier's ±``limit_v`` at the tube (V)."""
+        return self.limit_v / self.dac.amp_gain
+
+    @property
     def backend_kind(self) -> str | None:
         """``backend.kind``: the backend ``scanctl run`` uses when none is given."""
         return self.backend.kind

@@ -324,12 +324,15 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
     w_des = np.stack([tr.ideal(t, step) for tr in tracks], axis=1)
     gains = np.array([plans[ax].sub.static_gain_full for ax in AXES])
     u_unc = np.stack([tr.ideal(th, step) for tr in tracks], axis=1) / gains
+    # planned, and checked against the amplifier, in the tube's volts; the table holds what the
+    # DAC must be commanded, through the amplifier's gain
+    amp = scanner.amp_gain
 
     warnings = []
     if T > T_req:
         warnings.append(f"transition lengthened from {T_req * 1e3:.4g} ms to {T * 1e3:.4g} ms to "
                         f"fit the amplifier (±{scanner.limit_v:g} V, {scanner.slew_v_per_s:.3g} V/s)")
-    warnings += _sampling_warnings(job, plans, T)
+    notes = _sampling_warnings(job, plans, T)
     unc_peak = np.abs(u_unc).max(axis=0)
     meta: dict[str, Any] = {
         "transition_s": T,
@@ -352,7 +355,7 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
                       "static_gain_full_m_per_v": plans[ax].sub.static_gain_full,
                       "static_gain_truncated_m_per_v": plans[ax].sub.static_gain,
                       "kappa_s": plans[ax].kappa} for ax in AXES},
-        "u_peak_v": dict(zip(AXES, map(float, chk.peak), strict=True)),
+        "u_peak_v": dict(zip(AXES, map(float, chk.peak), strict=True)),  # at the tube
         "u_unc_peak_v": dict(zip(AXES, map(float, unc_peak), strict=True)),
         "slew_peak_v_per_s": dict(zip(AXES, map(float, chk.slew), strict=True)),
         "limits": {"limit_v": scanner.limit_v, "slew_v_per_s": scanner.slew_v_per_s},
@@ -360,6 +363,8 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
         "design_model": str(scanner.design_model_path),
         "job": job.to_dict(),
         "warnings": warnings,
+        "notes": notes,
     }
-    return FeedforwardTable(t, u, w_ref, w_des, u_unc, raster.active(t), raster.line_index(t),
+    meta["amp_gain"] = amp
+    return FeedforwardTable(t, u / amp, w_ref, w_des, u_unc / amp, raster.active(t), raster.line_index(t),
                             rate, job.hash(), model_hash(model), meta)

@@ -53,7 +53,7 @@ def embedded_args(s: RunSetup, b: ZenohSettings, Ts: float) -> list[str]:
     """``plant-sim serve`` flags reproducing the scanner's plant (floats as exact reprs)."""
     se, d = s.sensor, s.dac
     args = ["--model", str(plant_model_file(s)), "--name", b.name, "--clock", s.loop.clock,
-            "--rate-hz", repr(1.0 / Ts), "--limit-v", repr(s.scanner.limit_v),
+            "--rate-hz", repr(1.0 / Ts), "--limit-v", repr(s.scanner.command_limit_v),
             "--noise-m", repr(se.noise_m), "--adc-bits", str(se.adc_bits),
             "--adc-range-m", repr(se.adc_range_m), "--seed", str(se.seed),
             "--dac-bits", str(d.bits), "--amp-gain", repr(d.amp_gain),
@@ -68,7 +68,7 @@ def zenoh_driver(s: RunSetup, Ts: float, *, endpoint: str | None = None, zenoh_c
     """Driver factory ``(RunSetup, Ts) -> Driver`` of the zenoh backend (keywords: CLI overrides)."""
     b = backend_settings(s, endpoint, zenoh_config, name)
     launcher = None if b.endpoint is not None else EmbeddedPlant(embedded_args(s, b, Ts), b.name)
-    return ZenohDriver(b, Ts, s.scanner.limit_v, seed=s.sensor.seed, clock=s.loop.clock,
+    return ZenohDriver(b, Ts, s.scanner.command_limit_v, seed=s.sensor.seed, clock=s.loop.clock,
                        amp_gain=s.dac.amp_gain, adc_range_m=s.sensor.adc_range_m, launcher=launcher)
 
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Driver, DriverError
+from drivers.base import Driver, DriverError, DriverLimit
 from plant_sim.schema import one_of, optional, parse_section, real, setting, whole
 from scanctl.feedback.laws import AxisController, ControllerSettings
 
@@ -44,9 +44,11 @@ class LoopSettings:
     clock: str = setting("lockstep", one_of("lockstep", "realtime"),
                          "lockstep: virtual time; realtime: the wall clock paces every tick")
     ramp_s: float = setting(2e-3, real(0.0, 1.0), "ramp of the outputs to zero at every stop, s")
-    overrun_policy: str = setting("continue", one_of("continue", "fault"),
-                                  "what a tick later than one period does")
+    overrun_policy: str = setting("fault", one_of("continue", "fault"),
+                                  "what ticks later than one period do: fault (and ramp), or continue")
     max_overruns: int = setting(100, whole(lo=0), "with policy fault: fault past this many late ticks")
+    max_consecutive_overruns: int = setting(3, whole(lo=0),
+                                            "with policy fault: fault past this many late ticks in a row")
     spin_s: float = setting(200e-6, real(0.0, 0.1),
                             "realtime: sleep until this long before a deadline, then spin, s")
     cpu: int | None = setting(None, optional(whole(lo=0)), "pin the loop thread to this CPU when permitted")
@@ -208,7 +210,8 @@ class ControlLoop:
         fb = self.feedback
         realtime = self.settings.clock == "realtime"
         spin = self.settings.spin_s
-        fault_after = self.settings.max_overruns if self.settings.overrun_policy == "fault" else -1
+        policy_fault = self.settings.overrun_policy == "fault"
+        max_total, max_run = self.settings.max_overruns, self.settings.max_consecutive_overruns
         cancel = self.cancel_event
         # flat memoryviews: storing a Python float through them costs a third of ndarray[n, i]
         r_t, r_late = memoryview(rec.t), memoryview(rec.lateness)
@@ -216,11 +219,11 @@ class ControlLoop:
                                        for a in (rec.w_ref, rec.w, rec.u_ff, rec.u_fb, rec.u))
         step_progress = max(1, N // 20)
         sat_x = sat_y = 0.0
-        overruns = 0
-        reason, error = "done", None
+        overruns = run = 0
+        reason, error, driver_lost = "done", None, False
         n = 0
         perf, sleep = time.perf_counter, time.sleep
-        t0 = perf()
+        t0 = self._t0 = perf()
         try:
             while n < N:
                 if realtime:
@@ -233,8 +236,11 @@ class ControlLoop:
                     late = perf() - deadline
                     if late > Ts:
                         overruns += 1
-                        if 0 <= fault_after < overruns:
-                            raise DriverError(f"overrun policy: {overruns} ticks later than one period")
+                        run += 1
+                        if policy_fault and (overruns > max_total or run > max_run):
+                            raise _Overrun(overruns, run, late)
+                    else:
+                        run = 0
                     r_late[n] = late
                 # read
                 wx, wy = drv.read(n)
@@ -268,36 +274,62 @@ class ControlLoop:
                     progress(n, N)
         except KeyboardInterrupt:
             reason = "interrupted"
-        except DriverError as exc:
+        except _Overrun as exc:  # the loop cannot keep its period: the loop check no longer holds
             reason, error = "fault", str(exc)
+        except DriverLimit as exc:  # a non-finite command: the driver refused it, and is fine
+            reason, error = "fault", str(exc)
+        except DriverError as exc:  # the backend is lost or faulted
+            reason, error, driver_lost = "fault", str(exc), True
         elapsed = perf() - t0
         ticks = n
-        self._ramp_down(n, error is not None)
+        self.ramp_ticks = self._ramp_down(n, driver_lost)
         self.state = State.FAULTED if error else State.STOPPED
         return RunOutcome(self.state, reason, ticks, elapsed, overruns, self.driver.clamps, error)
 
-    def _ramp_down(self, n: int, faulted: bool) -> None:
-        """Ramp the last command linearly to zero over ``ramp_s``, still one tick per period."""
-        drv, rec = self.driver, self.rec
+    def _ramp_down(self, n: int, driver_lost: bool) -> int:
+        """Ramp the last command linearly to zero over ``ramp_s``, one tick per period (paced by
+        the wall clock in realtime), on every stop the driver survived: the end, a cancel, Ctrl-C
+        and a fault of the loop itself. A lost driver gets one zero command (if it still takes
+        one), and the plant's own watchdog does the rest. Returns the ramp ticks recorded."""
+        drv, rec, Ts = self.driver, self.rec, self.Ts
         ux0, uy0 = drv.last_command
+        realtime = self.settings.clock == "realtime"
+        perf = time.perf_counter
+        start = n
         try:
-            if not faulted:
+            if driver_lost:
+                drv.write(n, 0.0, 0.0)
+            else:
                 for k in range(1, self.n_ramp + 1):
+                    if realtime:
+                        deadline = self._t0 + n * Ts
+                        while perf() < deadline:
+                            pass
                     a = 1.0 - k / self.n_ramp
                     wx, wy = drv.read(n)
                     sx, sy = drv.write(n, a * ux0, a * uy0)
-                    rec.t[n] = n * self.Ts
+                    rec.t[n] = n * Ts
                     rec.w[n] = wx, wy
                     rec.u[n] = sx, sy
                     n += 1
                     rec.n = n
-            else:
-                drv.write(n, 0.0, 0.0)
         except DriverError:
-            pass  # the backend is gone: its own watchdog drives the tube to zero
+            try:  # the backend went away during the ramp: one zero command, then its watchdog
+                drv.write(n, 0.0, 0.0)
+            except DriverError:
+                pass
         finally:
             try:
                 drv.close()
             except DriverError:
                 pass
+        return n - start
 
+
+class _Overrun(Exception):
+    """The realtime loop fell behind its period past the overrun policy's limits."""
+
+    def __init__(self, total: int, run: int, late_s: float):
+        super().__init__(f"overrun policy: {total} ticks later than one period, {run} in a row "
+                         f"(the last {late_s * 1e3:.3f} ms late): the loop cannot keep this rate, and the "
+                         f"closed-loop check assumed it would")

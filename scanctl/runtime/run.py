@@ -5,6 +5,7 @@ This is what ``scanctl run`` and the daemon call; it never lets the planner see 
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -28,7 +29,8 @@ from scanctl.feedback.stability import require_stable
 from scanctl.planning.planner import plan
 from scanctl.planning.table import FeedforwardTable
 from scanctl.runtime.loop import ControlLoop, LoopSettings, RunOutcome
-from scanctl.runtime.results import rms_xy, save_json, tracking_metrics
+from scanctl.runtime.provenance import provenance
+from scanctl.runtime.results import rms_xy, run_arrays, saturation, save_json, tracking_metrics
 
 log = logging.getLogger(__name__)
 
@@ -85,12 +87,12 @@ def sim_driver(s: RunSetup, Ts: float) -> SimDriver:
     if s.scanner.plant_model_path is None:
         raise ConfigError("scanner.plant_model", "the sim backend needs a plant model")
     plant = model_from(s.scanner.plant_model_path)
-    return SimDriver(plant, Ts, s.scanner.limit_v, s.sensor, s.dac)
+    return SimDriver(plant, Ts, s.scanner.command_limit_v, s.sensor, s.dac)
 
 
 def check_driver(driver: Driver, s: RunSetup) -> None:
     """Refuse a driver whose channels disagree with the scanner (range, amplifier gain, units)."""
-    bad = driver.info.mismatch(s.scanner.limit_v, s.dac.amp_gain)
+    bad = driver.info.mismatch(s.scanner.command_limit_v, s.dac.amp_gain)
     if bad is not None:
         raise ConfigError(*bad)
 
@@ -123,6 +125,10 @@ def plan_job(s: RunSetup) -> tuple[FeedforwardTable, float]:
     plan_s = time.perf_counter() - t0
     log.info("planned %d samples (%.4f s) in %.2f s", table.t.size, table.t.size / s.job.control.rate_hz,
              plan_s)
+    for w in table.meta.get("warnings", []):
+        log.warning("planner: %s", w)
+    for note in table.meta.get("notes", []):
+        log.debug("planner: %s", note)
     return table, plan_s
 
 
@@ -147,7 +153,7 @@ def execute(
     u_ff, ref, feedback = mode_tables(table, mode)
     chk = None
     if feedback:
-        chk = require_stable(s.design, s.controller, Ts)
+        chk = require_stable(s.design.with_input_gain(s.dac.amp_gain), s.controller, Ts)
         log.info("closed loop stable: spectral radius %.6f, first mode damped to %.3f",
                  chk.spectral_radius, chk.first_mode_damping)
     driver = driver_factory(s, Ts)
@@ -174,13 +180,17 @@ def execute(
             telemetry.stop()
     rec = loop.rec.trimmed()
     metrics = summarise(s, table, rec, outcome, plan_s, chk)
+    metrics["provenance"] = provenance(s, table)
+    if metrics["saturation"]["saturated"]:
+        log.warning("warning: the outputs saturated: %d commands clamped, %.3g / %.3g ms at the ±%g V "
+                    "limit (x / y): this scan is not the planned one", metrics["clamps"],
+                    1e3 * metrics["saturation"]["time_at_limit_s"]["x"],
+                    1e3 * metrics["saturation"]["time_at_limit_s"]["y"], s.scanner.limit_v)
     if results_dir is not None:
         results_dir = Path(results_dir)
         table.save(results_dir / "table.npz")
-        arrays = dict(rec)
-        arrays["w_des"] = table.w_des[: outcome.ticks]
-        arrays["active"] = table.active[: outcome.ticks]
-        arrays["line"] = table.line[: outcome.ticks]
+        arrays = run_arrays(rec, table, outcome.ticks)
+        arrays["meta"] = np.array(json.dumps(metrics["provenance"], sort_keys=True))
         save_npz(results_dir / "run.npz", arrays)
         metrics["result_path"] = str(results_dir)
         save_json(results_dir / "metrics.json", metrics)
@@ -213,13 +223,19 @@ def summarise(s: RunSetup, table, rec: dict[str, np.ndarray], out: RunOutcome, p
         "lateness_us": {"p50": pct(50), "p99": pct(99), "max": float(late.max()) if realtime and n else 0.0},
         "u_ff_rms_v": rms_xy(rec["u_ff"][:n]),
         "u_fb_rms_v": rms_xy(rec["u_fb"][:n]),
-        "u_peak_v": {"x": float(np.abs(rec["u"][:, 0]).max(initial=0)),
-                     "y": float(np.abs(rec["u"][:, 1]).max(initial=0))},
+        "u_peak_v": {"x": float(np.abs(rec["u"][:, 0]).max(initial=0)) * s.dac.amp_gain,  # at the tube
+                     "y": float(np.abs(rec["u"][:, 1]).max(initial=0)) * s.dac.amp_gain},
         "final_command_v": [float(v) for v in rec["u"][-1]] if len(rec["u"]) else [0.0, 0.0],
         "job_hash": s.job.hash(),
         "sched": out.sched,
         "result_path": None,
+        "ramp_ticks": int(len(rec["t"]) - n),
+        "saturation": saturation(rec["u"], s.scanner.command_limit_v, out.clamps,
+                                 1.0 / s.job.control.rate_hz),
+        "planner": {k: table.meta.get(k) for k in ("transition_s", "transition_s_requested", "approach_s",
+                                                    "range_mode", "active_range_m", "warnings")},
     }
+    m["saturated"] = m["saturation"]["saturated"]
     if chk is not None:
         m["loop_check"] = {"spectral_radius": chk.spectral_radius,
                            "first_mode_damping": chk.first_mode_damping}
