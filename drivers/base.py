@@ -81,6 +81,9 @@ class Driver:
     """
 
     info: ChannelInfo
+    # the shortest period this backend has shown it can serve in real time (s), measured when it
+    # opened; None: no limit measured (an in-process plant answers within the tick)
+    min_period_s: float | None = None
 
     def __init__(self, limit_v: float):
         self.limit_v = float(limit_v)

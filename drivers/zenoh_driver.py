@@ -25,6 +25,8 @@ import threading
 import time
 import weakref
 
+import numpy as np
+
 from drivers.base import Channel, ChannelInfo, Driver, DriverFault, DriverTimeout
 from plant_sim.schema import ConfigError, choice
 from plant_sim.sil.link import ZenohSettings
@@ -146,6 +148,11 @@ class ZenohDriver(Driver):
             self._local = zenoh.Locality.SESSION_LOCAL
             self._wait_alive()
             self._reset()
+            if self.clock == "realtime":
+                self.round_trip_s = self._measure_round_trip(session, qos)
+                # a realtime tick reads what the plant measured after the last command: its data
+                # are a round trip old, and the loop check assumes at most a period
+                self.min_period_s = float(np.percentile(self.round_trip_s, 90))
             if self.clock == "lockstep":
                 self._watchdog = threading.Thread(target=self._watch, daemon=True, name=f"driver-{s.name}")
                 self._watchdog.start()
@@ -153,6 +160,34 @@ class ZenohDriver(Driver):
             self.close()
             raise
         super().open()
+
+    def _measure_round_trip(self, session, qos: dict, n: int = 40) -> np.ndarray:
+        """Round trips (s) of ``n`` raw pings to the plant's echo (``ping`` → ``pong``), as the
+        commands and measurements travel; a plant that does not echo within the reply timeout
+        is a :class:`DriverTimeout`."""
+        k = self.keys
+        pub = session.declare_publisher(k.ping, **qos)
+        sub = session.declare_subscriber(k.pong)
+        try:
+            out = np.empty(n)
+            payload = bytes(32)
+            perf = time.perf_counter
+            for i in range(n):
+                t0 = perf()
+                pub.put(payload)
+                while sub.try_recv() is None:
+                    if perf() - t0 > self.settings.reply_timeout_s:
+                        raise DriverTimeout(f"{self.where}: no echo of ping {i} within "
+                                            f"{self.settings.reply_timeout_s:g} s")
+                    time.sleep(20e-6)
+                out[i] = perf() - t0
+            return out
+        finally:
+            for e in (sub, pub):
+                try:
+                    e.undeclare()
+                except Exception:  # noqa: BLE001
+                    pass
 
     def _wake(self, code: Status, tick: int, text: str) -> None:
         """End a blocking ``recv``: a message to ourselves on our measurement key."""

@@ -17,7 +17,7 @@ from plant_sim.fe.tube_config import load_tube_config
 from plant_sim.modal import ModalModel
 from plant_sim.progress import log_to_stderr
 
-__all__ = ["coupling_db", "model_summary", "print_summary", "cmd_build", "frf_table", "cmd_frf",
+__all__ = ["coupling_db", "model_summary", "print_summary", "cmd_build", "frf_grid", "frf_table", "cmd_frf",
            "add_model_commands", "run_cli"]
 
 
@@ -79,8 +79,25 @@ def cmd_build(args: argparse.Namespace) -> int:
     return 0
 
 
+def frf_grid(model: ModalModel, fmin: float, fmax: float, points: int) -> np.ndarray:
+    """A log grid of ``points`` from ``fmin`` to ``fmax``, plus every resonance resolved.
+
+    Around each mode ``f_k`` in range, 241 points over ``f_k (1 ± 6 ζ_k)`` (0.05 ζ apart: a peak
+    of ``1/(2ζ)`` is missed by at most 0.03 %, a split pair inside the band included) and the
+    damped peak ``f_k sqrt(1 - 2ζ_k²)`` itself; sorted, duplicates dropped.
+    """
+    parts = [np.geomspace(fmin, fmax, points)]
+    x = np.linspace(-6.0, 6.0, 241)
+    for fk, z in zip(model.f_hz, model.zeta, strict=True):
+        zk = max(float(z), 1e-4)
+        parts.append(fk * (1.0 + zk * x))
+        parts.append(np.array([fk * np.sqrt(max(1.0 - 2.0 * zk * zk, 0.0))]))
+    f = np.unique(np.concatenate(parts))
+    return f[(f >= fmin) & (f <= fmax)]
+
+
 def frf_table(model: ModalModel, fmin: float, fmax: float, points: int) -> dict[str, Any]:
-    f = np.geomspace(fmin, fmax, points)
+    f = frf_grid(model, fmin, fmax, points)
     H = model.frf(f)
     out: dict[str, Any] = {"f_hz": f.tolist()}
     for name, (i, j) in {"x_to_x": (0, 0), "x_to_y": (1, 0)}.items():
@@ -107,9 +124,10 @@ def cmd_frf(args: argparse.Namespace) -> int:
     mag = np.array(tab["x_to_x"]["mag_m_per_v"])
     cpl = np.array(tab["x_to_y"]["mag_m_per_v"])
     k = int(np.argmax(mag))
-    print(f"FRF of {args.model}: {args.points} points, {args.fmin:g} Hz to {args.fmax:g} Hz")
+    print(f"FRF of {args.model}: {len(tab['f_hz'])} points ({args.points} log-spaced, the rest around the "
+          f"resonances), {args.fmin:g} Hz to {args.fmax:g} Hz")
     print(f"  u_x->w_x at {tab['f_hz'][0]:.0f} Hz: {mag[0] * 1e6:.4f} µm/V;  "
-          f"peak {mag[k] * 1e6:.2f} µm/V at {tab['f_hz'][k]:.0f} Hz")
+          f"peak {mag[k] * 1e6:.2f} µm/V at {tab['f_hz'][k]:.1f} Hz")
     print(f"  u_x->w_y / u_x->w_x at {tab['f_hz'][0]:.0f} Hz: "
           f"{20 * np.log10(max(cpl[0] / mag[0], 1e-20)):.1f} dB")
     if args.csv:

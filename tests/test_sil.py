@@ -56,12 +56,12 @@ def write_job(tmp_path: Path, lines: int, name: str = "job") -> Path:
 
 
 def write_scanner(tmp_path: Path, name: str = "sc", plant: str = "tube-test.yaml", seed: int = 7,
-                  **backend) -> Path:
+                  controller: dict | None = None, **backend) -> Path:
     raw = {
         "scanner": {"name": name, "design_model": str(CONFIGS / "tube-nominal.yaml"),
                     "plant_model": str(CONFIGS / plant)},
         "amplifier": {"limit_v": 150.0, "slew_v_per_s": 2.0e6},
-        "controller": {},
+        "controller": controller or {},
         # noise well above one ADC LSB (100 µm / 2^18 = 0.38 nm), a 16-bit DAC over ±150 V
         "sensor": {"noise_m": 2.0e-9, "adc_bits": 18, "adc_range_m": 50.0e-6, "seed": seed},
         "dac": {"bits": 16, "amp_gain": 1.0},
@@ -157,13 +157,14 @@ def sim_reference(job: Path, scanner: Path, results: Path) -> dict:
 
 def trajectories(results: Path) -> dict:
     with np.load(results / "run.npz") as z:
-        return {k: z[k] for k in ("t", "w", "u")}
+        return {k: z[k] for k in ("t", "w", "u", "u_fb")}
 
 
 def assert_same(a: dict, b: dict) -> None:
     assert a["w"].shape == b["w"].shape
     assert np.abs(a["w"] - b["w"]).max() <= 1e-12  # the issue's bound (in fact bit-equal)
     assert np.abs(a["u"] - b["u"]).max() <= 1e-12
+    assert np.array_equal(a["w"], b["w"]) and np.array_equal(a["u"], b["u"])  # to the last bit
 
 
 @contextmanager
@@ -203,6 +204,20 @@ def test_zenoh_lockstep_equals_sim_and_the_embedded_plant_is_ended(tmp_path, mod
     assert np.allclose(z["w"] / lsb, np.round(z["w"] / lsb), rtol=0, atol=1e-6)
     assert np.abs(np.diff(z["w"][:50, 1])).max() > 0  # at rest, only the noise moves it
     assert processes_with(name) == []  # the embedded plant is gone with the run
+
+
+def test_zenoh_equals_sim_with_the_feedback_on(tmp_path, model_cache):
+    """The shipped PI + velocity damping + notch closes the loop through the Zenoh plant: the
+    same trajectories as in process, to the last bit (lockstep is deterministic)."""
+    shipped = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())["controller"]
+    name = f"fb{os.getpid()}"
+    job = write_job(tmp_path, 2)
+    sc = write_scanner(tmp_path, reply_timeout_s=2.0, name=name, controller=shipped)
+    m = run_cli(scanctl_run(job, sc, tmp_path / "z"))
+    assert m["ticks"] == 1038 and m["u_fb_rms_v"]["x"] > 0.1  # the feedback acts
+    z = trajectories(tmp_path / "z")
+    assert np.abs(z["u_fb"]).max() > 0.5
+    assert_same(z, sim_reference(job, sc, tmp_path / "s"))
 
 
 @pytest.mark.parametrize("sig, reply_timeout_s, bound_s, says", [

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import Driver, DriverError, DriverLimit
-from plant_sim.schema import one_of, optional, parse_section, real, setting, whole
+from plant_sim.schema import ConfigError, one_of, optional, parse_section, real, setting, whole
 from scanctl.feedback.laws import AxisController, ControllerSettings
 
 __all__ = ["State", "LoopSettings", "parse_loop", "Recording", "RunOutcome", "apply_sched",
@@ -163,12 +163,21 @@ class ControlLoop:
         N = self.u_ff.shape[0]
         self.n_ramp = max(1, int(round(self.settings.ramp_s / self.Ts)))
         self.rec = Recording.allocate(N + self.n_ramp + 1)
-        self.cx = AxisController(self.controller, self.Ts)
-        self.cy = AxisController(self.controller, self.Ts)
+        # modes without feedback never build (or check) a controller: its filters may not even
+        # exist at this rate (a notch above Nyquist)
+        self.cx = AxisController(self.controller, self.Ts) if self.feedback else None
+        self.cy = AxisController(self.controller, self.Ts) if self.feedback else None
         self._uff = self.u_ff.tolist()
         self._ref = self.w_ref.tolist()
         self.driver.prepare(N + self.n_ramp + 1)
         self.driver.open()
+        served = self.driver.min_period_s
+        if self.settings.clock == "realtime" and served is not None and self.Ts < served:
+            self.driver.close()  # nothing was written: the outputs never left 0 V
+            raise ConfigError("control.rate_hz", (
+                f"{1 / self.Ts:g} Hz (a {self.Ts * 1e6:.0f} µs period) is faster than the backend serves "
+                f"in real time: its measured round trip is {served * 1e6:.0f} µs (90th percentile), so "
+                f"at most {1 / served:.0f} Hz; use a lower rate or the lockstep clock"))
         self.state = State.ARMED
 
     def cancel(self) -> None:
