@@ -57,7 +57,10 @@ def test_run_json_results_and_recording(tmp_path, model_cache):
 
 def test_ctrl_c_ramps_to_zero(tmp_path, model_cache):
     job = json.loads(json.dumps(JOB))
-    job["scan"]["lines"] = 512  # ~1 s of scanning in real time
+    # ~4 s of scanning in real time (2048 lines of 2 ms) at 10 kHz, where a loaded 2-core machine
+    # keeps the period; the first progress line comes after 0.5 s, the Ctrl-C right after it
+    job["scan"]["lines"] = 2048
+    job["control"].update(mode="feedforward", rate_hz=10000)
     jp = tmp_path / "long.yaml"
     jp.write_text(yaml.safe_dump(job))
     p = subprocess.Popen(scanctl("run", str(jp), "--backend", "sim", "--clock", "realtime",

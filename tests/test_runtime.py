@@ -170,7 +170,8 @@ def test_overrun_policy_fault_stops_a_late_loop(nominal_model):
     n = 200
     u = np.zeros((n, 2))
     loop = ControlLoop(Slow(nominal_model, Ts, 10.0), Ts, u, u, False, ControllerSettings(),
-                       LoopSettings(clock="realtime", overrun_policy="fault", max_overruns=5))
+                       LoopSettings(clock="realtime", overrun_policy="fault", max_overruns=5,
+                                    max_consecutive_overruns=100))
     loop.arm()
     out = loop.run()
     # every tick after the first is later than a period: the 6th overrun faults the loop

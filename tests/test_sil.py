@@ -47,6 +47,21 @@ RAMP_TICKS = 100  # the loop's 2 ms ramp to zero at 50 kHz, after a job that end
 
 # -- helpers ----------------------------------------------------------------------------------
 
+def wait_until(cond, timeout: float, poll: float = 0.01, swallow: tuple = ()):
+    """Wait for ``cond()`` to be truthy (its value is returned), at most ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            v = cond()
+        except swallow:
+            v = None
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"condition not met within {timeout:g} s")
+        time.sleep(poll)
+
+
 def write_job(tmp_path: Path, lines: int, name: str = "job") -> Path:
     job = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
     job["scan"]["lines"] = lines  # 2 lines: 1038 ticks at 50 kHz
@@ -251,7 +266,8 @@ def test_lost_plant_faults_the_job_and_the_last_command_is_zero(tmp_path, model_
             rc, out = run.finish(timeout=30)
             took = time.monotonic() - t_sig
             print(f"{sig.name}: scanctl run exited {took:.3f} s after the signal")
-        time.sleep(0.05)  # the spy's last sample is in flight no longer than a round trip
+        # the spy's last sample (the zero command) may still be in flight: wait for it
+        wait_until(lambda: sent and sent[-1][1][2:] == (0.0, 0.0), timeout=2.0)
         sub.undeclare()
     m = json.loads(out)
     assert rc != 0 and m["state"] == "faulted", "".join(run.err)
@@ -281,12 +297,22 @@ def test_bad_messages_get_error_replies_and_the_plant_then_serves_a_job(tmp_path
             got: queue.SimpleQueue = queue.SimpleQueue()
             sub = s.declare_subscriber(keys.meas, lambda smp: got.put(decode_reply(smp.payload.to_bytes())))
             pub = s.declare_publisher(keys.cmd)
-            time.sleep(0.2)  # declarations reach the plant (a fresh session, nothing to wait on)
 
             def send(buf: bytes):
                 pub.put(buf)
                 return got.get(timeout=5.0)  # every message gets exactly one reply
 
+            # the declarations reach the plant: probe with a refused message until it answers
+            probes = wait_until(lambda: (pub.put(b"probe"), got.get(timeout=0.1))[1], timeout=5.0,
+                                swallow=(queue.Empty,))
+            assert probes.code == Status.BAD_LENGTH
+            n_probes = 1
+            while True:  # replies to probes still in flight
+                try:
+                    got.get(timeout=0.2)
+                    n_probes += 1
+                except queue.Empty:
+                    break
             ok, rep = ctl(s, keys.ctl, "reset", Ts=2e-5, seed=7, ticks=10)
             ep = rep["epoch"]
             assert ok and rep["tick"] == 0
@@ -316,7 +342,8 @@ def test_bad_messages_get_error_replies_and_the_plant_then_serves_a_job(tmp_path
                 assert len(replies) == 1 and replies[0].err is not None
                 assert json.loads(replies[0].err.payload.to_bytes())["field"] == field
             ok, st = ctl(s, keys.ctl, "status")
-            assert ok and st["tick"] == 2 and st["commands"] == 2 and st["errors"] == len(bad) + 3
+            assert ok and st["tick"] == 2 and st["commands"] == 2
+            assert st["errors"] == len(bad) + 3 + n_probes
             assert st["epoch"] == ep  # a refused reset changed nothing either
             # state untouched: the next tick is what it would have been without the bad messages
             r = send(encode_command(ep, 2, 5.0, 5.0))
@@ -362,18 +389,27 @@ def test_realtime_plant_holds_the_command_and_its_watchdog_zeroes_it(tmp_path, t
     with plant(sc, "rt0", "--clock", "realtime", "--rate-hz", "2000", "--watchdog-s", "0.2") as (pl, ep):
         with raw_session(connect=[ep]) as s:
             got: queue.SimpleQueue = queue.SimpleQueue()
-            sub = s.declare_subscriber(keys.meas,
-                                       lambda smp: got.put((time.monotonic(), smp.payload.to_bytes())))
+            seen: list = []
+
+            def on_meas(smp) -> None:
+                item = (time.monotonic(), smp.payload.to_bytes())
+                seen.append(item)
+                got.put(item)
+            sub = s.declare_subscriber(keys.meas, on_meas)
             pub = s.declare_publisher(keys.cmd)
-            time.sleep(0.2)
             ok, rep = ctl(s, keys.ctl, "reset", clock="realtime")
             assert ok and rep["status"]["clock"] == "realtime"
             ep_ = rep["epoch"]
+            # the free-running plant's measurements reach us: our declarations are through
+            wait_until(lambda: any(decode_reply(b).epoch == ep_ for _, b in seen), timeout=5.0)
             for n in range(40):  # ~20 ms of commands at 2 kHz, then silence
                 time.sleep(0.0005)
                 pub.put(encode_command(ep_, n, 30.0, 0.0))
             t_stop = time.monotonic()  # just after the last command went out
-            time.sleep(0.8)
+            # the watchdog's error reply, then 0.35 s of zeroed output after it
+            wait_until(lambda: any(len(b) != MEASUREMENT.size for _, b in seen), timeout=5.0)
+            t_wd0 = next(t for t, b in seen if len(b) != MEASUREMENT.size)
+            wait_until(lambda: seen[-1][0] >= t_wd0 + 0.35, timeout=5.0)
             ok, st = ctl(s, keys.ctl, "status")
             sub.undeclare()
             pub.undeclare()
