@@ -1,5 +1,6 @@
 # Software-in-the-loop scanner: the planner designs on the nominal tube, the simulated plant
-# is the test tube (heavier sample, 30 µm eccentricity; paper §4).
+# is the test tube (heavier sample, 30 µm eccentricity, misaligned electrodes: it couples x and y
+# like the paper's test model, §4).
 scanner:
   name: tube0
   design_model: tube-nominal.yaml   # relative to this file
@@ -10,7 +11,7 @@ amplifier:
 controller:
   # PI on the tracking error plus band-limited velocity feedback that damps the first bending
   # mode, through a wide notch that keeps the loop stable at the 14 and 25 kHz modes
-  # (scanctl/control.py). Designed on the design model alone, for the paper raster, robust to
+  # (scanctl/feedback/laws.py). Designed on the design model alone, for the paper raster, robust to
   # ±2 % on every mode frequency and ±0.5 % on the static gain, stable over ±5 %, by
   #   scanctl tune --scanner configs/scanner-sil.yaml --job configs/jobs/paper-raster.yaml --fresh
   # (|S| <= 2.46; kp*G0 = 0.016, ki*G0 = 3914 rad/s; predicted to leave <= 31 % (x) and
@@ -42,8 +43,9 @@ dac:
 loop:
   clock: lockstep          # lockstep (virtual time) | realtime (wall clock)
   ramp_s: 2.0e-3           # every stop ramps the outputs to zero over this time
-  overrun_policy: continue # continue | fault (past max_overruns late ticks)
-  max_overruns: 100
+  overrun_policy: fault    # fault (and ramp) | continue, past these many late ticks:
+  max_overruns: 100        #   in all
+  max_consecutive_overruns: 3   # in a row (the loop check assumes every period is kept)
   spin_s: 200.0e-6         # realtime: sleep until this long before a deadline, then spin
 backend:
   kind: zenoh              # zenoh: the plant as its own process (SIL) | sim: in-process
