@@ -63,8 +63,13 @@ def test_ctrl_c_ramps_to_zero(tmp_path, model_cache):
     job["control"].update(mode="feedforward", rate_hz=10000)
     jp = tmp_path / "long.yaml"
     jp.write_text(yaml.safe_dump(job))
+    sc = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
+    for k in ("design_model", "plant_model"):
+        sc["scanner"][k] = str((CONFIGS / sc["scanner"][k]).resolve())
+    sc["loop"]["overrun_policy"] = "continue"  # a late tick on a loaded machine is not this test's
+    (tmp_path / "scanner.yaml").write_text(yaml.safe_dump(sc))
     p = subprocess.Popen(scanctl("run", str(jp), "--backend", "sim", "--clock", "realtime",
-                                 "--scanner", str(CONFIGS / "scanner-sil.yaml"),
+                                 "--scanner", str(tmp_path / "scanner.yaml"),
                                  "--results", str(tmp_path / "res"), "--json"),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -141,6 +141,9 @@ def test_realtime_clock_gives_the_lockstep_trajectory():
     # the in-process plant advances one period per write in either clock, so pacing must not
     # change a single sample; only lateness is recorded on top
     sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
+    # 50 kHz in real time on a shared 2-core machine: late ticks are expected and beside the
+    # point here, so they must not fault the run
+    sc = replace(sc, loop=replace(sc.loop, overrun_policy="continue"))
     short = replace(JOB, scan=replace(JOB.scan, lines=2))
     loops = {}
     for clock in ("lockstep", "realtime"):
