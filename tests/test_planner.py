@@ -157,20 +157,20 @@ def test_subsystem_and_parameterisation(model):
 def test_subsystem_refusals(model):
     with pytest.raises(ConfigError) as exc:  # the design model has 4 x modes
         axis_subsystem(model, "x", 5)
-    assert exc.value.field == "planner.modes" and "4 mode(s) tagged 'x'" in exc.value.reason
+    assert exc.value.field == "planner.modes" and "4 mode(s) that u_x excites" in exc.value.reason
     b = model.b.copy()
-    b[model.modes_of("x")[1], 0] = 0.0  # second x mode not excited
+    x_modes = model.modes_of("x")
+    b[x_modes[1], 0] = 0.0  # second x mode not excited: it leaves the subsystem
     broken = dataclasses.replace(model, b=b)
-    with pytest.raises(ConfigError) as exc:
-        axis_subsystem(broken, "x", 3)
-    assert exc.value.field == "planner.modes" and "not excited" in exc.value.reason
+    np.testing.assert_array_equal(axis_subsystem(broken, "x", 3).modes, x_modes[[0, 2, 3]])
+    with pytest.raises(ConfigError, match="3 mode"):
+        axis_subsystem(broken, "x", 4)
     c = model.c.copy()
-    c[0, model.modes_of("x")[0]] = 0.0
-    with pytest.raises(ConfigError, match="not observed"):
-        axis_subsystem(dataclasses.replace(model, c=c), "x", 3)
+    c[0, x_modes[0]] = 0.0  # first x mode not observed: likewise
+    assert axis_subsystem(dataclasses.replace(model, c=c), "x", 1).modes[0] == x_modes[1]
+    # the tags do not matter: the same subsystem when every mode is tagged xy
     coupled = dataclasses.replace(model, axis=tuple("xy" for _ in model.axis))
-    with pytest.raises(ConfigError, match="0 mode"):
-        axis_subsystem(coupled, "x", 1)
+    np.testing.assert_array_equal(axis_subsystem(coupled, "x", 3).modes, x_modes[:3])
 
 
 # --- tracking on the design model -----------------------------------------------------------
@@ -502,3 +502,51 @@ def test_an_image_whose_turnarounds_do_not_fit_is_refused_with_the_numbers(scann
     assert "±150 V" in exc.value.reason and "range_mode: path" in exc.value.reason
     path = plan(variant(job, scan__range_mode="path"), scanner, model)  # the same range as a path fits
     assert path.meta["u_peak_v"]["y"] <= 150.0
+
+
+# ----- plan on any modal model; coupling-aware feedforward (issue 14 §1) -------------------------
+
+def test_the_planner_plans_on_a_coupled_split_model(test_model, scanner):
+    """The test tube's bending pairs lie along the diagonals (every mode tagged xy): the axes
+    take the modes they excite and observe by participation, both members of each pair."""
+    from scanctl.planning.flatness import axis_subsystem
+
+    assert set(test_model.axis) <= {"xy", "-"}
+    for ax in ("x", "y"):
+        sub = axis_subsystem(test_model, ax, 4)
+        np.testing.assert_allclose(sub.omega / (2 * np.pi), test_model.f_hz[:4], rtol=1e-12)
+    tab = plan(variant(load_job(PAPER), planner__modes=4), scanner, test_model)
+    assert np.isfinite(tab.u_ff).all()
+
+
+def test_coupling_aware_feedforward_reaches_the_noise_on_an_oracle(model_cache, capsys):
+    """Design model = plant (the test tube, -30 dB coupling): the SISO plan leaves the coupling
+    (about 100 / 190 nm); the 2x2 stable inversion tracks to the 0.2 nm sensor noise (issue 14:
+    <= 1 nm on both axes)."""
+    from scanctl.runtime.run import run_job, setup
+
+    sc = load_scanner(CONFIGS / "scanner-oracle.yaml")
+    out = {}
+    for coupling in (False, True):
+        job = variant(load_job(PAPER), planner__modes=4, planner__coupling=coupling,
+                      control__mode="feedforward")
+        out[coupling] = run_job(setup(job, sc))["rms_error_m"]
+    print(f"oracle feedforward, SISO: {out[False]}; coupling-aware: {out[True]}")
+    for ax in ("x", "y"):
+        assert out[True][ax] <= 1e-9
+        assert out[False][ax] >= 30 * out[True][ax]  # the coupling is what the SISO plan leaves
+
+
+def test_the_coupling_correction_cancels_the_model_response(model, test_model):
+    """The 2x2 inversion leaves ~1e-5 of the residual ``w_ref - G u`` it starts from (measured:
+    0.60 nm -> 1e-14 m on the nominal model, where the SISO plan is already right to its sampling
+    limit and the table moves by 1 % of its peak; 172 nm -> 1e-12 m on the coupled test tube)."""
+    from scanctl.planning.coupling import coupling_correction
+
+    job = load_job(PAPER)
+    sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
+    for m, du_bound in ((model, 0.02), (test_model, 2.0)):
+        t0 = plan(job, sc, m)
+        u, info = coupling_correction(m, t0.Ts, t0.u_ff, t0.w_ref)
+        assert max(info["residual_rms_m_after"]) <= 1e-4 * max(info["residual_rms_m_before"])
+        assert info["du_max_v"] <= du_bound * np.abs(t0.u_ff).max()

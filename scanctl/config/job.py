@@ -21,6 +21,7 @@ A job knows nothing of the instrument (limits, gains and models are in the scann
       step: gevrey                 # gevrey | polynomial
       damped: auto                 # auto | true | false: plan with the model's modal damping
       residual: true               # quasi-static correction for the truncated modes
+      coupling: false              # true: also cancel the design model's x<->y coupling
 """
 
 from __future__ import annotations
@@ -137,6 +138,7 @@ class Planner:
     step: str = setting("gevrey", one_of(*STEPS), "gevrey | polynomial")
     damped: bool | str = setting("auto", _damped, "auto | true | false: plan with the modal damping")
     residual: bool = setting(True, flag, "quasi-static correction for the truncated modes")
+    coupling: bool = setting(False, flag, "also cancel the design model's x-y coupling (2x2 inversion)")
 
 
 @dataclass(frozen=True)

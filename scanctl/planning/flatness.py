@@ -1,6 +1,7 @@
 """Flatness-based inversion of one scan axis (paper §3.1, eq. 11–13).
 
-The SISO subsystem of axis ``l`` is the ``m`` lowest modes excited by ``u_l`` (eq. 11)::
+The SISO subsystem of axis ``l`` is the ``m`` lowest modes that ``u_l`` excites and ``w_l``
+observes (eq. 11)::
 
     x_k'' + 2 ζ_k ω_k x_k' + ω_k² x_k = b_k u_l,    w_l = Σ_k c_k x_k.
 
@@ -24,13 +25,17 @@ from numpy.polynomial import polynomial as P
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 
-__all__ = ["AXIS_INDEX", "GAIN_RTOL", "AxisSubsystem", "axis_subsystem", "apply"]
+__all__ = ["AXIS_INDEX", "GAIN_RTOL", "PARTICIPATION_RTOL", "AxisSubsystem", "participation",
+           "axis_subsystem", "apply"]
 
 AXIS_INDEX = {"x": 0, "y": 1}
 
 # A mode whose input or output gain is below this fraction of the axis's largest gain is
 # treated as not excited / not observed: eq. (12)-(13) would divide by ~0 (paper §3.1).
 GAIN_RTOL = 1e-6
+# A mode carrying less than this fraction of the largest modal share of an axis's static gain
+# is not part of that axis's subsystem (the y modes of a symmetric tube carry ~1e-20 of x's).
+PARTICIPATION_RTOL = 1e-3
 
 
 @dataclass(frozen=True)
@@ -95,13 +100,28 @@ class AxisSubsystem:
         return out
 
 
+def participation(model: ModalModel, axis: str) -> np.ndarray:
+    """Each mode's share of the axis's own static gain, ``|c_lk b_kl| / ω_k²`` (m/V).
+
+    What the axis excites *and* observes, whatever the mode's tag: a split pair along the
+    diagonals (an eccentric or misaligned tube) shares it between its two members.
+    """
+    li = AXIS_INDEX[axis]
+    return np.abs(model.c[li, :] * model.b[:, li]) / model.omega_rad_s**2
+
+
 def axis_subsystem(model: ModalModel, axis: str, m: int, *, damped: bool = True) -> AxisSubsystem:
     """Extract the subsystem of eq. (11) for ``axis`` from a modal model.
+
+    The retained modes are the ``m`` lowest of those the axis excites and observes, by their
+    :func:`participation` (at least ``PARTICIPATION_RTOL`` of the largest), not by their tag, so
+    any modal model plans (split and coupled pairs too); the rest answer quasi-statically
+    through the planner's residual term.
 
     Parameters
     ----------
     model : ModalModel
-        The design model (all its modes; the lowest ``m`` tagged ``axis`` are retained).
+        The design model (all its modes).
     axis : {"x", "y"}
     m : int
         Subsystem order (number of retained modes).
@@ -111,19 +131,20 @@ def axis_subsystem(model: ModalModel, axis: str, m: int, *, damped: bool = True)
     Raises
     ------
     ConfigError
-        ``planner.modes`` when the model has fewer than ``m`` modes of that axis or a retained
-        mode is not excited (b ≈ 0) or not observed (c ≈ 0) by the axis.
+        ``planner.modes`` when the model has fewer than ``m`` modes the axis takes part in, or
+        a retained mode is not excited (b ≈ 0) or not observed (c ≈ 0) by the axis.
     """
     if axis not in AXIS_INDEX:
         raise ValueError(f"axis must be 'x' or 'y', got {axis!r}")
     li = AXIS_INDEX[axis]
-    idx = model.modes_of(axis)
+    part = participation(model, axis)
+    idx = np.flatnonzero(part >= PARTICIPATION_RTOL * part.max()) if part.max() > 0 else np.array([], int)
     if idx.size < m:
         freqs = ", ".join(f"{f:.0f}" for f in model.f_hz[idx]) or "none"
         raise ConfigError(
             "planner.modes",
-            f"the design model has {idx.size} mode(s) tagged {axis!r} ({freqs} Hz), "
-            f"fewer than the {m} requested",
+            f"the design model has {idx.size} mode(s) that u_{axis} excites and w_{axis} observes "
+            f"({freqs} Hz), fewer than the {m} requested",
         )
     idx = idx[:m]
     b = model.b[idx, li].astype(float)
@@ -133,10 +154,10 @@ def axis_subsystem(model: ModalModel, axis: str, m: int, *, damped: bool = True)
     for k, i in enumerate(idx):
         f = model.f_hz[i]
         if not abs(b[k]) > GAIN_RTOL * b_ref:
-            raise ConfigError("planner.modes", f"mode {i + 1} ({f:.0f} Hz, tagged {axis!r}) is not "
+            raise ConfigError("planner.modes", f"mode {i + 1} ({f:.0f} Hz) is not "
                               f"excited by u_{axis} (b = {b[k]:.3g}): eq. (13) is singular")
         if not abs(c[k]) > GAIN_RTOL * c_ref:
-            raise ConfigError("planner.modes", f"mode {i + 1} ({f:.0f} Hz, tagged {axis!r}) is not "
+            raise ConfigError("planner.modes", f"mode {i + 1} ({f:.0f} Hz) is not "
                               f"observed in w_{axis} (c = {c[k]:.3g}): eq. (12) is singular")
     zeta = model.zeta[idx].astype(float) if damped else np.zeros(m)
     g_full = float(model.static_gain()[li, li])

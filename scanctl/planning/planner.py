@@ -32,6 +32,7 @@ from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from scanctl.config.job import Job
 from scanctl.config.scanner import ScannerConfig
+from scanctl.planning.coupling import coupling_correction
 from scanctl.planning.flatness import AxisSubsystem, apply, axis_subsystem
 from scanctl.planning.raster import APPROACH_KINDS, Raster, Track, Window, build_raster
 from scanctl.planning.smoothstep import SmoothStep, make_step
@@ -285,6 +286,11 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
         tracks = (raster.x, raster.y)
         u = np.stack([apply(plans[ax].u_poly, tr.evaluate(th, plans[ax].order, step))
                       for ax, tr in zip(AXES, tracks, strict=True)], axis=1)
+        w_ref = np.stack([apply(plans[ax].w_poly, tr.evaluate(t, plans[ax].order, step))
+                          for ax, tr in zip(AXES, tracks, strict=True)], axis=1)
+        coupling_info = None
+        if pl.coupling:  # the limits hold for the table that is played: the corrected one
+            u, coupling_info = coupling_correction(model, Ts, u, w_ref)
         kinds = np.stack([tr.kinds(th) for tr in tracks], axis=1)
         chk = _check(u, kinds, rate, scanner)
         if not (chk.scan_bad or chk.approach_bad):
@@ -319,8 +325,7 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
                     f"{scanner.slew_v_per_s:.3g} V/s)"))
             Ta = min(Ta * 1.5, APPROACH_MAX_S)
 
-    w_ref = np.stack([apply(plans[ax].w_poly, tr.evaluate(t, plans[ax].order, step))
-                      for ax, tr in zip(AXES, tracks, strict=True)], axis=1)
+
     w_des = np.stack([tr.ideal(t, step) for tr in tracks], axis=1)
     gains = np.array([plans[ax].sub.static_gain_full for ax in AXES])
     u_unc = np.stack([tr.ideal(th, step) for tr in tracks], axis=1) / gains
@@ -350,7 +355,8 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
         "turnaround_peak_m": float(_excursion(job, raster, t, step, plans, ("reversal",))[1]),
         "mode": job.control.mode,
         "planner": {"modes": pl.modes, "sigma": pl.sigma, "step": pl.step, "damped": damped,
-                    "residual": pl.residual},
+                    "residual": pl.residual, "coupling": pl.coupling},
+        "coupling": coupling_info,
         "axes": {ax: {"modes_hz": (plans[ax].sub.omega / (2 * math.pi)).tolist(),
                       "static_gain_full_m_per_v": plans[ax].sub.static_gain_full,
                       "static_gain_truncated_m_per_v": plans[ax].sub.static_gain,
