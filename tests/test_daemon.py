@@ -1,4 +1,8 @@
-"""The scan-job daemon as a real process, driven by real Zenoh sessions on 127.0.0.1."""
+"""The scan-job daemon as a real process, driven by real Zenoh sessions on 127.0.0.1.
+
+Every wait is on a condition (a state, an event, a process's end) with a generous timeout;
+ports are drawn at random below Linux's ephemeral range and a clash is retried on another.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +15,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import pytest
@@ -23,12 +29,37 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 JOB = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
 JOB["scan"]["lines"] = 4  # a short job: ~0.02 s of scan at 50 kHz
 TERMINAL = ("done", "failed", "cancelled")
+T = TypeVar("T")
+
+# ----- ports: random ones below the ephemeral range (32768-60999 here), a clash retried ---------
+
+_PORTS = random.Random()  # seeded from the OS: concurrent test runs draw different ports
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+class PortTaken(RuntimeError):
+    """The process could not listen: its endpoint is taken."""
+
+
+def random_port() -> int:
+    # below the kernel's ephemeral range, so no outgoing connection is ever given it meanwhile
+    return _PORTS.randrange(20000, 32000)
+
+
+def on_a_free_port(start: Callable[[int], T], ports=None, attempts: int = 10) -> T:
+    """``start(port)`` on a random port, and again on another while it raises :class:`PortTaken`."""
+    ports = iter(ports) if ports is not None else iter(random_port, None)
+    taken = []
+    for _ in range(attempts):
+        port = next(ports)
+        try:
+            return start(port)
+        except PortTaken:
+            taken.append(port)
+    raise AssertionError(f"every port tried was taken: {taken}")
+
+
+def _taken(stderr: str) -> bool:
+    return "Address already in use" in stderr
 
 
 def descendants(pid: int) -> set[int]:
@@ -59,56 +90,98 @@ def alive(pids: set[int]) -> set[int]:
     return live
 
 
+def planners(pid: int) -> set[int]:
+    """The live planner processes below ``pid`` (spawned by multiprocessing; not its resource tracker)."""
+    out = set()
+    for k in alive(descendants(pid)):
+        try:
+            if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes():
+                out.add(k)
+        except OSError:
+            continue
+    return out
+
+
+def until(cond: Callable[[], T], timeout: float = 60.0, what: str = "condition", poll_s: float = 0.02) -> T:
+    """Poll ``cond()`` until it is truthy (returned) or ``timeout`` s have passed (fail)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        v = cond()
+        if v:
+            return v
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
+        time.sleep(poll_s)
+
+
 class DaemonProcess:
     """``scanctl daemon`` in its own process; always ended by :meth:`stop`, with every process
-    it started (its planner) even when it was killed."""
+    it started (its planner) even when it was killed. :class:`PortTaken` when its port is."""
 
-    def __init__(self, results: Path, *extra: str, port: int | None = None):
-        self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+    def __init__(self, results: Path, *extra: str, port: int | None = None, listen: bool = True):
+        self.port = port
+        self.endpoint = f"tcp/127.0.0.1:{port}"
         self.results = results
+        self.children: set[int] = set()
         extra = list(extra)
         backend = [] if "--backend" in extra else ["--backend", "sim"]
         scanner = [] if "--scanner" in extra else ["--scanner", str(CONFIGS / "scanner-sil.yaml")]
-        self.cmd = [sys.executable, "-m", "scanctl.cli", "daemon", *backend, *scanner,
-                    "--listen", self.endpoint, "--results", str(results), *extra]
-        self.p = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        where = ["--listen", self.endpoint] if listen else []
+        self.cmd = [sys.executable, "-m", "scanctl.cli", "daemon", *backend, *scanner, *where,
+                    "--results", str(results), *extra]
+        results.parent.mkdir(parents=True, exist_ok=True)
+        self.log_path = results.parent / f"daemon-{os.getpid()}-{time.monotonic_ns()}.stderr"
+        self._log = open(self.log_path, "w")  # a file, not a pipe: a chatty daemon never blocks on it
+        self.p = subprocess.Popen(self.cmd, stdout=subprocess.PIPE, stderr=self._log, text=True,
                                   env=os.environ.copy())
         line = self.p.stdout.readline()  # {"ready": true, ...} once it serves (models cached)
         if not line:
-            err = self.p.stderr.read()
             self.stop()
+            err = self.stderr()
+            if _taken(err):
+                raise PortTaken(err)
             raise RuntimeError(f"daemon did not start: {err}")
-        assert json.loads(line)["ready"] is True
+        self.ready = json.loads(line)
+        assert self.ready["ready"] is True
+        self.children = descendants(self.p.pid)
+
+    def stderr(self) -> str:
+        return self.log_path.read_text()
 
     def kill(self, sig=signal.SIGKILL) -> None:
-        self.children = descendants(self.p.pid)
+        self.children |= descendants(self.p.pid)
         self.p.send_signal(sig)
         self.p.wait(timeout=30)
 
     def stop(self) -> None:
-        for pid in alive(getattr(self, "children", set())):  # a test failed before they ended
-            os.kill(pid, signal.SIGKILL)
         if self.p.poll() is None:
+            self.children |= descendants(self.p.pid)
             self.p.terminate()
             try:
                 self.p.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 self.p.kill()
                 self.p.wait()
-        for f in (self.p.stdout, self.p.stderr):
-            if f:
-                f.close()
+        for pid in alive(self.children):  # a planner the daemon could not end (it was killed)
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        if self.p.stdout:
+            self.p.stdout.close()
+        self._log.close()
 
 
 @pytest.fixture
 def daemon(tmp_path, model_cache):
     procs = []
 
-    def start(*extra, results=None, port=None):
-        d = DaemonProcess(results or tmp_path / "results", *extra, port=port)
-        procs.append(d)
-        return d
+    def start(*extra, results=None, ports=None, **kw):
+        def once(port):
+            d = DaemonProcess(results or tmp_path / "results", *extra, port=port, **kw)
+            procs.append(d)
+            return d
+        return on_a_free_port(once, ports)
 
     yield start
     for d in procs:
@@ -130,22 +203,50 @@ def client():
 
 
 def wait_for(c: Client, jid: str, states=TERMINAL, timeout=120.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+    def reached():
         ok, body = c.status(jid)
         assert ok, body
-        if body["state"] in states:
-            return body
-        time.sleep(0.05)
-    raise AssertionError(f"job {jid} never reached {states}: {body}")
+        return body if body["state"] in states else None
+    return until(reached, timeout, f"job {jid} to reach {states}", poll_s=0.05)
+
+
+def scanner_file(tmp_path: Path, name: str = "scanner.yaml", **sections) -> Path:
+    """The SIL scanner config with absolute model paths and ``sections`` merged in."""
+    raw = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
+    for k in ("design_model", "plant_model"):
+        raw["scanner"][k] = str((CONFIGS / raw["scanner"][k]).resolve())
+    for sec, values in sections.items():
+        raw[sec] = {**raw.get(sec, {}), **values}
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump(raw))
+    return path
+
+
+def scanctl(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "scanctl.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+class Events:
+    """Every message on ``scanctl/tube0/events``, in arrival order."""
+
+    def __init__(self, c: Client):
+        self.got: list[dict] = []
+        self.sub = c.session.declare_subscriber("scanctl/tube0/events",
+                                                lambda s: self.got.append(json.loads(s.payload.to_bytes())))
+
+    def states(self, jid: str) -> list[str]:
+        st = [e["state"] for e in list(self.got) if e["job_id"] == jid]
+        return [s for i, s in enumerate(st) if i == 0 or s != st[i - 1]]
+
+    def index(self, jid: str, state: str) -> int:
+        return next(i for i, e in enumerate(list(self.got)) if e["job_id"] == jid and e["state"] == state)
 
 
 def test_submit_runs_to_done_with_results(daemon, client):
     d = daemon()
     c = client(d)
-    events = []
-    sub = c.session.declare_subscriber("scanctl/tube0/events",
-                                       lambda s: events.append(json.loads(s.payload.to_bytes())))
+    ev = Events(c)
     ok, body = c.submit(JOB)
     assert ok and body["state"] == "queued"
     jid = body["job_id"]
@@ -157,12 +258,10 @@ def test_submit_runs_to_done_with_results(daemon, client):
     res = Path(rec["result"])
     assert {"table.npz", "run.npz", "metrics.json", "run.rrd"} <= {p.name for p in res.iterdir()}
     assert json.loads((res / "metrics.json").read_text())["ticks"] == m["ticks"]
-    time.sleep(0.2)
-    sub.undeclare()
-    states = [e["state"] for e in events if e["job_id"] == jid]
+    until(lambda: "done" in ev.states(jid), 10, "the done event")
+    ev.sub.undeclare()
     # every state change is published, in order
-    order = [s for i, s in enumerate(states) if i == 0 or s != states[i - 1]]
-    assert order == ["queued", "planning", "running", "done"], states
+    assert ev.states(jid) == ["queued", "planning", "running", "done"], ev.got
     ok, listing = c.status()
     assert ok and [j["job_id"] for j in listing["jobs"]] == [jid]
 
@@ -192,13 +291,13 @@ def test_two_clients_at_once_run_one_after_the_other(daemon, client):
     assert recs[1]["started_at"] >= recs[0]["finished_at"] - 1e-3  # one job at a time
 
 
-def long_job(lines=400):
+def long_job(lines=1500):
     j = json.loads(json.dumps(JOB))
-    j["scan"]["lines"] = lines  # 0.8 s of scan in real time
+    j["scan"]["lines"] = lines  # 1500 lines: 3 s of scan in real time, ~0.3 s to plan
     return j
 
 
-def test_cancel_running_and_queued_jobs(daemon, client):
+def test_cancel_running_and_queued_jobs_replies_with_the_new_state(daemon, client):
     d = daemon("--clock", "realtime")
     c = client(d)
     live = []
@@ -207,17 +306,18 @@ def test_cancel_running_and_queued_jobs(daemon, client):
     ok, a = c.submit(long_job())
     ok2, b = c.submit(long_job())
     assert ok and ok2
-    deadline = time.monotonic() + 60
-    while c.status(a["job_id"])[1].get("progress", 0) < 0.1:  # well into the scan
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
+    until(lambda: c.status(a["job_id"])[1].get("progress", 0) >= 0.1, 60, "job a well into its scan")
     ok, qb = c.cancel(b["job_id"])  # still queued behind a
     assert ok and qb["state"] == "cancelled"
-    ok, _ = c.cancel(a["job_id"])
-    ra = wait_for(c, a["job_id"])
-    assert ra["state"] == "cancelled"
+    t0 = time.monotonic()
+    ok, ra = c.cancel(a["job_id"])
+    replied_s = time.monotonic() - t0
+    # the reply is the record after the cancel: ramped to zero, results saved, nothing left to wait for
+    assert ok and ra["state"] == "cancelled", ra
+    assert replied_s < 2.0 + 2e-3, replied_s  # well inside loop.ramp_s + CANCEL_MARGIN_S
+    assert c.status(a["job_id"])[1] == ra
     sub.undeclare()
-    # decimated live telemetry of the running job: at 20 Hz over >= 0.08 s of scanning
+    # decimated live telemetry of the running job: at 20 Hz over >= 0.3 s of scanning
     mine = [m for m in live if m["job_id"] == a["job_id"]]
     assert len(mine) >= 1 and all(len(m["w"]) == 2 and len(m["u"]) == 2 for m in mine)
     assert [m["tick"] for m in mine] == sorted(m["tick"] for m in mine)
@@ -227,6 +327,90 @@ def test_cancel_running_and_queued_jobs(daemon, client):
         assert np.abs(z["u"]).max() > 1.0  # it was driving the tube
     assert c.status(b["job_id"])[1]["state"] == "cancelled"
     assert not (d.results / b["job_id"]).exists()
+
+
+def test_cancel_while_planning_kills_the_plan_within_a_second(daemon, client):
+    d = daemon()
+    c = client(d)
+    ev = Events(c)
+    big = long_job(20000)  # 2 M samples: ~7 s and ~0.7 GB to plan here, alone
+    ok, body = c.submit(big)
+    assert ok, body
+    jid = body["job_id"]
+    wait_for(c, jid, states=("planning",))
+    (planner,) = planners(d.p.pid)
+    t0 = time.monotonic()
+    ok, rec = c.cancel(jid)
+    replied_s = time.monotonic() - t0
+    assert ok and rec["state"] == "cancelled", rec
+    assert replied_s < 2.0, replied_s  # measured ~0.01 s: the planner process is killed
+    assert "metrics" not in rec and "result" not in rec and "first_tick_at" not in rec
+    until(lambda: not alive({planner}), 10, "the killed planner process to end")
+    # a fresh planner process serves the next job; the cancelled one never ran a tick
+    ok, nxt = c.submit(JOB)
+    assert wait_for(c, nxt["job_id"])["state"] == "done"
+    assert not (d.results / jid).exists() and not list(d.results.glob(f".{jid}*"))
+    until(lambda: "done" in ev.states(nxt["job_id"]), 10, "the next job's done event")
+    assert ev.states(jid) == ["queued", "planning", "cancelled"], ev.got
+    assert planners(d.p.pid) and planner not in planners(d.p.pid)  # a fresh one
+    assert c.status(jid)[1]["state"] == "cancelled"
+
+
+def test_cancel_of_a_finished_job_is_an_error_that_says_so(daemon, client):
+    d = daemon()
+    c = client(d)
+    ok, body = c.submit(JOB)
+    jid = body["job_id"]
+    assert wait_for(c, jid)["state"] == "done"
+    ok, err = c.cancel(jid)
+    assert not ok and err["field"] == "job_id", err
+    assert err["error"] == f"job {jid} is already done: nothing to cancel"
+    r = scanctl("cancel", jid, "--connect", d.endpoint)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert r.stderr.strip().splitlines()[-1] == f"error: job_id: job {jid} is already done: nothing to cancel"
+    assert c.status(jid)[1]["state"] == "done"  # untouched
+
+
+def test_a_failed_job_names_its_field_in_every_failure_line(daemon, client, tmp_path):
+    # ki 100x the tuned one: the discrete loop is unstable (spectral radius 1.24), which execute()
+    # refuses per job, after the job was accepted and planned
+    sc = scanner_file(tmp_path, controller={"ki": 2.0e12})
+    d = daemon("--scanner", str(sc))
+    r = scanctl("submit", str(CONFIGS / "jobs" / "paper-raster.yaml"), "--wait", "--connect", d.endpoint)
+    assert r.returncode == 1, (r.stdout, r.stderr)
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("job ") and ": failed: controller: closed loop unstable" in last, last
+    c = client(d)
+    ok, listing = c.status()
+    (rec,) = listing["jobs"]
+    assert rec["state"] == "failed" and rec["field"] == "controller", rec
+    r = scanctl("status", "--connect", d.endpoint)
+    assert r.returncode == 0 and "controller: closed loop unstable" in r.stdout, r.stdout
+
+
+def test_a_full_queue_is_an_error_reply_and_no_plan_starts_during_a_realtime_job(daemon, client, tmp_path):
+    sc = scanner_file(tmp_path, daemon={"queue_size": 1})
+    d = daemon("--scanner", str(sc), "--clock", "realtime")
+    c = client(d)
+    ev = Events(c)
+    ok, a = c.submit(long_job())
+    assert ok, a
+    wait_for(c, a["job_id"], states=("running",))
+    ok, b = c.submit(JOB)  # waits in the queue: nothing is planned while a real-time job runs
+    assert ok and b["state"] == "queued", b
+    ok, full = c.submit(JOB)
+    assert not ok and full["field"] == "queue" and "queue full" in full["error"], full
+    assert "daemon.queue_size 1" in full["error"]
+    until(lambda: c.status(a["job_id"])[1].get("progress", 0) >= 0.3, 60, "job a at 30 %")
+    assert c.status(b["job_id"])[1]["state"] == "queued"  # seconds into a's scan: still not planned
+    ok, ra = c.cancel(a["job_id"])
+    assert ok and ra["state"] == "cancelled"
+    assert wait_for(c, b["job_id"])["state"] == "done"
+    until(lambda: "done" in ev.states(b["job_id"]), 10, "b's done event")
+    # events go out in journal order: b was planned only once a had stopped
+    assert ev.index(b["job_id"], "planning") > ev.index(a["job_id"], "cancelled")
+    ok, listing = c.status()
+    assert [j["job_id"] for j in listing["jobs"]] == [a["job_id"], b["job_id"]]  # the refused one is not in
 
 
 BAD = [
@@ -299,7 +483,7 @@ def test_garbage_does_not_hurt_the_daemon(daemon, client):
     assert rec["state"] == "done" and rec["metrics"]["rms_error_m"]["y"] < 200e-9
 
 
-def test_restart_after_sigkill_accounts_for_every_job(daemon, client, tmp_path):
+def test_restart_after_sigkill_accounts_for_every_job_at_its_last_progress(daemon, client, tmp_path):
     results = tmp_path / "results"
     d = daemon("--clock", "realtime", results=results)
     c = client(d)
@@ -308,7 +492,8 @@ def test_restart_after_sigkill_accounts_for_every_job(daemon, client, tmp_path):
     assert done_rec["state"] == "done"
     ok, running = c.submit(long_job())
     ok, queued = c.submit(long_job())
-    wait_for(c, running["job_id"], states=("running",))
+    until(lambda: c.status(running["job_id"])[1].get("progress", 0) >= 0.3, 60, "30 % of the job")
+    seen = c.status(running["job_id"])[1]["progress"]  # in the journal (the kernel) before it is shown
     d.kill(signal.SIGKILL)
     d2 = daemon(results=results)
     c2 = client(d2)
@@ -318,6 +503,10 @@ def test_restart_after_sigkill_accounts_for_every_job(daemon, client, tmp_path):
     assert states[done["job_id"]]["state"] == "done"
     for lost in (running["job_id"], queued["job_id"]):
         assert states[lost]["state"] == "failed" and states[lost]["error"] == "daemon restarted"
+        assert states[lost]["field"] == "daemon"
+    # the job that was at 30 % (or more) still says so; the queued one never started
+    assert seen >= 0.3 and states[running["job_id"]]["progress"] >= seen, (seen, states[running["job_id"]])
+    assert states[queued["job_id"]]["progress"] == 0.0
     # the finished result is intact; nothing half-written is left behind
     res = Path(done_rec["result"])
     with np.load(res / "run.npz") as z:
@@ -330,12 +519,9 @@ def test_restart_after_sigkill_accounts_for_every_job(daemon, client, tmp_path):
 def test_a_killed_daemon_takes_its_planner_process_with_it(daemon):
     d = daemon()
     kids = descendants(d.p.pid)
-    assert kids  # the planner process (and multiprocessing's resource tracker)
+    assert kids  # the planner process
     d.kill(signal.SIGKILL)
-    deadline = time.monotonic() + 5.0  # the planner checks for its daemon every 0.2 s
-    while alive(kids) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not alive(kids)
+    until(lambda: not alive(kids), 10, "the planner to end (it checks for its daemon every 0.2 s)")
 
 
 def test_access_control_lets_only_one_user_submit(daemon, client, tmp_path):
@@ -372,26 +558,33 @@ def test_access_control_lets_only_one_user_submit(daemon, client, tmp_path):
 
 
 class PlantProcess:
-    """``plant-sim serve`` on a loopback port; ready once its stderr says so (or its token shows)."""
+    """``plant-sim serve`` on a loopback port; ready once its liveliness token shows;
+    :class:`PortTaken` (from :meth:`wait_ready`) when its port is."""
 
-    def __init__(self, scanner: Path, port: int):
+    def __init__(self, scanner: Path, port: int, log_dir: Path):
         self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.log_path = log_dir / f"plant-{port}-{time.monotonic_ns()}.stderr"
+        self._log = open(self.log_path, "w")
         self.p = subprocess.Popen([sys.executable, "-m", "plant_sim.sil.serve_cmd", "--scanner", str(scanner),
-                                   "--listen", self.endpoint], stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL)
+                                   "--listen", self.endpoint], stdout=subprocess.DEVNULL, stderr=self._log)
 
-    def wait_ready(self, timeout=60.0) -> None:
+    def wait_ready(self, timeout=60.0) -> PlantProcess:
         from scanctl.service.session import open_session
 
         s = open_session(connect=[self.endpoint])
         try:
-            deadline = time.monotonic() + timeout
-            while time.monotonic() < deadline:
+            def up():
                 if list(s.liveliness().get("scanctl/plant/tube0/alive", timeout=1.0)):
-                    return
-                assert self.p.poll() is None, "plant died at start"
-                time.sleep(0.2)
-            raise AssertionError("plant never showed its liveliness token")
+                    return True
+                if self.p.poll() is not None:
+                    err = self.log_path.read_text()
+                    self.stop()
+                    if _taken(err):
+                        raise PortTaken(err)
+                    raise AssertionError(f"plant died at start: {err}")
+                return False
+            until(up, timeout, "the plant's liveliness token", poll_s=0.2)
+            return self
         finally:
             s.close()
 
@@ -403,112 +596,166 @@ class PlantProcess:
             except subprocess.TimeoutExpired:
                 self.p.kill()
                 self.p.wait()
+        self._log.close()
 
 
 def test_plant_killed_mid_job_fails_the_job_and_the_daemon_carries_on(daemon, client, tmp_path):
-    plant_port = free_port()
-    raw = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
-    for k in ("design_model", "plant_model"):
-        raw["scanner"][k] = str((CONFIGS / raw["scanner"][k]).resolve())
-    raw["backend"]["endpoint"] = f"tcp/127.0.0.1:{plant_port}"
-    sc = tmp_path / "scanner-standing-plant.yaml"
-    sc.write_text(yaml.safe_dump(raw))
-    plants = [PlantProcess(sc, plant_port)]
+    plants = []
+
+    def plant_on(port):
+        sc = scanner_file(tmp_path, f"scanner-plant-{port}.yaml",
+                          backend={"endpoint": f"tcp/127.0.0.1:{port}"})
+        plants.append(PlantProcess(sc, port, tmp_path))
+        return sc, port, plants[-1].wait_ready()
+
     try:
-        d = DaemonProcess(tmp_path / "results", "--backend", "zenoh", "--scanner", str(sc))
-        try:
-            c = client(d)
-            plants[0].wait_ready()
-            ok, body = c.submit(long_job(60))  # ~8 k ticks: seconds at the SIL's lockstep rate
-            assert ok, body
-            jid = body["job_id"]
-            deadline = time.monotonic() + 60
-            while c.status(jid)[1].get("progress", 0) < 0.05:
-                assert time.monotonic() < deadline
-                time.sleep(0.02)
-            plants[0].stop(signal.SIGKILL)
-            rec = wait_for(c, jid, timeout=30)
-            assert rec["state"] == "failed" and "tube0" in rec["error"], rec
-            # the daemon is still up, and once a plant is back it runs the next job
-            assert len(list(c.session.liveliness().get("scanctl/tube0/alive", timeout=2.0))) == 1
-            plants.append(PlantProcess(sc, plant_port))
-            plants[1].wait_ready()
-            ok, body = c.submit(JOB)
-            nxt = wait_for(c, body["job_id"], timeout=120)
-            assert nxt["state"] == "done", nxt
-            assert nxt["metrics"]["rms_error_m"]["y"] < 200e-9
-        finally:
-            d.stop()
+        sc, plant_port, first = on_a_free_port(plant_on)
+        d = daemon("--backend", "zenoh", "--scanner", str(sc))
+        c = client(d)
+        ok, body = c.submit(long_job(60))  # ~8 k ticks: seconds at the SIL's lockstep rate
+        assert ok, body
+        jid = body["job_id"]
+        until(lambda: c.status(jid)[1].get("progress", 0) >= 0.05, 60, "5 % of the job")
+        first.stop(signal.SIGKILL)
+        rec = wait_for(c, jid, timeout=30)
+        assert rec["state"] == "failed" and "tube0" in rec["error"], rec
+        assert rec["field"] == "backend", rec  # the failure names what failed
+        # the daemon is still up, and once a plant is back it runs the next job
+        assert len(list(c.session.liveliness().get("scanctl/tube0/alive", timeout=2.0))) == 1
+        plants.append(PlantProcess(sc, plant_port, tmp_path))
+        plants[-1].wait_ready()
+        ok, body = c.submit(JOB)
+        nxt = wait_for(c, body["job_id"], timeout=120)
+        assert nxt["state"] == "done", nxt
+        assert nxt["metrics"]["rms_error_m"]["y"] < 200e-9
     finally:
         for p in plants:
             p.stop()
 
 
+def test_a_port_clash_is_retried_on_another_port(daemon, client):
+    with socket.socket() as held:  # someone else's listener on the first port tried
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        taken = held.getsockname()[1]
+        tried = []
+
+        def ports():
+            yield taken
+            while True:
+                yield random_port()
+
+        d = daemon(ports=(tried.append(p) or p for p in ports()))
+        assert tried[0] == taken and d.port != taken
+        assert d.ready["listen"] == [d.endpoint]
+        ok, body = client(d).status()
+        assert ok and body == {"jobs": []}
+
+
+def test_listen_endpoints_of_a_zenoh_config_file_are_used_and_a_conflict_logged(daemon, client, tmp_path):
+    """--listen > the --zenoh-config file's listen/endpoints > daemon.listen; the loser is logged."""
+    other = random_port()
+    sc = scanner_file(tmp_path, daemon={"listen": f"tcp/127.0.0.1:{other}"})
+
+    def with_file(port):
+        zc = tmp_path / f"zenoh-{port}.json5"
+        zc.write_text(json.dumps({"listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]}}))
+        return DaemonProcess(tmp_path / "results", "--scanner", str(sc), "--zenoh-config", str(zc),
+                             port=port, listen=False)
+
+    d = on_a_free_port(with_file)
+    try:
+        assert d.ready["listen"] == [d.endpoint]  # the file's, not daemon.listen
+        ok, body = client(d).status()
+        assert ok and body == {"jobs": []}
+        err = d.stderr()
+        assert "warning: listening on" in err, err
+        assert f"tcp/127.0.0.1:{other} (daemon.listen)" in err and "listen/endpoints of" in err, err
+    finally:
+        d.stop()
+    # an explicit --listen wins over the file, and says what it overrides
+    zc = tmp_path / "zenoh-elsewhere.json5"
+    zc.write_text(json.dumps({"listen": {"endpoints": [f"tcp/127.0.0.1:{other}"]}}))
+    d2 = daemon("--scanner", str(sc), "--zenoh-config", str(zc))
+    assert d2.ready["listen"] == [d2.endpoint]
+    ok, _ = client(d2).status()
+    assert ok
+    assert f"not on tcp/127.0.0.1:{other} (listen/endpoints of {zc})" in d2.stderr(), d2.stderr()
+
+
 # ----- the journal: in the kernel before the ack, fsynced by its commit thread ---------------
 
 
-class SlowDisk:
-    """``os.fsync`` stand-in: records which thread synced how many bytes; can be held shut."""
+class GatedDisk:
+    """The journal's fsync, injected: logs when each call starts and ends (and the file size it
+    covers) into a log shared with the test's callbacks, and holds inside until released."""
 
-    def __init__(self, delay_s=0.0):
-        self.calls: list[tuple[str, int]] = []
-        self.gate = threading.Event()
-        self.gate.set()
-        self.delay_s = delay_s
-        self.real = os.fsync
+    def __init__(self, log: list):
+        self.log = log
+        self.entered = threading.Event()
+        self.release = threading.Event()
+        self.timed_out = False
+        self.threads: set[str] = set()
 
-    def __call__(self, fd):
-        self.gate.wait(10)
-        time.sleep(self.delay_s)
+    def __call__(self, fd: int) -> None:
         size = os.fstat(fd).st_size
-        self.real(fd)
-        self.calls.append((threading.current_thread().name, size))
+        self.threads.add(threading.current_thread().name)
+        self.log.append(("fsync", size))
+        self.entered.set()
+        if not self.release.wait(30):
+            self.timed_out = True  # somebody waited for a disk the test held shut
+        os.fsync(fd)
+        self.log.append(("synced", size))
 
 
-def test_journal_line_is_in_the_kernel_at_once_and_fsynced_by_the_commit_thread(tmp_path, monkeypatch):
+def test_journal_line_is_in_the_kernel_at_once_and_announced_only_once_fsynced(tmp_path):
     from scanctl.service.journal import Journal
 
-    disk = SlowDisk()
-    monkeypatch.setattr(os, "fsync", disk)
+    log: list[tuple[str, int]] = []
+    disk = GatedDisk(log)
     path = tmp_path / "journal.jsonl"
-    j = Journal(path)
+    j = Journal(path, fsync=disk)
     try:
-        disk.gate.clear()  # the disk hangs: appends must not wait for it
-        done = []
-        t0 = time.monotonic()
-        for i in range(10):
-            j.append({"job_id": f"j{i}", "state": "queued"}, sync=False, then=lambda i=i: done.append(i))
-        assert time.monotonic() - t0 < 1.0
+        ends = []
+        for i in range(10):  # the disk hangs from the first line on: appends must not wait for it
+            j.append({"job_id": f"j{i}", "state": "queued"}, sync=False,
+                     then=lambda i=i: log.append(("then", i)))
+            ends.append(path.stat().st_size)
         assert list(Journal.replay(path)) == [f"j{i}" for i in range(10)]  # readable: in the kernel
-        assert done == []  # nothing is announced before its line is durable
-        disk.gate.set()
-        deadline = time.monotonic() + 10
-        while not (disk.calls and disk.calls[-1][1] == path.stat().st_size):  # nobody asks for a sync
-            assert time.monotonic() < deadline, disk.calls
-            time.sleep(0.005)
-        assert {name for name, _ in disk.calls} == {"journal-sync"}
-        assert len(disk.calls) <= 2  # one fsync covers every line appended while the disk hung
+        assert disk.entered.wait(30)  # nobody asked: the commit thread is inside an fsync, held there
+        assert [e for e in log if e[0] == "then"] == []  # nothing is announced before its line is durable
+        disk.release.set()
         j.wait()
-        assert done == list(range(10))  # in line order
+        assert not disk.timed_out and disk.threads == {"journal-sync"}
+        thens = [(k, e[1]) for k, e in enumerate(log) if e[0] == "then"]
+        assert [i for _, i in thens] == list(range(10))  # in line order
+        for k, i in thens:  # each after an fsync that covered its line
+            assert any(ev == "synced" and size >= ends[i] for ev, size in log[:k]), (i, log)
+        assert sum(ev == "fsync" for ev, _ in log) <= 2  # one fsync for every line appended while it hung
         n = j.append({"job_id": "x", "state": "done"})  # sync=True: durable when it returns
-        assert j.synced >= n and disk.calls[-1][1] == path.stat().st_size
+        assert j.synced >= n and log[-1] == ("synced", path.stat().st_size)
     finally:
-        disk.gate.set()
+        disk.release.set()
         j.close()
 
 
-def test_journal_close_syncs_every_line(tmp_path, monkeypatch):
+def test_journal_close_syncs_every_line(tmp_path):
     from scanctl.service.journal import Journal
 
-    disk = SlowDisk(delay_s=0.02)
-    monkeypatch.setattr(os, "fsync", disk)
+    log: list[tuple[str, int]] = []
+    disk = GatedDisk(log)
     path = tmp_path / "journal.jsonl"
-    j = Journal(path)
-    for i in range(20):
+    j = Journal(path, fsync=disk)
+    j.append({"job_id": "first", "state": "queued"}, sync=False)
+    assert disk.entered.wait(30)  # held in the first line's fsync
+    for i in range(20):  # written while it hangs: only a later fsync covers them
         j.append({"job_id": f"j{i}", "state": "queued"}, sync=False)
-        time.sleep(0.003)
-    j.close()  # the daemon's shutdown
-    assert disk.calls and disk.calls[-1][1] == path.stat().st_size
+    closer = threading.Thread(target=j.close)  # the daemon's shutdown
+    closer.start()
+    disk.release.set()
+    closer.join(30)
+    assert not closer.is_alive() and not disk.timed_out
+    assert log[-1] == ("synced", path.stat().st_size)
     with pytest.raises(ValueError):
         j.append({"job_id": "late", "state": "queued"})
 

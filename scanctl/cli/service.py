@@ -32,6 +32,11 @@ def _out(args, ok: bool, body: dict[str, Any], human) -> int:
     return 0
 
 
+def _failure(b: dict[str, Any]) -> str:
+    """``<field>: <reason>`` of a failed job (``<reason>`` alone from an old journal without one)."""
+    return f"{b['field']}: {b.get('error')}" if b.get("field") else str(b.get("error"))
+
+
 def cmd_submit(args) -> int:
     job = read_yaml(args.job, "job file")
     with _client(args) as c:
@@ -48,8 +53,11 @@ def cmd_submit(args) -> int:
         if b.get("metrics"):
             r = b["metrics"]["rms_error_m"]
             print(f"  RMS error x {r['x'] * 1e9:.2f} nm, y {r['y'] * 1e9:.2f} nm; results {b.get('result')}")
-    if not ok and "error" in body and "job_id" in body:  # a job that ran and failed
-        print(f"job {body['job_id']}: {body['state']}: {body['error']}", file=sys.stderr)
+    if not ok and "job_id" in body:  # a job that ran and did not end done
+        if body.get("state") == "failed":
+            print(f"job {body['job_id']}: failed: {_failure(body)}", file=sys.stderr)
+        else:
+            print(f"job {body['job_id']}: {body.get('state')}", file=sys.stderr)
         return 1
     return _out(args, ok, body, human)
 
@@ -61,7 +69,7 @@ def cmd_status(args) -> int:
     def human(b):
         rows = b["jobs"] if "jobs" in b else [b]
         for j in rows:
-            extra = f"  {j['error']}" if j.get("error") else ""
+            extra = f"  {_failure(j)}" if j.get("error") else ""
             print(f"{j['job_id']}  {j['state']:<9} {100 * (j.get('progress') or 0):5.1f} %{extra}")
     return _out(args, ok, body, human)
 
@@ -78,12 +86,12 @@ def cmd_daemon(args) -> int:
 
     sc = load_scanner(args.scanner)
     settings = sc.daemon
-    if args.listen:
-        settings = replace(settings, listen=(args.listen,))
     if args.results:
         settings = replace(settings, results_dir=Path(args.results).resolve())
     factory = driver_factory(args.backend, sc.backend_kind)
-    d = Daemon(sc, settings, factory, zenoh_config=args.zenoh_config, clock=args.clock)
+    # --listen, else the --zenoh-config file's listen/endpoints, else daemon.listen (a conflict is logged)
+    d = Daemon(sc, settings, factory, zenoh_config=args.zenoh_config, clock=args.clock,
+               listen=[args.listen] if args.listen else None)
     return serve(d)
 
 
@@ -102,7 +110,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("daemon", help="serve scan jobs over zenoh")
     d.add_argument("--scanner", default=str(default_configs_dir() / "scanner-sil.yaml"))
     d.add_argument("--zenoh-config", help="zenoh json5 config (auth, ACL, TLS)")
-    d.add_argument("--listen", help="zenoh endpoint to listen on (default: the scanner's daemon.listen)")
+    d.add_argument("--listen", help="zenoh endpoint to listen on (default: the --zenoh-config file's "
+                   "listen/endpoints, else the scanner's daemon.listen)")
     d.add_argument("--results", help="results directory (default: the scanner's daemon.results_dir)")
     d.add_argument("--backend", choices=sorted(BACKENDS), default=None,
                    help="driver backend (default: the scanner's backend.kind, else zenoh)")
@@ -117,7 +126,7 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("job_id", nargs="?")
     _common(t)
     t.set_defaults(func=cmd_status)
-    c = sub.add_parser("cancel", help="cancel a queued or running job")
+    c = sub.add_parser("cancel", help="cancel a queued, planning or running job")
     c.add_argument("job_id")
     _common(c)
     c.set_defaults(func=cmd_cancel)

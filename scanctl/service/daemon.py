@@ -5,23 +5,27 @@ Key expressions (the public contract; ``<s>`` is the scanner name):
 - ``scanctl/<s>/jobs/submit`` (queryable): payload a job as JSON; reply ``{"job_id", "state"}``,
   or an error reply ``{"error", "field"}``.
 - ``scanctl/<s>/jobs/<job_id>`` (queryable): ``{"job_id", "state", "progress", "error"?,
-  "metrics"?, "result"?}``; states queued, planning, running, done, failed, cancelled.
-- ``scanctl/<s>/jobs/<job_id>/cancel`` (queryable): cancel a queued or running job.
+  "field"?, "metrics"?, "result"?}``; states queued, planning, running, done, failed, cancelled.
+- ``scanctl/<s>/jobs/<job_id>/cancel`` (queryable): cancel a queued, planning or running job;
+  the reply is the job's record once the job has stopped (state ``cancelled``, or ``done`` /
+  ``failed`` when it ended first); an error reply for a job that had already finished.
 - ``scanctl/<s>/jobs`` (queryable): ``{"jobs": [...]}``, every job and its state.
 - ``scanctl/<s>/events``: a publication per state change and progress step.
 - ``scanctl/<s>/state``: decimated live telemetry of the running job.
 - ``scanctl/<s>/alive``: liveliness token while the daemon serves.
 
-Threads: Zenoh callbacks only validate and queue (they never plan or block); a planner thread
-hands the oldest queued job to a planner *process* (so planning never holds this process's
-GIL, which the loop and the callbacks need) and waits for its table; a runner thread runs
-tables one at a time. While a real-time job runs, no planning starts, so it never competes with
-the loop for the CPU either.
-Every accepted job and state change goes to the journal before it is announced: a submission is
-in the kernel before its ack, and its fsync (power loss) follows at once on the journal's commit
-thread, off the client's round trip; events go out from that thread once their line is fsynced, in
-journal order. A restarted daemon reports the jobs it had, and those it lost mid-way as ``failed``
-("daemon restarted").
+Threads: Zenoh callbacks only validate and queue (they never plan or block: the answer to the
+cancel of a planning or running job is sent later, by the thread that records the job
+stopped); a planner thread hands the oldest queued job to a planner *process*
+(:mod:`scanctl.service.worker`, so planning never holds this process's GIL, which the loop and
+the callbacks need) and waits for its table; cancelling a job while it plans kills that process
+(a fresh one is started right after); a runner thread runs tables one at a time. While a
+real-time job runs, no planning starts, so it never competes with the loop for the CPU either.
+Every accepted job, state change and progress step goes to the journal before it is announced:
+a submission is in the kernel before its ack, and its fsync (power loss) follows at once on the
+journal's commit thread, off the client's round trip; events go out from that thread once their
+line is fsynced, in journal order. A restarted daemon reports the jobs it had, and those it lost
+mid-way as ``failed`` ("daemon restarted", field ``daemon``) at the progress they had reached.
 """
 
 from __future__ import annotations
@@ -29,55 +33,147 @@ from __future__ import annotations
 import collections
 import json
 import logging
-import multiprocessing
 import os
 import shutil
 import signal
 import sys
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
+from drivers.base import DriverError
 from plant_sim.cache import model_from
 from plant_sim.schema import ConfigError
 from scanctl.config.job import parse_job
 from scanctl.config.scanner import ScannerConfig
-from scanctl.planning.planner import plan, precheck
+from scanctl.planning.planner import precheck
 from scanctl.runtime.run import RunSetup, execute, setup
 from scanctl.service.journal import TERMINAL, Journal
-from scanctl.service.session import open_session
+from scanctl.service.session import listen_endpoints, open_session
 from scanctl.service.settings import DaemonSettings
+from scanctl.service.worker import PlannerProcess
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Daemon", "serve", "error_body"]
+__all__ = ["CANCEL_MARGIN_S", "Daemon", "serve", "error_body"]
 
 MAX_PAYLOAD = 1 << 20  # a job is a few hundred bytes; anything near this is garbage
+CANCEL_MARGIN_S = 3.0  # a running job's cancel is answered within loop.ramp_s + this, or an error says why
 
 
-def error_body(exc: Exception) -> dict[str, Any]:
+def error_body(exc: Exception, field: str | None = None) -> dict[str, Any]:
+    """The ``{"error", "field"}`` of an exception: a :class:`ConfigError`'s own field, else ``field``.
+
+    Parameters
+    ----------
+    exc : what went wrong.
+    field : the field to name when ``exc`` does not name one (e.g. ``"backend"``).
+    """
     if isinstance(exc, ConfigError):
         return {"error": exc.reason, "field": exc.field}
-    return {"error": str(exc) or type(exc).__name__, "field": None}
+    return {"error": str(exc) or type(exc).__name__, "field": field}
+
+
+def _fault_field(error: str | None) -> str:
+    """The field a loop fault is charged to: the overrun policy's own faults, else the backend."""
+    return "loop.overrun_policy" if (error or "").startswith("overrun policy") else "backend"
+
+
+class _Cancelled(Exception):
+    """The job was cancelled before its loop ran its first tick."""
+
+
+Reply = Callable[[bool, dict[str, Any]], None]
+
+
+class _QueryReply:
+    """Answer one query once, maybe later than its callback (then the query is dropped, which
+    sends Zenoh's final message)."""
+
+    def __init__(self, query):
+        self.query = query
+        self._lock = threading.Lock()
+        self.done = False
+
+    def __call__(self, ok: bool, body: dict[str, Any]) -> None:
+        with self._lock:
+            if self.done:
+                return
+            self.done = True
+        q, self.query = self.query, None
+        try:
+            if ok:
+                q.reply(q.key_expr, json.dumps(body).encode())
+            else:
+                q.reply_err(json.dumps(body))
+        except Exception:  # noqa: BLE001 - the querier is gone, or the session closed
+            pass
+        finally:
+            try:
+                q.drop()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+class _LazyTelemetry:
+    """A :class:`RerunTelemetry` made only when the loop starts: a job cancelled before its first
+    tick leaves no recording behind."""
+
+    def __init__(self, path: Path, design):
+        self.path, self.design, self.t = path, design, None
+
+    def start(self, loop, table=None) -> None:
+        from scanctl.runtime.telemetry import RerunTelemetry
+
+        self.t = RerunTelemetry(self.path, design=self.design)
+        self.t.start(loop, table)
+
+    def stop(self) -> None:
+        if self.t is not None:
+            self.t.stop()
+
+    def __getattr__(self, name: str):
+        t = self.__dict__.get("t")
+        if t is None:
+            raise AttributeError(name)
+        return getattr(t, name)
 
 
 class Daemon:
-    """One scanner's job service. ``start()``, then ``wait()``; ``stop()`` from any thread."""
+    """One scanner's job service. ``start()``, then ``wait()``; ``stop()`` from any thread.
+
+    Parameters
+    ----------
+    scanner : the loaded scanner config.
+    settings : its ``daemon`` section (``listen`` there is the fallback endpoint).
+    driver_factory : ``(setup, Ts) -> Driver``, a fresh driver per job.
+    zenoh_config : a Zenoh json5 file (auth, ACL, TLS; maybe listen endpoints).
+    clock : ``lockstep`` or ``realtime`` to override the scanner's ``loop.clock``.
+    listen : endpoints given explicitly (``scanctl daemon --listen``); they win over the
+        file's ``listen/endpoints``, which win over ``settings.listen``
+        (:func:`scanctl.service.session.listen_endpoints`; a conflict is logged).
+    """
 
     def __init__(self, scanner: ScannerConfig, settings: DaemonSettings, driver_factory,
-                 zenoh_config: str | None = None, clock: str | None = None):
+                 zenoh_config: str | None = None, clock: str | None = None,
+                 listen: Sequence[str] | None = None):
         self.scanner = scanner
         self.settings = settings
         self.driver_factory = driver_factory
         self.zenoh_config = zenoh_config
+        self.listen = listen_endpoints(listen, zenoh_config, settings.listen)
         self.prefix = f"scanctl/{scanner.name}"
         self.jobs: dict[str, dict[str, Any]] = {}
         self.queue: collections.deque[str] = collections.deque()
         self.lock = threading.Condition()
         self.ready: collections.deque[tuple[str, RunSetup, Any, float]] = collections.deque()
+        self.planning_id: str | None = None  # the job the planner process is on
         self.running_id: str | None = None
         self.loop = None
+        self.on_stopped: dict[str, list[Reply]] = {}  # cancels answered once their job has stopped
+        self.cancel_reply_s = scanner.loop.ramp_s + CANCEL_MARGIN_S
         self.stopping = threading.Event()
         self.results = settings.results_dir
         self.results.mkdir(parents=True, exist_ok=True)
@@ -86,11 +182,14 @@ class Daemon:
         # everything a job needs that does not depend on the job, validated once at start
         self.clock = clock or scanner.loop.clock
         self.design = model_from(scanner.design_model_path)
+        self.worker = PlannerProcess(scanner)
+        self.threads: list[threading.Thread] = []
 
     # ----- journal and records -------------------------------------------------------------
 
     def _recover(self) -> None:
-        """Replay the journal: finished jobs as they were, lost ones failed (daemon restarted)."""
+        """Replay the journal: finished jobs as they were, lost ones failed (daemon restarted)
+        at the progress they had reached."""
         path = self.results / "journal.jsonl"
         jobs = Journal.replay(path)
         lost = [j for j, r in jobs.items() if r.get("state") not in TERMINAL]
@@ -100,10 +199,10 @@ class Daemon:
         if lost:
             j = Journal(path)
             for jid in lost:
-                rec = jobs[jid]
-                rec.update(state="failed", error="daemon restarted", finished_at=time.time())
-                j.append({"job_id": jid, "state": "failed", "error": "daemon restarted",
-                          "finished_at": rec["finished_at"]})
+                change = {"state": "failed", "error": "daemon restarted", "field": "daemon",
+                          "finished_at": time.time()}
+                jobs[jid].update(change)
+                j.append({"job_id": jid, **change})
             j.close()
 
     def _set(self, jid: str, **change: Any) -> None:
@@ -111,23 +210,25 @@ class Daemon:
 
         The event is published by the journal's commit thread once the line is fsynced, so every
         event goes out in journal order (a job's queued, planning, running, done); this returns
-        after that, without holding the lock across the fsync. A progress step is not journaled
-        and is published at once.
+        after that, without holding the lock across the fsync. A progress step (called on the
+        loop's thread) is journaled alike but not waited for. A change to a terminal state
+        answers the cancels waiting for it.
         """
-        journaled = set(change) != {"progress"}
+        progress_only = set(change) == {"progress"}
         with self.lock:
             rec = self.jobs[jid]
             event = {k: change[k] if k in change else rec.get(k)
-                     for k in ("job_id", "state", "progress", "error")}
-            if journaled:
-                n = self.journal.append({"job_id": jid, **change}, sync=False,
-                                        then=lambda: self._publish_event(event))
+                     for k in ("job_id", "state", "progress", "error", "field")}
+            n = self.journal.append({"job_id": jid, **change}, sync=False,
+                                    then=lambda: self._publish_event(event))
             rec.update(change)
+            waiting = self.on_stopped.pop(jid, []) if change.get("state") in TERMINAL else []
             self.lock.notify_all()
-        if journaled:
-            self.journal.wait(n)
-        else:
-            self._publish_event(event)
+        if progress_only:
+            return
+        self.journal.wait(n)
+        for reply in waiting:
+            reply(True, self.public(jid))
 
     def _publish_event(self, event: dict[str, Any]) -> None:
         try:
@@ -136,6 +237,12 @@ class Daemon:
             pass
 
     def public(self, jid: str) -> dict[str, Any]:
+        """The record of job ``jid`` as clients see it.
+
+        Parameters
+        ----------
+        jid : the job's id.
+        """
         rec = self.jobs[jid]
         out = {k: rec.get(k) for k in ("job_id", "state", "progress")}
         for k in ("error", "field", "metrics", "result", "submitted_at", "started_at", "first_tick_at",
@@ -147,51 +254,58 @@ class Daemon:
     # ----- zenoh ---------------------------------------------------------------------------
 
     def start(self) -> None:
-        # spawn, not fork: the planner process must not inherit a zenoh session or threads
-        self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_planner_init, initargs=(self.scanner, os.getpid()))
-        self.pool.submit(_plan_in_worker, None).result()  # loaded and ready before we serve
-        self.session = open_session(listen=list(self.settings.listen), config_file=self.zenoh_config)
-        self.events = self.session.declare_publisher(f"{self.prefix}/events")
-        self.state_pub = self.session.declare_publisher(f"{self.prefix}/state")
-        self.queryable = self.session.declare_queryable(f"{self.prefix}/jobs/**", self._on_query)
-        self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+        """Open the session (a taken endpoint fails at once), start the planner process and wait
+        until it is ready, then serve."""
+        self.session = open_session(listen=list(self.listen), config_file=self.zenoh_config)
+        try:
+            self.worker.start()  # spawned: it must not inherit a zenoh session or threads
+            self.events = self.session.declare_publisher(f"{self.prefix}/events")
+            self.state_pub = self.session.declare_publisher(f"{self.prefix}/state")
+            self.queryable = self.session.declare_queryable(f"{self.prefix}/jobs/**", self._on_query)
+            self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+        except BaseException:
+            self.worker.close()
+            self.session.close()
+            raise
         self.threads = [threading.Thread(target=self._planner, name="planner", daemon=True),
                         threading.Thread(target=self._runner, name="runner", daemon=True)]
         for t in self.threads:
             t.start()
         log.info("daemon for scanner %s listening on %s; results in %s", self.scanner.name,
-                 ", ".join(self.settings.listen), self.results)
+                 ", ".join(self.listen), self.results)
 
     def _on_query(self, query) -> None:
+        reply = _QueryReply(query)
         try:
             ke = query.key_expr
             key = str(ke)
             rest = key[len(self.prefix) + len("/jobs"):].strip("/")
             parts = rest.split("/") if rest else []
             if not parts:
-                body = {"jobs": [self.public(j) for j in list(self.jobs)]}
+                reply(True, {"jobs": [self.public(j) for j in list(self.jobs)]})
             elif parts == ["submit"]:
                 raw = query.payload.to_bytes() if query.payload is not None else b""
-                body = self.submit(raw)  # in the journal (the kernel) when this returns
-                # nothing after the reply: zenoh sends it when this callback returns; the fsync,
-                # the queued event and waking the planner follow on the journal's commit thread
+                reply(True, self.submit(raw))  # in the journal (the kernel) when submit returns
+                # nothing after the reply: the fsync, the queued event and waking the planner
+                # follow on the journal's commit thread
             elif len(parts) == 1:
-                body = self.status(parts[0])
+                reply(True, self.status(parts[0]))
             elif len(parts) == 2 and parts[1] == "cancel":
-                body = self.cancel(parts[0])
+                self.cancel(parts[0], reply)  # answered now, or once the job has stopped
             else:
                 raise ConfigError("key", f"unknown key expression {key}")
-            query.reply(ke, json.dumps(body).encode())  # the query's own key, parsed once
         except Exception as exc:  # noqa: BLE001 - nothing a client sends may kill the daemon
-            try:
-                query.reply_err(json.dumps(error_body(exc)))
-            except Exception:  # noqa: BLE001 - the querier is gone
-                pass
+            reply(False, error_body(exc))
 
     # ----- the three requests --------------------------------------------------------------
 
     def submit(self, raw: bytes) -> dict[str, Any]:
+        """Validate and queue a job; ``{"job_id", "state": "queued"}``, or :class:`ConfigError`.
+
+        Parameters
+        ----------
+        raw : the job as JSON bytes.
+        """
         if len(raw) > MAX_PAYLOAD:
             raise ConfigError("payload", f"{len(raw)} bytes is not a job (limit {MAX_PAYLOAD})")
         try:
@@ -218,33 +332,82 @@ class Daemon:
 
     def _accepted(self, jid: str) -> None:
         """On the journal's commit thread, once the job's line is fsynced: announce, wake the planner."""
-        self._publish_event({"job_id": jid, "state": "queued", "progress": 0.0, "error": None})
+        self._publish_event({"job_id": jid, "state": "queued", "progress": 0.0, "error": None, "field": None})
         with self.lock:
             self.lock.notify_all()
 
     def status(self, jid: str) -> dict[str, Any]:
+        """The record of job ``jid``; :class:`ConfigError` (field ``job_id``) for an unknown one.
+
+        Parameters
+        ----------
+        jid : the job's id.
+        """
         if jid not in self.jobs:
             raise ConfigError("job_id", f"unknown job {jid!r}")
         return self.public(jid)
 
-    def cancel(self, jid: str) -> dict[str, Any]:
+    def cancel(self, jid: str, reply: Reply) -> None:
+        """Cancel job ``jid``; ``reply(ok, body)`` hears the outcome once.
+
+        A queued job (or one planned and waiting for the runner) is dropped and answered at once;
+        a planning one has its planner process killed, a running one ramps to zero, and either is
+        answered with its record once the runner or planner has recorded it stopped (normally
+        ``cancelled``; ``done`` or ``failed`` if it ended first). If that takes longer than
+        ``loop.ramp_s`` + :data:`CANCEL_MARGIN_S`, the answer is an error saying it is still
+        stopping. An unknown or finished job raises :class:`ConfigError` (field ``job_id``).
+
+        Parameters
+        ----------
+        jid : the job's id.
+        reply : called once with ``(True, record)`` or ``(False, {"error", "field"})``.
+        """
+        kill = False
+        loop = None
         with self.lock:
             if jid not in self.jobs:
                 raise ConfigError("job_id", f"unknown job {jid!r}")
             state = self.jobs[jid]["state"]
             if state in TERMINAL:
-                return self.public(jid)
+                raise ConfigError("job_id", f"job {jid} is already {state}: nothing to cancel")
             self.jobs[jid]["cancel"] = True
-            queued = jid in self.queue
-            if queued:
+            dropped = False
+            if jid in self.queue:
                 self.queue.remove(jid)
-            loop = self.loop if self.running_id == jid else None
-        if queued:
+                dropped = True
+            else:
+                for item in self.ready:  # planned, waiting for the runner
+                    if item[0] == jid:
+                        self.ready.remove(item)
+                        dropped = True
+                        break
+            if not dropped:
+                self.on_stopped.setdefault(jid, []).append(reply)
+                kill = self.planning_id == jid
+                loop = self.loop if self.running_id == jid else None
+        if dropped:
             self._set(jid, state="cancelled", finished_at=time.time())
-        # planning: the planner drops it when done; running: the loop ramps to zero and stops
+            reply(True, self.public(jid))
+            return
+        if kill:
+            self.worker.kill()  # the planner thread records it cancelled at once
         if loop is not None:
             loop.cancel()  # the runner ramps to zero and records the job as cancelled
-        return self.public(jid)
+        # (neither: the runner is starting its driver; it sees the flag before the first tick)
+        t = threading.Timer(self.cancel_reply_s, self._cancel_overdue, args=(jid, reply))
+        t.daemon = True
+        t.start()
+
+    def _cancel_overdue(self, jid: str, reply: Reply) -> None:
+        with self.lock:
+            state = self.jobs[jid]["state"]
+            if state in TERMINAL:
+                return  # answered (or about to be) by _set
+            waiting = self.on_stopped.get(jid, [])
+            if reply in waiting:
+                waiting.remove(reply)
+        reply(False, {"error": f"job {jid} is still {state} {self.cancel_reply_s:g} s after the cancel; it "
+                               "stops as soon as it can (ask its status)", "field": "job_id"})
 
     # ----- planner and runner --------------------------------------------------------------
 
@@ -258,24 +421,34 @@ class Daemon:
                 if self.stopping.is_set():
                     return
                 jid = self.queue.popleft()
+                self.planning_id = jid  # from here a cancel kills the planner process
             self._set(jid, state="planning")
+            table, err, plan_s = None, None, 0.0
             try:
                 s = self._setup(jid)
                 t0 = time.perf_counter()
-                table = self.pool.submit(_plan_in_worker, self.jobs[jid]["job"]).result()
+                table = self.worker.plan(self.jobs[jid]["job"])
                 plan_s = time.perf_counter() - t0
             except Exception as exc:  # noqa: BLE001 - a job that cannot be planned fails alone
-                self._set(jid, state="failed", finished_at=time.time(), **error_body(exc))
-                continue
+                err = exc
             with self.lock:
-                if self.jobs[jid].get("cancel"):
-                    cancelled = True
-                else:
-                    cancelled = False
+                self.planning_id = None
+                cancelled = bool(self.jobs[jid].get("cancel"))
+                if err is None and not cancelled:
                     self.ready.append((jid, s, table, plan_s))
                     self.lock.notify_all()
+            if self.stopping.is_set() and err is not None:
+                return  # stop() killed the planner: the job stays planning (a restart fails it)
             if cancelled:
                 self._set(jid, state="cancelled", finished_at=time.time())
+            elif err is not None:
+                self._set(jid, state="failed", finished_at=time.time(), **error_body(err, "planner"))
+            if not self.worker.alive and not self.stopping.is_set():
+                try:
+                    self.worker.start()  # killed by a cancel (or crashed): a fresh one, warm
+                except Exception as exc:  # noqa: BLE001 - the next job tries again and fails with it
+                    if not self.stopping.is_set():
+                        log.error("cannot restart the planner process: %s", exc)
 
     def _setup(self, jid: str) -> RunSetup:
         return setup(parse_job(self.jobs[jid]["job"]), self.scanner, clock=self.clock, design=self.design)
@@ -289,32 +462,41 @@ class Daemon:
                     return
                 jid, s, table, plan_s = self.ready.popleft()
                 self.running_id = jid
-            self._run_one(jid, s, table, plan_s)
-            with self.lock:
-                self.running_id = None
-                self.loop = None
-                self.lock.notify_all()
+            try:
+                self._run_one(jid, s, table, plan_s)
+            finally:
+                with self.lock:
+                    self.running_id = None
+                    self.loop = None
+                    self.lock.notify_all()
+
+    def _cancel_requested(self, jid: str) -> bool:
+        with self.lock:
+            return bool(self.jobs[jid].get("cancel"))
 
     def _run_one(self, jid: str, s: RunSetup, table, plan_s: float) -> None:
         final = self.results / jid
         partial = self.results / f".{jid}.partial"
         shutil.rmtree(partial, ignore_errors=True)
         self._set(jid, state="running", started_at=time.time())
-        telemetry = None
-        if self.settings.rrd:
-            from scanctl.runtime.telemetry import RerunTelemetry
-
-            telemetry = RerunTelemetry(partial / "run.rrd", design=s.design)
+        telemetry = _LazyTelemetry(partial / "run.rrd", s.design) if self.settings.rrd else None
         stop_state = threading.Event()
         last = [0.0]
 
+        def factory(setup_: RunSetup, Ts: float):
+            if self._cancel_requested(jid):
+                raise _Cancelled
+            return self.driver_factory(setup_, Ts)
+
         def on_loop(loop) -> None:
             with self.lock:
-                self.loop = loop
-                self.jobs[jid]["first_tick_at"] = time.time()  # the loop starts right after this
-                cancel = self.jobs[jid].get("cancel")
-            if cancel:
-                loop.cancel()
+                cancel = bool(self.jobs[jid].get("cancel"))
+                if not cancel:
+                    self.loop = loop  # from here a cancel goes to the loop
+                    self.jobs[jid]["first_tick_at"] = time.time()  # the loop starts right after this
+            if cancel:  # armed, never written: the outputs are still at 0 V
+                loop.driver.close()
+                raise _Cancelled
             if self.settings.state_hz > 0:
                 threading.Thread(target=self._stream_state, args=(jid, loop, stop_state),
                                  name="state", daemon=True).start()
@@ -326,23 +508,30 @@ class Daemon:
                 self._set(jid, progress=round(n / N, 4))
 
         try:
-            m = execute(s, table, plan_s, self.driver_factory, results_dir=partial, telemetry=telemetry,
+            m = execute(s, table, plan_s, factory, results_dir=partial, telemetry=telemetry,
                         on_loop=on_loop, progress=progress)
+        except _Cancelled:
+            shutil.rmtree(partial, ignore_errors=True)
+            self._set(jid, state="cancelled", finished_at=time.time())
+            return
         except Exception as exc:  # noqa: BLE001 - the daemon outlives any one job
             stop_state.set()
             shutil.rmtree(partial, ignore_errors=True)
-            self._set(jid, state="failed", finished_at=time.time(), **error_body(exc))
+            body = error_body(exc, "backend" if isinstance(exc, DriverError) else "runtime")
+            self._set(jid, state="failed", finished_at=time.time(), **body)
             return
         stop_state.set()
         partial.rename(final)  # the whole result directory appears at once
         m["result_path"] = str(final)
+        field = None
         if m["state"] == "faulted":
-            state, err = "failed", m["error"]
+            state, err, field = "failed", m["error"], _fault_field(m["error"])
         elif m["reason"] in ("cancelled", "interrupted"):
             state, err = "cancelled", None
         else:
             state, err = "done", None
-        self._set(jid, state=state, error=err, progress=round(m["ticks"] / max(m["ticks_planned"], 1), 4),
+        self._set(jid, state=state, error=err, field=field,
+                  progress=round(m["ticks"] / max(m["ticks_planned"], 1), 4),
                   metrics=_metrics_summary(m), result=str(final), finished_at=time.time())
 
     def _stream_state(self, jid: str, loop, stop: threading.Event) -> None:
@@ -364,53 +553,37 @@ class Daemon:
     # ----- lifecycle -----------------------------------------------------------------------
 
     def stop(self) -> None:
+        """Stop serving: a plan in progress is killed, a running job ramps to zero."""
         self.stopping.set()
         with self.lock:
             loop = self.loop
             self.lock.notify_all()
+        self.worker.kill()
         if loop is not None:
             loop.cancel()
 
     def wait(self) -> None:
+        """Until the planner and runner threads have ended."""
         for t in self.threads:
             while t.is_alive():
                 t.join(0.2)
 
     def close(self) -> None:
+        """Stop, wait, answer the cancels still waiting, close the session, planner and journal."""
         self.stop()
         self.wait()
+        with self.lock:
+            waiting = [(jid, r) for jid, rs in self.on_stopped.items() for r in rs]
+            self.on_stopped.clear()
+        for jid, reply in waiting:
+            reply(False, {"error": f"the daemon stopped before job {jid} did", "field": "daemon"})
         try:
             self.token.undeclare()
             self.session.close()
         except Exception:  # noqa: BLE001
             pass
-        self.pool.shutdown(wait=True, cancel_futures=True)
+        self.worker.close()
         self.journal.close()
-
-
-_WORKER: dict[str, Any] = {}
-
-
-def _planner_init(scanner: ScannerConfig, daemon_pid: int) -> None:
-    _WORKER["scanner"] = scanner
-    _WORKER["design"] = scanner.design_model()
-    threading.Thread(target=_exit_with_daemon, args=(daemon_pid,), name="orphan-watch",
-                     daemon=True).start()
-
-
-def _exit_with_daemon(daemon_pid: int, period_s: float = 0.2) -> None:
-    """In the planner process: end it once the daemon is gone (a SIGKILLed daemon cannot shut
-    its pool down, and a spawned worker would otherwise live on as an orphan)."""
-    while os.getppid() == daemon_pid:
-        time.sleep(period_s)
-    os._exit(0)
-
-
-def _plan_in_worker(job: dict[str, Any] | None):
-    """In the planner process: the table of a job (None: just warm up)."""
-    if job is None:
-        return None
-    return plan(parse_job(job), _WORKER["scanner"], _WORKER["design"])
 
 
 def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
@@ -420,16 +593,24 @@ def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
 
 
 def serve(d: Daemon) -> int:
-    """Run until SIGTERM or SIGINT; the running job (if any) ramps to zero."""
+    """Run until SIGTERM or SIGINT; the running job (if any) ramps to zero.
+
+    Parameters
+    ----------
+    d : the daemon, not yet started.
+    """
     def handler(signum, frame):
         log.info("signal %d: stopping", signum)
         d.stop()
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
-    d.start()
-    print(json.dumps({"ready": True, "scanner": d.scanner.name, "listen": list(d.settings.listen)}),
-          flush=True)
+    try:
+        d.start()
+    except BaseException:
+        d.journal.close()
+        raise
+    print(json.dumps({"ready": True, "scanner": d.scanner.name, "listen": list(d.listen)}), flush=True)
     try:
         while not d.stopping.is_set():
             d.stopping.wait(0.5)

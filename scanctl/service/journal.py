@@ -42,10 +42,23 @@ def _last_byte(path: Path) -> bytes:
 
 
 class Journal:
-    def __init__(self, path: Path, durable: bool = True, on_error: Callable[[str], None] | None = None):
+    """An append-only JSON-lines file with a group-committing fsync thread.
+
+    Parameters
+    ----------
+    path : the journal file (created, with its folder, if missing).
+    durable : fsync the lines (survives a power loss, not only a killed daemon).
+    on_error : called with a message when an fsync or a ``then`` callback fails (default: log it).
+    fsync : the function that makes a file descriptor's writes durable (default :func:`os.fsync`;
+        tests pass one that blocks until released, to check what happens before and after it).
+    """
+
+    def __init__(self, path: Path, durable: bool = True, on_error: Callable[[str], None] | None = None,
+                 fsync: Callable[[int], None] | None = None):
         self.path = Path(path)
         self.durable = durable  # fsync every line (survives power loss, not only a killed daemon)
         self.on_error = on_error or _report
+        self._fsync = fsync or os.fsync
         self.path.parent.mkdir(parents=True, exist_ok=True)
         # one write(2) per line on an O_APPEND descriptor, held for the daemon's life
         self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
@@ -66,6 +79,12 @@ class Journal:
         (the daemon acknowledges a submission without waiting for the disk). ``then()`` runs on
         the commit thread once the line is durable, after the ``then`` of every earlier line.
         Returns the line's number, for :meth:`wait`.
+
+        Parameters
+        ----------
+        entry : the line, a JSON-able mapping.
+        sync : wait until the line is fsynced.
+        then : called on the commit thread once the line is durable.
         """
         line = (_ENCODE(entry) + "\n").encode()
         with self._cv:
@@ -87,7 +106,12 @@ class Journal:
             view = view[os.write(self._fd, view):]
 
     def wait(self, n: int | None = None) -> None:
-        """Until line ``n`` (default: every line written so far) is fsynced and its ``then`` done."""
+        """Until line ``n`` (default: every line written so far) is fsynced and its ``then`` done.
+
+        Parameters
+        ----------
+        n : a line number from :meth:`append`.
+        """
         if threading.current_thread() is self._thread:
             raise RuntimeError("Journal.wait from a `then` callback would wait for itself")
         with self._cv:
@@ -117,7 +141,7 @@ class Journal:
                     due.append(self._then.popleft()[1])
             if self.durable:
                 try:
-                    os.fsync(self._fd)
+                    self._fsync(self._fd)
                 except OSError as exc:  # the lines are in the kernel; nothing better to do than say so
                     self.on_error(f"fsync of {self.path} failed: {exc}")
             for f in due:
@@ -141,7 +165,12 @@ class Journal:
 
     @staticmethod
     def replay(path: Path) -> dict[str, dict[str, Any]]:
-        """The last known record of every job, in submission order."""
+        """The last known record of every job, in submission order.
+
+        Parameters
+        ----------
+        path : the journal file (missing: no jobs).
+        """
         jobs: dict[str, dict[str, Any]] = {}
         if not Path(path).exists():
             return jobs

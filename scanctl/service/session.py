@@ -3,10 +3,23 @@
 A thin use of :mod:`plant_sim.sil.session`, which owns how the project configures Zenoh: an
 optional json5 file (user/password, access control, TLS) first, explicit endpoints on top, and
 no listening anywhere unless asked (a client only connects).
+
+Where the daemon listens (:func:`listen_endpoints`), first match wins:
+
+1. endpoints given explicitly (``scanctl daemon --listen``);
+2. the ``listen/endpoints`` of the ``--zenoh-config`` file, when it names any (a per-mode value
+   counts by its ``peer`` entry: the daemon is a peer);
+3. the scanner's ``daemon.listen``.
+
+A source that loses to another with different endpoints is logged as a warning; nothing is
+dropped without a word.
 """
 
 from __future__ import annotations
 
+import json
+import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import zenoh
@@ -15,11 +28,67 @@ from plant_sim.sil.session import open_session as _open
 from plant_sim.sil.session import session_config
 from scanctl.service.settings import DEFAULT_ENDPOINT
 
-__all__ = ["DEFAULT_ENDPOINT", "open_session"]
+log = logging.getLogger(__name__)
 
+__all__ = ["DEFAULT_ENDPOINT", "open_session", "file_listen_endpoints", "listen_endpoints"]
 
 
 def open_session(listen: list[str] | None = None, connect: list[str] | None = None,
                  config_file: str | Path | None = None) -> zenoh.Session:
+    """A peer session; a failure (endpoint taken, bad TLS files) raises ``ConfigError``.
+
+    Parameters
+    ----------
+    listen : endpoints to listen on (``None``: the file's, else none).
+    connect : endpoints to connect to, added to the file's.
+    config_file : a Zenoh json5 config file (auth, ACL, TLS).
+    """
     cfg = session_config(listen=listen, connect=connect or (), config_file=config_file)
     return _open(cfg, where=", ".join(listen or connect or ["(no endpoint)"]))
+
+
+def file_listen_endpoints(config_file: str | Path | None) -> list[str]:
+    """The listen endpoints a Zenoh json5 file names for a peer (``[]``: none, or no file).
+
+    Parameters
+    ----------
+    config_file : a Zenoh json5 config file, or ``None``.
+    """
+    if not config_file:
+        return []
+    value = json.loads(session_config(config_file=config_file).get_json("listen/endpoints"))
+    if isinstance(value, dict):  # per-mode endpoints: the daemon is a peer
+        value = value.get("peer", [])
+    return [str(e) for e in value] if isinstance(value, list) else []
+
+
+def listen_endpoints(explicit: Sequence[str] | None, config_file: str | Path | None,
+                     configured: Sequence[str]) -> list[str]:
+    """Where the daemon listens: ``explicit``, else the file's endpoints, else ``configured``.
+
+    A losing source whose endpoints differ is logged as a warning.
+
+    Parameters
+    ----------
+    explicit : endpoints given on the command line (``--listen``), or ``None``.
+    config_file : the ``--zenoh-config`` file, or ``None``.
+    configured : the scanner's ``daemon.listen``.
+    """
+    from_file = file_listen_endpoints(config_file)
+    configured = list(configured)
+    if explicit:
+        chosen = list(explicit)
+        if from_file and set(from_file) != set(chosen):
+            log.warning("warning: listening on %s (--listen), not on %s (listen/endpoints of %s)",
+                        ", ".join(chosen), ", ".join(from_file), config_file)
+        elif set(configured) != set(chosen):
+            log.info("listening on %s (--listen) rather than %s (daemon.listen)", ", ".join(chosen),
+                     ", ".join(configured))
+        return chosen
+    if from_file:
+        if set(configured) != set(from_file):
+            log.warning("warning: listening on %s (listen/endpoints of %s), not on %s (daemon.listen): the "
+                        "file's endpoints take precedence; pass --listen to choose", ", ".join(from_file),
+                        config_file, ", ".join(configured))
+        return from_file
+    return configured
