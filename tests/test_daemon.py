@@ -314,7 +314,7 @@ def test_cancel_running_and_queued_jobs_replies_with_the_new_state(daemon, clien
     replied_s = time.monotonic() - t0
     # the reply is the record after the cancel: ramped to zero, results saved, nothing left to wait for
     assert ok and ra["state"] == "cancelled", ra
-    assert replied_s < 2.0 + 2e-3, replied_s  # well inside loop.ramp_s + CANCEL_MARGIN_S
+    assert replied_s < 2.0, replied_s  # measured ~0.05 s; well inside loop.ramp_s + CANCEL_MARGIN_S
     assert c.status(a["job_id"])[1] == ra
     sub.undeclare()
     # decimated live telemetry of the running job: at 20 Hz over >= 0.3 s of scanning

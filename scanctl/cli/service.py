@@ -109,7 +109,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
 
     d = sub.add_parser("daemon", help="serve scan jobs over zenoh")
     d.add_argument("--scanner", default=str(default_configs_dir() / "scanner-sil.yaml"))
-    d.add_argument("--zenoh-config", help="zenoh json5 config (auth, ACL, TLS)")
+    d.add_argument("--zenoh-config", help="zenoh json5 config (auth, ACL, TLS); its listen/endpoints, if "
+                   "any, win over the scanner's daemon.listen")
     d.add_argument("--listen", help="zenoh endpoint to listen on (default: the --zenoh-config file's "
                    "listen/endpoints, else the scanner's daemon.listen)")
     d.add_argument("--results", help="results directory (default: the scanner's daemon.results_dir)")

@@ -64,6 +64,8 @@ class Client:
         return self.ask(f"jobs/{job_id}" if job_id else "jobs")
 
     def cancel(self, job_id: str) -> tuple[bool, dict[str, Any]]:
+        """(True, the job's record once it has stopped), or (False, an error: unknown job, a job
+        already finished, or one still stopping ``loop.ramp_s`` + 3 s after the cancel)."""
         return self.ask(f"jobs/{job_id}/cancel")
 
     def wait(self, job_id: str, poll_s: float = 0.2,

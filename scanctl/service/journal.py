@@ -1,4 +1,4 @@
-"""The daemon's journal: every accepted job and every state change, one JSON line each.
+"""The daemon's journal: every accepted job, state change and progress step, one JSON line each.
 
 A line is written to the kernel when :meth:`Journal.append` returns, so a killed daemon keeps it
 (a restarted daemon knows every job it had accepted). The fsync that also covers a power loss

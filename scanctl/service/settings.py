@@ -3,7 +3,8 @@
 ::
 
     daemon:
-      listen: [tcp/127.0.0.1:7447]   # Zenoh endpoints the daemon listens on
+      listen: [tcp/127.0.0.1:7447]   # Zenoh endpoints the daemon listens on, unless --listen or the
+                                     # --zenoh-config file's listen/endpoints say otherwise
       results_dir: results           # relative to the scanner file
       queue_size: 16                 # queued jobs at most; one more is an error reply
       state_hz: 20                   # decimated live telemetry on scanctl/<s>/state (0: none)
