@@ -126,6 +126,18 @@ class DaemonProcess:
         extra = list(extra)
         backend = [] if "--backend" in extra else ["--backend", "sim"]
         scanner = [] if "--scanner" in extra else ["--scanner", str(CONFIGS / "scanner-sil.yaml")]
+        if "realtime" in extra and scanner:
+            # 50 kHz in real time on a loaded 2-core machine has late ticks, which fault a job
+            # by default (tests/test_safety.py): these tests are about the service, not lateness
+            raw = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
+            for k in ("design_model", "plant_model"):
+                raw["scanner"][k] = str((CONFIGS / raw["scanner"][k]).resolve())
+            raw["daemon"]["results_dir"] = str(results)
+            raw["loop"]["overrun_policy"] = "continue"
+            path = results.parent / f"scanner-rt-{os.getpid()}-{time.monotonic_ns()}.yaml"
+            results.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(yaml.safe_dump(raw))
+            scanner = ["--scanner", str(path)]
         where = ["--listen", self.endpoint] if listen else []
         self.cmd = [sys.executable, "-m", "scanctl.cli", "daemon", *backend, *scanner, *where,
                     "--results", str(results), *extra]
@@ -389,7 +401,8 @@ def test_a_failed_job_names_its_field_in_every_failure_line(daemon, client, tmp_
 
 
 def test_a_full_queue_is_an_error_reply_and_no_plan_starts_during_a_realtime_job(daemon, client, tmp_path):
-    sc = scanner_file(tmp_path, daemon={"queue_size": 1})
+    # late ticks at 50 kHz on a loaded machine are not this test's subject (see DaemonProcess)
+    sc = scanner_file(tmp_path, daemon={"queue_size": 1}, loop={"overrun_policy": "continue"})
     d = daemon("--scanner", str(sc), "--clock", "realtime")
     c = client(d)
     ev = Events(c)
