@@ -142,9 +142,11 @@ def test_docstring_parameters_match_signatures():
         names = documented_parameters(doc)
         if names is None or func is None:
             continue
-        params = [p for p in inspect.signature(func).parameters.values()
-                  if p.name not in ("self", "cls") and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
-        if set(names) != {p.name for p in params}:
+        params = [p for p in inspect.signature(func).parameters.values() if p.name not in ("self", "cls")]
+        named = {p.name for p in params if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
+        # every named parameter documented, nothing documented that is not taken (*args and
+        # **kwargs may be documented or not)
+        if not named <= set(names) <= {p.name for p in params}:
             wrong.append(f"{qual}: documents {sorted(names)}, takes {sorted(p.name for p in params)}")
     assert not wrong, "docstrings that do not match their signatures:\n" + "\n".join(wrong)
 

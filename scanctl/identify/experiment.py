@@ -1,0 +1,139 @@
+"""One identification experiment through the driver: excite, measure, estimate, fit.
+
+The excitation is played by the same :class:`scanctl.runtime.loop.ControlLoop` that plays every
+job (feedback off, lockstep or realtime as the scanner says), so it goes through the real path
+to the tube: DAC, amplifier, the tube, the sensor and its ADC, and ends with the ramp to 0 V.
+What is identified is that chain, from commanded volts to measured metres; the model is stored
+per *tube* volt (divided by ``dac.amp_gain``), as the FE design models are.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from plant_sim.modal import ModalModel
+from plant_sim.schema import ConfigError
+from plant_sim.zoh import simulate
+from scanctl.config.scanner import ScannerConfig
+from scanctl.feedback.laws import ControllerSettings
+from scanctl.identify.excitation import Multisine, multisine, schedule
+from scanctl.identify.fit import ModalFit, fit_modal_model
+from scanctl.identify.frf import Frf, estimate_frf
+from scanctl.runtime.loop import ControlLoop
+from scanctl.runtime.run import RunSetup
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Experiment", "Identified", "design_experiment", "identify"]
+
+MIN_COHERENCE = 0.9  # of the direct terms, on 90 % of the bins used, or the data are refused
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """What is played: the multisine, its amplitude per bin (commanded V) and the schedule."""
+
+    ms: Multisine
+    amplitude_v: float
+    settle_periods: int
+    periods: int
+    Ts: float
+    table: np.ndarray  # (N, 2) commanded volts
+    predicted_peak_m: float
+
+
+@dataclass(frozen=True)
+class Identified:
+    """The outcome: the fitted model, the FRF it was fitted to, and the costs."""
+
+    fit: ModalFit
+    frf: Frf
+    experiment: Experiment
+    plant_time_s: float
+    wall_s: float
+
+
+def design_experiment(design: ModalModel, scanner: ScannerConfig, rate_hz: float, period: int = 32768,
+                      f_max_frac: float = 0.49, settle_periods: int = 1, periods: int = 4,
+                      travel_frac: float = 0.1, voltage_frac: float = 0.3) -> Experiment:
+    """A multisine per axis from DC to ``f_max_frac`` × the rate, as strong as the limits allow.
+
+    Parameters
+    ----------
+    design : the design model (it predicts the response, to size the amplitude).
+    scanner : the limits: amplifier range and slew, the ADC range.
+    rate_hz : the sampling rate.
+    period : samples per multisine period (the frequency resolution is ``rate / period``).
+    f_max_frac : the highest bin, as a fraction of the rate: just below Nyquist, so the fit sees
+        the modes that alias there (the 25.3 kHz pair at 50 kHz moves the table's error by nm).
+    settle_periods : periods dropped while the lightly damped modes settle.
+    periods : periods averaged.
+    travel_frac : the predicted peak displacement stays below this fraction of the ADC range.
+    voltage_frac : the peak voltage stays below this fraction of the range (and so the slew).
+    """
+    Ts = 1.0 / rate_hz
+    k_max = int(f_max_frac * period)
+    ms = multisine(period, k_max)
+    unit = schedule(ms, 1.0, settle_periods, periods)
+    g = scanner.amp_gain
+    w_unit = simulate(design.with_input_gain(g), unit, Ts)
+    u_peak = np.abs(unit).max()
+    slew = np.abs(np.diff(unit, axis=0)).max() * rate_hz * g
+    a = min(voltage_frac * scanner.command_limit_v / u_peak,
+            travel_frac * scanner.sensor.adc_range_m / np.abs(w_unit).max(),
+            voltage_frac * scanner.slew_v_per_s / slew)
+    return Experiment(ms, a, settle_periods, periods, Ts, unit * a, float(np.abs(w_unit).max() * a))
+
+
+def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz: float = 50_000.0,
+             clock: str = "lockstep", **experiment: Any) -> Identified:
+    """Excite the scanner's tube through its driver and fit a modal model to what it measured.
+
+    Parameters
+    ----------
+    scanner : the scanner config (limits, sensor, DAC, backend).
+    design : the design model (the start of the fit, and the amplitude's prediction).
+    driver_factory : ``(RunSetup, Ts) -> Driver``, as for a job (:mod:`scanctl.runtime.backends`).
+    rate_hz : the sampling rate of the experiment.
+    clock : ``lockstep`` or ``realtime``.
+    **experiment : options of :func:`design_experiment`.
+    """
+    t_wall = time.perf_counter()
+    ex = design_experiment(design, scanner, rate_hz, **experiment)
+    N = ex.table.shape[0]
+    log.info("identify: %d-sample multisine periods, %d bins to %.0f Hz, %.3g V per bin, %d + %d "
+             "periods per axis: %.2f s of plant time", ex.ms.n, ex.ms.bins.size,
+             ex.ms.bins[-1] / (ex.ms.n * ex.Ts), ex.amplitude_v, ex.settle_periods, ex.periods, N * ex.Ts)
+    loop_settings = replace(scanner.loop, clock=clock)
+    s = RunSetup(None, scanner, design, ControllerSettings(), loop_settings, scanner.sensor,  # no job
+                 scanner.dac)
+    driver = driver_factory(s, ex.Ts)
+    loop = ControlLoop(driver, ex.Ts, ex.table, np.zeros_like(ex.table), False, ControllerSettings(),
+                       loop_settings)
+    loop.arm()
+    out = loop.run()
+    if out.reason != "done":
+        raise ConfigError("backend", f"the identification run stopped: {out.reason}: {out.error}")
+    w = loop.rec.w[:N].copy()
+    frf = estimate_frf(ex.table, w, ex.ms, ex.settle_periods, ex.periods, ex.Ts)
+    frf = Frf(frf.f_hz, frf.H / scanner.amp_gain, frf.coherence, frf.Ts, frf.n)  # per tube volt
+    f_max = frf.f_hz[-1]
+    direct = np.concatenate([frf.coherence[:, 0, 0], frf.coherence[:, 1, 1]])
+    if np.mean(direct >= MIN_COHERENCE) < 0.9:
+        raise ConfigError("sensor.noise_m", (
+            f"too little coherence: only {100 * np.mean(direct >= MIN_COHERENCE):.0f} % of the bins "
+            f"reach {MIN_COHERENCE} (the sensor noise swamps a {ex.amplitude_v:.3g} V excitation): "
+            f"more periods, or a quieter sensor"))
+    meta = {"identified": True, "rate_hz": rate_hz, "bins": int(frf.f_hz.size),
+            "resolution_hz": float(frf.f_hz[0]), "amplitude_v": ex.amplitude_v,
+            "periods": ex.periods, "scanner": str(scanner.path),
+            "design_model": str(scanner.design_model_path)}
+    fit = fit_modal_model(frf, design, 0.999 * f_max, meta)
+    fit.model.meta["fit_error"] = fit.fit_error
+    log.info("identify: fitted %d modes, fit error %.3g", fit.model.n_modes, fit.fit_error)
+    return Identified(fit, frf, ex, N * ex.Ts, time.perf_counter() - t_wall)
