@@ -12,7 +12,7 @@ for non-minimum-phase zeros; on tube scanners: Tien, Zou & Devasia, IEEE TCST 13
 with ``G`` the exact ZOH response of the design model (:func:`sampled_response`, the plant
 chain's own arithmetic: modes, residual compliance, one sample of delay) and ``G^-1`` applied per
 frequency bin of the zero-padded table (Tikhonov-regularised where ``G`` is near singular, far
-above the modes the plan excites). ``r`` is the model's own coupling response: tens of dB below
+above the modes the plan excites, or at a transmission zero). ``r`` is the model's own coupling response: tens of dB below
 the motion, so the correction is small and two passes leave the truncation of the non-causal
 inverse at the ends far below the sensor noise.
 """
@@ -24,7 +24,9 @@ import numpy as np
 from plant_sim.modal import ModalModel
 from plant_sim.zoh import discretize, simulate
 
-__all__ = ["sampled_response", "coupling_correction"]
+__all__ = ["REGULARISATION", "sampled_response", "coupling_correction"]
+
+REGULARISATION = 0.03  # of the bin's larger singular value
 
 
 def sampled_response(model: ModalModel, Ts: float, n: int) -> np.ndarray:
@@ -67,7 +69,12 @@ def coupling_correction(model: ModalModel, Ts: float, u0: np.ndarray, w_ref: np.
     G = sampled_response(model, Ts, n)
     GH = np.conj(np.swapaxes(G, 1, 2))
     gram = GH @ G
-    lam = 1e-12 * np.max(np.abs(gram))  # regularise only where G is ~singular (near Nyquist)
+    # Tikhonov, relative per bin: a direction whose gain is below REGULARISATION of the other's
+    # is not inverted at full strength. A lightly damped transmission zero (where the modes'
+    # roll-off and the residual compliance cancel, ~10 kHz in an identified model) would
+    # otherwise ring through the whole padded table.
+    smax2 = np.linalg.norm(G, 2, axis=(1, 2)) ** 2
+    lam = (REGULARISATION**2 * smax2)[:, None, None]
     inv = np.linalg.solve(gram + lam * np.eye(2), GH)
     u = np.array(u0, float)
     r = w_ref - simulate(model, u, Ts)
