@@ -13,8 +13,9 @@ with ``G`` the exact ZOH response of the design model (:func:`sampled_response`,
 chain's own arithmetic: modes, residual compliance, one sample of delay) and ``G^-1`` applied per
 frequency bin of the zero-padded table (Tikhonov-regularised where ``G`` is near singular, far
 above the modes the plan excites, or at a transmission zero). ``r`` is the model's own
-coupling response: tens of dB below the motion, so the correction is small and two passes leave the truncation of the non-causal
-inverse at the ends far below the sensor noise.
+coupling response: tens of dB below the motion, so the correction is small and two passes
+leave the truncation of the non-causal inverse at the ends far below the sensor noise (on an
+exact model; an identified one leaves its own misfit, ~2 nm on the paper raster).
 """
 
 from __future__ import annotations
