@@ -166,20 +166,20 @@ class ZenohDriver(Driver):
         commands and measurements travel; a plant that does not echo within the reply timeout
         is a :class:`DriverTimeout`."""
         k = self.keys
+        got = threading.Event()
         pub = session.declare_publisher(k.ping, **qos)
-        sub = session.declare_subscriber(k.pong)
+        sub = session.declare_subscriber(k.pong, lambda _sample: got.set())
         try:
             out = np.empty(n)
             payload = bytes(32)
             perf = time.perf_counter
             for i in range(n):
+                got.clear()
                 t0 = perf()
                 pub.put(payload)
-                while sub.try_recv() is None:
-                    if perf() - t0 > self.settings.reply_timeout_s:
-                        raise DriverTimeout(f"{self.where}: no echo of ping {i} within "
-                                            f"{self.settings.reply_timeout_s:g} s")
-                    time.sleep(20e-6)
+                if not got.wait(self.settings.reply_timeout_s):
+                    raise DriverTimeout(f"{self.where}: no echo of ping {i} within "
+                                        f"{self.settings.reply_timeout_s:g} s")
                 out[i] = perf() - t0
             return out
         finally:

@@ -351,3 +351,23 @@ def test_feedforward_and_uncompensated_need_no_controller_at_any_rate(model_cach
     with pytest.raises(ConfigError) as exc:
         run_job(setup(job, sc))
     assert exc.value.field == "controller.notch.freq_hz"
+
+
+def test_realtime_zenoh_serves_a_rate_it_can(tmp_path, model_cache):
+    """The Zenoh driver's realtime read path: a feedforward raster at 200 Hz (a 5 ms period, well
+    above the measured round trip, 0.3-1.2 ms on this loaded 2-core machine) runs to its end
+    through the plant process, paced by the wall clock."""
+    raw = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
+    raw["scan"].update(lines=4, fast_axis_hz=2.5, transition_s=40e-3)
+    raw["control"].update(mode="feedforward", rate_hz=200)
+    (tmp_path / "j.yaml").write_text(yaml.safe_dump(raw))
+    r = run_cli("run", str(tmp_path / "j.yaml"), "--clock", "realtime", "--json", "-q", "--results",
+                str(tmp_path / "r"), timeout=120)
+    assert r.returncode == 0, r.stderr[-1500:]
+    m = json.loads(r.stdout)
+    assert m["reason"] == "done" and m["ticks"] == m["ticks_planned"] and m["clock"] == "realtime"
+    # wall-clock paced: the job took about its planned duration
+    assert m["elapsed_s"] >= 0.9 * m["ticks"] / 200.0
+    # the measurements came back: the tube moved as planned (the coupled test tube, open loop,
+    # and a free-running plant a round trip behind: microns of travel, not nm of accuracy)
+    assert m["rms_error_m"]["x"] < 1e-6 and m["rms_error_m"]["y"] < 2e-6

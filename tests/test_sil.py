@@ -142,13 +142,24 @@ def started(cmd: list[str]):
 
 
 @contextmanager
-def plant(scanner: Path, name: str, *extra: str):
-    """A plant process from a scanner config on a free loopback port, until the block ends."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with started([PY, "-m", "plant_sim.sil.serve_cmd", "--scanner", str(scanner), "--name", name,
-                  "--listen", endpoint, *extra]) as p:
-        p.wait_for(": ready: ", timeout=30)
+def plant(scanner: Path, name: str, *extra: str, attempts: int = 3):
+    """A plant process from a scanner config on a free loopback port, until the block ends; a
+    port taken between picking it and listening on it is retried on another."""
+    for attempt in range(attempts):
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        p = Proc([PY, "-m", "plant_sim.sil.serve_cmd", "--scanner", str(scanner), "--name", name,
+                  "--listen", endpoint, *extra])
+        try:
+            p.wait_for(": ready: ", timeout=30)
+            break
+        except AssertionError:
+            p.kill()
+            if attempt == attempts - 1 or "in use" not in "".join(p.err).lower():
+                raise
+    try:
         yield p, endpoint
+    finally:
+        p.kill()
 
 
 def scanctl_run(job: Path, scanner: Path, results: Path, *args: str) -> list[str]:
