@@ -54,9 +54,14 @@ from plant_sim.schema import (
     load_yaml,
     mapping,
     number,
+    optional,
+    parse_section,
     positive,
     read_yaml,
+    real,
+    setting,
     vector,
+    whole,
 )
 
 __all__ = ["QUADRANTS", "Tube", "Holder", "Mesh", "TubeConfig", "MAX_MISALIGN_DEG", "MATERIAL_KEYS",
@@ -110,20 +115,35 @@ class Holder:
     point (eq. 8) is the top of the sample on the tube axis.
     """
 
-    mass: float = 0.0
-    height: float = 0.0
-    diameter: float | None = None
-    sample_mass: float = 0.0
-    sample_height: float = 0.0
+    mass: float = setting(0.0, real(lo=0.0), "holder body mass, kg")
+    height: float = setting(0.0, real(lo=0.0), "holder height, m")
+    diameter: float | None = setting(None, optional(real(lo=0.0, lo_open=True)),
+                                     "holder diameter, m (default: the tube's outer diameter)")
+    sample_mass: float = setting(0.0, real(lo=0.0), "sample mass, kg")
+    sample_height: float = setting(0.0, real(lo=0.0), "sample height, m; the output is its top")
+
+    def check(self, field: str) -> None:
+        if self.mass + self.sample_mass <= 0.0:
+            raise ConfigError(field, "holder.mass + holder.sample_mass must be > 0 (use holder: null "
+                              "for a bare tube)")
+
+
+def _n_theta(value: Any, field: str) -> int:
+    n = integer(value, field, lo=8, hi=256)
+    if n % 4:
+        raise ConfigError(field, f"must be a multiple of 4 (one gap element per quadrant edge), got {n}")
+    return n
 
 
 @dataclass(frozen=True)
 class Mesh:
-    n_theta: int = 24
-    n_z: int = 20
-    n_r: int = 1
-    grading: float = 1.5
-    quad_order: int = 4
+    """The ``mesh`` section: elements around, along (graded towards the base) and through."""
+
+    n_theta: int = setting(24, _n_theta, "elements around, a multiple of 4")
+    n_z: int = setting(20, whole(2, 400), "elements along the tube")
+    n_r: int = setting(1, whole(1, 8), "elements through the wall")
+    grading: float = setting(1.5, real(1.0, 3.0), "z = L s^grading: finer towards the clamped base")
+    quad_order: int = setting(4, whole(4, 12), "quadrature order (4 suffices for Hex2)")
 
 
 @dataclass(frozen=True)
@@ -242,44 +262,11 @@ def _tube(raw: Any, materials: dict[str, dict[str, float]]) -> Tube:
 
 
 def _holder(raw: Any, tube: Tube) -> Holder | None:
-    if raw is None:
-        return None
-    f = "holder"
-    raw = mapping(raw, f)
-    check_keys(raw, f, set(), {"mass", "height", "diameter", "sample_mass", "sample_height"})
-    mass = number(raw.get("mass", 0.0), "holder.mass", lo=0.0)
-    height = number(raw.get("height", 0.0), "holder.height", lo=0.0)
-    diameter = raw.get("diameter")
-    if diameter is not None:
-        diameter = positive(diameter, "holder.diameter")
-    sm = number(raw.get("sample_mass", 0.0), "holder.sample_mass", lo=0.0)
-    sh = number(raw.get("sample_height", 0.0), "holder.sample_height", lo=0.0)
-    if mass + sm <= 0.0:
-        raise ConfigError(
-            "holder", "holder.mass + holder.sample_mass must be > 0 (use holder: null for a bare tube)"
-        )
-    return Holder(mass, height, diameter, sm, sh)
+    return None if raw is None else parse_section(Holder, raw, "holder")
 
 
 def _mesh(raw: Any) -> Mesh:
-    if raw is None:
-        return Mesh()
-    f = "mesh"
-    raw = mapping(raw, f)
-    check_keys(raw, f, set(), {"n_theta", "n_z", "n_r", "grading", "quad_order"})
-    d = Mesh()
-    n_theta = integer(raw.get("n_theta", d.n_theta), "mesh.n_theta", lo=8, hi=256)
-    if n_theta % 4:
-        raise ConfigError(
-            "mesh.n_theta", f"must be a multiple of 4 (one gap element per quadrant edge), got {n_theta}"
-        )
-    return Mesh(
-        n_theta=n_theta,
-        n_z=integer(raw.get("n_z", d.n_z), "mesh.n_z", lo=2, hi=400),
-        n_r=integer(raw.get("n_r", d.n_r), "mesh.n_r", lo=1, hi=8),
-        grading=number(raw.get("grading", d.grading), "mesh.grading", lo=1.0, hi=3.0),
-        quad_order=integer(raw.get("quad_order", d.quad_order), "mesh.quad_order", lo=4, hi=12),
-    )
+    return parse_section(Mesh, raw, "mesh")
 
 
 def parse_tube_config(raw: Any, *, materials_path: Path | None = None, source: str = "") -> TubeConfig:
