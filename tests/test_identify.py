@@ -99,3 +99,19 @@ def test_too_little_coherence_is_refused(model_cache, tmp_path):
     with pytest.raises(ConfigError) as exc:
         identify(sc, sc.design_model(), sim_driver, period=4096, periods=2)
     assert exc.value.field == "sensor.noise_m" and "coherence" in exc.value.reason
+
+
+def test_the_rerun_view_holds_every_entry_measured_and_fitted(identified, tmp_path):
+    from rerun.chunk import RrdReader
+
+    from scanctl.identify.fit import ModalFit
+    from scanctl.identify.frf import Frf
+    from scanctl.identify.view import ENTRIES, save_view
+
+    s, path = identified
+    with np.load(s["frf_path"]) as z:
+        frf = Frf(z["f_hz"], z["H_re"] + 1j * z["H_im"], z["coherence"], 2e-5, 32768)
+    out = save_view(tmp_path / "v.rrd", frf, ModalFit(load_model(path), s["fit_error"], frf.f_hz.size))
+    paths = {c.entity_path for c in RrdReader(out).stream()}
+    for name in ENTRIES:
+        assert f"/frf/measured/{name}" in paths and f"/frf/fitted/{name}" in paths

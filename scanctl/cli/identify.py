@@ -57,6 +57,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
         raise ConfigError("-o", f"the model file must end in .npz, got {out.name}")
     if out.is_dir():
         raise ConfigError("-o", f"{out} is a folder, give a file name")
+    if args.rrd:
+        from scanctl.cli.run import writable_file
+
+        writable_file(args.rrd, "--rrd")
     scanner = load_scanner(args.scanner or default_configs_dir() / "scanner-sil.yaml")
     factory = driver_factory(args.backend, scanner.backend_kind, endpoint=args.plant_endpoint,
                              zenoh_config=args.zenoh_config)
@@ -74,6 +78,10 @@ def cmd_identify(args: argparse.Namespace) -> int:
                              "coherence": frf.coherence, "fit_error": np.array(ident.fit.fit_error)})
     ident.fit.model.save(out)
     s = summary(ident, out)
+    if args.rrd:
+        from scanctl.identify.view import save_view
+
+        s["rrd_path"] = str(save_view(args.rrd, frf, ident.fit))
     if args.json:
         print(json.dumps(s))
         return 0
@@ -100,6 +108,7 @@ def add_identify_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rate-hz", type=float, default=50000.0, help="sampling rate of the experiment")
     p.add_argument("--periods", type=int, default=4, help="multisine periods averaged per axis")
     p.add_argument("--clock", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--rrd", help="save a Rerun recording of the measured and fitted FRF here")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_identify)

@@ -22,7 +22,7 @@ from plant_sim.modal import ModalModel
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TIMELINE", "SERIES", "spawn_viewer", "blueprint", "RerunTelemetry"]
+__all__ = ["TIMELINE", "SERIES", "spawn_viewer", "blueprint", "RerunTelemetry", "log_frf_curves"]
 
 TIMELINE = "time"
 SERIES = {"position": ("reference", "measured"), "error": ("error",), "voltage": ("u_ff", "u_fb", "u")}
@@ -170,35 +170,48 @@ class RerunTelemetry:
                      static=True)
 
     def log_frf(self, design: ModalModel | None, plant: ModalModel | None = None) -> None:
-        """Bode magnitude (Fig. 4) as a static 2D plot: x = 100 per decade from 10 Hz, y = dB.
-
-        A time-series view can only plot against the active timeline, so the FRF, whose axis
-        is frequency, is drawn as line strips with labelled decade and 20 dB grid points:
-        u_x→w_x and u_x→w_y of the design model and, when known, of the plant.
-        """
+        """Bode magnitude (Fig. 4): u_x→w_x and u_x→w_y of the design model and, when known, of
+        the plant (:func:`log_frf_curves`)."""
         f = np.geomspace(10.0, 20000.0, 400)
-        x = 100 * np.log10(f / 10.0)
-        db = {}
+        curves = {}
         for who, model in (("design", design), ("plant", plant)):
             if model is None:
                 continue
             H = model.frf(f)
             for name, (i, j) in {"x_to_x": (0, 0), "x_to_y": (1, 0)}.items():
-                db[f"{who}/{name}"] = 20 * np.log10(np.maximum(np.abs(H[:, i, j]), 1e-30))
-        if not db:
-            return
-        top = np.ceil(max(v.max() for v in db.values()) / 20) * 20
-        bottom = max(top - 160, np.floor(min(v.min() for v in db.values()) / 20) * 20)
+                curves[f"{who}/{name}"] = (f, H[:, i, j])
         colours = {"design/x_to_x": [70, 140, 230], "design/x_to_y": [120, 190, 255],
                    "plant/x_to_x": [230, 90, 40], "plant/x_to_y": [240, 170, 60]}
-        for name, v in db.items():
-            pts = np.stack([x, -np.maximum(v, bottom)], 1)  # y down in 2D views: plot -dB
-            label = name.replace("/", " ").replace("_to_", "→")
-            self.rec.log(f"/frf/{name}", rr.LineStrips2D([pts], colors=[colours[name]], radii=0.6,
-                                                          labels=[label]), static=True)
-        decades = [10, 100, 1000, 10000]
-        levels = np.arange(bottom, top + 1, 20)
-        grid = [(100 * np.log10(d / 10), -bottom + 6) for d in decades] + [(-25, -lv) for lv in levels]
-        labels = [f"{d:g} Hz" for d in decades] + [f"{lv:.0f} dB" for lv in levels]
-        self.rec.log("/frf/grid", rr.Points2D(grid, labels=labels, radii=0.8, colors=[[90, 90, 90]]),
-                     static=True)
+        log_frf_curves(self.rec, curves, colours)
+
+
+def log_frf_curves(rec: rr.RecordingStream, curves: dict[str, tuple[np.ndarray, np.ndarray]],
+                   colours: dict[str, list[int]]) -> None:
+    """Bode magnitudes as a static 2D plot under ``/frf``: x = 100 per decade from 10 Hz, y = dB.
+
+    A time-series view can only plot against the active timeline, so an FRF, whose axis is
+    frequency, is drawn as line strips with labelled decade and 20 dB grid points.
+
+    Parameters
+    ----------
+    rec : the recording.
+    curves : entity name (under ``/frf``) -> (frequencies in Hz, complex response in m/V).
+    colours : entity name -> RGB.
+    """
+    db = {k: (100 * np.log10(np.maximum(f, 1e-9) / 10.0), 20 * np.log10(np.maximum(np.abs(h), 1e-30)))
+          for k, (f, h) in curves.items()}
+    if not db:
+        return
+    top = np.ceil(max(v.max() for _, v in db.values()) / 20) * 20
+    bottom = max(top - 160, np.floor(min(v.min() for _, v in db.values()) / 20) * 20)
+    for name, (x, v) in db.items():
+        keep = x >= 0
+        pts = np.stack([x[keep], -np.maximum(v[keep], bottom)], 1)  # y down in 2D views: plot -dB
+        label = name.replace("/", " ").replace("_to_", "→")
+        rec.log(f"/frf/{name}", rr.LineStrips2D([pts], colors=[colours.get(name, [200, 200, 200])],
+                                                 radii=0.6, labels=[label]), static=True)
+    decades = [10, 100, 1000, 10000]
+    levels = np.arange(bottom, top + 1, 20)
+    grid = [(100 * np.log10(d / 10), -bottom + 6) for d in decades] + [(-25, -lv) for lv in levels]
+    labels = [f"{d:g} Hz" for d in decades] + [f"{lv:.0f} dB" for lv in levels]
+    rec.log("/frf/grid", rr.Points2D(grid, labels=labels, radii=0.8, colors=[[90, 90, 90]]), static=True)
