@@ -33,7 +33,7 @@ def save_view(path: str | Path, frf: Frf, fit: ModalFit, points: int = 600) -> P
     path.parent.mkdir(parents=True, exist_ok=True)
     rec = rr.RecordingStream(application_id="scanctl-identify")
     rec.save(str(path), default_blueprint=rrb.Blueprint(
-        rrb.Spatial2DView(origin="/frf", name="FRF measured (dots) and fitted (lines), dB re 1 m/V")))
+        rrb.Spatial2DView(origin="/frf", name="FRF measured (orange) and fitted (blue), dB re 1 m/V")))
     idx = np.unique(np.searchsorted(frf.f_hz, np.geomspace(frf.f_hz[0], frf.f_hz[-1], points))
                     .clip(0, frf.f_hz.size - 1))
     f = frf.f_hz[idx]
