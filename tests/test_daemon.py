@@ -360,7 +360,8 @@ def test_cancel_while_planning_kills_the_plan_within_a_second(daemon, client):
     until(lambda: not alive({planner}), 10, "the killed planner process to end")
     # a fresh planner process serves the next job; the cancelled one never ran a tick
     ok, nxt = c.submit(JOB)
-    assert wait_for(c, nxt["job_id"])["state"] == "done"
+    after = wait_for(c, nxt["job_id"])
+    assert after["state"] == "done", after
     assert not (d.results / jid).exists() and not list(d.results.glob(f".{jid}*"))
     until(lambda: "done" in ev.states(nxt["job_id"]), 10, "the next job's done event")
     assert ev.states(jid) == ["queued", "planning", "cancelled"], ev.got

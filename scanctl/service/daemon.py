@@ -53,7 +53,7 @@ from scanctl.runtime.run import RunSetup, execute, setup
 from scanctl.service.journal import TERMINAL, Journal
 from scanctl.service.session import listen_endpoints, open_session
 from scanctl.service.settings import DaemonSettings
-from scanctl.service.worker import PlannerProcess
+from scanctl.service.worker import PlannerGone, PlannerProcess
 
 log = logging.getLogger(__name__)
 
@@ -443,7 +443,9 @@ class Daemon:
                 self._set(jid, state="cancelled", finished_at=time.time())
             elif err is not None:
                 self._set(jid, state="failed", finished_at=time.time(), **error_body(err, "planner"))
-            if not self.worker.alive and not self.stopping.is_set():
+            # a killed process may not be reaped yet when its pipe closes: a plan that lost its
+            # process always gets a fresh one, whatever is_alive says at this instant
+            if (isinstance(err, PlannerGone) or not self.worker.alive) and not self.stopping.is_set():
                 try:
                     self.worker.start()  # killed by a cancel (or crashed): a fresh one, warm
                 except Exception as exc:  # noqa: BLE001 - the next job tries again and fails with it
