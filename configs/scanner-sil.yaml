@@ -9,28 +9,26 @@ amplifier:
   limit_v: 150.0          # V; output range ±limit_v (a typical HV piezo amplifier)
   slew_v_per_s: 2.0e6     # V/s (2 V/µs)
 controller:
-  # PI on the tracking error plus band-limited velocity feedback that damps the first bending
-  # mode, through a wide notch that keeps the loop stable at the 14 and 25 kHz modes
-  # (scanctl/feedback/laws.py). Designed on the design model alone, for the paper raster, robust to
-  # ±2 % on every mode frequency and ±0.5 % on the static gain, stable over ±5 %, by
-  #   scanctl tune --scanner configs/scanner-sil.yaml --job configs/jobs/paper-raster.yaml --fresh
-  # (|S| <= 2.46; kp*G0 = 0.016, ki*G0 = 3914 rad/s; predicted to leave <= 31 % (x) and
-  # 39 % (y) of the feedforward's error on that family).
-  kp: 84242.7              # V/m
-  ki: 2.02533e+10          # V/(m s)
-  damping: velocity        # velocity | ppf | none
-  velocity:
-    gain: 1484.1           # V s/m on the filtered error rate
-    cutoff_hz: 3022.37     # 2nd-order roll-off of the differentiator
-    zeta: 0.0468044
-  notch:                   # band-stop on the damping path; freq_hz: 0 for none
-    freq_hz: 10156.3
-    zeta_zero: 0.016365
-    zeta_pole: 1.3049
-  ppf:                     # used with damping: ppf (positive position feedback)
-    gain: 2.67e5           # V/m (gain * G0 = 0.05)
-    freq_hz: 882.8
-    zeta: 0.396
+  # gains: auto (this scanner's): the controller of every job with feedback is designed for that
+  # job from the design model alone, never the plant (scanctl/feedback/design.py): PI +
+  # resonators at the harmonics of the job's fast axis (the internal model of a raster's periodic
+  # errors, and of what a tube's x-y coupling carries between the axes) + damped shaping terms,
+  # by a few linear programmes on the frequency responses of the design model's family. Cached in
+  # $SCANCTL_CACHE/designs; `scanctl tune --job JOB` shows (and prints as fixed gains) a design.
+  # gains: fixed (the default when the key is absent) runs kp, ki, damping, velocity | ppf, notch
+  # and terms as written, e.g. the 50 kHz gains this scanner shipped before (designed for the paper
+  # raster by `scanctl tune --job configs/jobs/paper-raster.yaml --method search --fresh`):
+  #   {kp: 84242.7, ki: 2.02533e+10, damping: velocity,
+  #    velocity: {gain: 1484.1, cutoff_hz: 3022.37, zeta: 0.0468044},
+  #    notch: {freq_hz: 10156.3, zeta_zero: 0.016365, zeta_pole: 1.3049}}
+  gains: auto
+  auto:                    # what every design must guarantee on the design model's family
+    ms_max: 2.5            # |S| <= 2.5 with every mode frequency ±2 % and the static gain ±0.5 %
+    uncertainty: 0.02
+    gain_uncertainty: 0.005
+    stability_range: 0.05  # and stable with every mode frequency ±5 %
+    harmonics: 8           # resonators at most
+    k_max: 5.0             # |K| G0 above 1.5 f1 at most (the sensor noise the loop passes on)
   antiwindup: true
 sensor:                    # capacitive displacement sensor + ADC
   noise_m: 0.2e-9          # RMS per sample

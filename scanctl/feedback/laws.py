@@ -23,9 +23,20 @@ several times harder (notch filters on piezo scanners: Abramovitch, Andersson, P
 "A tutorial on the mechanisms, dynamics, and control of atomic force microscopes", ACC 2007,
 §V). It is discretised by the bilinear map prewarped at wn, so the stop band sits where designed.
 
+In parallel with all of these the controller may carry **second-order terms**
+(``controller.terms``), each ``c / (s - p) + conj(c) / (s - conj(p))`` with the pole ``p`` at
+``freq_hz`` and damping ``zeta`` and the complex residue ``c = gain * exp(j phase)``, discretised
+impulse-invariantly (``Ts c z / (z - e^{p Ts})`` + conjugate), so the same term means the same
+continuous controller at any rate. An undamped term (``zeta = 0``) is a resonator: infinite loop
+gain at its frequency, the internal model of a periodic disturbance there (Francis & Wonham,
+Automatica 12:457, 1976); a raster's errors are periodic at the harmonics of its fast axis. Damped
+terms shape the loop between them (any controller with those poles is such a sum: a partial-fraction
+or modal controller). ``gains: auto`` designs all of them per job (:mod:`.design`).
+
 The controller output computed from the sample at tick n is applied at tick n + 1 (one-sample
 computational delay). :func:`controller_ss` is the same controller as a discrete state-space
-system, which the loop check and the gain design use.
+system, which the loop check and the gain design use, and which :class:`AxisController` runs as
+one fused matrix product per tick (the integrator apart, for anti-windup).
 """
 
 from __future__ import annotations
@@ -36,10 +47,11 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm
 
-from plant_sim.schema import ConfigError, flag, one_of, parse_section, real, section, setting
+from plant_sim.schema import ConfigError, flag, one_of, parse_section, real, section, setting, whole
 
-__all__ = ["PPF", "Velocity", "Notch", "ControllerSettings", "parse_controller", "filter_discrete",
-           "notch_discrete", "controller_ss", "AxisController"]
+__all__ = ["PPF", "Velocity", "Notch", "Term", "AutoSettings", "ControllerSettings", "FIXED_KEYS",
+           "parse_controller", "filter_discrete", "notch_discrete", "term_discrete", "controller_ss",
+           "AxisController"]
 
 
 _GAIN = real(lo=0.0)
@@ -81,16 +93,66 @@ class Notch:
 
 
 @dataclass(frozen=True)
-class ControllerSettings:
-    """The scanner config's ``controller`` section: PI + damping loop (+ notch) per axis."""
+class Term:
+    """``controller.terms[i]``: a parallel second-order term (a mode of the controller)."""
 
+    freq_hz: float = setting(parse=_FREQ, doc="pole frequency, Hz")
+    gain: float = setting(parse=_GAIN, doc="|c|, the residue's modulus, V/(m s)")
+    zeta: float = setting(0.0, real(0.0, 1.0, hi_open=True), "pole damping; 0: a resonator")
+    phase_deg: float = setting(0.0, real(-180.0, 180.0), "the residue's phase, degrees")
+
+    @property
+    def residue(self) -> complex:
+        """``c`` in V/(m s)."""
+        return self.gain * np.exp(1j * np.deg2rad(self.phase_deg))
+
+
+def _terms(value: Any, field: str) -> tuple[Term, ...]:
+    if not isinstance(value, list | tuple):
+        raise ConfigError(field, f"must be a list of terms, got {type(value).__name__}")
+    return tuple(parse_section(Term, v, f"{field}[{i}]") for i, v in enumerate(value))
+
+
+@dataclass(frozen=True)
+class AutoSettings:
+    """``controller.auto``: what a ``gains: auto`` design must guarantee, and its structure."""
+
+    ms_max: float = setting(2.5, real(1.2, 10.0), "|S| bound on every mode frequency ±uncertainty")
+    uncertainty: float = setting(0.02, real(0.0, 0.2, lo_open=True),
+                                 "relative mode-frequency error the |S| bound holds for")
+    gain_uncertainty: float = setting(0.005, real(0.0, 0.2), "relative static-gain error designed for")
+    stability_range: float = setting(0.05, real(0.0, 0.5, lo_open=True),
+                                     "stay stable for mode-frequency errors up to this")
+    harmonics: int = setting(8, whole(0, 16), "resonators at the fast axis' harmonics, at most")
+    k_max: float = setting(5.0, real(0.1, 1000.0), "|K| G0 above 1.5 f1, at most (noise gain)")
+
+    def check(self, field: str) -> None:
+        if self.stability_range < self.uncertainty:
+            raise ConfigError(f"{field}.stability_range",
+                              f"must be at least uncertainty ({self.uncertainty:g}), "
+                              f"got {self.stability_range:g}")
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """The scanner config's ``controller`` section: PI + damping loop (+ notch, + terms) per axis,
+    or ``gains: auto`` (designed for each job from the design model, :mod:`.design`)."""
+
+    gains: str = setting("fixed", one_of("fixed", "auto"),
+                         "fixed: the gains below; auto: designed for each job")
+    auto: AutoSettings = setting(AutoSettings(), section(AutoSettings), "what an auto design guarantees")
     kp: float = setting(0.0, _GAIN, "proportional gain, V/m")
     ki: float = setting(0.0, _GAIN, "integral gain, V/(m s)")
-    damping: str = setting("ppf", one_of("ppf", "velocity", "none"), "the damping loop")
+    damping: str = setting("velocity", one_of("ppf", "velocity", "none"), "the damping loop")
     ppf: PPF = setting(PPF(), section(PPF), "positive position feedback block")
     velocity: Velocity = setting(Velocity(), section(Velocity), "velocity feedback block")
     notch: Notch = setting(Notch(), section(Notch), "band-stop on the damping path")
+    terms: tuple[Term, ...] = setting((), _terms, "parallel second-order terms (resonators, shaping)")
     antiwindup: bool = setting(True, flag, "stop integrating into a saturation")
+
+    @property
+    def is_auto(self) -> bool:
+        return self.gains == "auto"
 
     def damping_filter(self) -> tuple[float, float, float, float]:
         """``(freq_hz, zeta, c_q, c_qd)``: the damping loop's 2nd-order filter on ``e``,
@@ -104,9 +166,31 @@ class ControllerSettings:
         return 1000.0, 1.0, 0.0, 0.0
 
 
+# the keys of fixed gains: meaningless (and refused) with ``gains: auto``
+FIXED_KEYS = ("kp", "ki", "damping", "ppf", "velocity", "notch", "terms")
+
+
 def parse_controller(raw: Any, field: str = "controller") -> ControllerSettings:
-    """Controller settings from a scanner config's ``controller`` section (``None``: defaults)."""
-    return parse_section(ControllerSettings, raw, field)
+    """Controller settings from a scanner config's ``controller`` section.
+
+    Parameters
+    ----------
+    raw : the section: a mapping, ``None`` (defaults: fixed, all gains 0) or the string ``auto``
+        (short for ``{gains: auto}``).
+    field : its dotted name, for errors.
+    """
+    if raw == "auto":
+        raw = {"gains": "auto"}
+    s = parse_section(ControllerSettings, raw, field)
+    given = set(raw or {})
+    if s.is_auto:
+        for key in FIXED_KEYS:
+            if key in given:
+                raise ConfigError(f"{field}.{key}", "a fixed gain, but gains: auto designs the controller "
+                                  "for each job; drop it, or say gains: fixed")
+    elif "auto" in given:
+        raise ConfigError(f"{field}.auto", "only with gains: auto")
+    return s
 
 
 def filter_discrete(freq_hz: float, zeta: float, Ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -135,10 +219,29 @@ def notch_discrete(n: Notch, Ts: float) -> tuple[float, float, float, float, flo
     return nb[0] / da[0], nb[1] / da[0], nb[2] / da[0], da[1] / da[0], da[2] / da[0]
 
 
+def term_discrete(t: Term, Ts: float, field: str = "controller.terms") -> tuple[np.ndarray, ...]:
+    """``(A, B, C, D)`` of one term, impulse invariant: ``Ts c z / (z - p) + conj``, ``p = e^{s_p Ts}``,
+    realised on ``(Re x, Im x)`` of ``x+ = p x + e`` (a rotation: well conditioned at any rate).
+    The frequency must lie below Nyquist."""
+    if t.freq_hz >= 0.5 / Ts:
+        raise ConfigError(f"{field}.freq_hz",
+                          f"{t.freq_hz:g} Hz is not below the Nyquist frequency {0.5 / Ts:g} Hz")
+    w = 2 * np.pi * t.freq_hz
+    p = np.exp(w * (-t.zeta + 1j * np.sqrt(1.0 - t.zeta**2)) * Ts)
+    c = t.residue * Ts
+    A = np.array([[p.real, -p.imag], [p.imag, p.real]])
+    cp = c * p
+    return A, np.array([1.0, 0.0]), np.array([2 * cp.real, -2 * cp.imag]), 2 * c.real
+
+
 def controller_ss(s: ControllerSettings, Ts: float) -> tuple[np.ndarray, ...]:
     """``(A, B, C, D)``: :class:`AxisController` as ``x+ = A x + B e``, ``y = C x + D e`` with
-    ``x = [integ, q, q', n1, n2]`` (n1, n2 the notch's transposed-direct-form states); ``y`` is
-    the output computed at a tick, applied at the next (the delay is not included)."""
+    ``x = [integ, q, q', n1, n2, terms...]`` (n1, n2 the notch's transposed-direct-form states, two
+    states per term of nonzero gain); ``y`` is the output computed at a tick, applied at the next
+    (the delay is not included)."""
+    if s.is_auto:
+        raise ValueError("gains: auto has no gains until it is designed for a job "
+                         "(scanctl.feedback.design.controller_for)")
     f, z, c_q, c_qd = s.damping_filter()
     Af, bf = filter_discrete(f, z, Ts)
     b0, b1, b2, a1, a2 = notch_discrete(s.notch, Ts)
@@ -153,32 +256,47 @@ def controller_ss(s: ControllerSettings, Ts: float) -> tuple[np.ndarray, ...]:
     A[4, 3] = -a2
     B = np.array([ki_ts, bf[0], bf[1], 0.0, 0.0])
     C = np.array([1.0, b0 * c_q, b0 * c_qd, 1.0, 0.0])
-    return A, B, C, s.kp + ki_ts
+    D = s.kp + ki_ts
+    blocks = [term_discrete(t, Ts, f"controller.terms[{i}]") for i, t in enumerate(s.terms) if t.gain > 0]
+    if blocks:
+        n = 5 + 2 * len(blocks)
+        A = np.pad(A, ((0, n - 5), (0, n - 5)))
+        B, C = np.pad(B, (0, n - 5)), np.pad(C, (0, n - 5))
+        for k, (a, b, c, d) in enumerate(blocks):
+            i = 5 + 2 * k
+            A[i:i + 2, i:i + 2], B[i:i + 2], C[i:i + 2] = a, b, c
+            D += d
+    return A, B, C, D
 
 
 class AxisController:
-    """PI + damping filter (+ notch) on one axis, with anti-windup and the one-sample delay.
-    Scalar, allocation-free.
+    """The controller of one axis, with anti-windup and the one-sample delay; allocation-free.
+
+    It runs :func:`controller_ss`: the integrator as a scalar (so anti-windup can hold it), every
+    other state through one fused product ``[x+; y] = [[A, B], [C, D]] [x; e]`` into the other of
+    two buffers (as :class:`plant_sim.chain.ModalPlant` does), whatever the number of terms.
 
     ``update(e, saturated)`` returns the feedback voltage to apply *now* (computed last tick)
     and computes the next one from ``e``.
     """
 
     def __init__(self, s: ControllerSettings, Ts: float):
+        A, B, C, D = controller_ss(s, Ts)
         self.kp, self.ki_ts = s.kp, s.ki * Ts
         self.antiwindup = s.antiwindup
-        f, z, self.c_q, self.c_qd = s.damping_filter()
-        Af, bf = filter_discrete(f, z, Ts)
-        self.a11, self.a12, self.a21, self.a22 = (float(v) for v in Af.ravel())
-        self.b1, self.b2 = float(bf[0]), float(bf[1])
-        self.n_b0, self.n_b1, self.n_b2, self.n_a1, self.n_a2 = notch_discrete(s.notch, Ts)
+        r = slice(1, A.shape[0])  # all but the integrator (state 0, which feeds y with C[0] = 1)
+        n = A.shape[0] - 1
+        self.M = np.block([[A[r, r], B[r, None]], [C[None, r], np.array([[D - self.ki_ts]])]])
+        self.n = n
+        self._buf = (np.zeros(n + 1), np.zeros(n + 1))
+        self._mv = tuple(memoryview(b) for b in self._buf)
         self.reset()
 
     def reset(self) -> None:
         self.integ = 0.0
-        self.q = 0.0
-        self.qd = 0.0
-        self.n1 = self.n2 = 0.0
+        for b in self._buf:
+            b[:] = 0.0
+        self._cur = 0
         self.pending = 0.0
 
     def update(self, e: float, saturated_sign: float) -> float:
@@ -186,12 +304,9 @@ class AxisController:
         # anti-windup: do not integrate further into the saturation the last output hit
         if not (self.antiwindup and saturated_sign * e > 0):
             self.integ += self.ki_ts * e
-        q, qd = self.q, self.qd
-        v = self.c_q * q + self.c_qd * qd
-        y = self.n_b0 * v + self.n1
-        self.n1 = self.n_b1 * v - self.n_a1 * y + self.n2
-        self.n2 = self.n_b2 * v - self.n_a2 * y
-        self.pending = self.kp * e + self.integ + y
-        self.q = self.a11 * q + self.a12 * qd + self.b1 * e
-        self.qd = self.a21 * q + self.a22 * qd + self.b2 * e
+        cur, nxt = self._cur, 1 - self._cur
+        self._mv[cur][self.n] = e
+        np.dot(self.M, self._buf[cur], out=self._buf[nxt])
+        self._cur = nxt
+        self.pending = self._mv[nxt][self.n] + self.integ
         return out

@@ -26,7 +26,6 @@ present gains.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -36,6 +35,7 @@ from scipy.optimize import differential_evolution
 from plant_sim.chain import ModalPlant
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
+from scanctl.feedback.design import scaled_model
 from scanctl.feedback.laws import ControllerSettings
 from scanctl.feedback.stability import closed_loop, closed_loop_matrix
 from scanctl.feedback.tuning import axis_response, controller_response, params_from, settings_from
@@ -53,12 +53,6 @@ BOUNDS = {
 NOTCH_BOUNDS = [(5.0, 30.0), (0.0, 0.2), (0.05, 1.5)]  # centre / f1, zeta_zero, width
 STABLE_BELOW = 0.9995  # spectral radius a design may have: slowest pole decays in < 2000 ticks
 INFEASIBLE = 5.0  # cost floor of a design outside the constraints (a feasible one scores < 2)
-
-
-def scaled_model(m: ModalModel, d: float, g: float = 0.0) -> ModalModel:
-    """The design model with every frequency ``× (1 + d)`` and the static gain ``× (1 + g)``."""
-    return dataclasses.replace(m, omega_rad_s=m.omega_rad_s * (1 + d), b=m.b * (1 + d) ** 2 * (1 + g),
-                               d_static=m.d_static * (1 + g))
 
 
 @dataclass(frozen=True)

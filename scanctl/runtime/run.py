@@ -5,6 +5,7 @@ This is what ``scanctl run`` and the daemon call; it never lets the planner see 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -24,9 +25,10 @@ from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from scanctl.config.job import Job
 from scanctl.config.scanner import ScannerConfig
+from scanctl.feedback.design import controller_for
 from scanctl.feedback.laws import ControllerSettings
 from scanctl.feedback.stability import require_stable
-from scanctl.planning.planner import plan
+from scanctl.planning.planner import model_hash, plan
 from scanctl.planning.table import FeedforwardTable
 from scanctl.runtime.loop import ControlLoop, LoopSettings, RunOutcome
 from scanctl.runtime.provenance import provenance
@@ -146,19 +148,30 @@ def execute(
 
     Parameters are those of :func:`run_job`, plus the table and the seconds its planning took,
     and ``progress(n, N)`` called every 5 % of the job (default: a log line twice a second).
+
+    With ``controller: {gains: auto}`` and a mode with feedback, the controller is designed for
+    this job from the design model (:func:`scanctl.feedback.design.controller_for`, cached), then
+    checked like fixed gains; ``auto_gains`` in the metrics and ``controller_designed`` in the
+    provenance say what ran.
     """
     job = s.job
     mode = job.control.mode
     Ts = 1.0 / job.control.rate_hz
     u_ff, ref, feedback = mode_tables(table, mode)
     chk = None
+    auto = None
+    controller = s.controller
     if feedback:
-        chk = require_stable(s.design.with_input_gain(s.dac.amp_gain), s.controller, Ts)
+        loop_model = s.design.with_input_gain(s.dac.amp_gain)  # the loop commands the DAC
+        if controller.is_auto:  # designed for this job from the design model (or from the cache)
+            controller, auto = controller_for(controller, loop_model, Ts, table, mode, model_hash(s.design),
+                                              s.dac.amp_gain)
+        chk = require_stable(loop_model, controller, Ts)
         log.info("closed loop stable: spectral radius %.6f, first mode damped to %.3f",
                  chk.spectral_radius, chk.first_mode_damping)
     driver = driver_factory(s, Ts)
     check_driver(driver, s)
-    loop = ControlLoop(driver, Ts, u_ff, ref, feedback, s.controller, s.loop)
+    loop = ControlLoop(driver, Ts, u_ff, ref, feedback, controller, s.loop)
     loop.arm()
     if on_loop:
         on_loop(loop)
@@ -181,6 +194,11 @@ def execute(
     rec = loop.rec.trimmed()
     metrics = summarise(s, table, rec, outcome, plan_s, chk)
     metrics["provenance"] = provenance(s, table)
+    if auto is not None:  # the scanner's section says auto; what ran is recorded next to it
+        metrics["auto_gains"] = {"cached": auto.cached, "design_s": auto.design_s, "key": auto.key,
+                                 "s_max": auto.s_max, "spectral_radius": auto.spectral_radius,
+                                 "predicted_error_fraction": auto.predicted, "harmonics_hz": auto.harmonics}
+        metrics["provenance"]["controller_designed"] = dataclasses.asdict(controller)
     if metrics["saturation"]["saturated"]:
         log.warning("warning: the outputs saturated: %d commands clamped, %.3g / %.3g ms at the ±%g V "
                     "limit (x / y): this scan is not the planned one", metrics["clamps"],
