@@ -79,13 +79,16 @@ STAB_BOUND = 0.2  # l_i >= this on the stability family: |S| <= 5 there
 SIGMA_MIN_HZ = 1.0  # every resonator converges at least this fast on the design model (decay rate / 2 pi)
 BASE_FLOOR_HZ = 2.0
 SIGMA_FLOOR_HZ = 0.5  # no closed-loop pole of the stability family decays slower (time constant 0.32 s)
-BASE_ITERS, JOB_ITERS = 2, 4
+BASE_ITERS, JOB_ITERS = 2, 5
 _DUMP: list | None = None
 PAD_S = 1.3  # zero padding past a job: 4 decay times of the slowest pole the design allows (0.5 Hz)
 MAX_ACTIVE = 60
 ROW_FACTOR = 3.0
-PS_MAX = 4.0  # |G S| <= PS_MAX G0 on both families: closed-loop first-mode damping ~ 1 / (2 PS_MAX)
+PS_MAX = 1.2  # |G S| <= PS_MAX G0 on both families: closed-loop first-mode damping ~ 1 / (2 PS_MAX)
+KI_CORNER = 0.1  # ki / kp >= 2 pi KI_CORNER f1 (in rad/s): the integrator's corner a decade below f1
+CUT_ROUNDS = 3  # LP re-solves with cutting planes per iteration, then the step is halved
 KI_MIN_G0 = 50.0
+KI_START_G0 = 20.0  # the base's first integrator (rad/s), inside the PI-alone limit
 W_TAU = 10.0  # cost of tau (a cost of 1 is all the error left: the bounds come first)  # ki G0 at least (rad/s): the paper's PI alone is stable up to ~57 rad/s  # |S| rows enter the LP where |1 + L| is within this factor of its bound  # frequencies in the cost (the weight's largest, 99.8 % of it at most)
 
 
@@ -328,6 +331,9 @@ def _grid(model: ModalModel, Ts: float, harmonics: np.ndarray, lobe: float, span
     for h in harmonics:
         f.append(h + off)
         f.append(h - off)
+    hs = np.sort(np.concatenate([[0.0], harmonics]))
+    for a, b in zip(hs[:-1], hs[1:], strict=True):  # between resonators, where |S| bulges
+        f.append(np.linspace(a, b, n_harm + 2)[1:-1])
     f = np.unique(np.concatenate(f))
     f = f[(f >= f_lo) & (f < 0.999 * nyq)]
     # never on a resonator pole
@@ -441,13 +447,23 @@ class _Channels:
         off = table.w_des - table.w_ref if mode != "feedback" else np.zeros_like(table.w_des)
         return cls(nfft, fr, fam, corners, coupling, off, np.asarray(table.active, bool), N, loops)
 
+    def groups(self) -> list[np.ndarray]:
+        """Power spectra of the four error groups (family x, family y, coupling x, coupling y),
+        each channel normalised, each group summing to 1 (an empty group: zeros)."""
+        fam = [self.family[i::2] for i in range(2)]
+        out = []
+        for chans in fam + [[c] for c in self.coupling]:
+            P = np.zeros(self.fr.size)
+            for E in chans:
+                p = np.abs(E) ** 2
+                if p.sum() > 0:
+                    P += p / p.sum()
+            out.append(P / P.sum() if P.sum() > 0 else P)
+        return out
+
     def power(self) -> np.ndarray:
-        """The channels' power spectra, each normalised, summed and normalised."""
-        P = np.zeros(self.fr.size)
-        for E in self.family + self.coupling:
-            p = np.abs(E) ** 2
-            if p.sum() > 0:
-                P += p / p.sum()
+        """The groups' power spectra, summed and normalised."""
+        P = sum(self.groups())
         return P / max(P.sum(), 1e-300)
 
 
@@ -571,6 +587,17 @@ def _lp_step(P: _Problem, theta: np.ndarray, free: np.ndarray, weights: np.ndarr
             rhs.append(np.array([-min(target, cur - 1e-3 * abs(cur))]))
     from scipy import sparse
 
+    if free[0] and free[1] and theta[1] > 0 and KI_CORNER > 0:
+        # the integrator's corner ki / kp at least KI_CORNER f1, so that it acts within a line (a
+        # ramp, the staircase that the x-y coupling carries into y, leaves a constant error, not a
+        # growing one): a kp - ki <= 0, or no worse than now
+        a = 2 * np.pi * KI_CORNER * B.f1
+        row = np.zeros(nvar)
+        j0, j1 = int(np.searchsorted(fr, 0)), int(np.searchsorted(fr, 1))
+        row[j0], row[j1] = a * B.scale[0], -B.scale[1]
+        cur = a * B.scale[0] * theta[0] - B.scale[1] * theta[1]
+        rows.append(row[None, :])
+        rhs.append(np.array([max(0.0, cur)]))
     A_ub = sparse.csr_matrix(np.vstack(rows))
     b_ub = np.concatenate(rhs)
     cost = np.concatenate([np.zeros(nv + na), wn, [W_TAU]])
@@ -593,9 +620,11 @@ def _lp_step(P: _Problem, theta: np.ndarray, free: np.ndarray, weights: np.ndarr
     return out
 
 
-def _true_cost(P: _Problem, theta: np.ndarray, weights: np.ndarray) -> float:
+def _group_costs(P: _Problem, theta: np.ndarray, groups: np.ndarray) -> np.ndarray:
+    """Each group's ``sum_f W(f) max_i |S_i(f)|^2`` (its mean squared error fraction)."""
     K = P.Phi @ theta
-    return float(max(np.sum(weights / np.abs(1 + G * K) ** 2) for G in P.G_perf))
+    s2 = np.max([1 / np.abs(1 + G * K) ** 2 for G in P.G_perf], axis=0)
+    return groups @ s2 + 1e-12
 
 
 def _fine_check(P: _Problem, theta: np.ndarray, theta_c: np.ndarray) -> tuple[float, np.ndarray]:
@@ -618,25 +647,36 @@ def _fine_check(P: _Problem, theta: np.ndarray, theta_c: np.ndarray) -> tuple[fl
     return smax, bad
 
 
-def _iterate(P: _Problem, theta: np.ndarray, free: np.ndarray, weights: np.ndarray, iters: int,
+def _iterate(P: _Problem, theta: np.ndarray, free: np.ndarray, groups: np.ndarray, iters: int,
              sigma_min: float | None, rho_max: float, check_models: list[_Siso]) -> np.ndarray:
     """Sequential LPs from a verified ``theta``; returns the best iterate whose closed loops all
-    have a spectral radius below ``rho_max`` on ``check_models``."""
-    best, best_cost = theta, _true_cost(P, theta, weights)
+    have a spectral radius below ``rho_max`` on ``check_models``.
+
+    ``groups`` (G, F): the weights of G error groups on the grid. The cost is the worst group's
+    mean squared error fraction; each LP minimises the groups' sum weighted by their last value
+    (multiplicative weights towards the minimax)."""
+    groups = np.atleast_2d(groups)
+    J = _group_costs(P, theta, groups)
+    best, best_cost = theta, float(J.max())
+    weights = (J / J.sum()) @ groups
     extra = np.zeros(0)
     for it in range(iters):
         cand = None
-        for _ in range(4):  # cutting planes: re-solve with the frequencies a finer grid flags
-            cand = _lp_step(P, theta, free, weights, sigma_min, extra)
-            if cand is None:
+        for rnd in range(CUT_ROUNDS + 1):  # cutting planes: re-solve with what a finer grid flags
+            step = _lp_step(P, theta, free, weights, sigma_min, extra)
+            if step is None:
                 break
-            smax_f, bad = _fine_check(P, cand, theta)
-            if bad.size == 0:
+            for _ in range(3 if rnd == CUT_ROUNDS else 1):  # the last round: halve the step too
+                smax_f, bad = _fine_check(P, step, theta)
+                if bad.size == 0:
+                    cand = step
+                    break
+                log.debug("design: cutting planes at %d frequencies (|S| max %.3f): %s", bad.size, smax_f,
+                          np.array2string(bad[:8], precision=1))
+                extra = np.unique(np.concatenate([extra, bad]))
+                step = 0.5 * (step + theta)
+            if cand is not None:
                 break
-            log.debug("design: cutting planes at %d frequencies (|S| max %.3f): %s", bad.size, smax_f,
-                      np.array2string(bad[:8], precision=1))
-            extra = np.unique(np.concatenate([extra, bad]))
-            cand = None
         if cand is None:
             log.debug("design: iteration %d found no better controller", it)
             break
@@ -649,8 +689,11 @@ def _iterate(P: _Problem, theta: np.ndarray, free: np.ndarray, weights: np.ndarr
             log.debug("design: iteration %d unstable on the family (%.7f >= %.7f), stopping", it, rho, rho_max)
             break
         theta = cand
-        c = _true_cost(P, theta, weights)
-        log.debug("design: iteration %d cost %.4g (spectral radius %.6f)", it, c, rho)
+        J = _group_costs(P, theta, groups)
+        c = float(J.max())
+        weights = (J / J.sum()) @ groups
+        log.debug("design: iteration %d cost %.4g (groups %s, spectral radius %.6f)", it, c,
+                  np.array2string(J, precision=3), rho)
         if c < best_cost:
             best, best_cost = theta, c
     return best
@@ -722,10 +765,10 @@ def _plugin(P: _Problem, theta: np.ndarray, check_models: list[_Siso], rho_max: 
     for fac in (3.0, 6.0, 1.5, 12.0, 1.2, 24.0):
         sigma = fac * floor
         th = theta.copy()
-        K0 = B.response(np.array([1e-3]))[0, [0] + list(range(2 + 2 * P.harm_index.size, B.n))] @ \
-            theta[[0] + list(range(2 + 2 * P.harm_index.size, B.n))]
+        cols = [0] + list(range(2 + 2 * P.harm_index.size, B.n))  # kp and shaping: K(0) without ki
+        K0 = B.response(np.array([1e-3]))[0, cols] @ theta[cols]
         T0 = G0 / (1 + G0 * K0.real)
-        if T0 > 0:
+        if T0 > 0 and theta[1] * B.scale[1] * T0 < sigma:  # the base's integrator, or one converging at sigma
             th[1] = sigma / T0 / B.scale[1]
         T = P.harm_T(th)
         for k, j in enumerate(P.harm_index):
@@ -776,26 +819,36 @@ def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2do
                          for d in np.linspace(-auto.stability_range, auto.stability_range, 5)], Ts)
     nb_h = 2 + 2 * harmonics.size
     n_shape = P.basis.n - nb_h
-    if base is None or base.size != n_shape + 1:
+    if base is None or base.size != n_shape + 2:
+        # PI + shaping terms for the rate, from a gentle integrator alone (the paper's PI is stable
+        # up to ki G0 ~ 57 rad/s): the LP keeps the integrator's pole, so it must be there to start
         free = np.zeros(P.basis.n, bool)
-        free[0] = True
+        free[:2] = True
         free[nb_h:] = True
-        # every pole of the base's loops decays at BASE_FLOOR_HZ at least (a quarter of what the
-        # first mode's own damping gives it), so that the resonators have room to join
+        th0 = np.zeros(P.basis.n)
+        th0[1] = KI_START_G0 / (2 * np.pi * P.basis.f1)
+        # every pole of the base's loops decays at BASE_FLOOR_HZ at least (half of what the first
+        # mode's own damping gives it), so that the resonators have room to join
         rho_base = 1.0 - 2 * np.pi * BASE_FLOOR_HZ * Ts
-        th = _iterate(P, np.zeros(P.basis.n), free, _base_weights(P), BASE_ITERS, None, rho_base, stab_check)
-        base = np.concatenate([th[:1], th[nb_h:]])
+        th = _iterate(P, th0, free, _base_weights(P), BASE_ITERS, None, rho_base, stab_check)
+        base = np.concatenate([th[:2], th[nb_h:]])
     theta = np.zeros(P.basis.n)
-    theta[0] = base[0]
-    theta[nb_h:] = base[1:]
+    theta[:2] = base[:2]
+    theta[nb_h:] = base[2:]
     t_base = time.perf_counter() - t0
     rho_job = 1.0 - 2 * np.pi * SIGMA_FLOOR_HZ * Ts
     theta = _plugin(P, theta, stab_check, rho_job)
-    P.w = _bin_weights(P.f, fr, Pw)
-    keep = np.argsort(-P.w)
-    cs = np.cumsum(P.w[keep])
-    P.w[keep[min(np.searchsorted(cs, 0.998 * cs[-1]) + 1, MAX_ACTIVE):]] = 0.0
-    theta = _iterate(P, theta, np.ones(P.basis.n, bool), P.w, JOB_ITERS, 2 * np.pi * SIGMA_MIN_HZ, rho_job,
+    # the cost's frequencies: the largest of the summed weight, and of each group's
+    groups = np.array([_bin_weights(P.f, fr, g) for g in ch.groups()])
+    P.w = groups.sum(axis=0)
+    active = np.zeros(P.f.size, bool)
+    for w in [P.w, *groups]:
+        keep = np.argsort(-w)
+        cs = np.cumsum(w[keep])
+        n = min(np.searchsorted(cs, 0.998 * cs[-1]) + 1, MAX_ACTIVE if w is P.w else MAX_ACTIVE // 4)
+        active[keep[:n]] = True
+    groups[:, ~active] = 0.0
+    theta = _iterate(P, theta, np.ones(P.basis.n, bool), groups, JOB_ITERS, 2 * np.pi * SIGMA_MIN_HZ, rho_job,
                      stab_check)
     s = P.basis.settings(theta, antiwindup)
     check = _sisos([scaled_model(model, d, g)
