@@ -21,12 +21,17 @@ from scanctl.runtime.run import run_job, setup
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
 TS = 2e-5
+# the 50 kHz gains the scanners shipped before gains: auto (PI + velocity damping + notch, from
+# `scanctl tune --job paper-raster.yaml --method search --fresh`)
+FIXED_50K = parse_controller({
+    "kp": 84242.7, "ki": 2.02533e+10, "damping": "velocity",
+    "velocity": {"gain": 1484.1, "cutoff_hz": 3022.37, "zeta": 0.0468044},
+    "notch": {"freq_hz": 10156.3, "zeta_zero": 0.016365, "zeta_pole": 1.3049}})
 
 
 def test_sensitivity_predicts_the_running_loop(nominal_model):
     """|S| from tuning.sensitivity equals the error/reference ratio the real loop produces."""
-    sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
-    s = sc.controller
+    s = FIXED_50K
     for f in (120.0, 850.0, 2500.0):
         n = int(0.25 / TS)
         t = np.arange(n) * TS
@@ -63,12 +68,13 @@ def test_design_meets_its_constraints(nominal_model):
     assert np.exp(np.log(ab).mean()) <= 0.67
 
 
-def test_scanner_config_gains_keep_the_promises_of_their_design(nominal_model):
-    """The shipped gains come from `scanctl tune --job paper-raster.yaml --fresh` (a 4-minute
-    search, not rerun here); what their comment promises is checked on the design model's family."""
+def test_the_former_fixed_gains_keep_the_promises_of_their_design(nominal_model):
+    """The 50 kHz gains shipped before gains: auto came from `scanctl tune --job paper-raster.yaml
+    --method search --fresh` (a 4-minute search, not rerun here); what their comment promised is
+    checked on the design model's family (they remain the baseline of tests/test_auto_gains.py)."""
     sc = load_scanner(CONFIGS / "scanner-sil.yaml")
-    s = sc.controller
-    assert load_scanner(CONFIGS / "scanner-nominal.yaml").controller == s
+    s = FIXED_50K
+    assert load_scanner(CONFIGS / "scanner-nominal.yaml").controller == sc.controller  # both auto
     table = plan(JOB, sc, nominal_model)
     obj = JobObjective(nominal_model, TS, "velocity", table.u_ff, table.w_ref, table.w_des,
                        table.active, uncertainty=0.02, stability_range=0.05, ms_max=2.5)
@@ -96,6 +102,8 @@ def test_unstable_gains_are_refused_with_the_spectral_radius(nominal_model):
 
 @pytest.fixture(scope="module")
 def four_modes(model_cache):
+    """The paper's four cases on the test tube with the shipped scanner: gains: auto, so the
+    feedback and 2dof runs each get the controller designed for them (from the design model)."""
     out = {}
     sc = load_scanner(CONFIGS / "scanner-sil.yaml")
     for mode in ("uncompensated", "feedforward", "feedback", "2dof"):
@@ -125,25 +133,23 @@ def test_test_plant_feedback_helps_and_stays_small(four_modes):
 def test_test_plant_2dof_halves_the_feedforward_error(four_modes):
     """Issue 4's bar: with gains designed on the nominal model only (robust to ±2 % on the mode
     frequencies and ±0.5 % on the static gain), the loop at least halves the feedforward's error
-    on the test tube. Since the test tube couples like the paper's (−30 dB, issue 11) it holds on
-    y (measured 21.7 against 203 nm) and the loop still helps x (65.5 against 117 nm), whose error
-    is now mostly the y triangle leaking through the coupling: halving it is the strict xfail
-    below, for the job-aware gains and the coupling-aware feedforward of the later issues."""
+    on the test tube: on y (measured 19.5 against 203 nm; the former fixed gains 21.7 nm)."""
     ff, tdof = four_modes["feedforward"], four_modes["2dof"]
     assert tdof["rms_error_m"]["y"] <= 0.5 * ff["rms_error_m"]["y"]
     assert tdof["rms_error_m"]["x"] < ff["rms_error_m"]["x"]
 
 
-@pytest.mark.xfail(strict=True, reason="x error of the coupled test tube: 65.5 nm against 117 nm "
-                   "feedforward (0.56); the shipped 50 kHz gains were designed before the coupling")
 def test_test_plant_2dof_halves_the_coupled_x_error(four_modes):
+    """And on x, whose error is mostly the y triangle leaking through the test tube's −30 dB
+    coupling: the job's design puts resonators at the triangle's harmonics (measured 24.1 against
+    117 nm; the former fixed 50 kHz gains, designed before the coupling, 65.5 nm = 0.56)."""
     ff, tdof = four_modes["feedforward"], four_modes["2dof"]
     assert tdof["rms_error_m"]["x"] <= 0.5 * ff["rms_error_m"]["x"]
 
 
-def test_velocity_damping_beats_pi_only(four_modes):
-    """The paper's PI alone barely helps (118.7 / 194 nm); the damping loop is what lets the
-    feedback act at the resonance: far better on y, better on x (65.5 nm; see the xfail above)."""
+def test_the_designed_feedback_beats_pi_only(four_modes):
+    """The paper's PI alone barely helps (118.7 / 194 nm); the loop that damps the resonance and
+    rejects the raster's harmonics is far better on both axes (24.1 / 19.5 nm)."""
     pi, tdof = four_modes["2dof_pi_only"], four_modes["2dof"]
     assert tdof["rms_error_m"]["y"] < 0.5 * pi["rms_error_m"]["y"]
     assert tdof["rms_error_m"]["x"] < 0.75 * pi["rms_error_m"]["x"]

@@ -31,11 +31,15 @@ from scanctl.runtime.run import run_job, setup
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
 TS = 2e-5
-SHIPPED = load_scanner(CONFIGS / "scanner-sil.yaml")
+SHIPPED = load_scanner(CONFIGS / "scanner-sil.yaml")  # gains: auto
+# the 50 kHz gains the scanners shipped before gains: auto: what `tune --job --method search` made
+FIXED_50K = ControllerSettings(kp=84242.7, ki=2.02533e+10, damping="velocity",
+                               velocity=Velocity(1484.1, 3022.37, 0.0468044),
+                               notch=Notch(10156.3, 0.016365, 1.3049))
 
 
 def shipped_controller() -> ControllerSettings:
-    return SHIPPED.controller
+    return FIXED_50K
 
 
 def test_notch_stops_its_centre_and_passes_dc():
@@ -128,9 +132,9 @@ def test_the_objective_refuses_what_its_constraints_exclude(nominal_model):
     assert q.max() < 0.5 and x0[0] > 0 and x0[1] > 0
 
 
-def test_the_shipped_gains_halve_the_error_on_plants_they_never_saw(nominal_model):
+def test_the_auto_gains_halve_the_error_on_plants_they_never_saw(nominal_model):
     """Beyond the paper's test tube: a tube 1.5 % stiffer than designed (a lighter sample), the
-    other side of the uncertainty the design assumed."""
+    other side of the uncertainty the design assumed; the shipped scanner designs the job's gains."""
     stiff = scaled_model(nominal_model, 0.015)
     s = setup(JOB, SHIPPED)
     table = plan(JOB, SHIPPED, nominal_model)
@@ -142,12 +146,14 @@ def test_the_shipped_gains_halve_the_error_on_plants_they_never_saw(nominal_mode
         assert m["rms_error_m"][ax] <= 0.5 * ff[k]
 
 
-def test_tune_job_flags_are_checked():
+@pytest.mark.parametrize("flag, value", [("--uncertainty", "0"), ("--ms-max", "0.5"),
+                                         ("--stability-range", "0.01")])
+def test_tune_job_flags_are_checked(flag, value):
     r = subprocess.run([sys.executable, "-m", "scanctl.cli", "tune", "--job",
-                        str(CONFIGS / "jobs" / "paper-raster.yaml"), "--uncertainty", "0"],
+                        str(CONFIGS / "jobs" / "paper-raster.yaml"), flag, value],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
-    assert "--uncertainty" in r.stderr
+    assert flag in r.stderr
 
 
 def test_a_search_from_the_present_gains_keeps_them_or_does_better(nominal_model):
@@ -190,11 +196,11 @@ def test_bad_notch_settings_name_their_field(notch, field, reason):
 
 
 def test_a_notch_above_the_jobs_nyquist_is_refused_before_any_voltage(nominal_model):
-    """Gains for 50 kHz run at 20 kHz: the 10.2 kHz notch cannot exist there."""
+    """Fixed gains for 50 kHz run at 20 kHz: the 10.2 kHz notch cannot exist there."""
     from dataclasses import replace as dc_replace
 
     job = dc_replace(JOB, control=dc_replace(JOB.control, rate_hz=20000.0))
     loops = []
     with pytest.raises(ConfigError, match="controller.notch.freq_hz|Nyquist"):
-        run_job(setup(job, SHIPPED), on_loop=loops.append)
+        run_job(setup(job, dc_replace(SHIPPED, controller=FIXED_50K)), on_loop=loops.append)
     assert not loops

@@ -1,8 +1,12 @@
-"""``scanctl tune``: design PI + damping gains for a scanner from its design model.
+"""``scanctl tune``: design gains for a scanner from its design model, to see and to store.
 
-Without ``--job``, :func:`scanctl.feedback.tuning.design_gains` shapes ``|S|`` over generic bands; with
-``--job``, :func:`scanctl.feedback.robust_tuning.design_for_job` designs for that job's planned tables,
-robust to a frequency error of ``±--uncertainty`` (never looking at the plant model).
+Without ``--job``, :func:`scanctl.feedback.tuning.design_gains` shapes ``|S|`` over generic bands.
+With ``--job``, the controller that job would run with ``gains: auto``
+(:func:`scanctl.feedback.design.controller_for`: PI + resonators + shaping terms by sequential
+LPs, a second or so, cached), or with ``--method search`` the PI + velocity + notch gains of
+:func:`scanctl.feedback.robust_tuning.design_for_job` (differential evolution, minutes). Both are
+robust to a frequency error of ``±--uncertainty`` and never look at the plant model; the printed
+YAML is a ``controller`` section of fixed gains.
 """
 
 from __future__ import annotations
@@ -39,12 +43,66 @@ def controller_yaml(d) -> str:
         lines += ["  notch:                  # band-stop on the damping path",
                   f"    freq_hz: {n.freq_hz:.6g}", f"    zeta_zero: {n.zeta_zero:.6g}",
                   f"    zeta_pole: {n.zeta_pole:.6g}"]
+    if s.terms:
+        lines += ["  terms:                  # c/(s - p) + conj: resonators (zeta 0) and shaping terms"]
+        lines += [f"    - {{freq_hz: {t.freq_hz:.9g}, zeta: {t.zeta:.6g}, gain: {t.gain:.9g}, "
+                  f"phase_deg: {t.phase_deg:.9g}}}" for t in s.terms]
     return "\n".join(lines)
 
 
 def settings_json(s) -> dict:
     return {"kp": s.kp, "ki": s.ki, "damping": s.damping, "velocity": vars(s.velocity),
-            "ppf": vars(s.ppf), "notch": vars(s.notch)}
+            "ppf": vars(s.ppf), "notch": vars(s.notch), "terms": [vars(t) for t in s.terms]}
+
+
+def cmd_tune_auto(args: argparse.Namespace, sc, model, job, table) -> int:
+    """``tune --job`` with the ``gains: auto`` design (the scanner's ``controller.auto`` unless the
+    flags say otherwise)."""
+    from dataclasses import replace
+
+    from scanctl.feedback.design import controller_for
+    from scanctl.feedback.laws import ControllerSettings
+    from scanctl.planning.planner import model_hash
+
+    auto = sc.controller.auto
+    for flag, key in (("ms_max", "ms_max"), ("uncertainty", "uncertainty"),
+                      ("gain_uncertainty", "gain_uncertainty"), ("stability_range", "stability_range")):
+        if getattr(args, flag) is not None:
+            auto = replace(auto, **{key: getattr(args, flag)})
+    if auto.stability_range < auto.uncertainty:
+        raise ConfigError("--stability-range", f"must be at least the uncertainty ({auto.uncertainty:g}), "
+                          f"got {auto.stability_range:g}")
+    Ts = 1.0 / job.control.rate_hz
+    loop_model = model.with_input_gain(sc.amp_gain)  # the loop commands the DAC, before the amplifier
+    mode = "feedback" if job.control.mode == "feedback" else "2dof"
+    request = ControllerSettings(gains="auto", auto=auto, antiwindup=sc.controller.antiwindup)
+    s, d = controller_for(request, loop_model, Ts, table, mode, model_hash(model), sc.amp_gain,
+                          cache=not args.no_cache)
+    G0 = float(loop_model.static_gain()[0, 0])
+    fam = d.predicted["family"]
+    if args.json:
+        print(json.dumps({
+            "controller": settings_json(s), "kp_g0": s.kp * G0, "ki_g0_rad_s": s.ki * G0,
+            "method": "auto",
+            "s_max": d.s_max, "spectral_radius": d.spectral_radius, "rate_hz": job.control.rate_hz,
+            "job": str(args.job), "mode": mode, "ms_max": auto.ms_max, "uncertainty": auto.uncertainty,
+            "gain_uncertainty": auto.gain_uncertainty, "stability_range": auto.stability_range,
+            "predicted_ratio": {"x": fam["x"], "y": fam["y"]}, "predicted_error_fraction": d.predicted,
+            "harmonics_hz": d.harmonics, "design_s": d.design_s, "cached": d.cached, "key": d.key,
+        }))
+        return 0
+    c = d.predicted["coupling"]
+    how = "from the cache" if d.cached else f"designed in {d.design_s:.2f} s"
+    print(f"# the gains: auto design for {sc.path.name}, job {Path(args.job).name}, at "
+          f"{job.control.rate_hz:g} Hz ({how}); from the design model only,\n# |S| <= {auto.ms_max:g} with "
+          f"every mode frequency ±{100 * auto.uncertainty:g} % and the static gain "
+          f"±{100 * auto.gain_uncertainty:g} % (max {d.s_max:.2f}), stable over "
+          f"±{100 * auto.stability_range:g} %")
+    print(f"# predicted: the loop leaves {100 * fam['x']:.0f} % (x) and {100 * fam['y']:.0f} % (y) of the "
+          f"feedforward's error at worst on that family, and {100 * c['x']:.0f} % / {100 * c['y']:.0f} % of "
+          f"what an x-y coupling carries over; resonators at {', '.join(f'{h:g}' for h in d.harmonics)} Hz")
+    print(controller_yaml(d))
+    return 0
 
 
 def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
@@ -52,18 +110,26 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
     from scanctl.feedback.robust_tuning import design_for_job
     from scanctl.planning.planner import plan
 
-    for name, v, lo, hi in (("--uncertainty", args.uncertainty, 0.0, 0.2),
-                            ("--stability-range", args.stability_range, args.uncertainty, 0.5)):
-        if not lo < v <= hi:
+    unc = 0.02 if args.uncertainty is None else args.uncertainty
+    for name, v, lo, hi in (("--uncertainty", unc, 0.0, 0.2),
+                            ("--stability-range", args.stability_range, unc, 0.5)):
+        if v is not None and not lo < v <= hi:
             raise ConfigError(name, f"must be in ({lo:g}, {hi:g}], got {v:g}")
-    if not 0.0 <= args.gain_uncertainty <= 0.2:
+    if args.gain_uncertainty is not None and not 0.0 <= args.gain_uncertainty <= 0.2:
         raise ConfigError("--gain-uncertainty", f"must be in [0, 0.2], got {args.gain_uncertainty:g}")
+    if args.ms_max is not None and not 1.2 <= args.ms_max <= 10.0:
+        raise ConfigError("--ms-max", f"must be in [1.2, 10], got {args.ms_max:g}")
     for name, v in (("--maxiter", args.maxiter), ("--workers", args.workers)):
         if v < 1:
             raise ConfigError(name, f"must be at least 1, got {v}")
     job = load_job(args.job)
     Ts = 1.0 / job.control.rate_hz
     table = plan(job, sc, model)
+    if args.method == "auto":
+        return cmd_tune_auto(args, sc, model, job, table)
+    args.uncertainty = unc
+    args.gain_uncertainty = 0.005 if args.gain_uncertainty is None else args.gain_uncertainty
+    args.stability_range = 0.05 if args.stability_range is None else args.stability_range
     t0 = time.perf_counter()
 
     def progress(gen: int, best: float) -> None:
@@ -76,7 +142,7 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
                        args.gain_uncertainty,
                        args.ms_max if args.ms_max is not None else 2.5, args.maxiter,
                        seed=args.seed, workers=args.workers, progress=progress,
-                       start=None if args.fresh else sc.controller)
+                       start=None if args.fresh or sc.controller.is_auto else sc.controller)
     G0 = float(loop_model.static_gain()[0, 0])
     s = d.settings
     worst = d.ratios.max(axis=0)
@@ -128,7 +194,7 @@ def cmd_tune(args: argparse.Namespace) -> int:
 
 
 def add_tune_command(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("tune", help="design PI + damping gains from the scanner's design model")
+    p = sub.add_parser("tune", help="design gains from the scanner's design model (with --job: the job's)")
     p.add_argument("--scanner", default=str(default_configs_dir() / "scanner-sil.yaml"))
     p.add_argument("--rate", type=float, default=50000.0,
                    help="control rate, Hz (with --job: the job's rate)")
@@ -137,17 +203,24 @@ def add_tune_command(sub: argparse._SubParsersAction) -> None:
                    help="maximum sensitivity |S|_inf allowed (default 2; 2.5 with --job)")
     p.add_argument("--job", default=None,
                    help="design for this job's planned tables, robust to --uncertainty")
-    p.add_argument("--uncertainty", type=float, default=0.02,
-                   help="with --job: relative mode-frequency error designed for (default 0.02)")
-    p.add_argument("--gain-uncertainty", type=float, default=0.005,
+    p.add_argument("--method", choices=("auto", "search"), default="auto",
+                   help="with --job: auto: the gains: auto design (seconds, cached); search: PI + velocity "
+                        "+ notch by differential evolution (minutes)")
+    p.add_argument("--uncertainty", type=float, default=None,
+                   help="with --job: relative mode-frequency error designed for (default: the scanner's "
+                        "controller.auto, else 0.02)")
+    p.add_argument("--gain-uncertainty", type=float, default=None,
                    help="with --job: relative static-gain error designed for (default 0.005)")
-    p.add_argument("--stability-range", type=float, default=0.05,
+    p.add_argument("--stability-range", type=float, default=None,
                    help="with --job: stay stable for frequency errors up to this (default 0.05)")
-    p.add_argument("--no-notch", action="store_true", help="with --job: no notch on the damping path")
-    p.add_argument("--maxiter", type=int, default=60, help="with --job: generations of the search")
-    p.add_argument("--seed", type=int, default=2, help="with --job: seed of the search")
-    p.add_argument("--workers", type=int, default=1, help="with --job: processes for the search")
+    p.add_argument("--no-cache", action="store_true",
+                   help="with --job --method auto: design afresh, and store nothing")
+    p.add_argument("--no-notch", action="store_true",
+                   help="with --method search: no notch on the damping path")
+    p.add_argument("--maxiter", type=int, default=60, help="with --method search: generations of the search")
+    p.add_argument("--seed", type=int, default=2, help="with --method search: seed of the search")
+    p.add_argument("--workers", type=int, default=1, help="with --method search: processes for the search")
     p.add_argument("--fresh", action="store_true",
-                   help="with --job: do not start the search from the scanner's present gains")
+                   help="with --method search: do not start the search from the scanner's present gains")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_tune)

@@ -58,7 +58,7 @@ import hashlib
 import json
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -71,25 +71,30 @@ from scanctl.feedback.laws import AutoSettings, ControllerSettings, Term
 
 log = logging.getLogger(__name__)
 
-__all__ = ["DESIGN_VERSION", "scaled_model", "RasterFeatures", "AutoDesign", "design_dir", "design_key", "features_of",
-           "Basis", "design_controller", "predict", "controller_for"]
+__all__ = ["DESIGN_VERSION", "scaled_model", "RasterFeatures", "AutoDesign", "design_dir", "design_key",
+           "features_of", "shaping_poles", "Basis", "design_controller", "predict", "controller_for"]
 
 DESIGN_VERSION = "auto-1"  # bump when the method changes what a key designs
-STAB_BOUND = 0.2  # l_i >= this on the stability family: |S| <= 5 there
-SIGMA_MIN_HZ = 1.0  # every resonator converges at least this fast on the design model (decay rate / 2 pi)
-BASE_FLOOR_HZ = 2.0
-SIGMA_FLOOR_HZ = 0.5  # no closed-loop pole of the stability family decays slower (time constant 0.32 s)
-BASE_ITERS, JOB_ITERS = 2, 5
-_DUMP: list | None = None
-PAD_S = 1.3  # zero padding past a job: 4 decay times of the slowest pole the design allows (0.5 Hz)
-MAX_ACTIVE = 60
-ROW_FACTOR = 3.0
-PS_MAX = 1.2  # |G S| <= PS_MAX G0 on both families: closed-loop first-mode damping ~ 1 / (2 PS_MAX)
-KI_CORNER = 0.1  # ki / kp >= 2 pi KI_CORNER f1 (in rad/s): the integrator's corner a decade below f1
-CUT_ROUNDS = 3  # LP re-solves with cutting planes per iteration, then the step is halved
-KI_MIN_G0 = 50.0
-KI_START_G0 = 20.0  # the base's first integrator (rad/s), inside the PI-alone limit
-W_TAU = 10.0  # cost of tau (a cost of 1 is all the error left: the bounds come first)  # ki G0 at least (rad/s): the paper's PI alone is stable up to ~57 rad/s  # |S| rows enter the LP where |1 + L| is within this factor of its bound  # frequencies in the cost (the weight's largest, 99.8 % of it at most)
+
+# What every design guarantees besides controller.auto (ms_max on the frequency family, stability
+# over the stability range): constants of the method, in the cache key through DESIGN_VERSION.
+STAB_BOUND = 0.2  # |1 + L| >= 0.2 on the stability family (|S| <= 5 there), on the fine grid
+PS_MAX = 1.2  # |G S| <= PS_MAX G0 on both families: the first mode damped to zeta ~ 1 / (2 PS_MAX)
+SIGMA_MIN_HZ = 1.0  # every resonator converges at least this fast on the design model (rate / 2 pi)
+SIGMA_FLOOR_HZ = 0.5  # no closed-loop pole of the stability family decays slower (0.32 s)
+BASE_FLOOR_HZ = 2.0  # nor, in the per-rate base, slower than this (half the first mode's own 4.2 Hz)
+KI_START_G0 = 20.0  # the base's first integrator (rad/s), inside the PI-alone limit of ~57 rad/s
+KI_MIN_G0 = 50.0  # ki G0 at least (rad/s) once the integrator has joined
+KI_CORNER = 0.1  # ki / kp >= 2 pi KI_CORNER f1: the integrator acts a decade below the first mode
+W_TAU = 10.0  # cost of falling short of the damping bound (a cost of 1: all the error left)
+# The numerics (speed, not what is guaranteed: every iterate is checked on the fine grid and on the
+# eigenvalues)
+BASE_ITERS, JOB_ITERS = 2, 5  # sequential LPs of the per-rate base and of the job's design
+CUT_ROUNDS = 3  # LP re-solves with cutting planes per iteration; then the step is halved
+MAX_ACTIVE = 60  # frequencies in the cost: the largest weights (99.8 % of it at most), + 15 per group
+ROW_FACTOR = 3.0  # a |1 + L| row enters the LP where |1 + L| is within this factor of its bound
+PAD_S = 1.3  # zero padding past a job: 4 decay times of the slowest pole allowed (0.5 Hz)
+_DUMP: list | None = None  # set to a list to collect the LPs (bench, debugging)
 
 
 def design_dir() -> Path:
@@ -367,8 +372,10 @@ class _Problem:
     ms_max: float
     k_max: float
     harm_index: np.ndarray  # basis parameter index of each resonator's Re c
-    harm_T: Any = None  # callable theta -> T_h per resonator (loop seen by each)
-    extra: list[float] = field(default_factory=list)
+    harm_T: Any = None  # theta -> the loop each resonator sees, G / (1 + G K_rest), at its frequency
+    plants_perf: Any = None  # f -> the frequency family's G z^-1 at f (for cutting planes)
+    plants_stab: Any = None
+    G0_loop: float = 0.0  # static gain of the loop model
 
 
 # ----- the design -------------------------------------------------------------------------------
@@ -506,8 +513,8 @@ def _lp_step(P: _Problem, theta: np.ndarray, free: np.ndarray, weights: np.ndarr
     if extra_f is not None and extra_f.size:
         f = np.concatenate([f, extra_f])
         Phi = np.vstack([Phi, B.response(extra_f)])
-        G_perf = [np.concatenate([g, gf]) for g, gf in zip(G_perf, P._extra_perf(extra_f), strict=True)]
-        G_stab = [np.concatenate([g, gf]) for g, gf in zip(G_stab, P._extra_stab(extra_f), strict=True)]
+        G_perf = [np.concatenate([g, gf]) for g, gf in zip(G_perf, P.plants_perf(extra_f), strict=True)]
+        G_stab = [np.concatenate([g, gf]) for g, gf in zip(G_stab, P.plants_stab(extra_f), strict=True)]
         weights = np.concatenate([weights, np.zeros(extra_f.size)])
     forced = np.zeros(f.size, bool)
     forced[P.f.size:] = True
@@ -686,7 +693,8 @@ def _iterate(P: _Problem, theta: np.ndarray, free: np.ndarray, groups: np.ndarra
                 break
             cand = 0.5 * (cand + theta)
         else:
-            log.debug("design: iteration %d unstable on the family (%.7f >= %.7f), stopping", it, rho, rho_max)
+            log.debug("design: iteration %d unstable on the family (%.7f >= %.7f), stopping", it, rho,
+                      rho_max)
             break
         theta = cand
         J = _group_costs(P, theta, groups)
@@ -721,10 +729,10 @@ def _problem(model: ModalModel, Ts: float, auto: AutoSettings, harmonics: np.nda
         return [S.loop_frf(ff) for S in _sisos(models, Ts)]
 
     P = _Problem(B, f, B.response(f), plants(perf, f), plants(stab, f), np.zeros(f.size), f_fine,
-                 B.response(f_fine), plants(perf_all, f_fine), plants(stab_all, f_fine), stab, perf, auto.ms_max,
-                 auto.k_max, 2 + 2 * np.arange(harmonics.size))
-    P._extra_perf = lambda ff: plants(perf, ff)  # type: ignore[attr-defined]
-    P._extra_stab = lambda ff: plants(stab, ff)  # type: ignore[attr-defined]
+                 B.response(f_fine), plants(perf_all, f_fine), plants(stab_all, f_fine), stab, perf,
+                 auto.ms_max, auto.k_max, 2 + 2 * np.arange(harmonics.size))
+    P.plants_perf = lambda ff: plants(perf, ff)
+    P.plants_stab = lambda ff: plants(stab, ff)
     G_h = plants([model], harmonics)[0] if harmonics.size else np.zeros(0)
     with np.errstate(divide="ignore", invalid="ignore"):
         Phi_h = B.response(harmonics)  # each resonator's own columns are infinite at its frequency
@@ -782,8 +790,22 @@ def _plugin(P: _Problem, theta: np.ndarray, check_models: list[_Siso], rho_max: 
     return theta
 
 
+def _base(model: ModalModel, Ts: float, auto: AutoSettings, stab_check: list[_Siso]) -> np.ndarray:
+    """The rate's base, ``[kp, ki, shaping terms...]``, whatever the job (no resonators): PI +
+    shaping from a gentle integrator alone (the paper's PI is stable up to ki G0 ~ 57 rad/s; the
+    LP keeps the integrator's pole, so it must be there from the start)."""
+    P = _problem(model, Ts, auto, np.zeros(0), 1.0, 1.0)
+    free = np.ones(P.basis.n, bool)
+    th0 = np.zeros(P.basis.n)
+    th0[1] = KI_START_G0 / (2 * np.pi * P.basis.f1)
+    # every pole of the base's loops decays at BASE_FLOOR_HZ at least, so that the resonators
+    # have room to join
+    rho_base = 1.0 - 2 * np.pi * BASE_FLOOR_HZ * Ts
+    return _iterate(P, th0, free, _base_weights(P), BASE_ITERS, None, rho_base, stab_check)
+
+
 def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2dof",
-                      auto: AutoSettings = AutoSettings(), antiwindup: bool = True,
+                      auto: AutoSettings | None = None, antiwindup: bool = True,
                       base: np.ndarray | None = None) -> tuple[AutoDesign, np.ndarray]:
     """Design the controller for one planned job (see the module docstring); no cache.
 
@@ -802,6 +824,7 @@ def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2do
     (AutoDesign, base) : the design (``key`` empty) and the per-rate base's parameters.
     """
     t0 = time.perf_counter()
+    auto = auto or AutoSettings()
     rate = 1.0 / Ts
     ch = _Channels.of(model, Ts, table, mode, auto, PAD_S)
     N = ch.N
@@ -820,18 +843,7 @@ def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2do
     nb_h = 2 + 2 * harmonics.size
     n_shape = P.basis.n - nb_h
     if base is None or base.size != n_shape + 2:
-        # PI + shaping terms for the rate, from a gentle integrator alone (the paper's PI is stable
-        # up to ki G0 ~ 57 rad/s): the LP keeps the integrator's pole, so it must be there to start
-        free = np.zeros(P.basis.n, bool)
-        free[:2] = True
-        free[nb_h:] = True
-        th0 = np.zeros(P.basis.n)
-        th0[1] = KI_START_G0 / (2 * np.pi * P.basis.f1)
-        # every pole of the base's loops decays at BASE_FLOOR_HZ at least (half of what the first
-        # mode's own damping gives it), so that the resonators have room to join
-        rho_base = 1.0 - 2 * np.pi * BASE_FLOOR_HZ * Ts
-        th = _iterate(P, th0, free, _base_weights(P), BASE_ITERS, None, rho_base, stab_check)
-        base = np.concatenate([th[:2], th[nb_h:]])
+        base = _base(model, Ts, auto, stab_check)
     theta = np.zeros(P.basis.n)
     theta[:2] = base[:2]
     theta[nb_h:] = base[2:]
@@ -862,7 +874,7 @@ def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2do
     s_max = max(float(np.max(1 / np.abs(1 + S.loop_frf(P.f_fine) * K)))
                 for S in _sisos([scaled_model(model, d, g) for d in (-auto.uncertainty, 0.0, auto.uncertainty)
                                  for g in (-auto.gain_uncertainty, auto.gain_uncertainty)], Ts))
-    pred = _predict(ch, model, s, Ts)
+    pred = _predict(ch, s, Ts)
     dt = time.perf_counter() - t0
     log.info("auto gains at %g Hz: %d resonators, |S| max %.2f, spectral radius %.6f, predicted error "
              "fraction x %.2f / y %.2f (family), %.2f / %.2f (coupling); designed in %.2f s (base %.2f s)",
@@ -872,11 +884,13 @@ def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2do
 
 
 def predict(model: ModalModel, s: ControllerSettings, Ts: float, table: Any, mode: str = "2dof",
-            auto: AutoSettings = AutoSettings()) -> dict[str, dict[str, float]]:
+            auto: AutoSettings | None = None) -> dict[str, dict[str, float]]:
     """The worst fraction of the error the loop leaves, per axis, on the design model's family
     (over the active samples, against the desired raster, as the run measures it): ``family``
     (every mode frequency ±uncertainty, static gain ±gain_uncertainty) and ``coupling`` (the
-    other axis's raster leaking in, whatever its size).
+    other axis's raster leaking in, whatever its size). The closed loop is linear and starts at
+    rest, so its error is ``S_i`` applied to the error without feedback: computed by FFT, with the
+    tail padded past the job.
 
     Parameters
     ----------
@@ -885,19 +899,16 @@ def predict(model: ModalModel, s: ControllerSettings, Ts: float, table: Any, mod
     Ts : the period.
     table : the job's table.
     mode : ``2dof`` or ``feedback``.
-    auto : the uncertainties.
-
-    The closed loop is linear and starts at rest, so its error is ``S_i`` applied to the error
-    without feedback: computed by FFT with the tail padded past the job.
+    auto : the uncertainties (default: ``AutoSettings()``).
     """
-    return _predict(_Channels.of(model, Ts, table, mode, auto, PAD_S), model, s, Ts)
+    return _predict(_Channels.of(model, Ts, table, mode, auto or AutoSettings(), PAD_S), s, Ts)
 
 
-def _predict(ch: _Channels, model: ModalModel, s: ControllerSettings, Ts: float) -> dict[str, dict[str, float]]:
+def _predict(ch: _Channels, s: ControllerSettings, Ts: float) -> dict[str, dict[str, float]]:
     K = _response_fast(s, Ts, ch.fr)
     act, N = ch.active, ch.N
     worst = {"family": {"x": 0.0, "y": 0.0}, "coupling": {"x": 0.0, "y": 0.0}}
-    for k, (d, g) in enumerate(ch.corners):
+    for k in range(len(ch.corners)):
         for ax, name in enumerate("xy"):
             S = 1 / (1 + ch.loops[2 * k + ax] * K)
             E0 = ch.family[2 * k + ax]
@@ -988,6 +999,6 @@ def controller_for(controller: ControllerSettings, model: ModalModel, Ts: float,
     if cache:
         atomic_write(path, lambda fh: fh.write(json.dumps(d.to_json(), indent=1).encode()))
         if base is None:
-            atomic_write(base_path, lambda fh: fh.write(json.dumps(
-                {"theta": [float(v) for v in base_theta], "rate_hz": rate, "version": DESIGN_VERSION}).encode()))
+            blob = {"theta": [float(v) for v in base_theta], "rate_hz": rate, "version": DESIGN_VERSION}
+            atomic_write(base_path, lambda fh: fh.write(json.dumps(blob).encode()))
     return d.settings, d

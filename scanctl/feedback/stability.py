@@ -2,7 +2,10 @@
 
 The closed loop is the design model under ZOH, the controllers of :mod:`scanctl.feedback.laws`
 on both axes, and the one-sample computational delay; it is stable iff the spectral radius
-of its state matrix is below 1.
+of its state matrix is below 1. Its eigenvalues are those of the diagonal blocks of its block
+triangular form (the strongly connected components of its graph: both axes apart on a tube
+that does not couple them), entries below 1e-12 of their row's largest left out (a −240 dB
+coupling moves no pole measurably).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from scanctl.feedback.laws import ControllerSettings, controller_ss
 
-__all__ = ["LoopCheck", "closed_loop", "closed_loop_matrix", "check_loop", "describe_damping",
+__all__ = ["LoopCheck", "closed_loop", "closed_loop_matrix", "eigenvalues", "check_loop", "describe_damping",
            "require_stable"]
 
 
@@ -62,6 +65,25 @@ def closed_loop_matrix(model: ModalModel, s: ControllerSettings, Ts: float) -> n
     return closed_loop(p.A, p.B, p.C, s, Ts)[0]
 
 
+def eigenvalues(A: np.ndarray) -> np.ndarray:
+    """All eigenvalues of ``A``, block by block of its block triangular form (see the module docstring).
+
+    Parameters
+    ----------
+    A : a square matrix.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    scale = np.abs(A).max(axis=1, keepdims=True)
+    pattern = np.abs(A) > 1e-12 * np.where(scale > 0, scale, 1.0)
+    n, label = connected_components(csr_matrix(pattern), directed=True, connection="strong")
+    if n == 1:
+        return np.linalg.eigvals(A)
+    out = [np.linalg.eigvals(A[np.ix_(idx, idx)]) for idx in (np.flatnonzero(label == k) for k in range(n))]
+    return np.concatenate(out)
+
+
 def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck:
     """The discrete closed loop of both axes on ``model`` (ZOH, one-sample delay, controller
     ``s`` at period ``Ts``): its spectral radius and the damping it gives the first mode."""
@@ -71,7 +93,7 @@ def check_loop(model: ModalModel, s: ControllerSettings, Ts: float) -> LoopCheck
         nc = (A.shape[0] - n2) // 2
         keep = np.setdiff1d(np.arange(A.shape[0]), [n2, n2 + nc])
         A = A[np.ix_(keep, keep)]
-    lam = np.linalg.eigvals(A)
+    lam = eigenvalues(A)
     rho = float(np.max(np.abs(lam)))
     lam = lam[np.abs(lam) > 1e-12]  # pure delays sit at z = 0
     sl = np.log(lam.astype(complex)) / Ts

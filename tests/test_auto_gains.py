@@ -1,0 +1,278 @@
+"""``gains: auto``: the controller each job runs, designed for it from the design model alone.
+
+The plant in every run here is the test tube (``scanner-sil.yaml``, in process): 1.6 % softer
+than the design model and coupling x and y at −30 dB, neither of which any design sees.
+"""
+
+import json
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant_sim.schema import ConfigError
+from scanctl.config.job import load_job, parse_job
+from scanctl.config.scanner import load_scanner
+from scanctl.feedback.design import (
+    AutoDesign,
+    controller_for,
+    design_controller,
+    design_key,
+    features_of,
+    scaled_model,
+)
+from scanctl.feedback.laws import (
+    AutoSettings,
+    AxisController,
+    ControllerSettings,
+    Term,
+    controller_ss,
+    parse_controller,
+)
+from scanctl.feedback.stability import check_loop
+from scanctl.planning.planner import model_hash, plan
+from scanctl.runtime.run import run_job, setup
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+SIL = load_scanner(CONFIGS / "scanner-sil.yaml")
+JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
+# the 50 kHz gains scanner-sil.yaml shipped before gains: auto (`tune --job paper-raster.yaml
+# --method search --fresh`, a 4-minute search designed before the test tube coupled)
+FIXED_50K = parse_controller({
+    "kp": 84242.7, "ki": 2.02533e+10, "damping": "velocity",
+    "velocity": {"gain": 1484.1, "cutoff_hz": 3022.37, "zeta": 0.0468044},
+    "notch": {"freq_hz": 10156.3, "zeta_zero": 0.016365, "zeta_pole": 1.3049}})
+
+# The family of rasters (rate Hz, range µm, fast axis Hz, lines, transition ms), chosen to span
+# range 5–40 µm, fast axis 100–1000 Hz, 8–128 lines and transitions 0.2–1 ms at 20, 50 and
+# 100 kHz, five jobs a rate, each transition at most 40 % of its line (a raster images most of
+# every line). Ranges are the image (range_mode image) but for fast axes of 700 Hz and up, whose
+# turnarounds would need more than the ±150 V amplifier (those use the paper's range_mode path).
+FAMILY = [
+    (20e3, 20, 250, 16, 0.5), (20e3, 5, 100, 8, 1.0), (20e3, 30, 500, 32, 0.3),
+    (20e3, 10, 1000, 64, 0.2), (20e3, 30, 150, 128, 0.8),
+    (50e3, 20, 250, 16, 0.5), (50e3, 40, 100, 32, 1.0), (50e3, 5, 700, 8, 0.2),
+    (50e3, 10, 1000, 128, 0.2), (50e3, 25, 400, 64, 0.5),
+    (100e3, 20, 250, 16, 0.5), (100e3, 10, 100, 128, 0.4), (100e3, 40, 300, 32, 0.25),
+    (100e3, 5, 500, 8, 0.4), (100e3, 30, 200, 64, 1.0),
+]
+
+
+def family_job(rate, rng_um, f_fast, lines, tr_ms, mode):
+    d = JOB.to_dict()
+    d["scan"].update(range=[rng_um * 1e-6, rng_um * 1e-6], fast_axis_hz=f_fast, lines=lines,
+                     transition_s=tr_ms * 1e-3, range_mode="path" if f_fast >= 700 else "image")
+    d["control"] = {"mode": mode, "rate_hz": rate}
+    return parse_job(d)
+
+
+def with_mode(job, mode, rate=None):
+    return replace(job, control=replace(job.control, mode=mode, rate_hz=rate or job.control.rate_hz))
+
+
+@pytest.fixture(scope="module")
+def family(model_cache):
+    rows = []
+    for spec in FAMILY:
+        ff = run_job(setup(family_job(*spec, "feedforward"), SIL))
+        t0 = time.perf_counter()
+        fb = run_job(setup(family_job(*spec, "2dof"), SIL))
+        rows.append((spec, ff, fb, time.perf_counter() - t0))
+    print("\n  rate   range  fast  lines trans |  feedforward x / y  |   2dof x / y (nm)   | "
+          "ratio x / y  | design")
+    for (rate, rng, f, lines, tr), ff, fb, _ in rows:
+        a, b = ff["rms_error_m"], fb["rms_error_m"]
+        print(f"  {rate / 1e3:3.0f} kHz {rng:3d} µm {f:4d} Hz {lines:4d} {tr:4.2f} ms | {a['x'] * 1e9:7.1f} "
+              f"{a['y'] * 1e9:7.1f}     | {b['x'] * 1e9:7.1f} {b['y'] * 1e9:7.1f}     | "
+              f"{b['x'] / a['x']:5.3f} {b['y'] / a['y']:5.3f} | {fb['auto_gains']['design_s']:.2f} s")
+    return rows
+
+
+def test_2dof_is_never_worse_than_feedforward_and_halves_it_on_most_rasters(family):
+    """The issue's bar: never worse than the feedforward on either axis, and at most half of it
+    on both axes for 80 % of the jobs. What limits x is the coupling: x's error is mostly the y
+    triangle (its harmonics f_fast, 3 f_fast, ...) leaking in at −30 dB, which a SISO loop can only
+    reject where it has gain. The resonators at the fast axis's harmonics give it that gain in the
+    steady state, but they need a few lines to converge, and above ~2 kHz (3 f_fast at 700 Hz) no
+    loop with 1.5 samples of delay and |S| <= 2.5 has any: the short, fast jobs (8 lines at
+    500–700 Hz) are where the bar is tight. Measured: 14 of 15 (the 8-line 700 Hz job leaves
+    0.64 of x)."""
+    halved = 0
+    for spec, ff, fb, _ in family:
+        assert fb["reason"] == "done" and not fb["saturated"], spec
+        for ax in ("x", "y"):
+            assert fb["rms_error_m"][ax] <= ff["rms_error_m"][ax], (spec, ax)
+        halved += all(fb["rms_error_m"][ax] <= 0.5 * ff["rms_error_m"][ax] for ax in ("x", "y"))
+    assert halved >= 0.8 * len(family), f"{halved} of {len(family)} jobs at 0.5x or better"
+
+
+def test_every_design_keeps_its_promises(family):
+    """Each job's design: |S| <= ms_max on the frequency family (fine grid), all closed-loop poles
+    of the stability family inside the unit circle, designed in well under 2 s (the issue's cold
+    budget, from an empty cache: the first job at a rate also designs the rate's base)."""
+    for spec, _, fb, _ in family:
+        ag = fb["auto_gains"]
+        assert not ag["cached"] and ag["s_max"] <= SIL.controller.auto.ms_max, spec
+        assert ag["spectral_radius"] < 1.0 and fb["loop_check"]["spectral_radius"] < 1.0, spec
+        # 2 s on an idle machine; the worst measured here 1.3 s with the other cores busy
+        assert ag["design_s"] < 2.0, spec
+
+
+def test_the_paper_raster_beats_the_shipped_50khz_gains(model_cache):
+    """On the same (coupled) test tube: the 50 kHz gains that shipped gave 65.5 / 21.7 nm (x / y);
+    the auto design for the job gives less on both (measured 24.1 / 19.5 nm against 117 / 203 nm
+    feedforward)."""
+    auto = run_job(setup(JOB, SIL))
+    fixed = run_job(setup(JOB, replace(SIL, controller=FIXED_50K)))
+    print({"auto": auto["rms_error_m"], "fixed": fixed["rms_error_m"]})
+    for ax in ("x", "y"):
+        assert auto["rms_error_m"][ax] <= fixed["rms_error_m"][ax], ax
+    assert auto["provenance"]["controller"]["gains"] == "auto"
+    assert auto["provenance"]["controller_designed"]["terms"]  # what ran, next to what was asked
+
+
+@pytest.mark.parametrize("rate", [10e3, 200e3])
+def test_10_and_200_khz_jobs_run(rate, model_cache):
+    """The paper raster at the ends of the range. Measured on the test tube (x / y against the
+    feedforward): 10 kHz 0.82 / 0.64 (the delay, 150 µs, leaves the loop little gain at the
+    triangle's harmonics, and the damping bound costs it more there), 200 kHz 0.21 / 0.10."""
+    job = with_mode(JOB, "2dof", rate)
+    fb = run_job(setup(job, SIL))
+    ff = run_job(setup(with_mode(job, "feedforward"), SIL))
+    print(rate, {ax: fb["rms_error_m"][ax] / ff["rms_error_m"][ax] for ax in "xy"})
+    assert fb["reason"] == "done" and fb["loop_check"]["spectral_radius"] < 1
+    for ax in ("x", "y"):
+        assert fb["rms_error_m"][ax] < ff["rms_error_m"][ax]
+
+
+def test_modes_without_feedback_design_nothing_at_20khz(model_cache):
+    """The shipped scanner (gains: auto) runs feedforward and uncompensated jobs without any
+    controller: nothing is designed, nothing checked."""
+    for mode in ("feedforward", "uncompensated"):
+        m = run_job(setup(with_mode(JOB, mode, 20e3), SIL))
+        assert m["reason"] == "done" and "auto_gains" not in m and "loop_check" not in m
+
+
+@pytest.fixture(scope="module")
+def rate_designs(model_cache):
+    design = SIL.design_model()
+    loop_model = design.with_input_gain(SIL.amp_gain)
+    out = {}
+    for rate in (10e3, 20e3, 50e3, 100e3, 200e3):
+        table = plan(with_mode(JOB, "2dof", rate), SIL, design)
+        t0 = time.perf_counter()  # cold: no cache at all, the rate's base included
+        d, _ = design_controller(loop_model, 1 / rate, table, "2dof", SIL.controller.auto)
+        cold = time.perf_counter() - t0
+        args = (SIL.controller, loop_model, 1 / rate, table, "2dof", model_hash(design), SIL.amp_gain)
+        controller_for(*args)  # designed and stored (or stored already, by a run of the same job)
+        t0 = time.perf_counter()
+        s2, d2 = controller_for(*args)
+        out[rate] = (d.settings, d, cold, s2, d2, time.perf_counter() - t0, loop_model)
+    return out
+
+
+@pytest.mark.parametrize("rate", [10e3, 20e3, 50e3, 100e3, 200e3])
+def test_a_design_per_rate_is_stable_on_21_points_and_cached(rate_designs, rate):
+    """The loop check (both axes, ZOH, delay) on every mode frequency moved by 21 steps over ±5 %
+    with the static gain ±0.5 %: the design checked 5 of them; the cache gives back the same
+    design in milliseconds."""
+    s, d, cold, s2, d2, warm, loop_model = rate_designs[rate]
+    Ts = 1 / rate
+    for dd in np.linspace(-0.05, 0.05, 21):
+        for g in (-0.005, 0.005):
+            chk = check_loop(scaled_model(loop_model, dd, g), s, Ts)
+            assert chk.stable, (rate, dd, g, chk.spectral_radius)
+    assert d2.cached and s2 == s  # and the same design as a cold one: the method is deterministic
+    assert warm < 0.05, warm  # measured ~1 ms: one JSON file
+    assert cold < 2.0, cold  # the issue's budget; measured 0.3–1.3 s with the other core busy
+    print(f"{rate / 1e3:.0f} kHz: cold {cold:.2f} s, cached {1e3 * warm:.1f} ms, |S| max {d.s_max:.2f}, "
+          f"predicted {d.predicted}")
+
+
+def test_the_cache_key_names_what_a_design_depends_on(model_cache):
+    table = plan(JOB, SIL, SIL.design_model())
+    f = features_of(table, "2dof")
+    assert f.fast_axis_hz == 250 and f.lines == 16 and f.transition_s == 0.5e-3
+    auto = AutoSettings()
+    k = design_key("m", 5e4, 1.0, auto, f)
+    assert k != design_key("m2", 5e4, 1.0, auto, f) != design_key("m", 1e5, 1.0, auto, f)
+    assert k != design_key("m", 5e4, 2.0, auto, f) != design_key("m", 5e4, 1.0, replace(auto, ms_max=2.0), f)
+    assert k != design_key("m", 5e4, 1.0, auto, replace(f, lines=32)) != design_key("m", 5e4, 1.0, auto, None)
+    assert k == design_key("m", 5e4, 1.0, auto, features_of(table, "2dof"))
+
+
+def test_a_design_round_trips_through_its_json(rate_designs):
+    _, d, *_ = rate_designs[50e3]
+    back = AutoDesign.from_json(json.loads(json.dumps(d.to_json())))
+    assert back.settings == d.settings and back.predicted == d.predicted
+
+
+def test_the_running_controller_is_its_state_space_with_terms():
+    """AxisController (one fused product per tick) computes what controller_ss says, terms and
+    all, sample for sample, and the loop check refuses a term above Nyquist by its field."""
+    s = ControllerSettings(kp=1e3, ki=1e8, damping="velocity", terms=(
+        Term(freq_hz=250.0, gain=1e9, phase_deg=-60.0),
+        Term(freq_hz=900.0, gain=3e10, zeta=0.3, phase_deg=120.0)))
+    Ts = 2e-5
+    A, B, C, D = controller_ss(s, Ts)
+    assert A.shape == (9, 9)
+    c = AxisController(s, Ts)
+    e = np.random.default_rng(4).normal(size=300) * 1e-8
+    x = np.zeros(A.shape[0])
+    got, want = [], []
+    for v in e:
+        got.append(c.update(v, 0.0))
+        want.append(C @ x + D * v)
+        x = A @ x + B * v
+    np.testing.assert_allclose(got[1:], want[:-1], rtol=1e-9, atol=1e-18)
+    with pytest.raises(ConfigError) as err:
+        controller_ss(replace(s, terms=(Term(freq_hz=30e3, gain=1.0),)), Ts)
+    assert err.value.field == "controller.terms[0].freq_hz"
+
+
+@pytest.mark.parametrize("raw, field", [
+    ({"gains": "auto", "kp": 1.0}, "controller.kp"),
+    ({"gains": "auto", "notch": {"freq_hz": 9e3}}, "controller.notch"),
+    ({"auto": {"ms_max": 2.0}}, "controller.auto"),
+    ({"gains": "automatic"}, "controller.gains"),
+    ({"gains": "auto", "auto": {"ms_max": 0.5}}, "controller.auto.ms_max"),
+    ({"gains": "auto", "auto": {"uncertainty": 0.06}}, "controller.auto.stability_range"),
+    ({"terms": [{"freq_hz": 100.0}]}, "controller.terms[0].gain"),
+    ({"terms": {"freq_hz": 100.0}}, "controller.terms"),
+])
+def test_controller_sections_name_the_bad_field(raw, field):
+    with pytest.raises(ConfigError) as err:
+        parse_controller(raw)
+    assert err.value.field == field
+
+
+def test_the_shipped_scanners_design_their_gains():
+    assert parse_controller("auto") == parse_controller({"gains": "auto"})
+    for name in ("scanner-sil.yaml", "scanner-nominal.yaml"):
+        assert load_scanner(CONFIGS / name).controller == parse_controller({"gains": "auto"})
+    # fixed gains stay as they were
+    assert not FIXED_50K.is_auto and FIXED_50K.velocity.gain == 1484.1
+
+
+def test_fixed_gains_for_another_rate_are_refused_by_field(model_cache):
+    """Fixed 50 kHz gains at 20 kHz: the 10.2 kHz notch cannot exist there; the run stops before
+    any voltage, naming the field."""
+    with pytest.raises(ConfigError) as err:
+        run_job(setup(with_mode(JOB, "2dof", 20e3), replace(SIL, controller=FIXED_50K)))
+    assert err.value.field == "controller.notch.freq_hz"
+
+
+def test_tune_shows_the_jobs_design(tmp_path, model_cache):
+    """`scanctl tune --job --json`: the design, its |S| and its worst-case error fractions."""
+    r = subprocess.run([sys.executable, "-m", "scanctl.cli", "tune", "--job",
+                        str(CONFIGS / "jobs" / "paper-raster.yaml"), "--json"],
+                       capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-2000:]
+    d = json.loads(r.stdout)
+    assert d["method"] == "auto" and d["rate_hz"] == 50000 and d["controller"]["terms"]
+    assert d["s_max"] <= 2.5 and set(d["predicted_error_fraction"]) == {"family", "coupling"}
+    assert {"kp_g0", "ki_g0_rad_s", "predicted_ratio", "spectral_radius", "harmonics_hz"} <= set(d)
