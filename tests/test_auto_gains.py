@@ -187,6 +187,7 @@ def test_a_design_per_rate_is_stable_on_21_points_and_cached(rate_designs, rate)
             chk = check_loop(scaled_model(loop_model, dd, g), s, Ts)
             assert chk.stable, (rate, dd, g, chk.spectral_radius)
     assert d2.cached and s2 == s  # and the same design as a cold one: the method is deterministic
+    assert d.s_max <= SIL.controller.auto.ms_max and d.spectral_radius < 1
     assert warm < 0.05, warm  # measured ~1 ms: one JSON file
     assert cold < 2.0, cold  # the budget; measured 0.3–1.3 s with the other core busy
     print(f"{rate / 1e3:.0f} kHz: cold {cold:.2f} s, cached {1e3 * warm:.1f} ms, |S| max {d.s_max:.2f}, "
