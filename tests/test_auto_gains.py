@@ -118,13 +118,13 @@ def test_every_design_keeps_its_promises(family):
         ag = fb["auto_gains"]
         assert not ag["cached"] and ag["s_max"] <= SIL.controller.auto.ms_max, spec
         assert ag["spectral_radius"] < 1.0 and fb["loop_check"]["spectral_radius"] < 1.0, spec
-        # 2 s on an idle machine; the worst measured here 1.3 s with the other cores busy
+        # the issue: 2 s on this machine; the worst measured here 0.9 s, with the other core busy
         assert ag["design_s"] < 2.0, spec
 
 
 def test_the_paper_raster_beats_the_shipped_50khz_gains(model_cache):
     """On the same (coupled) test tube: the 50 kHz gains that shipped gave 65.5 / 21.7 nm (x / y);
-    the auto design for the job gives less on both (measured 24.1 / 19.5 nm against 117 / 203 nm
+    the auto design for the job gives less on both (measured 24.5 / 20.5 nm against 117 / 203 nm
     feedforward)."""
     auto = run_job(setup(JOB, SIL))
     fixed = run_job(setup(JOB, replace(SIL, controller=FIXED_50K)))
@@ -138,8 +138,8 @@ def test_the_paper_raster_beats_the_shipped_50khz_gains(model_cache):
 @pytest.mark.parametrize("rate", [10e3, 200e3])
 def test_10_and_200_khz_jobs_run(rate, model_cache):
     """The paper raster at the ends of the range. Measured on the test tube (x / y against the
-    feedforward): 10 kHz 0.82 / 0.64 (the delay, 150 µs, leaves the loop little gain at the
-    triangle's harmonics, and the damping bound costs it more there), 200 kHz 0.21 / 0.10."""
+    feedforward): 10 kHz 0.90 / 0.79 (the delay, 150 µs, leaves the loop little gain at the
+    triangle's harmonics, and the damping bound costs it more there), 200 kHz 0.20 / 0.10."""
     job = with_mode(JOB, "2dof", rate)
     fb = run_job(setup(job, SIL))
     ff = run_job(setup(with_mode(job, "feedforward"), SIL))

@@ -133,7 +133,7 @@ def test_test_plant_feedback_helps_and_stays_small(four_modes):
 def test_test_plant_2dof_halves_the_feedforward_error(four_modes):
     """Issue 4's bar: with gains designed on the nominal model only (robust to ±2 % on the mode
     frequencies and ±0.5 % on the static gain), the loop at least halves the feedforward's error
-    on the test tube: on y (measured 19.5 against 203 nm; the former fixed gains 21.7 nm)."""
+    on the test tube: on y (measured 20.5 against 203 nm; the former fixed gains 21.7 nm)."""
     ff, tdof = four_modes["feedforward"], four_modes["2dof"]
     assert tdof["rms_error_m"]["y"] <= 0.5 * ff["rms_error_m"]["y"]
     assert tdof["rms_error_m"]["x"] < ff["rms_error_m"]["x"]
@@ -141,7 +141,7 @@ def test_test_plant_2dof_halves_the_feedforward_error(four_modes):
 
 def test_test_plant_2dof_halves_the_coupled_x_error(four_modes):
     """And on x, whose error is mostly the y triangle leaking through the test tube's −30 dB
-    coupling: the job's design puts resonators at the triangle's harmonics (measured 24.1 against
+    coupling: the job's design puts resonators at the triangle's harmonics (measured 24.5 against
     117 nm; the former fixed 50 kHz gains, designed before the coupling, 65.5 nm = 0.56)."""
     ff, tdof = four_modes["feedforward"], four_modes["2dof"]
     assert tdof["rms_error_m"]["x"] <= 0.5 * ff["rms_error_m"]["x"]
@@ -149,7 +149,7 @@ def test_test_plant_2dof_halves_the_coupled_x_error(four_modes):
 
 def test_the_designed_feedback_beats_pi_only(four_modes):
     """The paper's PI alone barely helps (118.7 / 194 nm); the loop that damps the resonance and
-    rejects the raster's harmonics is far better on both axes (24.1 / 19.5 nm)."""
+    rejects the raster's harmonics is far better on both axes (24.5 / 20.5 nm)."""
     pi, tdof = four_modes["2dof_pi_only"], four_modes["2dof"]
     assert tdof["rms_error_m"]["y"] < 0.5 * pi["rms_error_m"]["y"]
     assert tdof["rms_error_m"]["x"] < 0.75 * pi["rms_error_m"]["x"]

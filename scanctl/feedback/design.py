@@ -74,7 +74,7 @@ log = logging.getLogger(__name__)
 __all__ = ["DESIGN_VERSION", "scaled_model", "RasterFeatures", "AutoDesign", "design_dir", "design_key",
            "features_of", "shaping_poles", "Basis", "design_controller", "predict", "controller_for"]
 
-DESIGN_VERSION = "auto-1"  # bump when the method changes what a key designs
+DESIGN_VERSION = "auto-2"  # bump when the method changes what a key designs
 
 # What every design guarantees besides controller.auto (ms_max on the frequency family, stability
 # over the stability range): constants of the method, in the cache key through DESIGN_VERSION.
@@ -90,6 +90,7 @@ W_TAU = 10.0  # cost of falling short of the damping bound (a cost of 1: all the
 # The numerics (speed, not what is guaranteed: every iterate is checked on the fine grid and on the
 # eigenvalues)
 BASE_ITERS, JOB_ITERS = 2, 5  # sequential LPs of the per-rate base and of the job's design
+PRUNE_BELOW = 0.5  # a resonator whose decay rate x the scan's duration is below this is left out
 CUT_ROUNDS = 3  # LP re-solves with cutting planes per iteration; then the step is halved
 MAX_ACTIVE = 60  # frequencies in the cost: the largest weights (99.8 % of it at most), + 15 per group
 ROW_FACTOR = 3.0  # a |1 + L| row enters the LP where |1 + L| is within this factor of its bound
@@ -790,6 +791,28 @@ def _plugin(P: _Problem, theta: np.ndarray, check_models: list[_Siso], rho_max: 
     return theta
 
 
+def _prune(P: _Problem, theta: np.ndarray, groups: np.ndarray, T_scan: float, check_models: list[_Siso],
+           rho_max: float) -> np.ndarray:
+    """Resonators too slow to converge within the scan (decay rate x scan < PRUNE_BELOW) left
+    out, when the bounds still hold and the cost grows by less than 2 %: each costs the loop two
+    states every tick and does next to nothing in that time."""
+    T = P.harm_T(theta)
+    B = P.basis
+    out = theta.copy()
+    for k, j in enumerate(P.harm_index):
+        c = (theta[j] * B.scale[j]) + 1j * (theta[j + 1] * B.scale[j + 1])
+        if (c * T[k]).real * T_scan < PRUNE_BELOW:
+            out[j: j + 2] = 0.0
+    if np.array_equal(out, theta):
+        return theta
+    smax, bad = _fine_check(P, out, out)
+    if (bad.size or _closed_loop_rho(check_models, B, out) >= rho_max
+            or _group_costs(P, out, groups).max() > 1.02 * _group_costs(P, theta, groups).max()):
+        return theta
+    log.debug("design: %d slow resonators left out", int(np.sum(out[P.harm_index] != theta[P.harm_index])))
+    return out
+
+
 def _base(model: ModalModel, Ts: float, auto: AutoSettings, stab_check: list[_Siso]) -> np.ndarray:
     """The rate's base, ``[kp, ki, shaping terms...]``, whatever the job (no resonators): PI +
     shaping from a gentle integrator alone (the paper's PI is stable up to ki G0 ~ 57 rad/s; the
@@ -862,6 +885,7 @@ def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2do
     groups[:, ~active] = 0.0
     theta = _iterate(P, theta, np.ones(P.basis.n, bool), groups, JOB_ITERS, 2 * np.pi * SIGMA_MIN_HZ, rho_job,
                      stab_check)
+    theta = _prune(P, theta, groups, T_scan, stab_check, rho_job)
     s = P.basis.settings(theta, antiwindup)
     check = _sisos([scaled_model(model, d, g)
                     for d in np.linspace(-auto.stability_range, auto.stability_range, 5)
@@ -876,11 +900,12 @@ def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2do
                                  for g in (-auto.gain_uncertainty, auto.gain_uncertainty)], Ts))
     pred = _predict(ch, s, Ts)
     dt = time.perf_counter() - t0
+    kept = [t.freq_hz for t in s.terms if t.zeta == 0]
     log.info("auto gains at %g Hz: %d resonators, |S| max %.2f, spectral radius %.6f, predicted error "
              "fraction x %.2f / y %.2f (family), %.2f / %.2f (coupling); designed in %.2f s (base %.2f s)",
-             rate, harmonics.size, s_max, rho, pred["family"]["x"], pred["family"]["y"],
+             rate, len(kept), s_max, rho, pred["family"]["x"], pred["family"]["y"],
              pred["coupling"]["x"], pred["coupling"]["y"], dt, t_base)
-    return AutoDesign(s, rate, s_max, rho, pred, [float(h) for h in harmonics], dt, ""), base
+    return AutoDesign(s, rate, s_max, rho, pred, [float(h) for h in kept], dt, ""), base
 
 
 def predict(model: ModalModel, s: ControllerSettings, Ts: float, table: Any, mode: str = "2dof",
