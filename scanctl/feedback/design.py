@@ -29,26 +29,35 @@ is linear in the residues; ``l_i > 0`` on the whole unit circle keeps ``K`` stab
 Each iteration is one linear programme (HiGHS) over the residues, linearised at the last
 controller:
 
-- ``l_i >= 1/ms_max`` on the frequency family ``P_(d,g)`` of :mod:`.robust_tuning` (every mode
-  frequency ``× (1 + d)``, ``d = 0, ±uncertainty``; static gain ``× (1 + g)``),
+- ``l_i >= 1/ms_max`` on the frequency family ``P_(d,g)`` (every mode frequency ``× (1 + d)``,
+  ``d = 0, ±uncertainty``; static gain ``× (1 + g)``, ``g = ±gain_uncertainty``),
 - ``l_i >= 0.2`` for ``d = ±stability_range`` (stability with a margin),
-- every resonator's closed-loop pole inside the unit circle (``Re(c_h T_h) > 0``, ``T_h`` the
-  loop seen by the resonator; Yepes et al., IEEE Trans. Power Electron. 25:1692, 2010),
+- ``l_i >= |G_i| / (1.2 G0)`` on both, softly (``|G S| <= 1.2 G0``: the input disturbance's gain
+  to the output bounded, so the first mode is damped to ``zeta ~ 0.4``),
+- every resonator's closed-loop pole inside the unit circle, converging at 1 Hz at least
+  (``Re(c_h T_h) >= 2 pi``, ``T_h`` the loop seen by the resonator, the phase-compensation rule of
+  Yepes et al., IEEE Trans. Power Electron. 25:1692, 2010), and an integrator whose corner
+  ``ki / kp`` lies at 0.1 f1 at least,
 - ``|K| G0 <= k_max`` above 1.5 f1 (the sensor noise the loop passes on),
-- minimising a tangent-plane bound on ``sum_f W(f) max_i |S_i(f)|^2``, where ``W`` is the power
-  spectrum of the error the feedforward leaves on the design model's family for this job's
-  tables (and of the other axis's reference: the coupling a real tube adds), each channel
-  normalised, so the cost is the mean squared error fraction the loop leaves (Parseval).
+- minimising a tangent-plane bound on ``sum_f W(f) max_i |S_i(f)|^2`` (by Parseval the mean squared
+  fraction of the error the loop leaves), for the worst of four groups: the error the
+  feedforward leaves on the family for this job's tables, per axis, and per axis the other
+  axis's reference (what an x–y coupling of any size carries over: the plant's is never seen);
+  the groups are weighted by their last cost (multiplicative weights towards the minimax).
 
-The grid is refined where a finer one finds ``|S|`` above its bound (cutting planes), and every
-iterate is checked on the discrete closed loop's eigenvalues (:mod:`.stability`); an iterate
-that fails is halved back towards the last good one. The design never sees the plant model.
+The grid is refined where a finer one finds a bound broken (cutting planes), and every iterate is
+checked on the eigenvalues of the discrete closed loop at 5 points over ±stability_range (no pole
+decaying slower than 0.5 Hz); an iterate that fails is halved back towards the last good one.
+The design never sees the plant model.
 
-It starts from zero (the plant is stable): a first stage designs the shaping terms alone for
-the rate (cached per rate: a gain schedule that later jobs at that rate start from); then the
-integrator and the resonators join with small phase-compensated gains, and the second stage
-designs everything for the job. Designs are cached in ``$SCANCTL_CACHE/designs`` by a hash of
-everything they depend on (:func:`design_key`), written atomically.
+It starts from a gentle integrator alone (the plant is stable; the LP keeps the integrator's
+pole, so it must be there from the start): a first stage designs the PI and the shaping terms for
+the rate, whatever the job (cached per rate: a gain schedule later jobs at that rate start from);
+then the resonators join with small phase-compensated gains, and the second stage designs
+everything for the job; resonators too slow to converge within the scan are left out. Designs are
+cached in ``$SCANCTL_CACHE/designs`` by a hash of everything they depend on (:func:`design_key`),
+written atomically; :func:`predict` computes the worst error fractions a design leaves on the
+family, over the active samples as a run measures them.
 """
 
 from __future__ import annotations
