@@ -387,7 +387,10 @@ def test_cancel_of_a_finished_job_is_an_error_that_says_so(daemon, client):
 def test_a_failed_job_names_its_field_in_every_failure_line(daemon, client, tmp_path):
     # ki 100x the tuned one: the discrete loop is unstable (spectral radius 1.24), which execute()
     # refuses per job, after the job was accepted and planned
-    sc = scanner_file(tmp_path, controller={"ki": 2.0e12})
+    sc = scanner_file(tmp_path)
+    raw = yaml.safe_load(sc.read_text())
+    raw["controller"] = {"ki": 2.0e12}  # fixed gains (the shipped ones are designed per job)
+    sc.write_text(yaml.safe_dump(raw))
     d = daemon("--scanner", str(sc))
     r = scanctl("submit", str(CONFIGS / "jobs" / "paper-raster.yaml"), "--wait", "--connect", d.endpoint)
     assert r.returncode == 1, (r.stdout, r.stderr)

@@ -347,9 +347,14 @@ def test_feedforward_and_uncompensated_need_no_controller_at_any_rate(model_cach
         job = parse_job({**JOB.to_dict(), "control": {"mode": mode, "rate_hz": 20000}})
         m = run_job(setup(job, sc))
         assert m["reason"] == "done", m["error"]
+    # fixed gains for 50 kHz do not suit 20 kHz (their notch is above Nyquist): a clear error
+    from scanctl.feedback.laws import parse_controller
+
+    fixed = parse_controller({"damping": "velocity", "velocity": {"gain": 1484.1, "cutoff_hz": 3022.37},
+                              "notch": {"freq_hz": 10156.3, "zeta_zero": 0.0164, "zeta_pole": 1.3}})
     job = parse_job({**JOB.to_dict(), "control": {"mode": "2dof", "rate_hz": 20000}})
     with pytest.raises(ConfigError) as exc:
-        run_job(setup(job, sc))
+        run_job(setup(job, replace(sc, controller=fixed)))
     assert exc.value.field == "controller.notch.freq_hz"
 
 

@@ -76,6 +76,11 @@ def print_summary(s: dict[str, Any]) -> None:
         print(f"  u_{ax} peak {s['u_peak_v'][ax]:7.2f} V planned vs {s['u_unc_peak_v'][ax]:7.2f} V "
               f"uncompensated (ratio {r:.3f}); slew {s['slew_peak_v_per_s'][ax]:.3g} V/s")
     print(f"  amplifier ±{lim['limit_v']:g} V, {lim['slew_v_per_s']:.3g} V/s")
+    c = s.get("controller")
+    if c:
+        print(f"  controller     designed for this job in {c['design_s']:.2f} s"
+              f"{' (cached)' if c['cached'] else ''}: |S| max {c['s_max']:.2f}, spectral radius "
+              f"{c['spectral_radius']:.6f}")
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -93,6 +98,17 @@ def cmd_plan(args: argparse.Namespace) -> int:
     for note in tab.meta["notes"]:
         log.debug("note: %s", note)
     s = summary(tab, out.resolve(), plan_s)
+    if job.control.mode in ("feedback", "2dof") and scanner.controller.is_auto:
+        # the controller this job will run, designed now (and cached for the run)
+        from scanctl.feedback.design import controller_for
+        from scanctl.planning.planner import model_hash
+
+        ctl, auto = controller_for(scanner.controller, model.with_input_gain(scanner.amp_gain),
+                                   1.0 / job.control.rate_hz, tab, job.control.mode, model_hash(model),
+                                   scanner.amp_gain)
+        s["controller"] = {"gains": "auto", "cached": auto.cached, "design_s": auto.design_s,
+                           "s_max": auto.s_max, "spectral_radius": auto.spectral_radius,
+                           "predicted_error_fraction": auto.predicted, "harmonics_hz": auto.harmonics}
     if args.json:
         print(json.dumps(s))
     else:
