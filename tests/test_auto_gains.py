@@ -27,7 +27,6 @@ from scanctl.feedback.design import (
 )
 from scanctl.feedback.laws import (
     AutoSettings,
-    AxisController,
     ControllerSettings,
     Term,
     controller_ss,
@@ -212,26 +211,12 @@ def test_a_design_round_trips_through_its_json(rate_designs):
     assert back.settings == d.settings and back.predicted == d.predicted
 
 
-def test_the_running_controller_is_its_state_space_with_terms():
-    """AxisController (one fused product per tick) computes what controller_ss says, terms and
-    all, sample for sample, and the loop check refuses a term above Nyquist by its field."""
-    s = ControllerSettings(kp=1e3, ki=1e8, damping="velocity", terms=(
-        Term(freq_hz=250.0, gain=1e9, phase_deg=-60.0),
-        Term(freq_hz=900.0, gain=3e10, zeta=0.3, phase_deg=120.0)))
-    Ts = 2e-5
-    A, B, C, D = controller_ss(s, Ts)
-    assert A.shape == (9, 9)
-    c = AxisController(s, Ts)
-    e = np.random.default_rng(4).normal(size=300) * 1e-8
-    x = np.zeros(A.shape[0])
-    got, want = [], []
-    for v in e:
-        got.append(c.update(v, 0.0))
-        want.append(C @ x + D * v)
-        x = A @ x + B * v
-    np.testing.assert_allclose(got[1:], want[:-1], rtol=1e-9, atol=1e-18)
+def test_a_term_above_nyquist_is_refused_by_its_field():
+    """(That the running controller is its state space, terms and all, is checked sample for
+    sample in tests/test_robust_tuning.py::test_state_space_is_the_running_controller.)"""
+    s = ControllerSettings(kp=1e3, ki=1e8, damping="velocity", terms=(Term(freq_hz=30e3, gain=1.0),))
     with pytest.raises(ConfigError) as err:
-        controller_ss(replace(s, terms=(Term(freq_hz=30e3, gain=1.0),)), Ts)
+        controller_ss(s, 2e-5)
     assert err.value.field == "controller.terms[0].freq_hz"
 
 

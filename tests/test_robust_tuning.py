@@ -16,6 +16,7 @@ from scanctl.feedback.laws import (
     AxisController,
     ControllerSettings,
     Notch,
+    Term,
     Velocity,
     controller_ss,
     notch_discrete,
@@ -61,6 +62,10 @@ def test_notch_stops_its_centre_and_passes_dc():
     ControllerSettings(kp=1e3, ki=1e8, damping="ppf", ppf=PPF(1e5, 900.0, 0.3),
                        notch=Notch(9000.0, 0.0, 0.8)),
     ControllerSettings(kp=1e3, ki=1e8, damping="velocity", velocity=Velocity(500.0, 3000.0, 0.5)),
+    # with parallel second-order terms (resonator and damped), as the auto designs have them
+    ControllerSettings(kp=1e3, ki=1e8, damping="velocity", terms=(
+        Term(freq_hz=250.0, gain=1e9, phase_deg=-60.0),
+        Term(freq_hz=900.0, gain=3e10, zeta=0.3, phase_deg=120.0))),
 ])
 def test_state_space_is_the_running_controller(s):
     """controller_ss (what the loop check and the designs analyse) computes what
