@@ -162,6 +162,13 @@ def _check(u: np.ndarray, kinds: np.ndarray, rate: float, scanner: ScannerConfig
                   bool(np.any(bad & ~in_approach)), bool(np.any(bad & in_approach)))
 
 
+def _reference(plans: dict[str, AxisPlan], tracks: tuple[Track, Track], t: np.ndarray,
+               step: SmoothStep) -> np.ndarray:
+    """(N, 2) ``w_ref = W(d/dt) y*`` of both axes at the ticks ``t``."""
+    return np.stack([apply(plans[ax].w_poly, tr.evaluate(t, plans[ax].order, step))
+                     for ax, tr in zip(AXES, tracks, strict=True)], axis=1)
+
+
 def _active_range(w_des: np.ndarray, active: np.ndarray) -> dict[str, float]:
     """Full span (x, y) of the desired raster on the constant-velocity samples: the image (m)."""
     w = w_des[active]
@@ -169,19 +176,18 @@ def _active_range(w_des: np.ndarray, active: np.ndarray) -> dict[str, float]:
     return dict(zip(AXES, map(float, span), strict=True))
 
 
-def _excursion(job: Job, raster: Raster, t: np.ndarray, step: SmoothStep,
-               plans: dict[str, AxisPlan], kinds: tuple[str, ...] | None = None) -> np.ndarray:
-    """Largest distance (x, y) of the planned output from the scan centre (m): while scanning
-    (the approach and return left out; the run-up starts from rest at the sharp corner), or
-    only within the windows of ``kinds`` (e.g. ``("reversal",)``: the turnarounds)."""
+def _excursion(job: Job, raster: Raster, t: np.ndarray, w_ref: np.ndarray,
+               kinds: tuple[str, ...] | None = None) -> np.ndarray:
+    """Largest distance (x, y) of the planned output ``w_ref`` from the scan centre (m): while
+    scanning (the approach and return left out; the run-up starts from rest at the sharp corner),
+    or only within the windows of ``kinds`` (e.g. ``("reversal",)``: the turnarounds)."""
     out = np.zeros(2)
-    for i, (ax, tr) in enumerate(zip(AXES, (raster.x, raster.y), strict=True)):
+    scan = (t >= raster.t0 - raster.transition_s) & (t <= raster.t0 + raster.lines * raster.line_s
+                                                      + raster.transition_s)
+    for i, tr in enumerate((raster.x, raster.y)):
         k = tr.kinds(t)
-        sel = (~np.isin(k, APPROACH_KINDS) if kinds is None else np.isin(k, kinds))
-        sel &= (t >= raster.t0 - raster.transition_s)
-        sel &= t <= raster.t0 + raster.lines * raster.line_s + raster.transition_s
-        w = apply(plans[ax].w_poly, tr.evaluate(t[sel], plans[ax].order, step))
-        out[i] = np.abs(w - job.scan.center[i]).max(initial=0.0)
+        sel = scan & (~np.isin(k, APPROACH_KINDS) if kinds is None else np.isin(k, kinds))
+        out[i] = np.abs(w_ref[sel, i] - job.scan.center[i]).max(initial=0.0)
     return out
 
 
@@ -286,10 +292,9 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
         tracks = (raster.x, raster.y)
         u = np.stack([apply(plans[ax].u_poly, tr.evaluate(th, plans[ax].order, step))
                       for ax, tr in zip(AXES, tracks, strict=True)], axis=1)
-        w_ref = np.stack([apply(plans[ax].w_poly, tr.evaluate(t, plans[ax].order, step))
-                          for ax, tr in zip(AXES, tracks, strict=True)], axis=1)
-        coupling_info = None
+        w_ref, coupling_info = None, None
         if pl.coupling:  # the limits hold for the table that is played: the corrected one
+            w_ref = _reference(plans, tracks, t, step)
             u, coupling_info = coupling_correction(model, Ts, u, w_ref)
         kinds = np.stack([tr.kinds(th) for tr in tracks], axis=1)
         chk = _check(u, kinds, rate, scanner)
@@ -302,7 +307,7 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
             if job.scan.range_mode == "image" and reach_v > scanner.limit_v:
                 # the y run-up starts from rest at the sharp corner: no transition gets it closer,
                 # and a longer one only pushes an image's corners further out
-                ex = _excursion(job, raster, t, step, plans)
+                ex = _excursion(job, raster, t, _reference(plans, tracks, t, step))
                 raise ConfigError("scan.range", (
                     f"the {1e6 * job.scan.range[1]:.4g} µm image's y turnarounds reach "
                     f"{1e6 * ex[1]:.4g} µm from the centre and need {reach_v:.1f} V, beyond "
@@ -326,6 +331,8 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
             Ta = min(Ta * 1.5, APPROACH_MAX_S)
 
 
+    if w_ref is None:
+        w_ref = _reference(plans, tracks, t, step)
     w_des = np.stack([tr.ideal(t, step) for tr in tracks], axis=1)
     gains = np.array([plans[ax].sub.static_gain_full for ax in AXES])
     u_unc = np.stack([tr.ideal(th, step) for tr in tracks], axis=1) / gains
@@ -351,8 +358,8 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
         "v_fast_m_per_s": job.scan.path_range(T)[1] / raster.line_s,
         "range_mode": job.scan.range_mode,
         "active_range_m": _active_range(w_des, raster.active(t)),
-        "peak_excursion_m": dict(zip(AXES, map(float, _excursion(job, raster, t, step, plans)), strict=True)),
-        "turnaround_peak_m": float(_excursion(job, raster, t, step, plans, ("reversal",))[1]),
+        "peak_excursion_m": dict(zip(AXES, map(float, _excursion(job, raster, t, w_ref)), strict=True)),
+        "turnaround_peak_m": float(_excursion(job, raster, t, w_ref, ("reversal",))[1]),
         "mode": job.control.mode,
         "planner": {"modes": pl.modes, "sigma": pl.sigma, "step": pl.step, "damped": damped,
                     "residual": pl.residual, "coupling": pl.coupling},
