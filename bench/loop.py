@@ -50,7 +50,7 @@ def runtime_rate(model, n: int, clock: str = "lockstep", rate_hz: float = 1 / TS
     u, r = tables(n)
     G0 = model.static_gain()[0, 0]
     loop = ControlLoop(SimDriver(model, Ts, 150.0), Ts, u, r, True, controller(G0),
-                       LoopSettings(clock=clock, ramp_s=0.0))
+                       LoopSettings(clock=clock, ramp_s=0.0, overrun_policy="continue"))  # measure every tick
     loop.arm()
     if telemetry is not None:
         telemetry.start(loop, None)

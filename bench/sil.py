@@ -150,6 +150,7 @@ def loop_run(model: Path, clock: str, rate_hz: float, n: int, spin_s: float = 20
     """The control loop against a plant process: lockstep (PI + damping on), or realtime with
     the plant free-running at ``rate_hz`` and the loop paced at it (feedforward only)."""
     from plant_sim.cache import model_from
+    from plant_sim.schema import ConfigError
     from scanctl.feedback.laws import PPF, ControllerSettings
     from scanctl.runtime.loop import ControlLoop, LoopSettings
 
@@ -164,9 +165,13 @@ def loop_run(model: Path, clock: str, rate_hz: float, n: int, spin_s: float = 20
     try:
         d = ZenohDriver(ZenohSettings(name=name, endpoint=endpoint, reply_timeout_s=1.0), Ts, 150.0, seed=7,
                         clock=clock)
-        settings = LoopSettings(clock=clock, ramp_s=0.0, spin_s=spin_s)
+        settings = LoopSettings(clock=clock, ramp_s=0.0, spin_s=spin_s, overrun_policy="continue")
         loop = ControlLoop(d, Ts, u, r, clock == "lockstep", c, settings)
-        loop.arm()
+        try:
+            loop.arm()
+        except ConfigError as exc:  # a rate beyond the measured round trip: refused, as a job is
+            return {"rate_hz": rate_hz, "refused": exc.reason,
+                    "round_trip_p90_us": 1e6 * (d.min_period_s or 0.0)}
         out = loop.run()  # closes the driver
         st0 = plant_status(endpoint, name)  # as the loop ends
         time.sleep(0.3)
