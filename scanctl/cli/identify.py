@@ -13,7 +13,7 @@ import numpy as np
 
 from drivers.base import DriverError
 from plant_sim.files import save_npz
-from plant_sim.schema import ConfigError
+from plant_sim.schema import ConfigError, integer, number
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.runtime.backends import BACKENDS, driver_factory
 
@@ -61,12 +61,14 @@ def cmd_identify(args: argparse.Namespace) -> int:
         from scanctl.cli.run import writable_file
 
         writable_file(args.rrd, "--rrd")
+    rate = number(args.rate_hz, "--rate-hz", lo=1e3, hi=1e7)  # a tube's modes need kHz sampling
+    periods = integer(args.periods, "--periods", lo=1, hi=100)
     scanner = load_scanner(args.scanner or default_configs_dir() / "scanner-sil.yaml")
     factory = driver_factory(args.backend, scanner.backend_kind, endpoint=args.plant_endpoint,
                              zenoh_config=args.zenoh_config)
     try:
-        ident = identify(scanner, scanner.design_model(), factory, rate_hz=args.rate_hz, clock=args.clock,
-                         periods=args.periods)
+        ident = identify(scanner, scanner.design_model(), factory, rate_hz=rate, clock=args.clock,
+                         periods=periods)
     except DriverError as exc:  # the plant did not answer, or was lost: nothing is written
         if args.json:
             print(json.dumps({"error": str(exc), "field": "backend"}))
