@@ -84,7 +84,8 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
     assert r.returncode == 2 and "error: -o: " in r.stderr
     for flag, value in (("--rate-hz", "-5"), ("--periods", "0")):
         r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "-o",
-                            str(tmp_path / "m.npz"), flag, value], capture_output=True, text=True, timeout=120)
+                            str(tmp_path / "m.npz"), flag, value],
+                           capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and f"error: {flag}: " in r.stderr and "Traceback" not in r.stderr
     # a plant that does not answer: nothing is written
     r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "zenoh", "--plant-endpoint",
