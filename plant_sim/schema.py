@@ -16,7 +16,7 @@ from typing import Any
 
 import yaml
 
-__all__ = ["ConfigError", "ServiceError", "join", "mapping", "check_keys", "number", "positive",
+__all__ = ["ConfigError", "ServiceError", "NoReply", "join", "mapping", "check_keys", "number", "positive",
            "integer", "vector", "choice", "load_yaml", "read_yaml", "setting", "parse_section", "real",
            "whole", "one_of", "flag", "optional", "section", "describe"]
 
@@ -43,6 +43,10 @@ class ConfigError(ValueError):
 
 class ServiceError(RuntimeError):
     """A service (a daemon, a plant) did not answer or refused: said in one line, exit code 3."""
+
+
+class NoReply(ServiceError):
+    """Nobody (allowed to) answered a query."""
 
 
 def join(prefix: str, key: str) -> str:

@@ -9,8 +9,7 @@
 """
 
 from drivers.base import DriverError, DriverFault, DriverLimit, DriverTimeout
-from plant_sim.schema import ConfigError, ServiceError
-from scanctl.service.client import NoReply
+from plant_sim.schema import ConfigError, NoReply, ServiceError
 
 __all__ = ["ConfigError", "ServiceError", "NoReply", "DriverError", "DriverFault", "DriverTimeout",
            "DriverLimit"]

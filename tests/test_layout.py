@@ -95,6 +95,16 @@ def test_import_scanctl_stays_light():
         scanctl.nonsense  # noqa: B018
 
 
+
+def test_catching_a_scanctl_error_loads_no_service():
+    """A script that only wants to catch scanctl's errors pays for neither Zenoh nor the job store;
+    the classes are the ones the service raises."""
+    code = ("import sys, scanctl.errors as e; "
+            "print([m for m in ('zenoh', 'sqlite3', 'rerun', 'scipy') if m in sys.modules]); "
+            "import scanctl.service.client as c; print(c.NoReply is e.NoReply)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.split() == ["[]", "True"], r.stdout
+
 _SECTION = re.compile(r"^\s*Parameters\s*\n\s*-{3,}\s*\n(?P<body>.*?)(?:\n\s*\n\s*\w[\w ]*\n\s*-{3,}|\Z)",
                       re.S | re.M)
 _PARAM = re.compile(r"^(?P<indent>\s*)(?P<names>\*{0,2}[A-Za-z_][\w, *]*?)\s*:", re.M)

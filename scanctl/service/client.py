@@ -22,7 +22,7 @@ from typing import Any
 
 import zenoh
 
-from plant_sim.schema import ConfigError, ServiceError
+from plant_sim.schema import ConfigError, NoReply
 from scanctl.service.session import open_session
 from scanctl.service.settings import DEFAULT_ENDPOINT
 from scanctl.service.store import TERMINAL
@@ -73,10 +73,6 @@ def scanners(session: zenoh.Session, timeout_s: float = 2.0) -> list[dict[str, A
                 info[str(r.ok.key_expr).split("/")[1]] = body
     return [info.get(n, {"scanner": n, "state": "unknown"}) for n in names]
 
-
-
-class NoReply(ServiceError):
-    """Nobody (allowed to) answered a query."""
 
 
 def client_session(connect: str, zenoh_config: str | None = None) -> zenoh.Session:
