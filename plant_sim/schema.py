@@ -18,7 +18,8 @@ import yaml
 
 __all__ = ["ConfigError", "ServiceError", "NoReply", "join", "mapping", "check_keys", "number", "positive",
            "integer", "vector", "choice", "load_yaml", "read_yaml", "setting", "parse_section", "real",
-           "whole", "one_of", "flag", "optional", "section", "describe"]
+           "whole", "one_of", "flag", "optional", "section", "describe", "typed", "schema_of",
+           "section_schema", "schema_errors"]
 
 
 class ConfigError(ValueError):
@@ -206,20 +207,47 @@ def parse_section(cls: type, raw: Any, field: str) -> Any:
     return obj
 
 
+# Each parser carries the JSON Schema (draft 2020-12) of the raw values it accepts, so a client in
+# another language can check a job or a scanner file before sending it (``scanctl schema``). The
+# schema is a necessary condition: the few rules that join several fields (a transition shorter
+# than a line, a table's size) are the parsers' alone.
+
+def typed(parse: Parse, schema: dict[str, Any]) -> Parse:
+    """``parse`` with the JSON Schema of what it accepts attached (returned for chaining)."""
+    parse.json_schema = schema  # type: ignore[attr-defined]
+    return parse
+
+
+def schema_of(parse: Parse | None) -> dict[str, Any]:
+    """The JSON Schema a parser accepts; ``{}`` (any value) for a parser that declares none."""
+    return dict(getattr(parse, "json_schema", {}))
+
+
+def _bounds(kind: str, lo: float | None, hi: float | None, lo_open: bool = False,
+            hi_open: bool = False) -> dict[str, Any]:
+    s: dict[str, Any] = {"type": kind}
+    if lo is not None:
+        s["exclusiveMinimum" if lo_open else "minimum"] = lo
+    if hi is not None:
+        s["exclusiveMaximum" if hi_open else "maximum"] = hi
+    return s
+
+
 def real(lo: float | None = None, hi: float | None = None, *, lo_open: bool = False,
          hi_open: bool = False) -> Parse:
     """Parser of a finite number within optional bounds (see :func:`number`)."""
-    return lambda v, f: number(v, f, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open)
+    return typed(lambda v, f: number(v, f, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open),
+                 _bounds("number", lo, hi, lo_open, hi_open))
 
 
 def whole(lo: int | None = None, hi: int | None = None) -> Parse:
     """Parser of an integer within optional bounds (see :func:`integer`)."""
-    return lambda v, f: integer(v, f, lo=lo, hi=hi)
+    return typed(lambda v, f: integer(v, f, lo=lo, hi=hi), _bounds("integer", lo, hi))
 
 
 def one_of(*options: str) -> Parse:
     """Parser of one of ``options``."""
-    return lambda v, f: choice(v, f, options)
+    return typed(lambda v, f: choice(v, f, options), {"type": "string", "enum": list(options)})
 
 
 def flag(value: Any, field: str) -> bool:
@@ -229,26 +257,123 @@ def flag(value: Any, field: str) -> bool:
     return value
 
 
+typed(flag, {"type": "boolean"})
+typed(positive, _bounds("number", 0.0, None, lo_open=True))
+
+
 def path_name(what: str) -> Parse:
     """Parser of a non-empty file or folder name (``what`` says which, in the error)."""
     def parse(value: Any, field: str) -> Path:
         if not isinstance(value, str | Path) or not str(value):
             raise ConfigError(field, f"must be a {what} name, got {value!r}")
         return Path(value)
-    return parse
+    return typed(parse, {"type": "string", "minLength": 1})
 
 
 def optional(parse: Parse) -> Parse:
     """Parser that lets ``null`` through and checks anything else with ``parse``."""
-    return lambda v, f: None if v is None else parse(v, f)
+    inner = schema_of(parse)
+    return typed(lambda v, f: None if v is None else parse(v, f),
+                 {"anyOf": [inner, {"type": "null"}]} if inner else {})
 
 
 def section(cls: type) -> Parse:
     """Parser of a nested section (another declared dataclass)."""
-    return lambda v, f: parse_section(cls, v, f)
+    return typed(lambda v, f: parse_section(cls, v, f), section_schema(cls))
+
+
+def _builtin(value: Any) -> Any:
+    """``value`` as JSON would hold it, or ``None`` when it has no JSON form (a nested section)."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, tuple | list):
+        items = [_builtin(v) for v in value]
+        return None if any(i is None for i in items) else items
+    return None
+
+
+def section_schema(cls: type, *, nullable: bool = True) -> dict[str, Any]:
+    """The JSON Schema of a declared section: every field's schema, its meaning and its default;
+    unknown keys refused, required keys required. ``nullable``: an empty section (``null``) is
+    taken for all defaults, as :func:`parse_section` does."""
+    props, required = {}, []
+    for f in fields(cls):
+        s = schema_of(f.metadata.get("parse"))
+        if f.metadata.get("doc"):
+            s["description"] = f.metadata["doc"]
+        if f.default is MISSING and f.default_factory is MISSING:
+            required.append(f.name)
+        elif f.default is not MISSING and _builtin(f.default) is not None:
+            s["default"] = _builtin(f.default)
+        props[f.name] = s
+    obj: dict[str, Any] = {"type": "object", "properties": props, "additionalProperties": False}
+    if cls.__doc__:
+        obj["description"] = cls.__doc__.strip().splitlines()[0]
+    if required:
+        obj["required"] = required
+        return obj
+    return {"anyOf": [obj, {"type": "null"}]} if nullable else obj
 
 
 def describe(cls: type) -> list[dict[str, Any]]:
     """The declared fields of a section: name, default and meaning (for docs and ``--help``)."""
     return [{"name": f.name, "default": None if f.default is MISSING else f.default,
              "doc": f.metadata.get("doc", "")} for f in fields(cls)]
+
+
+_JSON_TYPES: dict[str, Callable[[Any], bool]] = {
+    "object": lambda v: isinstance(v, Mapping),
+    "array": lambda v: isinstance(v, list | tuple),
+    "string": lambda v: isinstance(v, str),
+    "boolean": lambda v: isinstance(v, bool),
+    "null": lambda v: v is None,
+    "number": lambda v: isinstance(v, int | float) and not isinstance(v, bool),
+    "integer": lambda v: (isinstance(v, int) and not isinstance(v, bool))
+    or (isinstance(v, float) and v.is_integer()),
+}
+
+
+def schema_errors(value: Any, schema: Mapping[str, Any], field: str = "") -> list[str]:
+    """Where ``value`` breaks ``schema``, as ``"dotted.field: reason"`` lines (empty: it conforms).
+
+    Covers the part of JSON Schema that :func:`section_schema` writes (``type``, ``enum``,
+    ``const``, bounds, ``pattern``, ``items``, ``minItems``/``maxItems``, ``properties``,
+    ``required``, ``additionalProperties: false``, ``anyOf``), so a job can be checked against
+    the published schema without a JSON Schema library."""
+    where = field or "<root>"
+    if "anyOf" in schema:
+        alts = [schema_errors(value, s, field) for s in schema["anyOf"]]
+        if all(alts):
+            return min(alts, key=len)
+    kind = schema.get("type")
+    if kind is not None and not _JSON_TYPES[kind](value):
+        return [f"{where}: must be of type {kind}, got {type(value).__name__} {value!r}"]
+    if "const" in schema and value != schema["const"]:
+        return [f"{where}: must be {schema['const']!r}, got {value!r}"]
+    if "enum" in schema and value not in schema["enum"]:
+        return [f"{where}: must be one of {', '.join(map(str, schema['enum']))}, got {value!r}"]
+    errors: list[str] = []
+    if _JSON_TYPES["number"](value):
+        for key, bad in (("minimum", lambda a, b: a < b), ("exclusiveMinimum", lambda a, b: a <= b),
+                         ("maximum", lambda a, b: a > b), ("exclusiveMaximum", lambda a, b: a >= b)):
+            if key in schema and bad(value, schema[key]):
+                errors.append(f"{where}: {value!r} breaks {key} {schema[key]!r}")
+    if isinstance(value, str) and "pattern" in schema and not re.search(schema["pattern"], value):
+        errors.append(f"{where}: {value!r} does not match {schema['pattern']!r}")
+    if isinstance(value, list | tuple):
+        if not schema.get("minItems", 0) <= len(value) <= schema.get("maxItems", len(value)):
+            errors.append(f"{where}: has {len(value)} items")
+        for i, v in enumerate(value if "items" in schema else ()):
+            errors += schema_errors(v, schema["items"], f"{field}[{i}]")
+    if isinstance(value, Mapping):
+        props = schema.get("properties", {})
+        errors += [f"{join(field, k)}: required key is missing" for k in schema.get("required", ())
+                   if k not in value]
+        for k, v in value.items():
+            if k in props:
+                errors += schema_errors(v, props[k], join(field, str(k)))
+            elif schema.get("additionalProperties") is False:
+                errors.append(f"{join(field, str(k))}: unknown key (allowed: {', '.join(sorted(props))})")
+    return errors

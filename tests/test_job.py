@@ -191,7 +191,7 @@ def test_scanner_resolves_paths_and_keeps_raw_sections(tmp_path):
     assert sc.sections["controller"] == {"kp": 1.0} and sc.sections["daemon"] == {}
 
 
-@pytest.mark.parametrize("edit, field, reason", [
+BAD_SCANNER = [
     (lambda r: r.update(extra={}), "extra", "unknown key"),
     (lambda r: r["amplifier"].update(gain=2), "amplifier.gain", "unknown key"),
     (lambda r: r["scanner"].update(model="x"), "scanner.model", "unknown key"),
@@ -215,7 +215,10 @@ def test_scanner_resolves_paths_and_keeps_raw_sections(tmp_path):
     (lambda r: r["scanner"].update(plant_model="m.txt"), "scanner.plant_model", ".npz"),
     (lambda r: r["scanner"].update(name=""), "scanner.name", "non-empty"),
     (lambda r: r.update(controller=[1]), "controller", "mapping"),
-])
+]
+
+
+@pytest.mark.parametrize("edit, field, reason", BAD_SCANNER, ids=[f"{b[1]}:{b[2]}" for b in BAD_SCANNER])
 def test_bad_scanner_configs(tmp_path, edit, field, reason):
     raw = scanner_raw(tmp_path)
     edit(raw)

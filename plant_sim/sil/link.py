@@ -19,9 +19,19 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from plant_sim.schema import ConfigError, one_of, optional, parse_section, path_name, real, setting, whole
+from plant_sim.schema import (
+    ConfigError,
+    one_of,
+    optional,
+    parse_section,
+    path_name,
+    real,
+    setting,
+    typed,
+    whole,
+)
 
-from .wire import plant_keys
+from .wire import NAME_PATTERN, plant_keys
 
 BACKEND_KINDS = ("zenoh", "sim")
 _ENDPOINT = re.compile(r"[a-z][a-z0-9]*/\S+")
@@ -36,12 +46,18 @@ def parse_endpoint(value: Any, field: str) -> str:
     return value
 
 
+typed(parse_endpoint, {"type": "string", "pattern": "^" + _ENDPOINT.pattern + "$"})
+
+
 def _plant_name(value: Any, field: str) -> str:
     try:
         plant_keys(value)
     except ConfigError as exc:
         raise ConfigError(field, exc.reason) from None
     return value
+
+
+typed(_plant_name, {"type": "string", "pattern": "^" + NAME_PATTERN + "$"})
 
 
 _json5_file = path_name("json5 file")

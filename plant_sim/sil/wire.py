@@ -40,8 +40,8 @@ from typing import Any, NamedTuple
 
 from plant_sim.schema import ConfigError, choice, integer, mapping, number
 
-__all__ = ["PREFIX", "MAGIC", "VERSION", "HEADER", "COMMAND", "MEASUREMENT", "ERROR_HEAD", "MAX_TEXT",
-           "NO_TICK", "CLOCKS", "Status", "WireError", "Reply", "PlantKeys", "plant_keys",
+__all__ = ["PREFIX", "NAME_PATTERN", "MAGIC", "VERSION", "HEADER", "COMMAND", "MEASUREMENT", "ERROR_HEAD",
+           "MAX_TEXT", "NO_TICK", "CLOCKS", "Status", "WireError", "Reply", "PlantKeys", "plant_keys",
            "encode_command", "encode_measurement", "encode_error", "decode_command", "decode_reply",
            "status_name", "CTL_OPS", "encode_ctl", "decode_ctl", "ctl_error"]
 
@@ -56,7 +56,8 @@ ERROR_HEAD = struct.Struct("<2sBBIqH")
 MAX_TEXT = 240
 NO_TICK = -1  # tick of a reply to a message whose tick could not be read
 CLOCKS = ("lockstep", "realtime")
-_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+NAME_PATTERN = r"[A-Za-z0-9_-]{1,64}"  # a plant name: one key chunk, no wildcards
+_NAME = re.compile(NAME_PATTERN)
 
 
 class Status(IntEnum):

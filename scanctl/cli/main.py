@@ -8,6 +8,7 @@ from plant_sim.commands import add_model_commands, run_cli
 from scanctl.cli.identify import add_identify_command
 from scanctl.cli.plan import add_plan_command
 from scanctl.cli.run import add_run_command
+from scanctl.cli.schema import add_schema_command
 from scanctl.cli.service import add_daemon_commands
 from scanctl.cli.study import add_study_command
 from scanctl.cli.tune import add_tune_command
@@ -26,6 +27,7 @@ def parser() -> argparse.ArgumentParser:
     add_identify_command(sub)
     add_daemon_commands(sub)
     add_study_command(sub)
+    add_schema_command(sub)
     return p
 
 

@@ -54,13 +54,15 @@ from plant_sim.schema import (
     parse_section,
     read_yaml,
     real,
+    section_schema,
     setting,
+    typed,
     vector,
     whole,
 )
 
 __all__ = ["MODES", "RANGE_MODES", "MAX_RANGE_M", "STEPS", "MAX_SAMPLES", "MAX_FRAMES", "LEARNING_MODES",
-           "Scan", "Control", "Planner", "Learning", "Job", "parse_job", "load_job"]
+           "Scan", "Control", "Planner", "Learning", "Job", "parse_job", "load_job", "job_schema"]
 
 MODES = ("uncompensated", "feedforward", "feedback", "2dof")
 RANGE_MODES = ("image", "path")
@@ -86,13 +88,19 @@ def _pair(positive_only: bool):
                 raise ConfigError(f"{field_}[{i}]", f"{r:g} m is beyond any scanner ({MAX_RANGE_M:g} m): "
                                   f"configs are in SI units (20 µm is 20.0e-6)")
         return v
-    return parse
+    item = {"type": "number", "minimum": -MAX_RANGE_M, "maximum": MAX_RANGE_M}
+    if positive_only:
+        item = {"type": "number", "exclusiveMinimum": 0.0, "maximum": MAX_RANGE_M}
+    return typed(parse, {"type": "array", "items": item, "minItems": 2, "maxItems": 2})
 
 
 def _damped(value: Any, field_: str) -> bool | str:
     if not (isinstance(value, bool) or value == "auto"):
         raise ConfigError(field_, f"must be true, false or auto, got {value!r}")
     return value
+
+
+typed(_damped, {"anyOf": [{"type": "boolean"}, {"const": "auto"}]})
 
 
 _POSITIVE = real(lo=0.0, lo_open=True)
@@ -163,6 +171,9 @@ def _learning_model(value: Any, field_: str) -> str:
         raise ConfigError(field_, f"must be 'design' or a model .npz file (e.g. from scanctl identify), "
                           f"got {value!r}")
     return value
+
+
+typed(_learning_model, {"type": "string", "pattern": r"^(design|.+\.npz)$"})
 
 
 @dataclass(frozen=True)
@@ -263,3 +274,14 @@ def load_job(path: str | Path) -> Job:
     if m != "design" and not Path(m).is_absolute():
         job = replace(job, learning=replace(job.learning, model=str(Path(path).resolve().parent / m)))
     return job
+
+
+def job_schema() -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of a job file or message, from the same declarations
+    :func:`parse_job` checks with. What joins several fields (a transition shorter than a line, at
+    least 4 samples a line, the table's size, Q below Nyquist) is checked by :func:`parse_job` only."""
+    props = {"scan": section_schema(Scan), "control": section_schema(Control),
+             "planner": section_schema(Planner), "learning": section_schema(Learning)}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "scanctl scan job",
+            "type": "object", "properties": props, "required": ["scan", "control"],
+            "additionalProperties": False}

@@ -22,6 +22,7 @@ it is loaded: a bad key anywhere fails at once with its dotted name and the reas
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,16 +30,68 @@ from typing import Any
 from plant_sim.chain import DacSettings, SensorSettings, parse_dac, parse_sensor
 from plant_sim.files import shipped_configs
 from plant_sim.modal import ModalModel
-from plant_sim.schema import ConfigError, check_keys, mapping, positive, read_yaml
+from plant_sim.schema import (
+    ConfigError,
+    check_keys,
+    mapping,
+    optional,
+    parse_section,
+    positive,
+    read_yaml,
+    section_schema,
+    setting,
+    typed,
+)
 from plant_sim.sil.link import ZenohSettings, parse_backend
 from scanctl.feedback.laws import ControllerSettings, parse_controller
 from scanctl.runtime.loop import LoopSettings, parse_loop
 from scanctl.service.settings import DaemonSettings, parse_daemon
 
-__all__ = ["SECTIONS", "KEY_CHARS", "ScannerConfig", "default_configs_dir", "check_scanner_name",
-           "parse_scanner", "load_scanner"]
+__all__ = ["SECTIONS", "KEY_CHARS", "ScannerSection", "Amplifier", "ScannerConfig", "default_configs_dir",
+           "check_scanner_name", "parse_scanner", "load_scanner", "scanner_schema"]
 
-SECTIONS = ("controller", "sensor", "dac", "loop", "backend", "daemon")
+# the optional sections, each declared in the module that uses it
+SECTION_TYPES: dict[str, type] = {"controller": ControllerSettings, "sensor": SensorSettings,
+                                  "dac": DacSettings, "loop": LoopSettings, "backend": ZenohSettings,
+                                  "daemon": DaemonSettings}
+SECTIONS = tuple(SECTION_TYPES)
+KEY_CHARS = set("/*$#?")  # what a Zenoh key chunk may not hold
+
+
+def _model_name(raw: Any, field_: str) -> str:
+    if not isinstance(raw, str) or not raw:
+        raise ConfigError(field_, f"must be a file name, got {raw!r}")
+    if Path(raw).suffix not in (".yaml", ".yml", ".npz"):
+        raise ConfigError(field_, f"must be a tube config .yaml or a model .npz, got {raw!r}")
+    return raw
+
+
+def _name(raw: Any, field_: str) -> str:
+    return check_scanner_name(raw, field_)
+
+
+typed(_model_name, {"type": "string", "pattern": r"\.(ya?ml|npz)$"})
+_NO_KEY = re.escape("".join(sorted(KEY_CHARS)))
+typed(_name, {"type": "string", "pattern": rf"^[^\s{_NO_KEY}]([^{_NO_KEY}]*[^\s{_NO_KEY}])?$"})
+
+
+@dataclass(frozen=True)
+class ScannerSection:
+    """The ``scanner`` section: the instrument's name and its models (paths relative to the file)."""
+
+    name: str = setting(parse=_name, doc="the scanner's name: its keys are scanctl/<name>/...")
+    design_model: str = setting(parse=_model_name, doc="tube config .yaml or model .npz the planner and "
+                                "the controller design use")
+    plant_model: str | None = setting(None, optional(_model_name),
+                                      "what the simulated plant is (never seen by the planner)")
+
+
+@dataclass(frozen=True)
+class Amplifier:
+    """The ``amplifier`` section: what the high-voltage amplifier can give the tube."""
+
+    limit_v: float = setting(parse=positive, doc="output range ±limit_v, V")
+    slew_v_per_s: float = setting(parse=positive, doc="slew-rate limit, V/s")
 
 
 def default_configs_dir() -> Path:
@@ -90,13 +143,9 @@ class ScannerConfig:
         return model_from(self.design_model_path)
 
 
-def _model_path(raw: Any, field_: str, base: Path) -> Path:
-    if not isinstance(raw, str) or not raw:
-        raise ConfigError(field_, f"must be a file name, got {raw!r}")
+def _model_path(raw: str, field_: str, base: Path) -> Path:
     p = Path(raw)
     p = (p if p.is_absolute() else base / p).resolve()
-    if p.suffix not in (".yaml", ".yml", ".npz"):
-        raise ConfigError(field_, f"must be a tube config .yaml or a model .npz, got {raw!r}")
     if not p.is_file():
         raise ConfigError(field_, f"file not found: {p}")
     return p
@@ -107,21 +156,14 @@ def parse_scanner(raw: Any, path: str | Path) -> ScannerConfig:
     raw = mapping(raw, "")
     check_keys(raw, "", {"scanner", "amplifier"}, set(SECTIONS))
     base = Path(path).resolve().parent
-    sc = mapping(raw["scanner"], "scanner")
-    check_keys(sc, "scanner", {"name", "design_model"}, {"plant_model"})
-    name = sc["name"]
-    check_scanner_name(name, "scanner.name")
-    design = _model_path(sc["design_model"], "scanner.design_model", base)
-    plant = sc.get("plant_model")
-    plant = None if plant is None else _model_path(plant, "scanner.plant_model", base)
-    amp = mapping(raw["amplifier"], "amplifier")
-    check_keys(amp, "amplifier", {"limit_v", "slew_v_per_s"}, set())
-    limit = positive(amp["limit_v"], "amplifier.limit_v")
-    slew = positive(amp["slew_v_per_s"], "amplifier.slew_v_per_s")
+    sc = parse_section(ScannerSection, mapping(raw["scanner"], "scanner"), "scanner")
+    design = _model_path(sc.design_model, "scanner.design_model", base)
+    plant = None if sc.plant_model is None else _model_path(sc.plant_model, "scanner.plant_model", base)
+    amp = parse_section(Amplifier, mapping(raw["amplifier"], "amplifier"), "amplifier")
     sections = {key: {} if raw.get(key) is None else dict(mapping(raw[key], key)) for key in SECTIONS}
     _, backend = parse_backend(raw.get("backend"), base)
     return ScannerConfig(
-        name, Path(path).resolve(), design, plant, limit, slew,
+        sc.name, Path(path).resolve(), design, plant, amp.limit_v, amp.slew_v_per_s,
         controller=parse_controller(raw.get("controller")),
         sensor=parse_sensor(raw.get("sensor")),
         dac=parse_dac(raw.get("dac")),
@@ -130,9 +172,6 @@ def parse_scanner(raw: Any, path: str | Path) -> ScannerConfig:
         daemon=parse_daemon(raw.get("daemon"), base),
         sections=sections,
     )
-
-
-KEY_CHARS = set("/*$#?")  # what a Zenoh key chunk may not hold
 
 
 def check_scanner_name(name: Any, field: str) -> str:
@@ -150,3 +189,16 @@ def check_scanner_name(name: Any, field: str) -> str:
 def load_scanner(path: str | Path) -> ScannerConfig:
     """Read and validate a scanner config file."""
     return parse_scanner(read_yaml(path, "scanner config"), path)
+
+
+def scanner_schema() -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of a scanner file, from the same declarations the loader
+    checks with. Model files, results folders and Zenoh files are checked to exist only on load."""
+    props: dict[str, Any] = {"scanner": section_schema(ScannerSection),
+                             "amplifier": section_schema(Amplifier)}
+    for key, cls in SECTION_TYPES.items():
+        props[key] = section_schema(cls)
+    props["controller"] = {"anyOf": [{"const": "auto"}, props["controller"]]}
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "scanctl scanner config",
+            "type": "object", "properties": props, "required": ["scanner", "amplifier"],
+            "additionalProperties": False}

@@ -47,7 +47,18 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm
 
-from plant_sim.schema import ConfigError, flag, one_of, parse_section, real, section, setting, whole
+from plant_sim.schema import (
+    ConfigError,
+    flag,
+    one_of,
+    parse_section,
+    real,
+    section,
+    section_schema,
+    setting,
+    typed,
+    whole,
+)
 
 __all__ = ["PPF", "Velocity", "Notch", "Term", "AutoSettings", "ControllerSettings", "FIXED_KEYS",
            "parse_controller", "filter_discrete", "notch_discrete", "term_discrete", "controller_ss",
@@ -111,6 +122,9 @@ def _terms(value: Any, field: str) -> tuple[Term, ...]:
     if not isinstance(value, list | tuple):
         raise ConfigError(field, f"must be a list of terms, got {type(value).__name__}")
     return tuple(parse_section(Term, v, f"{field}[{i}]") for i, v in enumerate(value))
+
+
+typed(_terms, {"type": "array", "items": section_schema(Term)})
 
 
 @dataclass(frozen=True)

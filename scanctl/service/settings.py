@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from plant_sim.schema import ConfigError, flag, parse_section, path_name, real, setting, whole
+from plant_sim.schema import ConfigError, flag, parse_section, path_name, real, setting, typed, whole
 
 __all__ = ["DEFAULT_ENDPOINT", "DaemonSettings", "parse_daemon"]
 
@@ -36,6 +36,12 @@ def _endpoints(value: Any, field: str) -> tuple[str, ...]:
 
 def _router_endpoints(value: Any, field: str) -> tuple[str, ...]:
     return _endpoints(value, field) if value else ()
+
+
+_ENDPOINT_SCHEMA = {"type": "string", "pattern": "/"}
+typed(_endpoints, {"anyOf": [_ENDPOINT_SCHEMA, {"type": "array", "items": _ENDPOINT_SCHEMA}]})
+typed(_router_endpoints, {"anyOf": [_ENDPOINT_SCHEMA, {"type": "array", "items": _ENDPOINT_SCHEMA},
+                                    {"type": "null"}]})
 
 
 @dataclass(frozen=True)
