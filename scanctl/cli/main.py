@@ -6,6 +6,7 @@ import argparse
 
 from plant_sim.commands import add_model_commands, run_cli
 from scanctl.cli.identify import add_identify_command
+from scanctl.cli.lab import add_lab_command
 from scanctl.cli.plan import add_plan_command
 from scanctl.cli.run import add_run_command
 from scanctl.cli.service import add_daemon_commands
@@ -25,6 +26,7 @@ def parser() -> argparse.ArgumentParser:
     add_tune_command(sub)
     add_identify_command(sub)
     add_daemon_commands(sub)
+    add_lab_command(sub)
     add_study_command(sub)
     return p
 

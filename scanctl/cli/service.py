@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from plant_sim.schema import read_yaml
+from scanctl.cli.lab import check_exposure
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.service.client import Client
 from scanctl.service.settings import DEFAULT_ENDPOINT
@@ -80,8 +81,15 @@ def cmd_status(args) -> int:
         rows = b["jobs"] if "jobs" in b else [b]
         for j in rows:
             extra = f"  {_failure(j)}" if j.get("error") else ""
-            print(f"{j['job_id']}  {j['state']:<9} {100 * (j.get('progress') or 0):5.1f} %{extra}")
+            print(f"{j['job_id']}  {j['state']:<9} {100 * (j.get('progress') or 0):5.1f} %{_who(j)}{extra}")
     return _out(args, ok, body, human)
+
+
+def _who(j: dict[str, Any]) -> str:
+    """``  by alice, cancelled by bob`` of a lab's job record (``""``: nobody recorded)."""
+    who = [f"by {j['submitted_by']}"] if j.get("submitted_by") else []
+    who += [f"cancel asked by {j['cancelled_by']}"] if j.get("cancelled_by") else []
+    return "  " + ", ".join(who) if who else ""
 
 
 def cmd_cancel(args) -> int:
@@ -102,13 +110,20 @@ def cmd_daemon(args) -> int:
     # --listen, else the --zenoh-config file's listen/endpoints, else daemon.listen (a conflict is logged)
     d = Daemon(sc, settings, factory, zenoh_config=args.zenoh_config, clock=args.clock,
                listen=[args.listen] if args.listen else None, connect=args.connect or None)
+    try:
+        check_exposure(d.listen, args.zenoh_config, args.insecure, "--listen")
+    except BaseException:
+        d.journal.close()
+        raise
     return serve(d)
 
 
 def cmd_router(args) -> int:
-    from scanctl.service.router import serve_router
+    from scanctl.service.router import router_endpoints, serve_router
 
-    return serve_router([args.listen] if args.listen else None, args.zenoh_config)
+    listen = [args.listen] if args.listen else None
+    check_exposure(router_endpoints(listen, args.zenoh_config), args.zenoh_config, args.insecure, "--listen")
+    return serve_router(listen, args.zenoh_config)
 
 
 def cmd_scanners(args) -> int:
@@ -221,6 +236,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--backend", choices=sorted(BACKENDS), default=None,
                    help="driver backend (default: the scanner's backend.kind, else zenoh)")
     d.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
+    d.add_argument("--insecure", action="store_true", help="listen on a non-loopback endpoint without "
+                   "TLS client certificates anyway (a loud warning instead of a refusal)")
     d.set_defaults(func=cmd_daemon)
     s = sub.add_parser("submit", help="submit a job to a daemon")
     s.add_argument("job", help="job YAML or JSON file")
@@ -239,6 +256,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--listen", help=f"zenoh endpoint to listen on (default: the --zenoh-config file's "
                    f"listen/endpoints, else {DEFAULT_ENDPOINT})")
     r.add_argument("--zenoh-config", help="zenoh json5 config (auth, ACL, TLS)")
+    r.add_argument("--insecure", action="store_true", help="listen on a non-loopback endpoint without "
+                   "TLS client certificates anyway (a loud warning instead of a refusal)")
     r.set_defaults(func=cmd_router)
     ls = sub.add_parser("scanners", help="every live scanner: state, queue length, running job")
     _common(ls, scanner=False)

@@ -23,11 +23,12 @@ from typing import Any
 import zenoh
 
 from plant_sim.schema import ConfigError, ServiceError
+from scanctl.service.lab import identity_key, lab_identity, refusal
 from scanctl.service.session import open_session
 from scanctl.service.settings import DEFAULT_ENDPOINT
 from scanctl.service.store import TERMINAL
 
-__all__ = ["TERMINAL", "NoReply", "client_session", "Client", "scanners", "live_scanners"]
+__all__ = ["TERMINAL", "NoReply", "NotPermitted", "client_session", "Client", "scanners", "live_scanners"]
 
 ALIVE = "scanctl/*/alive"
 
@@ -79,6 +80,11 @@ class NoReply(ServiceError):
     """Nobody (allowed to) answered a query."""
 
 
+class NotPermitted(NoReply):
+    """No reply to a query that this client's own lab certificate may not make (the router drops
+    a refused query, so this is what Zenoh's silence most likely means)."""
+
+
 def client_session(connect: str, zenoh_config: str | None = None) -> zenoh.Session:
     """A client session to the daemon or router at ``connect``; :class:`NoReply` when nothing
     answers there (a client opens only once it reaches its endpoint).
@@ -106,6 +112,7 @@ class Client:
         self.connect = connect
         self.timeout = timeout_s
         self.scanner = scanner
+        self.who = lab_identity(zenoh_config)  # a lab user's role and name (its config's metadata)
         self.session = client_session(connect, zenoh_config)
 
     def close(self) -> None:
@@ -119,7 +126,7 @@ class Client:
 
     def ask(self, key: str, payload: bytes | None = None) -> tuple[bool, dict[str, Any]]:
         """(ok, body) of the daemon's reply; :class:`NoReply` when nobody (allowed) answers."""
-        sel = f"{self.prefix}/{key}"
+        sel = identity_key(self.prefix, self.who, key)  # a lab user submits and cancels as itself
         for r in self.session.get(sel, payload=payload, timeout=self.timeout):
             if r.ok is not None:
                 return True, json.loads(r.ok.payload.to_bytes())
@@ -127,6 +134,10 @@ class Client:
                 return False, json.loads(r.err.payload.to_bytes())
             except (UnicodeDecodeError, json.JSONDecodeError):
                 break  # not the daemon's error but Zenoh's own (the daemon went away mid-query)
+        why = refusal(self.who, self.scanner, key)
+        if why:
+            raise NotPermitted(f"no reply on {sel}: not permitted or not running — {why}; a lab's router "
+                               "drops what a certificate may not do, without a word")
         if self.scanner not in live_scanners(self.session, min(self.timeout, 1.0)):
             live = live_scanners(self.session, min(self.timeout, 1.0))
             raise NoReply(f"scanner {self.scanner!r} is not live at {self.connect}: no daemon serves it "

@@ -62,6 +62,7 @@ from scanctl.learning.store import TableStore
 from scanctl.planning.planner import precheck
 from scanctl.planning.table import load_table
 from scanctl.runtime.run import LEARNED_TABLE, RunSetup, execute, setup
+from scanctl.service.attribution import declare_attributed
 from scanctl.service.session import listen_endpoints, open_session
 from scanctl.service.settings import DaemonSettings
 from scanctl.service.store import TERMINAL, Store
@@ -265,7 +266,7 @@ class Daemon:
         rec = self.jobs[jid]
         out = {k: rec.get(k) for k in ("job_id", "state", "progress")}
         for k in ("error", "field", "metrics", "result", "submitted_at", "started_at", "first_tick_at",
-                  "finished_at"):
+                  "finished_at", "submitted_by", "cancelled_by"):
             if rec.get(k) is not None:
                 out[k] = rec[k]
         return out
@@ -286,6 +287,7 @@ class Daemon:
             self.state_pub = self.session.declare_publisher(f"{self.prefix}/state")
             self.queryable = self.session.declare_queryable(f"{self.prefix}/jobs/**", self._on_query)
             self.info_queryable = self.session.declare_queryable(f"{self.prefix}/info", self._on_info)
+            self.attributed = declare_attributed(self)  # a lab daemon's scanctl/<s>/as/<user>/jobs/...
             self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
         except BaseException:
             self.worker.close()

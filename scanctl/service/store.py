@@ -6,7 +6,9 @@ with ``sqlite3 results/jobs.db "select …"``:
 - ``jobs``: one row per job, in submission order (``seq``): ``job_id``, ``scanner``, ``state``,
   ``progress``, ``error``, ``field``, the times ``submitted_at`` / ``started_at`` /
   ``finished_at`` (Unix seconds), ``result`` (its folder), ``job`` and ``metrics`` (JSON), and
-  ``rms_x_m`` / ``rms_y_m`` (the RMS tracking error, m) for quick queries;
+  ``rms_x_m`` / ``rms_y_m`` (the RMS tracking error, m) for quick queries, and ``submitted_by``
+  / ``cancelled_by`` (the user a lab's router proved, see :mod:`scanctl.service.attribution`;
+  ``NULL``: not known);
 - ``changes``: one row per state change (``job_id``, ``at``, ``state``, ``progress``, ``error``,
   ``field``);
 - ``metrics``: one row per numeric metric of a finished job (``job_id``, ``name`` as a dotted
@@ -51,7 +53,7 @@ TERMINAL = ("done", "failed", "cancelled")
 
 # record keys kept in their own column (the rest of a record goes to the ``extra`` JSON column)
 _COLUMNS = ("state", "progress", "error", "field", "submitted_at", "started_at", "first_tick_at",
-            "finished_at", "result", "job", "metrics")
+            "finished_at", "result", "job", "metrics", "submitted_by", "cancelled_by")
 _JSON_COLUMNS = ("job", "metrics")
 _CHECKPOINT_EVERY = 256  # commits between two passive checkpoints on the commit thread
 
@@ -96,6 +98,19 @@ CREATE TABLE IF NOT EXISTS metrics (
     PRIMARY KEY (job_id, name)
 );
 """
+
+
+# who submitted and who cancelled a job (scanctl.service.attribution): added to stores made before
+_IDENTITY_COLUMNS = ("submitted_by", "cancelled_by")
+
+
+def _migrate_identity(db: sqlite3.Connection) -> None:
+    """Add the identity columns to a ``jobs`` table that lacks them (a store made before them);
+    a store that has them is left as it is. Its old rows read ``NULL``: nobody recorded."""
+    have = {row[1] for row in db.execute("PRAGMA table_info(jobs)")}
+    for col in _IDENTITY_COLUMNS:
+        if col not in have:
+            db.execute(f"ALTER TABLE jobs ADD COLUMN {col} TEXT")
 
 
 def _report(msg: str) -> None:
@@ -190,6 +205,7 @@ class Store:
             self._db = _connect(self.path, "NORMAL")
             self._db.execute("PRAGMA wal_autocheckpoint=0")  # checkpoints run on the commit thread
             self._db.executescript(_SCHEMA)
+            _migrate_identity(self._db)
         except sqlite3.DatabaseError as exc:  # not a database, or not ours: left as it is
             raise ConfigError("daemon.results_dir", f"{self.path} is not a usable job store ({exc}); "
                               "move it aside, or choose another results folder") from exc
@@ -275,6 +291,7 @@ class Store:
         db = _connect(tmp, "FULL")
         try:
             db.executescript(_SCHEMA)
+            _migrate_identity(db)
             db.execute("BEGIN IMMEDIATE")
             for jid, rec in records.items():
                 self._write(db, jid, rec, rec.get("finished_at") or rec.get("submitted_at") or time.time())
