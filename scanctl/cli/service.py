@@ -107,14 +107,14 @@ def cmd_daemon(args) -> int:
     if args.results:
         settings = replace(settings, results_dir=Path(args.results).resolve())
     factory = driver_factory(args.backend, sc.backend_kind)
+    if not (args.connect or settings.connect):  # where it will listen, checked before anything opens
+        from scanctl.service.session import file_listen_endpoints
+
+        where = [args.listen] if args.listen else file_listen_endpoints(args.zenoh_config) or settings.listen
+        check_exposure(list(where), args.zenoh_config, args.insecure, "--listen")
     # --listen, else the --zenoh-config file's listen/endpoints, else daemon.listen (a conflict is logged)
     d = Daemon(sc, settings, factory, zenoh_config=args.zenoh_config, clock=args.clock,
                listen=[args.listen] if args.listen else None, connect=args.connect or None)
-    try:
-        check_exposure(d.listen, args.zenoh_config, args.insecure, "--listen")
-    except BaseException:
-        d.journal.close()
-        raise
     return serve(d)
 
 
