@@ -311,3 +311,70 @@ def test_a_daemon_or_router_refuses_to_listen_on_the_network_without_tls(tmp_pat
     for cmd in (["router", "--listen", "tcp/0.0.0.0:1"], daemon):
         out = scanctl(*cmd, timeout=60)  # refused before anything listens (port 1 would fail anyway)
         assert out.returncode == 2 and "--listen" in out.stderr and "--insecure" in out.stderr, out
+
+
+# ----- without processes: the inputs, the attribution rule, the store migration ------------------
+
+
+def test_lab_init_names_the_flag_of_a_bad_input(tmp_path):
+    from plant_sim.schema import ConfigError
+
+    bad = {"--users": dict(users="alice:admin"), "--router": dict(router="tcp/127.0.0.1:7447"),
+           "--scanners": dict(scanners="a,plant")}
+    for flag, kw in bad.items():
+        args = {"scanners": "a,b", "users": USERS, **kw}
+        with pytest.raises(ConfigError) as e:
+            plan_lab(**args)
+        assert e.value.field == flag, (flag, e.value)
+    with pytest.raises(ConfigError, match="unknown scanner"):
+        plan_lab("a,b", "alice:operator=c")
+    plan = plan_lab("a", "bob:observer")
+    init_lab(tmp_path, plan)
+    with pytest.raises(ConfigError, match="already holds a lab"):  # a new CA would lock everyone out
+        init_lab(tmp_path, plan)
+    out = scanctl("lab", "init", str(tmp_path / "x"), "--scanners", "a", "--users", "bob:root", timeout=60)
+    assert out.returncode == 2 and "--users" in out.stderr and "Traceback" not in out.stderr, out
+
+
+def test_a_daemon_attributes_jobs_only_when_the_router_is_the_only_way_in(tmp_path):
+    from scanctl.service.attribution import parse_attributed
+    from scanctl.service.lab import attributes_identity
+
+    files = init_lab(tmp_path, plan_lab("a,b", "alice:operator"))["files"]
+    router = ["tls/127.0.0.1:7447"]
+    assert attributes_identity(files["daemon-a"], "a", [], router)[0]
+    assert not attributes_identity(files["daemon-b"], "a", [], router)[0]  # another scanner's certificate
+    assert not attributes_identity(files["daemon-a"], "a", ["tcp/127.0.0.1:7447"], [])[0]  # reached directly
+    assert not attributes_identity(files["alice"], "a", [], router)[0]  # not a daemon's config
+    assert not attributes_identity(None, "a", [], router)[0]
+    assert parse_attributed("scanctl/a", "scanctl/a/as/alice/jobs/submit") == ("alice", ["submit"])
+    assert parse_attributed("scanctl/a", "scanctl/a/as/al-1/jobs/0a1b/cancel") == ("al-1", ["0a1b", "cancel"])
+    from plant_sim.schema import ConfigError
+
+    for key in ("scanctl/a/as/*/jobs/submit", "scanctl/a/as/$*/jobs/submit", "scanctl/a/as/alice/jobs/x",
+                "scanctl/b/as/alice/jobs/submit", "scanctl/a/as/alice/jobs/**/cancel"):
+        with pytest.raises(ConfigError):
+            parse_attributed("scanctl/a", key)
+
+
+def test_an_old_job_store_gains_the_identity_columns_and_keeps_its_rows(tmp_path):
+    from scanctl.service.store import _SCHEMA, Store
+
+    path = tmp_path / "jobs.db"
+    db = sqlite3.connect(path)  # a store as it was made before the identity columns
+    old = _SCHEMA.replace(",\n    submitted_by TEXT,\n    cancelled_by TEXT", "")  # should they join it
+    assert "submitted_by" not in old
+    db.executescript(old)
+    db.execute("INSERT INTO jobs (job_id, scanner, state) VALUES ('old', 'a', 'done')")
+    db.commit()
+    db.close()
+    store = Store(path, scanner="a")
+    try:
+        assert store.load()["old"] == {"job_id": "old", "state": "done"}  # nobody recorded: no name
+        store.append({"job_id": "new", "state": "queued", "submitted_by": "alice"})
+        store.append({"job_id": "new", "cancelled_by": "carol"})
+        assert store.query("SELECT job_id, submitted_by, cancelled_by FROM jobs ORDER BY seq") == [
+            ("old", None, None), ("new", "alice", "carol")]
+    finally:
+        store.close()
+    Store(path, scanner="a").close()  # opened again: the columns are there already, nothing to add
