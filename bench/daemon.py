@@ -6,6 +6,10 @@ process, measured in the same run on the same loopback; and the time from a subm
 job's first control tick. Then the same through a router (``scanctl router``; the daemon
 ``--connect``-ed to it, the trivial queryable and the client connected to it as Zenoh clients):
 submit→ack through the router against a raw get through the router (key ``router``).
+Last, a secured lab (``scanctl lab init``: mutual TLS on every link, default-deny access control,
+the submit and cancel on the operator's own ``scanctl/<s>/as/<user>/...`` keys) beside the plain
+``tcp/`` router, both up at once and measured alternately: submit→ack and a get of the daemon's
+``info`` through each (key ``lab``).
 """
 
 from __future__ import annotations
@@ -63,6 +67,43 @@ def interleaved(raw, c: Client, job: dict, n: int = 200) -> tuple[list[float], l
         assert ok, body
         c.cancel(body["job_id"])
     return rtt, ack
+
+
+def lab_vs_tcp(c_tcp: Client, c_tls: Client, job: dict, n: int = 200) -> dict:
+    """Submit→ack and ``info`` round trips through the plain and the mutual-TLS router, alternately."""
+    times: dict[str, list[float]] = {"ack_tcp": [], "ack_tls": [], "info_tcp": [], "info_tls": []}
+    for _ in range(n):
+        for tag, c in (("tcp", c_tcp), ("tls", c_tls)):
+            t0 = time.perf_counter()
+            ok, body = c.submit(job)
+            times[f"ack_{tag}"].append(time.perf_counter() - t0)
+            assert ok, body
+            c.cancel(body["job_id"])
+            t0 = time.perf_counter()
+            ok, _ = c.info()
+            times[f"info_{tag}"].append(time.perf_counter() - t0)
+            assert ok
+    out = {k: pct(v) for k, v in times.items()}
+    out["submissions"] = n
+    out["ack_ratio_p50_tls_over_tcp"] = float(np.median(times["ack_tls"]) / np.median(times["ack_tcp"]))
+    out["info_ratio_p50_tls_over_tcp"] = float(np.median(times["info_tls"]) / np.median(times["info_tcp"]))
+    return out
+
+
+def start_lab(tmp: Path, start) -> tuple[str, str]:
+    """A secured lab of one scanner ``tube0`` (router + daemon, sim backend); (router, operator config)."""
+    from scanctl.service.lab import init_lab, plan_lab
+
+    ep = f"tls/127.0.0.1:{free_port()}"
+    files = init_lab(tmp / "lab", plan_lab("tube0", "op:operator", router=ep),
+                     base_scanner=ROOT / "configs" / "scanner-sil.yaml")["files"]
+    r = start([sys.executable, "-m", "scanctl.cli", "router", "--zenoh-config", files["router"]])
+    assert json.loads(r.stdout.readline())["ready"]
+    d = start([sys.executable, "-m", "scanctl.cli", "daemon", "--backend", "sim", "--scanner",
+               files["scanner-tube0"], "--zenoh-config", files["daemon-tube0"],
+               "--results", str(tmp / "results-lab")])
+    assert json.loads(d.stdout.readline())["ready"]
+    return ep, files["op"]
 
 
 def free_port() -> int:
@@ -125,14 +166,20 @@ def main() -> None:
         raw = open_session(connect=[ep_r], mode="client")
         time.sleep(0.5)
         rtt_r, ack_r = interleaved(raw, c, job)
-        c.close()
         raw.close()
+        ep_l, op = start_lab(tmp, start)
+        c_tls = Client("tube0", ep_l, zenoh_config=op)
+        time.sleep(0.5)
+        lab = lab_vs_tcp(c, c_tls, job)
+        c_tls.close()
+        c.close()
         out = {"submissions": len(ack), "submit_to_ack": pct(ack), "raw_get_round_trip": pct(rtt),
                "ratio_p50": float(np.median(ack) / np.median(rtt)),
                "submit_to_first_tick": pct(first), "target_ratio": 2.0,
                "router": {"submissions": len(ack_r), "submit_to_ack": pct(ack_r),
                           "raw_get_round_trip": pct(rtt_r),
-                          "ratio_p50": float(np.median(ack_r) / np.median(rtt_r)), "target_ratio": 2.0}}
+                          "ratio_p50": float(np.median(ack_r) / np.median(rtt_r)), "target_ratio": 2.0},
+               "lab": lab}
         print(json.dumps(out))
     finally:
         for p in procs:
