@@ -13,7 +13,6 @@ import json
 import sqlite3
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -198,7 +197,6 @@ def test_an_observer_looks_and_watches_but_may_not_submit_or_cancel(lab, users):
     got: list[dict] = []
     sub = bob.session.declare_subscriber("scanctl/*/events",
                                          lambda s: got.append(json.loads(s.payload.to_bytes())))
-    time.sleep(0.3)  # the subscription reaches the router
     ok, mine = alice.submit(job(lines=400))
     assert ok, mine
     until(lambda: any(e.get("job_id") == mine["job_id"] for e in got), 30, "bob to hear alice's job's events")
@@ -285,8 +283,11 @@ def test_a_rogue_observer_cannot_command_a_plant_or_shadow_a_daemon(lab, users):
         events: list[dict] = []
         sub = alice.session.declare_subscriber("scanctl/a/events",
                                                lambda s: events.append(json.loads(s.payload.to_bytes())))
-        time.sleep(0.5)  # every declaration has reached the router
+        assert alice.info()[0]  # a round trip after it: the router has the subscription
         rogue.session.put("scanctl/a/events", json.dumps({"job_id": "forged", "state": "done"}))
+        # a round trip of the rogue's (b's info: a query of a's would reach the rogue's own queryables
+        # in its own session): the router has handled every declaration and the put before it
+        assert [r for r in rogue.session.get("scanctl/b/info", timeout=5.0) if r.ok is not None]
         ok, ack = alice.submit(job())
         assert ok, ack
         rec = done(alice, ack["job_id"])

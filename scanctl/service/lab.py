@@ -459,7 +459,7 @@ def exposure(endpoints: Sequence[str], config_file: str | Path | None) -> list[s
             continue
         if not ep.startswith(("tls/", "quic/")):
             out.append(f"{ep} is reachable from the network without TLS: anyone there may submit, cancel, "
-                       "or shadow the daemon")
+                       "or pose as a daemon")
         elif not mtls:
             out.append(f"{ep} is TLS without client certificates (transport.link.tls.enable_mtls): anyone "
                        "who reaches it gets in")
