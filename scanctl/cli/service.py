@@ -25,10 +25,20 @@ def _timeout(args) -> float:
     return number(args.timeout, "--timeout", lo=0.0, lo_open=True, hi=3600.0)
 
 
+def _endpoint(args) -> str:
+    """``--connect``, else the first connect endpoint of the ``--zenoh-config`` file (a lab user's
+    names its router), else :data:`DEFAULT_ENDPOINT`; kept in ``args.connect`` for messages."""
+    if args.connect is None:
+        from scanctl.service.lab import file_endpoints
+
+        args.connect = (file_endpoints(args.zenoh_config, "connect") or [DEFAULT_ENDPOINT])[0]
+    return args.connect
+
+
 def _client(args) -> Client:
     from scanctl.config.scanner import check_scanner_name
 
-    return Client(check_scanner_name(args.scanner_name, "--scanner-name"), args.connect, args.zenoh_config,
+    return Client(check_scanner_name(args.scanner_name, "--scanner-name"), _endpoint(args), args.zenoh_config,
                   _timeout(args))
 
 
@@ -130,7 +140,7 @@ def cmd_scanners(args) -> int:
     from scanctl.service.client import client_session, scanners
 
     timeout = _timeout(args)
-    session = client_session(args.connect, args.zenoh_config)
+    session = client_session(_endpoint(args), args.zenoh_config)
     try:
         rows = scanners(session, timeout)
     finally:
@@ -184,7 +194,7 @@ def cmd_watch(args) -> int:
     except RuntimeError as exc:
         raise ConfigError("--rrd", f"{args.rrd}: {exc}") from exc
     rec.set_sinks(*sinks)
-    session = client_session(args.connect, args.zenoh_config)
+    session = client_session(_endpoint(args), args.zenoh_config)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, frame: stop.set())
@@ -211,8 +221,9 @@ def cmd_watch(args) -> int:
 def _common(p: argparse.ArgumentParser, scanner: bool = True) -> None:
     if scanner:
         p.add_argument("--scanner-name", default="tube0", help="scanner name in the key expressions")
-    p.add_argument("--connect", default=DEFAULT_ENDPOINT,
-                   help="zenoh endpoint of the daemon, or of the router it serves through")
+    p.add_argument("--connect", default=None,
+                   help="zenoh endpoint of the daemon, or of the router it serves through (default: the "
+                   f"--zenoh-config file's first connect endpoint, else {DEFAULT_ENDPOINT})")
     p.add_argument("--zenoh-config", help="zenoh json5 config (auth, ACL, TLS)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply")
     p.add_argument("--json", action="store_true")

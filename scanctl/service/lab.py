@@ -64,7 +64,7 @@ from plant_sim.sil.link import parse_endpoint
 
 __all__ = ["ROLES", "USER_ROLES", "Member", "LabPlan", "parse_scanners", "parse_users", "plan_lab",
            "init_lab", "router_acl", "plant_acl", "lab_identity", "attributes_identity", "refusal",
-           "exposure", "identity_key"]
+           "exposure", "identity_key", "file_endpoints"]
 
 ROLES = ("observer", "operator", "daemon", "plant")
 USER_ROLES = ("observer", "operator")
@@ -389,7 +389,8 @@ def identity_key(prefix: str, who: dict[str, Any] | None, key: str) -> str:
     return f"{prefix}/{key}"
 
 
-def _file_endpoints(config_file: str | Path | None, which: str) -> list[str]:
+def file_endpoints(config_file: str | Path | None, which: str) -> list[str]:
+    """The ``<which>/endpoints`` (``listen`` or ``connect``) a Zenoh json5 file names (``[]``: none)."""
     from plant_sim.sil.session import session_config
 
     if not config_file:
@@ -408,7 +409,7 @@ def attributes_identity(config_file: str | Path | None, scanner: str, listen: Se
     ask under its own name only.
     """
     who = lab_identity(config_file)
-    connect = [*connect, *_file_endpoints(config_file, "connect")]
+    connect = [*connect, *file_endpoints(config_file, "connect")]
     if not who or who.get("role") != "daemon":
         return False, "its --zenoh-config is not a lab daemon's (scanctl lab init)"
     if who.get("scanner") != scanner:
