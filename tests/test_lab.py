@@ -266,6 +266,11 @@ def test_a_rogue_observer_cannot_command_a_plant_or_shadow_a_daemon(lab, users):
     try:
         before = until(lambda: _plant_status(daemon_link), 10, "the plant's status")
         assert _plant_status(rogue_plant) == {}  # the plant answers bob nothing
+        other = zenoh.open(session_config(connect=[lab.plant_ep["a"]], config_file=lab.files["driver-b"]))
+        try:
+            assert _plant_status(other) == {}  # nor daemon b: a plant hears its own daemon only
+        finally:
+            other.close()
         cmd = encode_command(12345, 0, 1.0, 1.0)  # a command of another epoch: refused and counted
         daemon_link.put("scanctl/plant/a/cmd", cmd)
         after = until(lambda: (st := _plant_status(daemon_link))["errors"] > before["errors"] and st, 10,
@@ -308,9 +313,12 @@ def test_a_rogue_observer_cannot_command_a_plant_or_shadow_a_daemon(lab, users):
 
 
 def test_a_daemon_or_router_refuses_to_listen_on_the_network_without_tls(tmp_path):
-    daemon = ["daemon", "--listen", "tcp/0.0.0.0:1", "--backend", "sim", "--results", str(tmp_path / "r")]
-    for cmd in (["router", "--listen", "tcp/0.0.0.0:1"], daemon):
-        out = scanctl(*cmd, timeout=60)  # refused before anything listens (port 1 would fail anyway)
+    ep = "tcp/192.0.2.1:7447"
+    daemon = ["daemon", "--listen", ep, "--backend", "sim", "--results", str(tmp_path / "r")]
+    for cmd in (["router", "--listen", ep], daemon):
+        # refused before anything listens; 192.0.2.1 (TEST-NET-1) is no address of this machine, so
+        # even with the check broken nothing binds: the process fails to listen instead
+        out = scanctl(*cmd, timeout=60)
         assert out.returncode == 2 and "--listen" in out.stderr and "--insecure" in out.stderr, out
 
 
@@ -379,3 +387,22 @@ def test_an_old_job_store_gains_the_identity_columns_and_keeps_its_rows(tmp_path
     finally:
         store.close()
     Store(path, scanner="a").close()  # opened again: the columns are there already, nothing to add
+
+
+def test_listening_on_the_network_needs_tls_with_client_certificates(tmp_path, capsys):
+    from plant_sim.schema import ConfigError
+    from scanctl.cli.lab import check_exposure
+    from scanctl.service.lab import exposure
+
+    files = init_lab(tmp_path, plan_lab("a", "bob:observer"))["files"]
+    plain_tls = tmp_path / "tls-only.json5"
+    tls = {"root_ca_certificate": str(tmp_path / "ca.crt")}  # TLS, no client certificates
+    plain_tls.write_text(json.dumps({"transport": {"link": {"tls": tls}}}))
+    assert exposure(["tcp/127.0.0.1:7447", "tls/localhost:7447", "tcp/[::1]:7447"], None) == []
+    assert len(exposure(["tcp/0.0.0.0:7447", "tcp/[::]:7447", "udp/lab-router:7447"], None)) == 3
+    assert "enable_mtls" in exposure(["tls/0.0.0.0:7447"], plain_tls)[0]
+    assert exposure(["tls/0.0.0.0:7447"], files["router"]) == []  # the lab's router: mutual TLS
+    with pytest.raises(ConfigError, match="--insecure"):
+        check_exposure(["tcp/0.0.0.0:7447"], None, insecure=False, field="--listen")
+    check_exposure(["tcp/0.0.0.0:7447"], None, insecure=True, field="--listen")
+    assert "WARNING: INSECURE: tcp/0.0.0.0:7447" in capsys.readouterr().err
