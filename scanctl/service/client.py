@@ -11,6 +11,11 @@
 
 The session is a Zenoh *client*: it reaches a daemon directly or every daemon behind a router
 (``scanctl router``), and connects again by itself when the router is restarted.
+
+With a secured lab's user config (``scanctl lab init``), ``submit`` and ``cancel`` ask on
+``scanctl/<s>/as/<user>/...`` (the router lets each certificate use its own name only, and the
+daemon records it), and a query the router refused — no reply — raises :class:`NotPermitted`
+worded from the config's own role and scanners.
 """
 
 from __future__ import annotations

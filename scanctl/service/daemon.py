@@ -10,6 +10,9 @@ Key expressions (the public contract; ``<s>`` is the scanner name):
   the reply is the job's record once the job has stopped (state ``cancelled``, or ``done`` /
   ``failed`` when it ended first); an error reply for a job that had already finished.
 - ``scanctl/<s>/jobs`` (queryable): ``{"jobs": [...]}``, every job and its state.
+- ``scanctl/<s>/as/<user>/jobs/submit`` and ``.../as/<user>/jobs/<job_id>/cancel`` (queryable, a
+  secured lab's daemon only): the same, recorded as done by ``<user>``, whom the lab's router
+  authenticated (:mod:`scanctl.service.attribution`).
 - ``scanctl/<s>/events``: a publication per state change and progress step, and (a job of
   ``scan.frames`` > 1) per frame: ``{"job_id", "state": "running", "frame": {frame, rms_x_m, ...}}``.
 - ``scanctl/<s>/state``: decimated live telemetry of the running job.
