@@ -245,6 +245,24 @@ def test_no_certificate_a_foreign_ca_and_plain_tcp_are_refused(lab, tmp_path):
             Client("a", lab.router_ep, zenoh_config=str(path), timeout_s=2.0)
     with pytest.raises(NoReply, match="nothing answers"):  # plain tcp/ to the router's port
         Client("a", lab.router_ep.replace("tls/", "tcp/"), timeout_s=2.0)
+    # a certificate of the lab's own CA that no policy names (a user taken out with --update):
+    # it gets a TLS session and then nothing at all, by default deny
+    from scanctl.service.pki import load_authority
+
+    issue(load_authority(lab.root), "mallory", tmp_path)
+    cfg = json.loads("\n".join(ln for ln in Path(lab.files["bob"]).read_text().splitlines()
+                               if not ln.startswith("//")))
+    cfg["transport"]["link"]["tls"].update(connect_private_key=str(tmp_path / "mallory.key"),
+                                           connect_certificate=str(tmp_path / "mallory.crt"))
+    cfg["metadata"] = {}
+    (tmp_path / "mallory.json5").write_text(json.dumps(cfg))
+    mallory = Client("a", lab.router_ep, zenoh_config=str(tmp_path / "mallory.json5"), timeout_s=2.0)
+    try:
+        assert mallory.scanners() == []  # not even the liveliness tokens
+        with pytest.raises(NoReply):
+            mallory.status()
+    finally:
+        mallory.close()
 
 
 def _plant_status(s: zenoh.Session, name: str = "a") -> dict:
@@ -341,6 +359,16 @@ def test_lab_init_names_the_flag_of_a_bad_input(tmp_path):
     init_lab(tmp_path, plan)
     with pytest.raises(ConfigError, match="already holds a lab"):  # a new CA would lock everyone out
         init_lab(tmp_path, plan)
+    ca = (tmp_path / "ca.crt").read_bytes()
+    bob_crt = (tmp_path / "bob.crt").read_bytes()
+    out = init_lab(tmp_path, plan_lab("a", "bob:observer,dave:operator"), update=True)
+    assert out["issued"] == ["dave"]  # the CA and every certificate there are kept
+    assert (tmp_path / "ca.crt").read_bytes() == ca and (tmp_path / "bob.crt").read_bytes() == bob_crt
+    init_lab(tmp_path, plan_lab("a", "dave:operator"), update=True)  # bob taken out
+    acl = json.loads("\n".join(ln for ln in (tmp_path / "router.json5").read_text().splitlines()
+                               if not ln.startswith("//")))["access_control"]
+    names = {cn for s in acl["subjects"] for cn in s["cert_common_names"]}
+    assert names == {"daemon-a", "plant-a", "dave"} and acl["default_permission"] == "deny"
     out = scanctl("lab", "init", str(tmp_path / "x"), "--scanners", "a", "--users", "bob:root", timeout=60)
     assert out.returncode == 2 and "--users" in out.stderr and "Traceback" not in out.stderr, out
 

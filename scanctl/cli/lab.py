@@ -39,11 +39,12 @@ def cmd_lab_init(args) -> int:
 
     plan = plan_lab(args.scanners, args.users, router=args.router, plants=args.plants,
                     hosts=[h for h in (args.hosts or "").split(",") if h])
-    out = init_lab(args.dir, plan, base_scanner=args.scanner, force=args.force)
+    out = init_lab(args.dir, plan, base_scanner=args.scanner, force=args.force, update=args.update)
     if args.json:
         print(json.dumps(out))
         return 0
     print(f"lab in {out['lab']}: CA {out['ca']}; router {out['router']}")
+    print(f"  certificates issued: {', '.join(out['issued']) or 'none'}")
     for s, ep in out["plants"].items():
         print(f"  scanner {s}: plant on {ep}")
     for name, m in out["members"].items():
@@ -69,6 +70,8 @@ def add_lab_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hosts", help="further host names or addresses for the certificates, comma separated")
     p.add_argument("--scanner", default=str(default_configs_dir() / "scanner-sil.yaml"),
                    help="scanner config to derive DIR/scanner-<s>.yaml from")
+    p.add_argument("--update", action="store_true", help="keep the CA and certificates of the lab in DIR, "
+                   "issue the missing ones, rewrite every config (restart the router to apply its ACL)")
     p.add_argument("--force", action="store_true", help="replace a lab already in DIR (a new CA)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_lab_init)

@@ -332,18 +332,23 @@ def _write_configs(folder: Path, plan: LabPlan, base_scanner: Path | None) -> di
 
 
 def init_lab(folder: str | Path, plan: LabPlan, base_scanner: str | Path | None = None,
-             force: bool = False) -> dict[str, Any]:
+             force: bool = False, update: bool = False) -> dict[str, Any]:
     """Write the lab's CA, certificates and configs into ``folder``; a summary of what it wrote.
 
-    A folder that already holds a lab (``ca.key``) is left alone unless ``force``: a new CA
-    would lock every member issued by the old one out.
+    A folder that already holds a lab (``ca.key``) is left alone unless ``update`` or ``force``.
+    ``update`` keeps its CA and every member certificate already there, issues the missing ones
+    and rewrites every config from ``plan``: a user left out of ``plan`` keeps a certificate the
+    router still accepts for TLS, but no policy names it any more, so default deny refuses its
+    every message once the router is restarted with the new ``router.json5`` (Zenoh reads access
+    control at start only). ``force`` makes a new CA, which locks out every member of the old one.
 
     Parameters
     ----------
     folder : the lab folder (created).
     plan : the checked inputs (:func:`plan_lab`).
     base_scanner : a scanner config to derive ``scanner-<s>.yaml`` from, or ``None``.
-    force : overwrite a lab already there.
+    force : replace a lab already there (a new CA).
+    update : keep the CA and certificates of a lab already there; rewrite its configs.
     """
     from scanctl.service import pki
 
@@ -351,19 +356,23 @@ def init_lab(folder: str | Path, plan: LabPlan, base_scanner: str | Path | None 
     base = None if base_scanner is None else Path(base_scanner).resolve()
     if base is not None and not base.is_file():
         raise ConfigError("--scanner", f"file not found: {base}")
-    if (folder / "ca.key").exists() and not force:
-        raise ConfigError("DIR", f"{folder} already holds a lab (ca.key); pass --force to make a new CA "
-                          "(every certificate of the old one stops working)")
+    have = (folder / "ca.key").exists()
+    if have and not (force or update):
+        raise ConfigError("DIR", f"{folder} already holds a lab (ca.key): pass --update to keep its CA and "
+                          "rewrite its configs, or --force to make a new CA (every certificate of the old "
+                          "one stops working)")
     folder.mkdir(parents=True, exist_ok=True)
-    ca = pki.new_authority(folder)
+    keep = have and update and not force
+    ca = pki.load_authority(folder) if keep else pki.new_authority(folder)
     members = ["router", *(f"{r}-{s}" for s in plan.scanners for r in ("daemon", "plant")),
                *(m.name for m in plan.users)]
-    for cn in members:
+    issued = [cn for cn in members if not (keep and (folder / f"{cn}.crt").exists())]
+    for cn in issued:
         pki.issue(ca, cn, folder, plan.hosts)
     files = _write_configs(folder, plan, base)
     return {"lab": str(folder), "ca": str(folder / "ca.crt"), "router": plan.router, "plants": plan.plants,
             "members": {m.name: {"role": m.role, "scanners": list(m.scanners)} for m in plan.users},
-            "files": files}
+            "issued": issued, "files": files}
 
 
 # ----- reading a lab config back: who am I, may the daemon attribute, exposure -----------------

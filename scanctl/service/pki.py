@@ -22,7 +22,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-__all__ = ["Authority", "DEFAULT_HOSTS", "new_authority", "issue"]
+__all__ = ["Authority", "DEFAULT_HOSTS", "new_authority", "load_authority", "issue"]
 
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 CA_DAYS = 3650
@@ -81,6 +81,13 @@ def new_authority(folder: Path, cn: str = "scanctl lab CA") -> Authority:
             .sign(key, hashes.SHA256()))
     _write_key(key, folder / "ca.key")
     _write_cert(cert, folder / "ca.crt")
+    return Authority(key, cert, folder / "ca.crt")
+
+
+def load_authority(folder: Path) -> Authority:
+    """The CA already in ``folder`` (``ca.key``, ``ca.crt``)."""
+    key = serialization.load_pem_private_key((folder / "ca.key").read_bytes(), password=None)
+    cert = x509.load_pem_x509_certificate((folder / "ca.crt").read_bytes())
     return Authority(key, cert, folder / "ca.crt")
 
 
