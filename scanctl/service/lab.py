@@ -264,7 +264,7 @@ def plant_acl(scanner: str) -> dict[str, Any]:
 def _tls(folder: Path, cn: str, listen: bool) -> dict[str, Any]:
     side = "listen" if listen else "connect"
     return {"root_ca_certificate": str(folder / "ca.crt"), "enable_mtls": True,
-            "verify_name_on_connect": True,
+            "verify_name_on_connect": True, "close_link_on_expiration": True,
             f"{side}_private_key": str(folder / f"{cn}.key"),
             f"{side}_certificate": str(folder / f"{cn}.crt")}
 
