@@ -143,11 +143,15 @@ def parse_users(text: str, scanners: Sequence[str], field_: str = "--users") -> 
     return tuple(out)
 
 
+_TLS_ENDPOINT = re.compile(r"tls/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]+):([0-9]{1,5})")
+
+
 def _tls_endpoint(ep: str, field_: str) -> str:
+    m = _TLS_ENDPOINT.fullmatch(ep)
+    if m is None or not 0 < int(m.group(2)) < 65536:
+        raise ConfigError(field_, f"{ep!r}: a lab endpoint is tls/HOST:PORT (mutual TLS), e.g. "
+                          "tls/127.0.0.1:7447 or tls/[::1]:7447, with a port 1-65535")
     parse_endpoint(ep, field_)
-    if not ep.startswith("tls/"):
-        raise ConfigError(field_, f"{ep}: a lab endpoint is tls/HOST:PORT (mutual TLS), "
-                          f"not {ep.split('/')[0]}/")
     return ep
 
 
@@ -178,9 +182,14 @@ def plan_lab(scanners: str, users: str, router: str = "tls/127.0.0.1:7447", plan
         if s not in names:
             raise ConfigError("--plants", f"{s!r} is not one of the scanners ({', '.join(names)})")
         given[s] = _tls_endpoint(ep, "--plants")
-    host, port = _host_of(router), int(router.rsplit(":", 1)[1].split("#")[0])
+    host, port = _host_of(router), int(router.rsplit(":", 1)[1])
     fmt = f"[{host}]" if ":" in host else host
     eps = {s: given.get(s, f"tls/{fmt}:{port + 1 + i}") for i, s in enumerate(names)}
+    for e in eps.values():
+        _tls_endpoint(e, "--plants")  # a default past port 65535
+    if len(set(eps.values()) | {router}) != len(names) + 1:
+        raise ConfigError("--plants", f"two of the router and plants share an endpoint: {router}, "
+                          + ", ".join(f"{s}={e}" for s, e in eps.items()))
     extra = tuple(dict.fromkeys([*hosts, host, *(_host_of(e) for e in eps.values())]))
     return LabPlan(names, members, router, eps, extra)
 
