@@ -355,6 +355,9 @@ def test_lab_init_names_the_flag_of_a_bad_input(tmp_path):
         assert e.value.field == flag, (flag, e.value)
     with pytest.raises(ConfigError, match="unknown scanner"):
         plan_lab("a,b", "alice:operator=c")
+    for router in ("tls/localhost", "tls/localhost:port", "tls/127.0.0.1:65535"):  # the last: no port for b
+        with pytest.raises(ConfigError, match="tls/HOST:PORT"):
+            plan_lab("a,b", USERS, router=router)
     plan = plan_lab("a", "bob:observer")
     init_lab(tmp_path, plan)
     with pytest.raises(ConfigError, match="already holds a lab"):  # a new CA would lock everyone out
