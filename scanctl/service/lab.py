@@ -61,6 +61,7 @@ import yaml
 
 from plant_sim.schema import ConfigError
 from plant_sim.sil.link import parse_endpoint
+from scanctl.service.acl import Member, plant_acl, router_acl
 
 __all__ = ["ROLES", "USER_ROLES", "Member", "LabPlan", "parse_scanners", "parse_users", "plan_lab",
            "init_lab", "router_acl", "plant_acl", "lab_identity", "attributes_identity", "refusal",
@@ -69,8 +70,6 @@ __all__ = ["ROLES", "USER_ROLES", "Member", "LabPlan", "parse_scanners", "parse_
 ROLES = ("observer", "operator", "daemon", "plant")
 USER_ROLES = ("observer", "operator")
 METADATA = "scanctl_lab"  # the key of the lab's block in a Zenoh config's free-form ``metadata``
-ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
-                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 _NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _RESERVED = ("router", "plant", "as")  # a scanner named plant would take the plants' keys
 
@@ -79,15 +78,6 @@ def _check_name(name: str, field_: str) -> str:
     if not _NAME.fullmatch(name):
         raise ConfigError(field_, f"{name!r} is not a name: 1-64 letters, digits, '_' or '-'")
     return name
-
-
-@dataclass(frozen=True)
-class Member:
-    """A user of the lab: certificate common name, role, the scanners it may drive."""
-
-    name: str
-    role: str
-    scanners: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -192,79 +182,6 @@ def plan_lab(scanners: str, users: str, router: str = "tls/127.0.0.1:7447", plan
                           + ", ".join(f"{s}={e}" for s, e in eps.items()))
     extra = tuple(dict.fromkeys([*hosts, host, *(_host_of(e) for e in eps.values())]))
     return LabPlan(names, members, router, eps, extra)
-
-
-# ----- access control ----------------------------------------------------------------------
-
-
-def _rule(rid: str, permission: str, flows: list[str], messages: list[str], keys: list[str]) -> dict:
-    return {"id": rid, "permission": permission, "flows": flows, "messages": messages, "key_exprs": keys}
-
-
-def _user_rules(m: Member) -> list[dict]:
-    read_q = ["scanctl/*/info", "scanctl/*/jobs", "scanctl/*/jobs/*"]
-    rules = [
-        _rule(f"{m.name}-read", "allow", ["ingress"], ["query"], read_q),
-        _rule(f"{m.name}-alive", "allow", ["ingress"], ["liveliness_query", "declare_liveliness_subscriber"],
-              ["scanctl/*/alive"]),
-        _rule(f"{m.name}-watch", "allow", ["ingress"], ["declare_subscriber"],
-              ["scanctl/*/events", "scanctl/*/state"]),
-        _rule(f"{m.name}-hear", "allow", ["egress"], ["reply"], read_q),
-        _rule(f"{m.name}-hear-pub", "allow", ["egress"], ["put"], ["scanctl/*/events", "scanctl/*/state"]),
-        _rule(f"{m.name}-hear-alive", "allow", ["egress"], ["liveliness_token"], ["scanctl/*/alive"]),
-        # a deny wins over every allow: no plain submit (it names no one), nothing served or published
-        _rule(f"{m.name}-never", "deny", ["ingress"], ["query"],
-              ["scanctl/*/jobs/submit", "scanctl/plant/**"]),
-        _rule(f"{m.name}-never-serve", "deny", ["ingress"],
-              ["put", "delete", "reply", "declare_queryable", "liveliness_token"], ["scanctl/**"]),
-    ]
-    if m.role == "operator":
-        own = [f"scanctl/{s}/as/{m.name}/jobs" for s in m.scanners]
-        rules += [_rule(f"{m.name}-drive", "allow", ["ingress"], ["query"],
-                        [k + tail for k in own for tail in ("/submit", "/*/cancel")]),
-                  _rule(f"{m.name}-hear-drive", "allow", ["egress"], ["reply"], [k + "/**" for k in own])]
-    return rules
-
-
-def _daemon_rules(s: str) -> list[dict]:
-    mine = [f"scanctl/{s}/**", f"scanctl/plant/{s}/**"]
-    return [_rule(f"daemon-{s}-own", "allow", ["ingress", "egress"], ALL_MESSAGES, mine),
-            # what the router may tell it of others: queries and subscriptions that reach its keys
-            _rule(f"daemon-{s}-hear", "allow", ["egress"], ALL_MESSAGES, ["scanctl/**"])]
-
-
-def _plant_rules(s: str) -> list[dict]:
-    return [_rule(f"plant-{s}-own", "allow", ["ingress", "egress"], ALL_MESSAGES, [f"scanctl/plant/{s}/**"])]
-
-
-def _acl(groups: list[tuple[str, list[dict]]]) -> dict[str, Any]:
-    rules, subjects, policies = [], [], []
-    for cn, rs in groups:
-        rules += rs
-        subjects.append({"id": cn, "cert_common_names": [cn]})
-        policies.append({"id": f"{cn}-policy", "rules": [r["id"] for r in rs], "subjects": [cn]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
-
-
-def router_acl(scanners: Sequence[str], users: Sequence[Member]) -> dict[str, Any]:
-    """The router's ``access_control``: default deny, a policy per certificate common name.
-
-    Parameters
-    ----------
-    scanners : the scanner names (a daemon and a plant each).
-    users : the users and their roles.
-    """
-    groups = [(f"daemon-{s}", _daemon_rules(s)) for s in scanners]
-    groups += [(f"plant-{s}", _plant_rules(s)) for s in scanners]
-    groups += [(m.name, _user_rules(m)) for m in users]
-    return _acl(groups)
-
-
-def plant_acl(scanner: str) -> dict[str, Any]:
-    """A plant's own ``access_control``: only its daemon (``daemon-<s>``), on its keys."""
-    return _acl([(f"daemon-{scanner}", [_rule(f"daemon-{scanner}-drives", "allow", ["ingress", "egress"],
-                                              ALL_MESSAGES, [f"scanctl/plant/{scanner}/**"])])])
 
 
 # ----- config files ------------------------------------------------------------------------
