@@ -13,6 +13,7 @@ import json
 import sqlite3
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -50,7 +51,7 @@ def job(lines: int = 4) -> dict:
 class Proc:
     """A process of the lab with its stderr in a file; ``ready`` when a line of it says so."""
 
-    def __init__(self, cmd: list[str], log: Path, ready: str | None = None, stdout_ready: bool = False):
+    def __init__(self, cmd: list[str], log: Path, stdout_ready: bool = False):
         self.log_path = log
         self._log = open(log, "w")
         self.p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._log, text=True)
@@ -59,9 +60,13 @@ class Proc:
             if not line:
                 self._fail()
             self.ready = json.loads(line)
-        if ready is not None:
-            until(lambda: ready in self.stderr() or (self.p.poll() is not None and self._fail()), 60,
-                  f"{cmd[2:4]} to be ready", poll_s=0.1)
+        self.cmd = cmd
+
+    def wait_ready(self, text: str) -> Proc:
+        """Until its stderr says ``text`` (it failed to start: :class:`PortTaken` or an error)."""
+        until(lambda: text in self.stderr() or (self.p.poll() is not None and self._fail()), 60,
+              f"{self.cmd[2:4]} to be ready", poll_s=0.1)
+        return self
 
     def _fail(self):
         err = self.stderr()
@@ -93,16 +98,37 @@ class SecureLab:
         try:
             router = [py, "-m", "scanctl.cli", "router", "--zenoh-config", self.files["router"]]
             self.router = self._add(Proc(router, self.root / "router.stderr", stdout_ready=True))
-            for s in SCANNERS:
-                self._add(Proc([py, "-m", "plant_sim.sil.serve_cmd", "--scanner", self.files[f"scanner-{s}"],
-                                "--listen", self.plant_ep[s], "--zenoh-config", self.files[f"plant-{s}"]],
-                               self.root / f"plant-{s}.stderr", ready="ready:"))
-            self.daemons = {s: self._add(DaemonProcess(
-                self.root / f"results-{s}", "--backend", "zenoh", "--scanner", self.files[f"scanner-{s}"],
-                "--zenoh-config", self.files[f"daemon-{s}"], listen=False)) for s in SCANNERS}
+            plants = [self._add(Proc(self._plant_cmd(s), self.root / f"plant-{s}.stderr")) for s in SCANNERS]
+            self.daemons: dict[str, DaemonProcess] = {}
+            failed: list[BaseException] = []
+
+            def start(s: str) -> None:  # the daemons start at once (each blocks until it serves)
+                try:
+                    self.daemons[s] = self._add(self._daemon(s))
+                except BaseException as exc:  # noqa: BLE001 - raised below, once every start has ended
+                    failed.append(exc)
+
+            threads = [threading.Thread(target=start, args=(s,)) for s in SCANNERS]
+            for th in threads:
+                th.start()
+            for th in threads:
+                th.join()
+            for pl in plants:
+                pl.wait_ready("ready:")
+            if failed:
+                raise failed[0]
         except BaseException:
             self.close()
             raise
+
+    def _plant_cmd(self, s: str) -> list[str]:
+        return [sys.executable, "-m", "plant_sim.sil.serve_cmd", "--scanner", self.files[f"scanner-{s}"],
+                "--listen", self.plant_ep[s], "--zenoh-config", self.files[f"plant-{s}"]]
+
+    def _daemon(self, s: str) -> DaemonProcess:
+        args = ["--backend", "zenoh", "--scanner", self.files[f"scanner-{s}"],
+                "--zenoh-config", self.files[f"daemon-{s}"]]
+        return DaemonProcess(self.root / f"results-{s}", *args, listen=False)
 
     def _add(self, p):
         self.procs.append(p)
