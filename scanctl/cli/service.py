@@ -96,7 +96,7 @@ def cmd_status(args) -> int:
 
 
 def _who(j: dict[str, Any]) -> str:
-    """``  by alice, cancelled by bob`` of a lab's job record (``""``: nobody recorded)."""
+    """``  by alice, cancel asked by bob`` of a lab's job record (``""``: nobody recorded)."""
     who = [f"by {j['submitted_by']}"] if j.get("submitted_by") else []
     who += [f"cancel asked by {j['cancelled_by']}"] if j.get("cancelled_by") else []
     return "  " + ", ".join(who) if who else ""
