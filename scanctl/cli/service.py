@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from plant_sim.schema import read_yaml
+from scanctl.cli.lab import check_exposure
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.service.client import Client
 from scanctl.service.settings import DEFAULT_ENDPOINT
@@ -24,10 +25,20 @@ def _timeout(args) -> float:
     return number(args.timeout, "--timeout", lo=0.0, lo_open=True, hi=3600.0)
 
 
+def _endpoint(args) -> str:
+    """``--connect``, else the first connect endpoint of the ``--zenoh-config`` file (a lab user's
+    names its router), else :data:`DEFAULT_ENDPOINT`; kept in ``args.connect`` for messages."""
+    if args.connect is None:
+        from scanctl.service.lab import file_endpoints
+
+        args.connect = (file_endpoints(args.zenoh_config, "connect") or [DEFAULT_ENDPOINT])[0]
+    return args.connect
+
+
 def _client(args) -> Client:
     from scanctl.config.scanner import check_scanner_name
 
-    return Client(check_scanner_name(args.scanner_name, "--scanner-name"), args.connect, args.zenoh_config,
+    return Client(check_scanner_name(args.scanner_name, "--scanner-name"), _endpoint(args), args.zenoh_config,
                   _timeout(args))
 
 
@@ -80,8 +91,15 @@ def cmd_status(args) -> int:
         rows = b["jobs"] if "jobs" in b else [b]
         for j in rows:
             extra = f"  {_failure(j)}" if j.get("error") else ""
-            print(f"{j['job_id']}  {j['state']:<9} {100 * (j.get('progress') or 0):5.1f} %{extra}")
+            print(f"{j['job_id']}  {j['state']:<9} {100 * (j.get('progress') or 0):5.1f} %{_who(j)}{extra}")
     return _out(args, ok, body, human)
+
+
+def _who(j: dict[str, Any]) -> str:
+    """``  by alice, cancel asked by bob`` of a lab's job record (``""``: nobody recorded)."""
+    who = [f"by {j['submitted_by']}"] if j.get("submitted_by") else []
+    who += [f"cancel asked by {j['cancelled_by']}"] if j.get("cancelled_by") else []
+    return "  " + ", ".join(who) if who else ""
 
 
 def cmd_cancel(args) -> int:
@@ -99,6 +117,11 @@ def cmd_daemon(args) -> int:
     if args.results:
         settings = replace(settings, results_dir=Path(args.results).resolve())
     factory = driver_factory(args.backend, sc.backend_kind)
+    if not (args.connect or settings.connect):  # where it will listen, checked before anything opens
+        from scanctl.service.session import file_listen_endpoints
+
+        where = [args.listen] if args.listen else file_listen_endpoints(args.zenoh_config) or settings.listen
+        check_exposure(list(where), args.zenoh_config, args.insecure, "--listen")
     # --listen, else the --zenoh-config file's listen/endpoints, else daemon.listen (a conflict is logged)
     d = Daemon(sc, settings, factory, zenoh_config=args.zenoh_config, clock=args.clock,
                listen=[args.listen] if args.listen else None, connect=args.connect or None)
@@ -106,16 +129,18 @@ def cmd_daemon(args) -> int:
 
 
 def cmd_router(args) -> int:
-    from scanctl.service.router import serve_router
+    from scanctl.service.router import router_endpoints, serve_router
 
-    return serve_router([args.listen] if args.listen else None, args.zenoh_config)
+    listen = [args.listen] if args.listen else None
+    check_exposure(router_endpoints(listen, args.zenoh_config), args.zenoh_config, args.insecure, "--listen")
+    return serve_router(listen, args.zenoh_config)
 
 
 def cmd_scanners(args) -> int:
     from scanctl.service.client import client_session, scanners
 
     timeout = _timeout(args)
-    session = client_session(args.connect, args.zenoh_config)
+    session = client_session(_endpoint(args), args.zenoh_config)
     try:
         rows = scanners(session, timeout)
     finally:
@@ -169,7 +194,7 @@ def cmd_watch(args) -> int:
     except RuntimeError as exc:
         raise ConfigError("--rrd", f"{args.rrd}: {exc}") from exc
     rec.set_sinks(*sinks)
-    session = client_session(args.connect, args.zenoh_config)
+    session = client_session(_endpoint(args), args.zenoh_config)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, frame: stop.set())
@@ -196,8 +221,9 @@ def cmd_watch(args) -> int:
 def _common(p: argparse.ArgumentParser, scanner: bool = True) -> None:
     if scanner:
         p.add_argument("--scanner-name", default="tube0", help="scanner name in the key expressions")
-    p.add_argument("--connect", default=DEFAULT_ENDPOINT,
-                   help="zenoh endpoint of the daemon, or of the router it serves through")
+    p.add_argument("--connect", default=None,
+                   help="zenoh endpoint of the daemon, or of the router it serves through (default: the "
+                   f"--zenoh-config file's first connect endpoint, else {DEFAULT_ENDPOINT})")
     p.add_argument("--zenoh-config", help="zenoh json5 config (auth, ACL, TLS)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for a reply")
     p.add_argument("--json", action="store_true")
@@ -221,6 +247,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--backend", choices=sorted(BACKENDS), default=None,
                    help="driver backend (default: the scanner's backend.kind, else zenoh)")
     d.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
+    d.add_argument("--insecure", action="store_true", help="listen on a non-loopback endpoint without "
+                   "TLS client certificates anyway (a loud warning instead of a refusal)")
     d.set_defaults(func=cmd_daemon)
     s = sub.add_parser("submit", help="submit a job to a daemon")
     s.add_argument("job", help="job YAML or JSON file")
@@ -239,6 +267,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--listen", help=f"zenoh endpoint to listen on (default: the --zenoh-config file's "
                    f"listen/endpoints, else {DEFAULT_ENDPOINT})")
     r.add_argument("--zenoh-config", help="zenoh json5 config (auth, ACL, TLS)")
+    r.add_argument("--insecure", action="store_true", help="listen on a non-loopback endpoint without "
+                   "TLS client certificates anyway (a loud warning instead of a refusal)")
     r.set_defaults(func=cmd_router)
     ls = sub.add_parser("scanners", help="every live scanner: state, queue length, running job")
     _common(ls, scanner=False)

@@ -10,6 +10,9 @@ Key expressions (the public contract; ``<s>`` is the scanner name):
   the reply is the job's record once the job has stopped (state ``cancelled``, or ``done`` /
   ``failed`` when it ended first); an error reply for a job that had already finished.
 - ``scanctl/<s>/jobs`` (queryable): ``{"jobs": [...]}``, every job and its state.
+- ``scanctl/<s>/as/<user>/jobs/submit`` and ``.../as/<user>/jobs/<job_id>/cancel`` (queryable, a
+  secured lab's daemon only): the same, recorded as done by ``<user>``, whom the lab's router
+  authenticated (:mod:`scanctl.service.attribution`).
 - ``scanctl/<s>/events``: a publication per state change and progress step, and (a job of
   ``scan.frames`` > 1) per frame: ``{"job_id", "state": "running", "frame": {frame, rms_x_m, ...}}``.
 - ``scanctl/<s>/state``: decimated live telemetry of the running job.
@@ -62,6 +65,7 @@ from scanctl.learning.store import TableStore
 from scanctl.planning.planner import precheck
 from scanctl.planning.table import load_table
 from scanctl.runtime.run import LEARNED_TABLE, RunSetup, execute, setup
+from scanctl.service.attribution import declare_attributed
 from scanctl.service.session import listen_endpoints, open_session
 from scanctl.service.settings import DaemonSettings
 from scanctl.service.store import TERMINAL, Store
@@ -265,7 +269,7 @@ class Daemon:
         rec = self.jobs[jid]
         out = {k: rec.get(k) for k in ("job_id", "state", "progress")}
         for k in ("error", "field", "metrics", "result", "submitted_at", "started_at", "first_tick_at",
-                  "finished_at"):
+                  "finished_at", "submitted_by", "cancelled_by"):
             if rec.get(k) is not None:
                 out[k] = rec[k]
         return out
@@ -286,6 +290,7 @@ class Daemon:
             self.state_pub = self.session.declare_publisher(f"{self.prefix}/state")
             self.queryable = self.session.declare_queryable(f"{self.prefix}/jobs/**", self._on_query)
             self.info_queryable = self.session.declare_queryable(f"{self.prefix}/info", self._on_info)
+            self.attributed = declare_attributed(self)  # a lab daemon's scanctl/<s>/as/<user>/jobs/...
             self.token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
         except BaseException:
             self.worker.close()
