@@ -20,7 +20,7 @@ from scanctl.runtime.run import run_job, setup
 __all__ = ["add_run_command", "cmd_run", "print_run", "default_results_dir", "start_table"]
 
 
-EXIT_DONE, EXIT_FAILED, EXIT_SATURATED = 0, 1, 4  # 2: bad input, 3: a service did not answer
+EXIT_DONE, EXIT_FAILED, EXIT_SATURATED, EXIT_SUPERVISED = 0, 1, 4, 5  # 2: bad input, 3: a service did not answer
 
 
 def default_results_dir(job_hash: str) -> Path:
@@ -113,14 +113,24 @@ def start_table(value: str | None):
 
 
 def exit_code(m: dict) -> int:
-    """0: done and clean; 1: faulted, cancelled or interrupted; 4: done, but the outputs saturated."""
+    """0: done and clean; 1: faulted, cancelled or interrupted; 4: done, but the outputs saturated;
+    5: stopped by the supervisor (an unstable loop) or the sensor over-ranged. A job of frames
+    gets its worst frame's (:mod:`scanctl.runtime.outcome`)."""
     if m["error"]:
         print(f"error: {m['error']}", file=sys.stderr)
+    sup = m.get("supervisor")
+    if sup:
+        print(f"error: frame {sup.get('frame', 1)} stopped by the supervisor: {sup['message']}; the scan is not "
+              f"trustworthy", file=sys.stderr)
+        return EXIT_SUPERVISED
     if not (m["state"] == "stopped" and m["reason"] == "done"):
         return EXIT_FAILED
     if m.get("saturated"):
-        print(f"error: the outputs saturated ({m['clamps']} clamps): the scan is not the planned one",
-              file=sys.stderr)
+        frames = m.get("saturated_frames") or []
+        where = f" in frame{'s' if len(frames) > 1 else ''} {', '.join(map(str, frames))}" if len(
+            m.get("frames") or []) > 1 and frames else ""
+        print(f"error: the outputs saturated{where} ({m['clamps']} clamps in the last frame): the scan is not "
+              f"the planned one", file=sys.stderr)
         return EXIT_SATURATED
     return EXIT_DONE
 

@@ -30,6 +30,7 @@ A job knows nothing of the instrument (limits, gains and models are in the scann
       q_order: 8
       uncertainty: 0.04            # Q keeps |Q (1 - L G)| < 1 for every mode frequency +-4 %
       growth_tolerance: 0.05       # a frame is worse only beyond this fraction of the last
+      worse_factor: 1.5            # a frame this much worse than the last on either axis stops learning
       reset: false                 # true: start over, not from the stored learned table
 
 ``scan.frames: K`` (default 1) plays the scan K times; with ``learning.mode: ilc`` the tables
@@ -183,6 +184,9 @@ class Learning:
                                  "relative mode-frequency error of the learning model that Q tolerates")
     growth_tolerance: float = setting(0.05, real(0.0, 1.0),
                                       "a frame counts as worse only beyond this fraction of the one before")
+    worse_factor: float = setting(1.5, real(1.0, 100.0, lo_open=True),
+                                  "a frame worse than the one before by more than this factor on either "
+                                  "axis stops learning at once (never learned from)")
     reset: bool = setting(False, flag, "true: start from the planned table, not from a stored learned one")
 
     def cutoff_hz(self, rate_hz: float) -> float:
@@ -214,13 +218,15 @@ class Job:
 
         ``learning.reset`` is left out: a job that starts over is the same job, and the learned
         table it leaves is the next identical job's start (:mod:`scanctl.learning.store`).
-        ``scan.frames: 1`` and a default ``learning`` section are left out too, so a job that
-        does not use them keeps the hash it had before they existed."""
+        ``scan.frames: 1``, a default ``learning`` section and a default ``learning.worse_factor``
+        are left out too, so a job that does not use them keeps the hash it had before they existed."""
         d = self.to_dict()
         if d["scan"]["frames"] == 1:
             del d["scan"]["frames"]
-        d["learning"] = {k: v for k, v in d["learning"].items() if k != "reset"}
-        if d["learning"] == {k: v for k, v in vars(Learning()).items() if k != "reset"}:
+        # reset left out, and a default worse_factor (added later: the jobs before it keep their hash)
+        later = {"worse_factor": Learning().worse_factor}
+        d["learning"] = {k: v for k, v in d["learning"].items() if k != "reset" and later.get(k, None) != v}
+        if d["learning"] == {k: v for k, v in vars(Learning()).items() if k != "reset" and k not in later}:
             del d["learning"]
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]

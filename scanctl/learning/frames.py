@@ -1,11 +1,20 @@
-"""What the runtime plays frame after frame: the tables, their updates and the divergence rule.
+"""What the runtime plays frame after frame: the tables, their updates and the divergence rules.
 
 Frame ``k`` plays :meth:`FrameLearner.tables`; its measured output goes to
 :meth:`FrameLearner.observe`, which keeps the best table so far, applies the law
 (:class:`scanctl.learning.law.IlcLaw`) and the amplifier limits
-(:func:`scanctl.learning.safety.limit_table`), and stops learning — back to the best table — when
-the frame's RMS error grew two frames in a row (beyond ``growth_tolerance``: the sensor noise
-alone makes the RMS error of a converged loop wander by a few per cent).
+(:func:`scanctl.learning.safety.limit_table`), and stops learning — back to the best table, the
+frame that stopped it never learned from — on the first of, per axis:
+
+- a frame that **clamped** (a command held at the amplifier's limit: it is not the linear
+  system the law inverts, and what it measured is not the table's error);
+- a frame worse than the one before by more than ``worse_factor`` on **either** axis (at once: no
+  second bad frame; the other axis may be improving);
+- a **slow growth**: an axis's RMS error grew two frames in a row (three frames), each beyond
+  ``growth_tolerance`` (the sensor noise alone makes the RMS error of a converged loop wander by a
+  few per cent).
+
+(A frame stopped by the loop's supervisor, or by a fault, ends the job: it is never observed.)
 """
 
 from __future__ import annotations
@@ -43,16 +52,21 @@ class FrameLearner:
     max_step_v : the largest feedforward change between samples (V): slew limit × period.
     growth_tolerance : a frame is worse than the one before only beyond this fraction.
     start : ``(u_ff, ref)`` of a learned table to start from, else the planned tables.
+    worse_factor : a frame worse than the one before by more than this on either axis stops learning.
     """
 
     def __init__(self, law: IlcLaw | None, u0: np.ndarray, r0: np.ndarray, limit_v: float, max_step_v: float,
-                 growth_tolerance: float, start: tuple[np.ndarray, np.ndarray] | None = None):
+                 growth_tolerance: float, start: tuple[np.ndarray, np.ndarray] | None = None,
+                 worse_factor: float = 1.5):
         self.law, self.u0, self.r0 = law, np.asarray(u0, float), np.asarray(r0, float)
         self.limit_v, self.max_step_v, self.tol = float(limit_v), float(max_step_v), float(growth_tolerance)
         self.learning = law is not None
         self.stop_reason: str | None = None
         self.best: Best | None = None
+        self.worse_factor = float(worse_factor)
         self.scores: list[float] = []
+        self.axis_scores: list[tuple[float, float]] = []
+        self.learned_from: list[int] = []
         self.clipped_total = 0
         self.started_from_table = start is not None
         if start is None:
@@ -71,36 +85,46 @@ class FrameLearner:
         """``(u_ff, ref)`` of the next frame, within the amplifier's range and slew limit."""
         return self.u, self.r
 
-    def observe(self, frame: int, w: np.ndarray, score_m: float, last: bool = False) -> dict[str, Any]:
+    def observe(self, frame: int, w: np.ndarray, score_m: tuple[float, float] | float, last: bool = False,
+                clamped: int = 0) -> dict[str, Any]:
         """The frame just played: its measured output and its score; decides the next tables.
 
         Parameters
         ----------
         frame : its number, from 1.
         w : (N, 2) the measured output of the whole frame (m).
-        score_m : its error, ``sqrt(rms_x² + rms_y²)`` over the active samples (m).
+        score_m : its RMS error per axis ``(x, y)`` over the active samples (m); the best frame is
+            the one of least ``sqrt(x² + y²)`` (a single number: that combined score, both axes alike).
         last : no frame follows (nothing to update).
+        clamped : commands the driver clamped in the frame.
 
         Returns what was done: ``{"learning": "updated" | "stopped" | "off" | "done",
         "clipped_samples": ...}`` (the samples of the *played* table the limits changed).
         """
         played_clipped = self.clipped
-        self.scores.append(float(score_m))
-        if self.best is None or score_m < self.best.score_m:
-            self.best = Best(frame, float(score_m), self.u, self.r, self.dr)
+        if np.ndim(score_m) == 0:  # one combined score: both axes alike
+            sx = sy = float(score_m) / np.sqrt(2.0)
+        else:
+            sx, sy = (float(v) for v in score_m)
+        score = float(np.hypot(sx, sy))
+        self.scores.append(score)
+        self.axis_scores.append((sx, sy))
+        if clamped == 0 and (self.best is None or score < self.best.score_m):
+            self.best = Best(frame, score, self.u, self.r, self.dr)
         action = "off"
         if self.learning:
-            s = self.scores
-            if len(s) >= 3 and s[-1] > s[-2] * (1 + self.tol) and s[-2] > s[-3] * (1 + self.tol):
+            why = self._stop_rule(frame, clamped)
+            if why is not None:
                 b = self.best
-                self.stop_reason = (
-                    f"the RMS error grew two frames in a row ({s[-3] * 1e9:.3f} -> {s[-2] * 1e9:.3f} -> "
-                    f"{s[-1] * 1e9:.3f} nm, frames {frame - 2}-{frame}, beyond the {self.tol:.0%} "
-                    f"tolerance): "
-                    f"back to the table of frame {b.frame} ({b.score_m * 1e9:.3f} nm), learning stopped")
+                self.stop_reason = (f"{why}: back to the table of frame {b.frame} ({b.score_m * 1e9:.3f} nm), "
+                                    f"learning stopped" if b is not None else f"{why}: learning stopped")
                 self.learning = False
-                self.dr = b.dr
-                self._set(b.u_ff, b.ref)
+                if b is not None:
+                    self.dr = b.dr
+                    self._set(b.u_ff, b.ref)
+                else:  # no clean frame at all: the planned tables
+                    self.dr = np.zeros_like(self.r0)
+                    self._set(self.u0, self.r0)
                 action = "stopped"
             elif last:
                 action = "done"
@@ -108,8 +132,27 @@ class FrameLearner:
                 e = self.r0 - w
                 self.dr, du = self.law.update(self.dr, e)
                 self._set(self.u0 + du, self.r0 + self.dr)
+                self.learned_from.append(frame)
                 action = "updated"
         return {"learning": action, "clipped_samples": played_clipped}
+
+    def _stop_rule(self, frame: int, clamped: int) -> str | None:
+        """Why learning stops at this frame (see the module docstring), or ``None``."""
+        if clamped:
+            return f"frame {frame} clamped {clamped} commands at the amplifier's limit (never learned from)"
+        s = self.axis_scores
+        tol, fac = self.tol, self.worse_factor
+        for i, ax in enumerate("xy"):
+            if len(s) >= 2 and s[-1][i] > fac * s[-2][i]:
+                return (f"frame {frame} is {s[-1][i] / s[-2][i]:.2f}x worse than frame {frame - 1} on {ax} "
+                        f"({s[-2][i] * 1e9:.3f} -> {s[-1][i] * 1e9:.3f} nm, beyond the factor {fac:g}; "
+                        f"never learned from)")
+        for i, ax in enumerate("xy"):
+            if len(s) >= 3 and s[-1][i] > s[-2][i] * (1 + tol) and s[-2][i] > s[-3][i] * (1 + tol):
+                return (f"the RMS error on {ax} grew two frames in a row ({s[-3][i] * 1e9:.3f} -> "
+                        f"{s[-2][i] * 1e9:.3f} -> {s[-1][i] * 1e9:.3f} nm, frames {frame - 2}-{frame}, beyond "
+                        f"the {tol:.0%} tolerance)")
+        return None
 
     def summary(self) -> dict[str, Any]:
         """For the metrics: what the learning did, and why it stopped if it did."""
@@ -118,6 +161,7 @@ class FrameLearner:
             "active": self.learning, "stopped": self.stop_reason is not None, "stop_reason": self.stop_reason,
             "best_frame": None if b is None else b.frame, "best_rms_m": None if b is None else b.score_m,
             "clipped_samples": self.clipped_total, "started_from_table": self.started_from_table,
+            "learned_from": list(self.learned_from),
         }
         if self.law is not None:
             out.update(gain=self.law.gain, padded_samples=self.law.m,

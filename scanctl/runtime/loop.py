@@ -24,6 +24,7 @@ import numpy as np
 from drivers.base import Driver, DriverError, DriverLimit
 from plant_sim.schema import ConfigError, one_of, optional, parse_section, real, setting, whole
 from scanctl.feedback.laws import AxisController, ControllerSettings
+from scanctl.runtime.supervisor import Supervised, Supervisor
 
 __all__ = ["State", "LoopSettings", "parse_loop", "Recording", "RunOutcome", "apply_sched",
            "restore_sched", "ControlLoop"]
@@ -93,6 +94,7 @@ class RunOutcome:
     clamps: int
     error: str | None = None
     sched: dict = field(default_factory=dict)
+    supervisor: dict | None = None  # the supervisor's stop: rule, axis, tick, message; None: it did not fire
 
 
 def apply_sched(s: LoopSettings) -> tuple[dict, dict]:
@@ -141,10 +143,13 @@ class ControlLoop:
     feedback : close the PI + damping loops (``feedback`` and ``2dof`` modes).
     controller : the controller of each axis.
     settings : clock, stop ramp, overrun policy, scheduling.
+    supervisor : checks every tick (:class:`scanctl.runtime.supervisor.Supervisor`) and stops the
+        loop, faulted and ramped, when the loop is not the one its design predicted; ``None``: none.
     """
 
     def __init__(self, driver: Driver, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
-                 feedback: bool, controller: ControllerSettings, settings: LoopSettings):
+                 feedback: bool, controller: ControllerSettings, settings: LoopSettings,
+                 supervisor: Supervisor | None = None):
         self.driver = driver
         self.Ts = float(Ts)
         self.u_ff = np.ascontiguousarray(u_ff, float)
@@ -152,6 +157,7 @@ class ControlLoop:
         self.feedback = feedback
         self.controller = controller
         self.settings = settings
+        self.supervisor = supervisor
         self.state = State.CONFIGURED
         self.cancel_event = threading.Event()
         self.interrupted = False
@@ -163,6 +169,9 @@ class ControlLoop:
         N = self.u_ff.shape[0]
         self.n_ramp = max(1, int(round(self.settings.ramp_s / self.Ts)))
         self.rec = Recording.allocate(N + self.n_ramp + 1)
+        if self.supervisor is not None:
+            self.supervisor.reset()
+            self.supervisor.bind(self.rec.u_fb)
         # modes without feedback never build (or check) a controller: its filters may not even
         # exist at this rate (a notch above Nyquist)
         self.cx = AxisController(self.controller, self.Ts) if self.feedback else None
@@ -226,6 +235,8 @@ class ControlLoop:
         policy_fault = self.settings.overrun_policy == "fault"
         max_total, max_run = self.settings.max_overruns, self.settings.max_consecutive_overruns
         cancel = self.cancel_event
+        sup = self.supervisor
+        supervised = None
         # flat memoryviews: storing a Python float through them costs a third of ndarray[n, i]
         r_t, r_late = memoryview(rec.t), memoryview(rec.lateness)
         r_ref, r_w, r_ff, r_fb, r_u = (memoryview(a.reshape(-1))
@@ -280,6 +291,8 @@ class ControlLoop:
                 r_u[k], r_u[k + 1] = sx, sy
                 n += 1
                 rec.n = n
+                if sup is not None:  # raises Supervised: stopped, the tick recorded
+                    sup.tick(n - 1, wx, wy, bx, by, sx != ux, sy != uy)
                 if cancel.is_set():
                     reason = "interrupted" if self.interrupted else "cancelled"
                     break
@@ -287,6 +300,9 @@ class ControlLoop:
                     progress(n, N)
         except KeyboardInterrupt:
             reason = "interrupted"
+        except Supervised as exc:  # not the loop its design predicted: stopped, faulted, ramped
+            reason, error = "fault", str(exc)
+            supervised = {"rule": exc.rule, "axis": exc.axis, "tick": exc.tick, "message": str(exc)}
         except _Overrun as exc:  # the loop cannot keep its period: the loop check no longer holds
             reason, error = "fault", str(exc)
         except DriverLimit as exc:  # a non-finite command: the driver refused it, and is fine
@@ -297,7 +313,8 @@ class ControlLoop:
         ticks = n
         self.ramp_ticks = self._ramp_down(n, driver_lost)
         self.state = State.FAULTED if error else State.STOPPED
-        return RunOutcome(self.state, reason, ticks, elapsed, overruns, self.driver.clamps, error)
+        return RunOutcome(self.state, reason, ticks, elapsed, overruns, self.driver.clamps, error,
+                          supervisor=supervised)
 
     def _ramp_down(self, n: int, driver_lost: bool) -> int:
         """Ramp the last command linearly to zero over ``ramp_s``, one tick per period (paced by

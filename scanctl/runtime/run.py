@@ -28,6 +28,7 @@ from plant_sim.schema import ConfigError
 from scanctl.config.job import Job
 from scanctl.config.scanner import ScannerConfig
 from scanctl.feedback.design import controller_for
+from scanctl.feedback.envelope import predict_envelope
 from scanctl.feedback.laws import ControllerSettings
 from scanctl.feedback.stability import require_stable
 from scanctl.learning.frames import FrameLearner
@@ -39,7 +40,9 @@ from scanctl.planning.planner import model_hash, plan
 from scanctl.planning.table import FeedforwardTable
 from scanctl.runtime.loop import ControlLoop, LoopSettings, RunOutcome, State
 from scanctl.runtime.provenance import provenance
+from scanctl.runtime.outcome import job_outcome
 from scanctl.runtime.results import rms_xy, run_arrays, saturation, save_json, tracking_metrics
+from scanctl.runtime.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
 
@@ -224,11 +227,13 @@ def execute(
             log.info("running: %3d %% (%d/%d ticks)", 100 * n // N_, n, N_)
 
     rows: list[dict[str, Any]] = []
+    watch = _watchdog(s, Ts, controller if feedback else None, auto)
     with _FrameInterrupt(frames) as ctrl_c:
         outcome, rec = _frames(s, table, Ts, frames, feedback, controller, learner, inverted, driver_factory,
-                               telemetry, on_loop, progress, say_progress, on_frame, rows, ctrl_c)
+                               telemetry, on_loop, progress, say_progress, on_frame, rows, ctrl_c, watch)
     metrics = summarise(s, table, rec, outcome, plan_s, chk)
     metrics["frames"] = rows
+    metrics.update(job_outcome(metrics, rows, outcome))
     if job.learning.mode != "none" or start_table is not None:
         metrics["learning"] = learner.summary()
     if telemetry is not None and hasattr(telemetry, "log_frames"):
@@ -240,6 +245,8 @@ def execute(
                                  "s_max": auto.s_max, "spectral_radius": auto.spectral_radius,
                                  "predicted_error_fraction": auto.predicted, "harmonics_hz": auto.harmonics}
         metrics["provenance"]["controller_designed"] = dataclasses.asdict(controller)
+    if metrics.get("supervisor"):
+        log.error("supervisor: %s", metrics["supervisor"]["message"])
     if metrics["saturation"]["saturated"]:
         log.warning("warning: the outputs saturated: %d commands clamped, %.3g / %.3g ms at the ±%g V "
                     "limit (x / y): this scan is not the planned one", metrics["clamps"],
@@ -282,9 +289,33 @@ class _FrameInterrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
+def _watchdog(s: RunSetup, Ts: float, controller, auto) -> Callable[[Driver, np.ndarray, np.ndarray], Supervisor]:
+    """The supervisor of each frame: ``(driver, u_ff, ref) -> Supervisor``, the frame's linear tables.
+
+    With feedback it holds the loop to the envelope the design model predicts for the frame's
+    tables (:func:`scanctl.feedback.envelope.predict_envelope`) over the uncertainty set the
+    controller was designed for (an auto design's, else ``controller.auto``'s); in every mode the
+    sensor to its full scale (the driver's input channels).
+    """
+    loop_model = s.design.with_input_gain(s.dac.amp_gain)
+    sets = s.controller.auto if auto is None else getattr(auto, "auto_settings", s.controller.auto)
+    lsb = 2.0 * s.sensor.adc_range_m / 2**s.sensor.adc_bits if s.sensor.adc_bits else 0.0
+    noise = float(np.hypot(s.sensor.noise_m, lsb / np.sqrt(12.0)))
+
+    def make(driver: Driver, u_ff: np.ndarray, ref: np.ndarray) -> Supervisor:
+        fs = tuple(float(ch.limit) for ch in driver.info.inputs)
+        env = None
+        if controller is not None:
+            env = predict_envelope(loop_model, controller, Ts, u_ff, ref, sets.uncertainty, sets.gain_uncertainty,
+                                   noise)
+        return Supervisor(Ts, fs, env, s.scanner.command_limit_v)
+
+    return make
+
+
 def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: bool, controller, learner, inverted: bool,
             driver_factory, telemetry, on_loop, progress, say_progress, on_frame, rows: list,
-            ctrl_c: _FrameInterrupt):
+            ctrl_c: _FrameInterrupt, watch):
     """Play the frames of :func:`execute` (one loop run each); returns the last outcome and record."""
     job = s.job
     N = table.t.size
@@ -298,13 +329,14 @@ def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: bool, controll
         driver = driver_factory(s_k, Ts)
         check_driver(driver, s)
         u_k, r_k = learner.tables()
+        sup = watch(driver, u_k, r_k)  # the linear tables: what the design model predicts for
         if inverted:  # the inverse may reach past what the (clipped) linear table did: limited again
             u_k, clipped = limit_table(inverse(u_k, s.design, job.control.rate_hz, s.dac.amp_gain),
                                        learner.limit_v, learner.max_step_v)
             if clipped:
                 log.warning("frame %d: the inverse of the hysteresis/creep reached past the amplifier's "
                             "range or slew: %d samples limited", k + 1, clipped)
-        loop = ControlLoop(driver, Ts, u_k, r_k, feedback, controller, s.loop)
+        loop = ControlLoop(driver, Ts, u_k, r_k, feedback, controller, s.loop, sup)
         loop.arm()
         if ctrl_c.requested:  # Ctrl-C while the frame was being set up: it stops at once, ramped
             loop.interrupt()
@@ -326,8 +358,8 @@ def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: bool, controll
         tm = tracking_metrics(rec["w"][:outcome.ticks], table.w_des, table.active)
         row = frame_row(k + 1, tm, outcome, s_k.sensor.seed)
         if done and tm["rms_error_m"]["x"] is not None:
-            score = float(np.hypot(tm["rms_error_m"]["x"], tm["rms_error_m"]["y"]))
-            row.update(learner.observe(k + 1, rec["w"][:N], score, last=k == frames - 1))
+            row.update(learner.observe(k + 1, rec["w"][:N], (tm["rms_error_m"]["x"], tm["rms_error_m"]["y"]),
+                                       last=k == frames - 1, clamped=outcome.clamps))
         rows.append(row)
         if frames > 1 and not done:
             log.info("frame %d/%d: %s %s", k + 1, frames, outcome.state.value, outcome.reason)
@@ -395,14 +427,16 @@ def frame_learner(s: RunSetup, table, u_ff: np.ndarray, ref: np.ndarray, control
                  "/".join(f"{v:.0f}" for v in law.learned_band_hz.values()), time.perf_counter() - t0)
     start = None if start_table is None else (start_table.u_ff, start_table.w_ref)
     max_step_v = s.scanner.slew_v_per_s / s.dac.amp_gain * Ts  # the slew limit, in commanded volts a tick
-    return FrameLearner(law, u_ff, ref, s.scanner.command_limit_v, max_step_v, L.growth_tolerance, start)
+    return FrameLearner(law, u_ff, ref, s.scanner.command_limit_v, max_step_v, L.growth_tolerance, start,
+                        L.worse_factor)
 
 
 def frame_row(frame: int, tm: dict[str, Any], out: RunOutcome, seed: int) -> dict[str, Any]:
     """One frame's row of ``metrics["frames"]``."""
     return {"frame": frame, "rms_x_m": tm["rms_error_m"]["x"], "rms_y_m": tm["rms_error_m"]["y"],
             "max_x_m": tm["max_error_m"]["x"], "max_y_m": tm["max_error_m"]["y"], "state": out.state.value,
-            "reason": out.reason, "ticks": out.ticks, "clamps": out.clamps, "seed": seed}
+            "reason": out.reason, "ticks": out.ticks, "clamps": out.clamps, "saturated": out.clamps > 0,
+            "seed": seed, "error": out.error, "supervisor": out.supervisor}
 
 
 def summarise(s: RunSetup, table, rec: dict[str, np.ndarray], out: RunOutcome, plan_s: float,
