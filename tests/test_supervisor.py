@@ -12,9 +12,6 @@ which each test states.
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 import yaml
@@ -24,13 +21,10 @@ from scipy.signal import lfilter
 from plant_sim.cache import build_cached
 from plant_sim.fe.tube_config import parse_tube_config
 from scanctl.config.job import load_job, parse_job
-from scanctl.config.scanner import load_scanner
 from scanctl.feedback.design import controller_for
 from scanctl.feedback.envelope import Envelope, highpass, predict_envelope, running_rms
 from scanctl.feedback.stability import check_loop
 from scanctl.planning.planner import model_hash
-from scanctl.runtime import supervisor as sv
-from scanctl.runtime.outcome import job_outcome
 from scanctl.runtime.run import execute, mode_tables, plan_job, run_job, setup
 
 JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
@@ -102,8 +96,8 @@ def family(plants, nominal_model, tmp_path_factory):
             fb = execute(s, table, results_dir=d)
             Ts = 1 / spec[0]
             loop_model = nominal_model.with_input_gain(sc.amp_gain)
-            ctrl, auto = controller_for(sc.controller, loop_model, Ts, table, "2dof", model_hash(nominal_model),
-                                        sc.amp_gain)
+            ctrl, _ = controller_for(sc.controller, loop_model, Ts, table, "2dof", model_hash(nominal_model),
+                                     sc.amp_gain)
             rho = check_loop(plant.with_input_gain(sc.amp_gain), ctrl, Ts).spectral_radius  # the truth
             rec = dict(np.load(d / "run.npz"))
             u, r, _ = mode_tables(table, "2dof")

@@ -20,7 +20,8 @@ from scanctl.runtime.run import run_job, setup
 __all__ = ["add_run_command", "cmd_run", "print_run", "default_results_dir", "start_table"]
 
 
-EXIT_DONE, EXIT_FAILED, EXIT_SATURATED, EXIT_SUPERVISED = 0, 1, 4, 5  # 2: bad input, 3: a service did not answer
+# 2: bad input, 3: a service did not answer
+EXIT_DONE, EXIT_FAILED, EXIT_SATURATED, EXIT_SUPERVISED = 0, 1, 4, 5
 
 
 def default_results_dir(job_hash: str) -> Path:
@@ -120,8 +121,8 @@ def exit_code(m: dict) -> int:
         print(f"error: {m['error']}", file=sys.stderr)
     sup = m.get("supervisor")
     if sup:
-        print(f"error: frame {sup.get('frame', 1)} stopped by the supervisor: {sup['message']}; the scan is not "
-              f"trustworthy", file=sys.stderr)
+        print(f"error: frame {sup.get('frame', 1)} stopped by the supervisor: {sup['message']}; the scan is "
+              f"not trustworthy", file=sys.stderr)
         return EXIT_SUPERVISED
     if not (m["state"] == "stopped" and m["reason"] == "done"):
         return EXIT_FAILED
@@ -129,8 +130,8 @@ def exit_code(m: dict) -> int:
         frames = m.get("saturated_frames") or []
         where = f" in frame{'s' if len(frames) > 1 else ''} {', '.join(map(str, frames))}" if len(
             m.get("frames") or []) > 1 and frames else ""
-        print(f"error: the outputs saturated{where} ({m['clamps']} clamps in the last frame): the scan is not "
-              f"the planned one", file=sys.stderr)
+        print(f"error: the outputs saturated{where} ({m['clamps']} clamps in the last frame): the scan is "
+              f"not the planned one", file=sys.stderr)
         return EXIT_SATURATED
     return EXIT_DONE
 

@@ -56,7 +56,7 @@ def cmd_submit(args) -> int:
             ok = body.get("state") == "done"
             if not ok and args.json:
                 print(json.dumps(body))
-                return 1
+                return int(body.get("exit_code") or 1)  # 5: stopped by the supervisor, as scanctl run
 
     def human(b):
         print(f"job {b['job_id']}: {b['state']}")
@@ -68,7 +68,7 @@ def cmd_submit(args) -> int:
             print(f"job {body['job_id']}: failed: {_failure(body)}", file=sys.stderr)
         else:
             print(f"job {body['job_id']}: {body.get('state')}", file=sys.stderr)
-        return 1
+        return int(body.get("exit_code") or 1)
     return _out(args, ok, body, human)
 
 

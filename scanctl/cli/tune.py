@@ -69,6 +69,9 @@ def cmd_tune_auto(args: argparse.Namespace, sc, model, job, table) -> int:
                       ("gain_uncertainty", "gain_uncertainty"), ("stability_range", "stability_range")):
         if getattr(args, flag) is not None:
             auto = replace(auto, **{key: getattr(args, flag)})
+    from scanctl.feedback.uncertainty import resolve_auto
+
+    auto = resolve_auto(auto, model)  # what the scanner and the flags left open: the design model's set
     if auto.stability_range < auto.uncertainty:
         raise ConfigError("--stability-range", f"must be at least the uncertainty ({auto.uncertainty:g}), "
                           f"got {auto.stability_range:g}")

@@ -77,6 +77,7 @@ from plant_sim.files import atomic_write
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from scanctl.feedback.laws import AutoSettings, ControllerSettings, Term
+from scanctl.feedback.uncertainty import resolve_auto
 
 log = logging.getLogger(__name__)
 
@@ -404,6 +405,7 @@ class AutoDesign:
     key: str
     cached: bool = False
     features: dict[str, Any] | None = None
+    auto_settings: AutoSettings | None = None  # the set it was designed for (resolved), not in its JSON
 
     def to_json(self) -> dict[str, Any]:
         return {"settings": dataclasses.asdict(self.settings), "rate_hz": self.rate_hz, "s_max": self.s_max,
@@ -856,7 +858,7 @@ def design_controller(model: ModalModel, Ts: float, table: Any, mode: str = "2do
     (AutoDesign, base) : the design (``key`` empty) and the per-rate base's parameters.
     """
     t0 = time.perf_counter()
-    auto = auto or AutoSettings()
+    auto = resolve_auto(auto or AutoSettings(), model)
     rate = 1.0 / Ts
     ch = _Channels.of(model, Ts, table, mode, auto, PAD_S)
     N = ch.N
@@ -933,9 +935,11 @@ def predict(model: ModalModel, s: ControllerSettings, Ts: float, table: Any, mod
     Ts : the period.
     table : the job's table.
     mode : ``2dof`` or ``feedback``.
-    auto : the uncertainties (default: ``AutoSettings()``).
+    auto : the uncertainties (default: ``AutoSettings()``; those left open are the model's,
+        :func:`scanctl.feedback.uncertainty.resolve_auto`).
     """
-    return _predict(_Channels.of(model, Ts, table, mode, auto or AutoSettings(), PAD_S), s, Ts)
+    auto = resolve_auto(auto or AutoSettings(), model)
+    return _predict(_Channels.of(model, Ts, table, mode, auto, PAD_S), s, Ts)
 
 
 def _predict(ch: _Channels, s: ControllerSettings, Ts: float) -> dict[str, dict[str, float]]:
@@ -1012,24 +1016,26 @@ def controller_for(controller: ControllerSettings, model: ModalModel, Ts: float,
     mode = "feedback" if mode == "feedback" else "2dof"
     feats = features_of(table, mode)
     rate = 1.0 / Ts
-    key = design_key(model_hash, rate, amp_gain, controller.auto, feats)
+    auto = resolve_auto(controller.auto, model)  # the set: the job's, else the design model's (in the key)
+    key = design_key(model_hash, rate, amp_gain, auto, feats)
     path = design_dir() / f"{key}.json"
     t0 = time.perf_counter()
     if cache and path.is_file():
         d = _load(path)
         if d is not None and d.key == key:
             d.settings = dataclasses.replace(d.settings, antiwindup=controller.antiwindup)
+            d.auto_settings = auto
             log.info("auto gains from the cache (%s, %.1f ms)", path.name, 1e3 * (time.perf_counter() - t0))
             return d.settings, d
     base = None
-    base_path = design_dir() / f"base-{design_key(model_hash, rate, amp_gain, controller.auto, None)}.json"
+    base_path = design_dir() / f"base-{design_key(model_hash, rate, amp_gain, auto, None)}.json"
     if cache and base_path.is_file():
         try:
             base = np.array(json.loads(base_path.read_text())["theta"], float)
         except (OSError, ValueError, KeyError, TypeError):
             base = None
-    d, base_theta = design_controller(model, Ts, table, mode, controller.auto, controller.antiwindup, base)
-    d.key, d.features = key, feats.as_dict()
+    d, base_theta = design_controller(model, Ts, table, mode, auto, controller.antiwindup, base)
+    d.key, d.features, d.auto_settings = key, feats.as_dict(), auto
     if cache:
         atomic_write(path, lambda fh: fh.write(json.dumps(d.to_json(), indent=1).encode()))
         if base is None:

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm
 
-from plant_sim.schema import ConfigError, flag, one_of, parse_section, real, section, setting, whole
+from plant_sim.schema import ConfigError, flag, one_of, optional, parse_section, real, section, setting, whole
 
 __all__ = ["PPF", "Velocity", "Notch", "Term", "AutoSettings", "ControllerSettings", "FIXED_KEYS",
            "parse_controller", "filter_discrete", "notch_discrete", "term_discrete", "controller_ss",
@@ -118,16 +118,19 @@ class AutoSettings:
     """``controller.auto``: what a ``gains: auto`` design must guarantee, and its structure."""
 
     ms_max: float = setting(2.5, real(1.2, 10.0), "|S| bound on every mode frequency ±uncertainty")
-    uncertainty: float = setting(0.02, real(0.0, 0.2, lo_open=True),
-                                 "relative mode-frequency error the |S| bound holds for")
-    gain_uncertainty: float = setting(0.005, real(0.0, 0.2), "relative static-gain error designed for")
+    uncertainty: float | None = setting(None, optional(real(0.0, 0.2, lo_open=True)),
+                                        "relative mode-frequency error the |S| bound holds for; null: the "
+                                        "design model's (an FE model: 0.12; scanctl/feedback/uncertainty.py)")
+    gain_uncertainty: float | None = setting(None, optional(real(0.0, 0.2)),
+                                             "relative static-gain error designed for; null: the design "
+                                             "model's (an FE model: 0.15)")
     stability_range: float = setting(0.05, real(0.0, 0.5, lo_open=True),
                                      "stay stable for mode-frequency errors up to this")
     harmonics: int = setting(8, whole(0, 16), "resonators at the fast axis' harmonics, at most")
     k_max: float = setting(5.0, real(0.1, 1000.0), "|K| G0 above 1.5 f1, at most (noise gain)")
 
     def check(self, field: str) -> None:
-        if self.stability_range < self.uncertainty:
+        if self.uncertainty is not None and self.stability_range < self.uncertainty:
             raise ConfigError(f"{field}.stability_range",
                               f"must be at least uncertainty ({self.uncertainty:g}), "
                               f"got {self.stability_range:g}")

@@ -116,8 +116,9 @@ class FrameLearner:
             why = self._stop_rule(frame, clamped)
             if why is not None:
                 b = self.best
-                self.stop_reason = (f"{why}: back to the table of frame {b.frame} ({b.score_m * 1e9:.3f} nm), "
-                                    f"learning stopped" if b is not None else f"{why}: learning stopped")
+                back = ("" if b is None else
+                        f"back to the table of frame {b.frame} ({b.score_m * 1e9:.3f} nm), ")
+                self.stop_reason = f"{why}: {back}learning stopped"
                 self.learning = False
                 if b is not None:
                     self.dr = b.dr
@@ -150,8 +151,8 @@ class FrameLearner:
         for i, ax in enumerate("xy"):
             if len(s) >= 3 and s[-1][i] > s[-2][i] * (1 + tol) and s[-2][i] > s[-3][i] * (1 + tol):
                 return (f"the RMS error on {ax} grew two frames in a row ({s[-3][i] * 1e9:.3f} -> "
-                        f"{s[-2][i] * 1e9:.3f} -> {s[-1][i] * 1e9:.3f} nm, frames {frame - 2}-{frame}, beyond "
-                        f"the {tol:.0%} tolerance)")
+                        f"{s[-2][i] * 1e9:.3f} -> {s[-1][i] * 1e9:.3f} nm, frames {frame - 2}-{frame}, "
+                        f"beyond the {tol:.0%} tolerance)")
         return None
 
     def summary(self) -> dict[str, Any]:

@@ -167,7 +167,7 @@ def _controller(controller, Ts: float, z: np.ndarray) -> np.ndarray:
 
 
 def build_law(model: ModalModel, controller, Ts: float, n: int, *, gain: float, cutoff_hz: float,
-              order: int, uncertainty: float) -> IlcLaw:
+              order: int, uncertainty: float, axes: tuple[bool, bool] = (True, True)) -> IlcLaw:
     """The law of a frame of ``n`` samples, from the learning model and the controller alone.
 
     Parameters
@@ -180,6 +180,7 @@ def build_law(model: ModalModel, controller, Ts: float, n: int, *, gain: float, 
     gain : the learning gain ``γ``.
     cutoff_hz, order : the Butterworth Q.
     uncertainty : the largest relative mode-frequency error of the learning model Q allows for.
+    axes : the axes the controller runs on (the others learn as without feedback).
     """
     from scanctl.feedback.design import scaled_model
 
@@ -189,7 +190,8 @@ def build_law(model: ModalModel, controller, Ts: float, n: int, *, gain: float, 
     # raster's harmonics, which may be bins; K is huge there and M -> 1 either way
     fe = f + 1e-4 * f[1]
     z = np.exp(2j * np.pi * fe * Ts)
-    kz = 0.0 if controller is None else (_controller(controller, Ts, z) / z)[:, None]  # with the delay
+    kz = 0.0 if controller is None else (_controller(controller, Ts, z) / z)[:, None] * np.array(
+        axes, float)[None, :]  # with the delay
     P_l = _responses(model, Ts, z)
     rho = np.zeros(P_l.shape)
     for d in np.linspace(-uncertainty, uncertainty, FAMILY if uncertainty > 0 else 1):

@@ -143,13 +143,14 @@ class ControlLoop:
     feedback : close the PI + damping loops (``feedback`` and ``2dof`` modes).
     controller : the controller of each axis.
     settings : clock, stop ramp, overrun policy, scheduling.
+    axes : with feedback, the axes whose loop is closed (the other plays its feedforward alone).
     supervisor : checks every tick (:class:`scanctl.runtime.supervisor.Supervisor`) and stops the
         loop, faulted and ramped, when the loop is not the one its design predicted; ``None``: none.
     """
 
     def __init__(self, driver: Driver, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
                  feedback: bool, controller: ControllerSettings, settings: LoopSettings,
-                 supervisor: Supervisor | None = None):
+                 supervisor: Supervisor | None = None, axes: tuple[bool, bool] = (True, True)):
         self.driver = driver
         self.Ts = float(Ts)
         self.u_ff = np.ascontiguousarray(u_ff, float)
@@ -158,6 +159,7 @@ class ControlLoop:
         self.controller = controller
         self.settings = settings
         self.supervisor = supervisor
+        self.axes = (bool(axes[0]), bool(axes[1]))
         self.state = State.CONFIGURED
         self.cancel_event = threading.Event()
         self.interrupted = False
@@ -230,6 +232,7 @@ class ControlLoop:
         uff, ref = self._uff, self._ref
         cx, cy = self.cx, self.cy
         fb = self.feedback
+        fbx, fby = self.axes
         realtime = self.settings.clock == "realtime"
         spin = self.settings.spin_s
         policy_fault = self.settings.overrun_policy == "fault"
@@ -272,8 +275,8 @@ class ControlLoop:
                 rx, ry = ref[n]
                 fx, fy = uff[n]
                 if fb:
-                    bx = cx.update(rx - wx, sat_x)
-                    by = cy.update(ry - wy, sat_y)
+                    bx = cx.update(rx - wx, sat_x) if fbx else 0.0
+                    by = cy.update(ry - wy, sat_y) if fby else 0.0
                 else:
                     bx = by = 0.0
                 ux, uy = fx + bx, fy + by

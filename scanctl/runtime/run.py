@@ -39,8 +39,8 @@ from scanctl.planning.hysteresis_inverse import compensates, inverse
 from scanctl.planning.planner import model_hash, plan
 from scanctl.planning.table import FeedforwardTable
 from scanctl.runtime.loop import ControlLoop, LoopSettings, RunOutcome, State
-from scanctl.runtime.provenance import provenance
 from scanctl.runtime.outcome import job_outcome
+from scanctl.runtime.provenance import provenance
 from scanctl.runtime.results import rms_xy, run_arrays, saturation, save_json, tracking_metrics
 from scanctl.runtime.supervisor import Supervisor
 
@@ -208,15 +208,18 @@ def execute(
     chk = None
     auto = None
     controller = s.controller
+    notes: list[str] = []
+    axes = (True, True)
     if feedback:
         loop_model = s.design.with_input_gain(s.dac.amp_gain)  # the loop commands the DAC
         if controller.is_auto:  # designed for this job from the design model (or from the cache)
-            controller, auto = controller_for(controller, loop_model, Ts, table, mode, model_hash(s.design),
-                                              s.dac.amp_gain)
-        chk = require_stable(loop_model, controller, Ts)
-        log.info("closed loop stable: spectral radius %.6f, first mode damped to %.3f",
-                 chk.spectral_radius, chk.first_mode_damping)
-    learner = frame_learner(s, table, u_ff, ref, controller if feedback else None, start_table)
+            controller, auto, feedback, axes = _auto_controller(s, controller, loop_model, Ts, table, mode,
+                                                                notes)
+        if feedback:
+            chk = require_stable(loop_model, controller, Ts)
+            log.info("closed loop stable: spectral radius %.6f, first mode damped to %.3f",
+                     chk.spectral_radius, chk.first_mode_damping)
+    learner = frame_learner(s, table, u_ff, ref, controller if feedback else None, start_table, axes)
     frames = job.scan.frames
     last = [time.perf_counter()]
 
@@ -229,8 +232,9 @@ def execute(
     rows: list[dict[str, Any]] = []
     watch = _watchdog(s, Ts, controller if feedback else None, auto)
     with _FrameInterrupt(frames) as ctrl_c:
-        outcome, rec = _frames(s, table, Ts, frames, feedback, controller, learner, inverted, driver_factory,
-                               telemetry, on_loop, progress, say_progress, on_frame, rows, ctrl_c, watch)
+        outcome, rec = _frames(s, table, Ts, frames, (feedback, axes), controller, learner, inverted,
+                               driver_factory, telemetry, on_loop, progress, say_progress, on_frame, rows,
+                               ctrl_c, watch)
     metrics = summarise(s, table, rec, outcome, plan_s, chk)
     metrics["frames"] = rows
     metrics.update(job_outcome(metrics, rows, outcome))
@@ -240,8 +244,16 @@ def execute(
         telemetry.log_frames(rows)
     metrics["provenance"] = provenance(s, table)
     metrics["hysteresis_inverse"] = inverted
+    if feedback:
+        metrics["feedback_axes"] = {"x": axes[0], "y": axes[1]}
+    if notes:
+        metrics["auto_notes"] = notes
     if auto is not None:  # the scanner's section says auto; what ran is recorded next to it
-        metrics["auto_gains"] = {"cached": auto.cached, "design_s": auto.design_s, "key": auto.key,
+        sets = auto.auto_settings
+        metrics["auto_gains"] = {"uncertainty": None if sets is None else {
+                                     "frequency": sets.uncertainty, "gain": sets.gain_uncertainty,
+                                     "source": _set_source(s.controller.auto, s.design)},
+                                 "cached": auto.cached, "design_s": auto.design_s, "key": auto.key,
                                  "s_max": auto.s_max, "spectral_radius": auto.spectral_radius,
                                  "predicted_error_fraction": auto.predicted, "harmonics_hz": auto.harmonics}
         metrics["provenance"]["controller_designed"] = dataclasses.asdict(controller)
@@ -289,7 +301,51 @@ class _FrameInterrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
-def _watchdog(s: RunSetup, Ts: float, controller, auto) -> Callable[[Driver, np.ndarray, np.ndarray], Supervisor]:
+def _set_source(auto, design: ModalModel) -> str:
+    """Where the design's uncertainty set came from: the scanner's ``controller.auto``, or the model."""
+    from scanctl.feedback.uncertainty import model_uncertainty
+
+    if auto.uncertainty is not None and auto.gain_uncertainty is not None:
+        return "controller.auto"
+    return model_uncertainty(design)[2]
+
+
+def _auto_controller(s: RunSetup, controller, loop_model: ModalModel, Ts: float, table, mode: str,
+                     notes: list[str]):
+    """The job's auto design, and where it runs: ``(controller, design, feedback, (x, y))``.
+
+    No controller meeting the bounds over the design model's set: a 2dof job runs its
+    feedforward alone (a feedback job cannot, and is refused). An axis whose predicted error
+    fraction is above 1 (the loop would leave more of the feedforward's error than it found, on
+    the design model's own set) runs without feedback: the better of the two.
+    """
+    try:
+        ctrl, auto = controller_for(controller, loop_model, Ts, table, mode, model_hash(s.design),
+                                    s.dac.amp_gain)
+    except ConfigError as exc:
+        if exc.field != "controller.gains" or mode == "feedback":
+            raise
+        notes.append(f"no controller meets the bounds over the design model's uncertainty set "
+                     f"({exc.reason}): the feedforward runs alone, without feedback")
+        log.warning("auto gains: %s", notes[-1])
+        return controller, None, False, (False, False)
+    axes = [True, True]
+    if mode != "feedback":
+        for i, ax in enumerate("xy"):
+            frac = auto.predicted["family"][ax]
+            if frac > 1.0:
+                axes[i] = False
+                notes.append(f"{ax} runs without feedback: the design predicts it would leave {frac:.2f} of "
+                             f"the feedforward's error on {ax} (on the design model's uncertainty set), more "
+                             f"than none")
+                log.warning("auto gains: %s", notes[-1])
+    if not any(axes):
+        return ctrl, auto, False, (False, False)
+    return ctrl, auto, True, (axes[0], axes[1])
+
+
+def _watchdog(s: RunSetup, Ts: float, controller, auto
+              ) -> Callable[[Driver, np.ndarray, np.ndarray], Supervisor]:
     """The supervisor of each frame: ``(driver, u_ff, ref) -> Supervisor``, the frame's linear tables.
 
     With feedback it holds the loop to the envelope the design model predicts for the frame's
@@ -306,18 +362,20 @@ def _watchdog(s: RunSetup, Ts: float, controller, auto) -> Callable[[Driver, np.
         fs = tuple(float(ch.limit) for ch in driver.info.inputs)
         env = None
         if controller is not None:
-            env = predict_envelope(loop_model, controller, Ts, u_ff, ref, sets.uncertainty, sets.gain_uncertainty,
-                                   noise)
+            env = predict_envelope(loop_model, controller, Ts, u_ff, ref, sets.uncertainty,
+                                   sets.gain_uncertainty, noise)
         return Supervisor(Ts, fs, env, s.scanner.command_limit_v)
 
     return make
 
 
-def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: bool, controller, learner, inverted: bool,
-            driver_factory, telemetry, on_loop, progress, say_progress, on_frame, rows: list,
-            ctrl_c: _FrameInterrupt, watch):
-    """Play the frames of :func:`execute` (one loop run each); returns the last outcome and record."""
+def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: tuple[bool, tuple[bool, bool]], controller,
+            learner, inverted: bool, driver_factory, telemetry, on_loop, progress, say_progress, on_frame,
+            rows: list, ctrl_c: _FrameInterrupt, watch):
+    """Play the frames of :func:`execute` (one loop run each); returns the last outcome and record.
+    ``feedback``: whether the loop is closed, and on which axes."""
     job = s.job
+    feedback, axes = feedback
     N = table.t.size
     offset_s = 0.0
     for k in range(frames):
@@ -336,7 +394,7 @@ def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: bool, controll
             if clipped:
                 log.warning("frame %d: the inverse of the hysteresis/creep reached past the amplifier's "
                             "range or slew: %d samples limited", k + 1, clipped)
-        loop = ControlLoop(driver, Ts, u_k, r_k, feedback, controller, s.loop, sup)
+        loop = ControlLoop(driver, Ts, u_k, r_k, feedback, controller, s.loop, sup, axes)
         loop.arm()
         if ctrl_c.requested:  # Ctrl-C while the frame was being set up: it stops at once, ramped
             loop.interrupt()
@@ -404,7 +462,8 @@ def learning_model(s: RunSetup) -> ModalModel:
 
 
 def frame_learner(s: RunSetup, table, u_ff: np.ndarray, ref: np.ndarray, controller,
-                  start_table: FeedforwardTable | None = None) -> FrameLearner:
+                  start_table: FeedforwardTable | None = None, axes: tuple[bool, bool] = (True, True)
+                  ) -> FrameLearner:
     """The tables of every frame: learned with ``learning.mode: ilc``, else the same each frame.
 
     Parameters
@@ -414,6 +473,7 @@ def frame_learner(s: RunSetup, table, u_ff: np.ndarray, ref: np.ndarray, control
     u_ff, ref : the mode's planned feedforward and reference.
     controller : the controller that runs (fixed gains), ``None`` without feedback.
     start_table : a learned table to start from.
+    axes : the axes the controller runs on.
     """
     L = s.job.learning
     Ts = 1.0 / s.job.control.rate_hz
@@ -422,7 +482,7 @@ def frame_learner(s: RunSetup, table, u_ff: np.ndarray, ref: np.ndarray, control
         t0 = time.perf_counter()
         law = build_law(learning_model(s), controller, Ts, table.t.size, gain=L.gain,
                         cutoff_hz=L.cutoff_hz(s.job.control.rate_hz), order=L.q_order,
-                        uncertainty=L.uncertainty)
+                        uncertainty=L.uncertainty, axes=axes)
         log.info("learning law: %d bins, learned up to %s Hz (x, y), built in %.3f s", law.q.shape[0],
                  "/".join(f"{v:.0f}" for v in law.learned_band_hz.values()), time.perf_counter() - t0)
     start = None if start_table is None else (start_table.u_ff, start_table.w_ref)

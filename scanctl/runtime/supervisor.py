@@ -156,7 +156,8 @@ class Supervisor:
         from scipy.signal import lfilter
 
         m = max(8, int(round(2e-3 / self.Ts)))
-        seg = lfilter([self.b0, self.b1, self.b2], [1.0, self.a1, self.a2], rec[max(0, n + 1 - 2 * m): n + 1, ax])
+        b, a = [self.b0, self.b1, self.b2], [1.0, self.a1, self.a2]
+        seg = lfilter(b, a, rec[max(0, n + 1 - 2 * m): n + 1, ax])
         seg = seg[-m:]  # the filter's own start left out
         f = np.fft.rfftfreq(4 * seg.size, self.Ts)
         P = np.abs(np.fft.rfft(seg * np.hanning(seg.size), 4 * seg.size))
@@ -179,5 +180,6 @@ class Supervisor:
 
     def _clamping(self, n: int, ax: int) -> None:
         self._fire("unstable", ax, n, (
-            f"unstable: the {'xy'[ax]} command sat at the ±{self.limit_v:g} V limit over {CLAMP_FRACTION:.0%} of "
-            f"{CLAMP_WINDOW_S * 1e3:g} ms with the loop closed, at {n * self.Ts * 1e3:.3f} ms"))
+            f"unstable: the {'xy'[ax]} command sat at the ±{self.limit_v:g} V limit over "
+            f"{CLAMP_FRACTION:.0%} of {CLAMP_WINDOW_S * 1e3:g} ms with the loop closed, at "
+            f"{n * self.Ts * 1e3:.3f} ms"))

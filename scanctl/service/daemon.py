@@ -237,7 +237,7 @@ class Daemon:
         with self.lock:
             rec = self.jobs[jid]
             event = {k: change[k] if k in change else rec.get(k)
-                     for k in ("job_id", "state", "progress", "error", "field")}
+                     for k in ("job_id", "state", "progress", "error", "field", "outcome")}
             n = self.journal.append({"job_id": jid, **change}, sync=False,
                                     then=lambda: self._publish_event(event))
             rec.update(change)
@@ -264,8 +264,8 @@ class Daemon:
         """
         rec = self.jobs[jid]
         out = {k: rec.get(k) for k in ("job_id", "state", "progress")}
-        for k in ("error", "field", "metrics", "result", "submitted_at", "started_at", "first_tick_at",
-                  "finished_at"):
+        for k in ("error", "field", "outcome", "exit_code", "metrics", "result", "submitted_at", "started_at",
+                  "first_tick_at", "finished_at"):
             if rec.get(k) is not None:
                 out[k] = rec[k]
         return out
@@ -580,15 +580,17 @@ class Daemon:
             tables.save(self.scanner.name, load_table(final / LEARNED_TABLE), s.job.hash())
         m["result_path"] = str(final)
         field = None
-        if m["state"] == "faulted":
+        if m.get("supervisor"):  # stopped by the supervisor (unstable, sensor over-range): exit code 5
+            state, err, field = "failed", m["error"], "supervisor"
+        elif m["state"] == "faulted":
             state, err, field = "failed", m["error"], _fault_field(m["error"])
         elif m["reason"] in ("cancelled", "interrupted"):
             state, err = "cancelled", None
         else:
             state, err = "done", None
         first = {k: self.jobs[jid][k] for k in ("first_tick_at",) if k in self.jobs[jid]}  # kept in the store
-        self._set(jid, state=state, error=err, field=field,
-                  progress=round(m["ticks"] / max(m["ticks_planned"], 1), 4),
+        self._set(jid, state=state, error=err, field=field, outcome=m.get("outcome"),
+                  exit_code=m.get("exit_code"), progress=round(m["ticks"] / max(m["ticks_planned"], 1), 4),
                   metrics=_metrics_summary(m), result=str(final), finished_at=time.time(), **first)
 
     def _stream_state(self, jid: str, loop, stop: threading.Event) -> None:
@@ -651,7 +653,8 @@ class Daemon:
 def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
     keys = ("mode", "ticks", "ticks_planned", "ticks_per_s", "rms_error_m", "max_error_m", "overruns",
             "lateness_us", "u_ff_rms_v", "u_fb_rms_v", "clamps", "reason", "error", "saturated",
-            "saturation", "ramp_ticks", "planner", "frames", "learning")
+            "saturation", "ramp_ticks", "planner", "frames", "learning", "outcome", "exit_code",
+            "worst_frame", "saturated_frames", "supervisor")
     return {k: m.get(k) for k in keys}
 
 
