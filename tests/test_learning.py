@@ -451,3 +451,81 @@ def test_an_identified_learning_model_lets_feedforward_ilc_converge(sil, tmp_pat
     x, y = rms(m["frames"], "x"), rms(m["frames"], "y")
     assert x[-1] <= 2e-9 and y[-1] <= 2e-9, (x, y)
     assert np.all(x[1:] < x[:-1]) and np.all(y[1:] < y[:-1]), (x, y)
+
+
+# ----- supervised learning: per axis, clamped frames, the outcome at the top ------------------------
+
+def _learner(nominal_model, **kw):
+    law = build_law(nominal_model, None, 2e-5, 64, gain=0.5, cutoff_hz=5e3, order=4, uncertainty=0.0)
+    return FrameLearner(law, np.zeros((64, 2)), np.zeros((64, 2)), 150.0, 40.0, growth_tolerance=0.05, **kw)
+
+
+def test_the_per_axis_rule_fires_where_one_axis_grows_and_the_other_shrinks(nominal_model):
+    """x 2 -> 3.5 nm (1.75x, beyond the factor 1.5) while y 2 -> 1 nm: the combined score falls
+    (2.83 -> 3.64 is a growth of 29 %, once: the old two-in-a-row rule waits), the per-axis rule
+    stops at once, frame 3 never learned from, frame 2's table replayed."""
+    fl = _learner(nominal_model)
+    w = np.full((64, 2), 1e-9)
+    seen = [fl.observe(k + 1, w, s)["learning"] for k, s in enumerate([(3.0, 3.0), (2.0, 2.0), (3.5, 1.0)])]
+    assert seen == ["updated", "updated", "stopped"]
+    assert "1.75x worse than frame 2 on x" in fl.stop_reason and fl.best.frame == 2
+    assert fl.summary()["learned_from"] == [1, 2]
+    assert fl.observe(4, w, (1.0, 1.0))["learning"] == "off"
+
+
+def test_a_slow_growth_of_one_axis_stops_learning_over_three_frames(nominal_model):
+    """x grows 10 % a frame (within the factor, beyond the 5 % tolerance) while y shrinks faster:
+    the combined score falls every frame, the per-axis rule stops at the third."""
+    fl = _learner(nominal_model)
+    w = np.full((64, 2), 1e-9)
+    scores = [(1.0, 1.0), (1.1, 0.8), (1.21, 0.5)]
+    assert np.all(np.diff([np.hypot(*s) for s in scores]) < 0)  # what the combined rule saw
+    seen = [fl.observe(k + 1, w, s)["learning"] for k, s in enumerate(scores)]
+    assert seen == ["updated", "updated", "stopped"]
+    assert "on x grew two frames in a row" in fl.stop_reason
+
+
+def test_a_frame_that_clamped_stops_learning_at_once_and_is_never_learned_from(nominal_model):
+    fl = _learner(nominal_model)
+    w = np.full((64, 2), 1e-9)
+    assert fl.observe(1, w, (2.0, 2.0))["learning"] == "updated"
+    assert fl.observe(2, w, (1.0, 1.0), clamped=434)["learning"] == "stopped"  # better, but clamped
+    assert fl.best.frame == 1 and "frame 2 clamped 434 commands" in fl.stop_reason
+    assert fl.summary()["learned_from"] == [1]
+
+
+def test_a_learning_job_with_a_saturating_frame_exits_non_zero_naming_it(sil, capsys):
+    """The amplifier's range drops to 90 % of the table's peak for frame 2 only (what a
+    fold-back would do): frame 2 clamps, learning stops there, and the job's top level says
+    saturated, frame 2, exit 4 — though its last frame is clean."""
+    from scanctl.cli.run import exit_code
+
+    job = job_of(4, mode="feedforward")
+    s = setup(job, sil)
+    table, plan_s = plan_job(s)
+    calls = []
+
+    def factory(s_k, Ts):
+        d = sim_driver(s_k, Ts)
+        calls.append(d)
+        if len(calls) == 2:
+            d.limit_v = 0.9 * float(np.abs(table.u_ff).max())
+        return d
+
+    m = execute(s, table, plan_s, factory)
+    rows = m["frames"]
+    assert rows[1]["saturated"] and not rows[-1]["saturated"] and m["clamps"] == 0
+    assert m["saturated"] and m["saturated_frames"] == [2] and m["outcome"] == "saturated"
+    assert m["worst_frame"] == 2 and m["exit_code"] == 4
+    assert m["learning"]["stopped"] and "frame 2 clamped" in m["learning"]["stop_reason"]
+    assert 2 not in m["learning"]["learned_from"] and m["learning"]["best_frame"] != 2
+    assert exit_code(m) == 4 and "in frame 2" in capsys.readouterr().err
+
+
+def test_the_supervisor_never_fires_on_learning_frames(ilc_2dof):
+    """The ten learning frames of the paper raster (2dof, the SIL tube): every frame done, none
+    stopped; every frame but the last learned from. Counted false alarms: 0 of 10."""
+    rows = ilc_2dof["frames"]
+    assert len(rows) == 10 and all(r["supervisor"] is None and r["state"] == "stopped" for r in rows)
+    assert ilc_2dof["outcome"] == "done" and ilc_2dof["exit_code"] == 0
+    assert ilc_2dof["learning"]["learned_from"] == list(range(1, 10))

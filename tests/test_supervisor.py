@@ -12,6 +12,8 @@ which each test states.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import yaml
@@ -21,10 +23,12 @@ from scipy.signal import lfilter
 from plant_sim.cache import build_cached
 from plant_sim.fe.tube_config import parse_tube_config
 from scanctl.config.job import load_job, parse_job
+from scanctl.config.scanner import load_scanner
 from scanctl.feedback.design import controller_for
 from scanctl.feedback.envelope import Envelope, highpass, predict_envelope, running_rms
 from scanctl.feedback.stability import check_loop
 from scanctl.planning.planner import model_hash
+from scanctl.runtime import supervisor as sv
 from scanctl.runtime.run import execute, mode_tables, plan_job, run_job, setup
 
 JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
@@ -152,3 +156,140 @@ def test_2dof_is_never_worse_than_feedforward_by_10_percent_where_it_runs(family
     for w in ran:
         for ax in "xy":
             assert w["fb"]["rms_error_m"][ax] <= 1.1 * w["ff"]["rms_error_m"][ax], (w["spec"], w["plant"], ax)
+
+
+# ----- each rule on its own (synthetic ticks: the rule, not a plant) ------------------------------
+
+TS = 2e-5
+N_SYN = 5000
+
+
+def flat_envelope(band_v=0.1, peak_v=1.0, band_hz=1200.0, n=N_SYN):
+    return Envelope(np.full((n, 2), peak_v), np.full((n, 2), band_v), (0.01, 0.01), (0.002, 0.002), band_hz,
+                    0.5e-3)
+
+
+def feed(sup, bx, by=None, w=None, clamped=None):
+    """Tick the supervisor through the samples; the tick it fired at (its exception), or None."""
+    by = np.zeros_like(bx) if by is None else by
+    w = np.zeros((bx.size, 2)) if w is None else w
+    clamped = np.zeros(bx.size, bool) if clamped is None else clamped
+    rec = np.stack([bx, by], axis=1)
+    sup.bind(rec)
+    for n in range(bx.size):
+        try:
+            sup.tick(n, w[n, 0], w[n, 1], bx[n], by[n], bool(clamped[n]), False)
+        except sv.Supervised as exc:
+            return exc
+    return None
+
+
+def test_a_healthy_loop_within_its_envelope_never_trips():
+    rng = np.random.default_rng(0)
+    t = np.arange(N_SYN) * TS
+    # the raster's correction (250 Hz, inside the 1 V peak) and noise at the predicted band level
+    bx = 0.8 * np.sin(2 * np.pi * 250 * t) + 0.1 * rng.standard_normal(N_SYN)
+    sup = sv.Supervisor(TS, (50e-6, 50e-6), flat_envelope(band_v=0.1, peak_v=1.0), 150.0)
+    assert feed(sup, bx) is None
+
+
+def test_a_growing_oscillation_is_stopped_and_named_with_its_frequency():
+    """4.6 kHz growing at 300 /s (an unstable pole 0.6 % outside the unit circle per period of it)
+    from 0.01 V: past 3 x 0.102 V RMS (the prediction with its noise, times the margin) at
+    ln(0.306 sqrt 2 / 0.01) / 300 = 12.5 ms, plus the RMS window's lag (0.5 ms)."""
+    t = np.arange(N_SYN) * TS
+    bx = 0.01 * np.exp(300 * t) * np.sin(2 * np.pi * 4600 * t)
+    exc = feed(sv.Supervisor(TS, None, flat_envelope(), 150.0), bx)
+    assert exc is not None and exc.rule == "unstable" and exc.axis == "x"
+    assert 11.5e-3 <= exc.tick * TS <= 14e-3, exc.tick * TS
+    assert "growing oscillation at 4.6 kHz on x" in str(exc) and "predicted <= 0.10 V" in str(exc), str(exc)
+
+
+def test_a_feedback_command_out_of_its_envelope_is_stopped():
+    bx = np.zeros(N_SYN)
+    bx[1000:] = 3.5  # 3 x (1 V + 0.01 V noise) = 3.03 V bound; slow (no band content after the step)
+    exc = feed(sv.Supervisor(TS, None, flat_envelope(band_v=10.0), 150.0), bx)
+    assert exc is not None and "feedback command out of its envelope on x" in str(exc)
+    assert exc.tick == 1000 + round(sv.PEAK_TICKS_S / TS) - 1
+
+
+def test_sustained_clamping_is_stopped():
+    clamped = np.zeros(N_SYN, bool)
+    clamped[2000:] = True
+    big = flat_envelope(band_v=1e3, peak_v=1e3)
+    exc = feed(sv.Supervisor(TS, None, big, 150.0), np.zeros(N_SYN), clamped=clamped)
+    assert exc is not None and "sat at the ±150 V limit" in str(exc)
+    # a running window of 1 ms past 20 %: ~0.22 ms of continuous clamping
+    assert 0.15e-3 <= (exc.tick - 2000) * TS <= 0.3e-3
+    clamped[:] = False
+    clamped[::10] = True  # a tenth of the ticks (a peak now and then): below the fraction
+    assert feed(sv.Supervisor(TS, None, big, 150.0), np.zeros(N_SYN), clamped=clamped) is None
+
+
+def test_sensor_over_range_is_stopped_in_every_mode():
+    w = np.zeros((N_SYN, 2))
+    w[3000:, 1] = 50e-6  # y at the ADC's full scale
+    exc = feed(sv.Supervisor(TS, (50e-6, 50e-6)), np.zeros(N_SYN), w=w)  # no envelope: no feedback
+    assert exc is not None and exc.rule == "over-range" and exc.axis == "y" and exc.tick == 3000
+    assert "lower bound" in str(exc)
+
+
+# ----- through the runtime and the CLI ------------------------------------------------------------
+
+def test_an_over_ranged_scan_exits_5_and_reports_no_rms(sil_like, tmp_path):
+    """A 20 µm raster (±10 µm) on a sensor whose full scale is ±8 µm: stopped at the first reading
+    at full scale, ramped to 0 V, and its RMS reported as the lower bound it is."""
+    sc, job = sil_like
+    from dataclasses import replace
+
+    small = replace(sc, sensor=replace(sc.sensor, adc_range_m=8e-6))
+    m = run_job(setup(raster_job(50e3, 20, 250, 4, 0.5, mode="feedforward"), small))
+    assert m["outcome"] == "supervised" and m["exit_code"] == 5 and m["supervisor"]["rule"] == "over-range"
+    assert m["rms_error_m"] == {"x": None, "y": None} and "rms_error_lower_bound_m" in m
+    assert m["final_command_v"] == [0.0, 0.0] and m["state"] == "faulted"
+
+
+def test_the_cli_exits_5_when_the_sensor_over_ranges(tmp_path, model_cache):
+    import subprocess
+    import sys
+
+    raw = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
+    raw["scanner"].update(design_model=str(CONFIGS / "tube-nominal.yaml"),
+                          plant_model=str(CONFIGS / "tube-test.yaml"))
+    raw["sensor"]["adc_range_m"] = 8e-6
+    (tmp_path / "s.yaml").write_text(yaml.safe_dump(raw))
+    job = raster_job(50e3, 20, 250, 4, 0.5, mode="feedforward").to_dict()
+    (tmp_path / "j.yaml").write_text(yaml.safe_dump(job))
+    r = subprocess.run([sys.executable, "-m", "scanctl", "run", str(tmp_path / "j.yaml"), "--scanner",
+                        str(tmp_path / "s.yaml"), "--backend", "sim", "--json", "-q", "--results",
+                        str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 5, r.stderr
+    m = json.loads(r.stdout)
+    assert m["outcome"] == "supervised" and "sensor over-range" in m["error"]
+    assert "stopped by the supervisor" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def sil_like(test_model, nominal_model):
+    return load_scanner(CONFIGS / "scanner-sil.yaml"), JOB
+
+
+SHIPPED = ["scanner-sil.yaml", "scanner-nominal.yaml", "scanner-real.yaml", "scanner-oracle.yaml"]
+
+
+def test_no_false_alarm_on_the_shipped_cases(test_model, nominal_model):
+    """The paper raster in every mode on every shipped scanner (the real tube, with its hysteresis
+    and creep, among them): the supervisor never fires. Counted: 0 of 16."""
+    alarms, runs = [], 0
+    for name in SHIPPED:
+        sc = load_scanner(CONFIGS / name)
+        for mode in ("uncompensated", "feedforward", "feedback", "2dof"):
+            from dataclasses import replace
+
+            job = replace(JOB, control=replace(JOB.control, mode=mode))
+            m = run_job(setup(job, sc))
+            runs += 1
+            if m.get("supervisor"):
+                alarms.append((name, mode, m["supervisor"]["message"]))
+    print(f"\n  false alarms on the shipped cases: {len(alarms)} of {runs}")
+    assert not alarms, alarms
