@@ -154,14 +154,15 @@ def test_noise_floor_on_the_nominal_tube(nominal_model):
 
 def test_error_growing_twice_goes_back_to_the_best_table(sil, nominal_model, tmp_path):
     """A learning model 10 % off, with Q given no uncertainty to allow for and the full gain: the
-    law diverges, the rule stops it and the remaining frames replay the best table."""
+    law diverges, the rules stop it (the per-axis factor at once: a frame 6x worse on x than the
+    one before, never learned from) and the remaining frames replay the best table."""
     from scanctl.feedback.design import scaled_model
 
     path = scaled_model(nominal_model, 0.10).save(tmp_path / "wrong.npz")
     m = run_job(setup(job_of(7, model=str(path), uncertainty=0.0, gain=1.0), sil), sim_driver)
     rows, lr = m["frames"], m["learning"]
     assert lr["stopped"] and not lr["active"], lr
-    assert "grew two frames in a row" in lr["stop_reason"]
+    assert "worse than frame" in lr["stop_reason"] or "grew two frames in a row" in lr["stop_reason"]
     assert "back to the table of frame" in lr["stop_reason"]
     k = next(i for i, r in enumerate(rows) if r["learning"] == "stopped")
     best = min(rms(rows[:k + 1], "x") ** 2 + rms(rows[:k + 1], "y") ** 2)

@@ -62,6 +62,10 @@ class Supervisor:
     limit_v : the commanded range (for the message).
     """
 
+    __slots__ = ("Ts", "fs", "full_scale_m", "env", "limit_v", "feedback", "b0", "b1", "b2", "a1", "a2", "aw",
+                 "_band2", "_peak", "_n", "peak_ticks", "ac", "clamp_limit", "sx1", "sx2", "sy1", "sy2", "mx",
+                 "my", "px", "py", "cx", "cy", "fired", "_rec")
+
     def __init__(self, Ts: float, full_scale_m: tuple[float, float] | None, envelope: Envelope | None = None,
                  limit_v: float = 0.0):
         self.Ts = float(Ts)
@@ -84,6 +88,7 @@ class Supervisor:
         self.peak_ticks = max(1, int(round(PEAK_TICKS_S / Ts)))
         self.ac = math.exp(-Ts / CLAMP_WINDOW_S)
         self.clamp_limit = CLAMP_FRACTION / (1.0 - self.ac)
+        self._rec = None
         self.reset()
 
     def reset(self) -> None:
@@ -150,7 +155,7 @@ class Supervisor:
 
     def _frequency(self, n: int, ax: int) -> float:
         """The strongest frequency of the high-passed ``u_fb`` in the last 2 ms of the recording."""
-        rec = getattr(self, "_rec", None)
+        rec = self._rec
         if rec is None:
             return float("nan")
         from scipy.signal import lfilter
