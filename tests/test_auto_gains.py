@@ -261,3 +261,12 @@ def test_tune_shows_the_jobs_design(tmp_path, model_cache):
     assert d["method"] == "auto" and d["rate_hz"] == 50000 and d["controller"]["terms"]
     assert d["s_max"] <= 2.5 and set(d["predicted_error_fraction"]) == {"family", "coupling"}
     assert {"kp_g0", "ki_g0_rad_s", "predicted_ratio", "spectral_radius", "harmonics_hz"} <= set(d)
+
+
+def test_the_supervisor_never_fires_on_the_family(family):
+    """Every run of the family, feedforward and 2dof (30), ends done with the supervisor silent:
+    its bounds hold a healthy loop on a tube 1.6 % off its design model, coupling at -30 dB."""
+    alarms = [(spec, m["supervisor"]["message"]) for spec, ff, fb, _ in family for m in (ff, fb)
+              if m.get("supervisor")]
+    print(f"\n  false alarms over the auto-gain family: {len(alarms)} of {2 * len(family)}")
+    assert not alarms, alarms

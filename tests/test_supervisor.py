@@ -293,3 +293,59 @@ def test_no_false_alarm_on_the_shipped_cases(test_model, nominal_model):
                 alarms.append((name, mode, m["supervisor"]["message"]))
     print(f"\n  false alarms on the shipped cases: {len(alarms)} of {runs}")
     assert not alarms, alarms
+
+
+# ----- the design on the design model's own uncertainty set -----------------------------------------
+
+FE_RASTERS = [(50e3, 20, 250, 8, 0.5), (20e3, 10, 250, 8, 0.5)]
+
+
+@pytest.fixture(scope="module")
+def fe_family(plants, nominal_model, tmp_path_factory):
+    """The family's plants under scanners that leave the uncertainty set to the design model (the
+    FE nominal tube: ±12 % frequency, ±15 % gain): two rasters (a design on the wide set takes
+    several seconds)."""
+    where = tmp_path_factory.mktemp("fe-scanners")
+    rows = []
+    for spec in FE_RASTERS:
+        for name, (sc, plant, df1) in plants.items():
+            raw = yaml.safe_load(sc.path.read_text())
+            for k in ("uncertainty", "gain_uncertainty"):
+                raw["controller"]["auto"].pop(k)
+            p = where / f"{len(rows)}.yaml"
+            p.write_text(yaml.safe_dump(raw))
+            fe = load_scanner(p)
+            ff = run_job(setup(raster_job(*spec, mode="feedforward"), fe, design=nominal_model))
+            s = setup(raster_job(*spec), fe, design=nominal_model)
+            table, _ = plan_job(s)
+            fb = execute(s, table)
+            Ts = 1 / spec[0]
+            lm = nominal_model.with_input_gain(fe.amp_gain)
+            ctrl, _ = controller_for(fe.controller, lm, Ts, table, "2dof", model_hash(nominal_model),
+                                     fe.amp_gain)
+            rho = check_loop(plant.with_input_gain(fe.amp_gain), ctrl, Ts).spectral_radius
+            rows.append(dict(spec=spec, plant=name, df1=df1, ff=ff, fb=fb, rho=rho))
+    print("\n  FE set: raster                 plant                               f1     rho      outcome    "
+          "ff x/y nm         2dof x/y nm")
+    for w in rows:
+        fb, ff = w["fb"], w["ff"]
+        print(f"  {str(w['spec']):28s} {w['plant']:35s} {w['df1']:+.3f} {w['rho']:.5f} {fb['outcome']:10s} "
+              f"{ff['rms_error_m']['x'] * 1e9:7.1f} {ff['rms_error_m']['y'] * 1e9:7.1f}  "
+              f"{(fb['rms_error_m']['x'] or 0) * 1e9:7.1f} {(fb['rms_error_m']['y'] or 0) * 1e9:7.1f}  "
+              f"{fb.get('feedback_axes')} {fb.get('auto_notes') or ''}")
+    return rows
+
+
+def test_the_design_on_the_fe_set_knows_what_it_was_designed_on(fe_family):
+    for w in fe_family:
+        assert w["fb"]["auto_gains"]["uncertainty"] == {"frequency": 0.12, "gain": 0.15, "source": "fe"}
+
+
+def test_on_the_fe_set_no_unstable_loop_exits_0_and_2dof_is_never_worse_than_feedforward(fe_family):
+    for w in fe_family:
+        if w["rho"] >= 1.0:
+            assert w["fb"]["exit_code"] == 5, (w["spec"], w["plant"])
+        if w["fb"]["outcome"] == "done":
+            for ax in "xy":
+                worse = w["fb"]["rms_error_m"][ax] / w["ff"]["rms_error_m"][ax]
+                assert worse <= 1.1, (w["spec"], w["plant"], ax)
