@@ -3,7 +3,9 @@
 One cycle every period Ts, in this order: **read** (driver) → **update** (reference from the
 table, error, PI + damping, saturation with anti-windup) → **write** (driver) → record.
 Lifecycle ``configured → armed → running → stopped | faulted``; every stop (end, cancel,
-fault, Ctrl-C) ramps the outputs to zero. All per-tick storage is allocated in :meth:`arm`;
+fault, Ctrl-C, the supervisor) ramps the outputs to zero. After each tick is recorded, the
+supervisor (:mod:`scanctl.runtime.supervisor`, when given) checks it and may stop the loop.
+All per-tick storage is allocated in :meth:`arm`;
 the garbage collector is frozen while the job runs.
 """
 

@@ -184,7 +184,15 @@ def execute(
     could learn). With ``learning.mode: ilc`` the tables are updated between frames
     (:class:`scanctl.learning.FrameLearner`). A frame that does not end ``done`` (cancel, fault)
     ends the job. The top-level metrics are those of the last frame played (for ``frames: 1``
-    exactly today's), ``frames`` has one row per frame, ``learning`` what the learning did.
+    exactly today's), but for the job's outcome: ``outcome``, ``exit_code``, ``worst_frame``,
+    ``saturated`` (any frame's, ``saturated_frames``) and ``supervisor`` are the worst frame's
+    (:func:`scanctl.runtime.outcome.job_outcome`); ``frames`` has one row per frame, ``learning``
+    what the learning did (``learned_from``: the frames the tables were learned from).
+
+    Every frame runs under the loop's supervisor (:mod:`scanctl.runtime.supervisor`): with
+    feedback it holds the loop to the envelope its design predicts for the frame's tables, and in
+    every mode the sensor to its full scale; a frame it stops is faulted, ramped, and ends the job
+    with exit code 5.
 
     A design model with hysteresis or creep (identified: ``scanctl identify --hysteresis``) has the
     feedforward of ``feedforward`` and ``2dof`` played through their inverse
