@@ -260,7 +260,7 @@ def test_the_cli_exits_5_when_the_sensor_over_ranges(tmp_path, model_cache):
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(raw))
     job = raster_job(50e3, 20, 250, 4, 0.5, mode="feedforward").to_dict()
     (tmp_path / "j.yaml").write_text(yaml.safe_dump(job))
-    r = subprocess.run([sys.executable, "-m", "scanctl", "run", str(tmp_path / "j.yaml"), "--scanner",
+    r = subprocess.run([sys.executable, "-m", "scanctl.cli", "run", str(tmp_path / "j.yaml"), "--scanner",
                         str(tmp_path / "s.yaml"), "--backend", "sim", "--json", "-q", "--results",
                         str(tmp_path / "out")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 5, r.stderr
@@ -349,3 +349,67 @@ def test_on_the_fe_set_no_unstable_loop_exits_0_and_2dof_is_never_worse_than_fee
             for ax in "xy":
                 worse = w["fb"]["rms_error_m"][ax] / w["ff"]["rms_error_m"][ax]
                 assert worse <= 1.1, (w["spec"], w["plant"], ax)
+
+
+# ----- the design's set and the axes it runs on ----------------------------------------------------
+
+def test_a_model_without_a_measured_set_is_an_fe_model(nominal_model):
+    from dataclasses import replace
+
+    from scanctl.feedback.design import design_key
+    from scanctl.feedback.laws import AutoSettings
+    from scanctl.feedback.uncertainty import model_uncertainty, resolve_auto
+
+    assert model_uncertainty(nominal_model) == (0.12, 0.15, "fe")
+    measured = {"frequency": 0.01, "gain": 0.02, "source": "identified"}
+    ident = replace(nominal_model, meta={**nominal_model.meta, "uncertainty": measured})
+    assert model_uncertainty(ident) == (0.01, 0.02, "identified")
+    fe = resolve_auto(AutoSettings(), nominal_model)
+    assert (fe.uncertainty, fe.gain_uncertainty, fe.stability_range) == (0.12, 0.15, 0.12)
+    assert resolve_auto(AutoSettings(), ident).uncertainty == 0.01
+    given = AutoSettings(uncertainty=0.02, gain_uncertainty=0.005)
+    assert resolve_auto(given, nominal_model) == given  # the scanner's own set wins
+    keys = {design_key("m", 5e4, 1.0, a, None) for a in (fe, resolve_auto(AutoSettings(), ident), given)}
+    assert len(keys) == 3  # another set, another design
+
+
+def test_an_axis_predicted_worse_with_feedback_runs_without_it(monkeypatch):
+    from types import SimpleNamespace
+
+    from plant_sim.schema import ConfigError
+    from scanctl.runtime import run
+
+    design = SimpleNamespace(predicted={"family": {"x": 1.62, "y": 0.4}})
+    monkeypatch.setattr(run, "model_hash", lambda m: "h")
+    monkeypatch.setattr(run, "controller_for", lambda *a: ("K", design))
+    s = SimpleNamespace(design=None, dac=SimpleNamespace(amp_gain=1.0))
+    notes = []
+    ctrl, d, fb, axes = run._auto_controller(s, None, None, 2e-5, None, "2dof", notes)
+    assert fb and axes == (False, True) and "x runs without feedback" in notes[0] and "1.62" in notes[0]
+
+    def no_design(*a):
+        raise ConfigError("controller.gains", "auto: the design at 50000 Hz is unstable on the family")
+
+    monkeypatch.setattr(run, "controller_for", no_design)
+    notes.clear()
+    _, d, fb, axes = run._auto_controller(s, None, None, 2e-5, None, "2dof", notes)
+    assert not fb and d is None and "the feedforward runs alone" in notes[0]
+    with pytest.raises(ConfigError):  # a feedback job has no feedforward to fall back on
+        run._auto_controller(s, None, None, 2e-5, None, "feedback", notes)
+
+
+def test_the_loop_closes_only_the_axes_it_is_given(nominal_model):
+    from drivers.sim import SimDriver
+    from scanctl.feedback.laws import ControllerSettings
+    from scanctl.runtime.loop import ControlLoop, LoopSettings
+
+    Ts, N = 2e-5, 2000
+    ref = np.full((N, 2), 1e-6)  # a 1 µm step on both axes, no feedforward
+    # an integrator alone, ki G0 = 20 rad/s (a PI alone on this tube is stable up to ~57 rad/s)
+    ctrl = ControllerSettings(ki=20.0 / float(nominal_model.static_gain()[0, 0]), damping="none")
+    drv = SimDriver(nominal_model, Ts, 150.0)
+    loop = ControlLoop(drv, Ts, np.zeros((N, 2)), ref, True, ctrl, LoopSettings(), axes=(False, True))
+    loop.arm()
+    loop.run()
+    ufb = loop.rec.trimmed()["u_fb"]
+    assert np.all(ufb[:, 0] == 0.0) and np.abs(ufb[:, 1]).max() > 0

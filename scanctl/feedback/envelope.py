@@ -9,14 +9,16 @@ The loop is linear and starts at rest, so with the one-sample delay its feedback
 
 (``R`` the reference the loop tracks, ``U_ff`` the feedforward it plays; paper Fig. 3), computed
 by FFT with the job zero-padded past its end, on every corner of the set (each mode frequency
-``× (1 ± freq_rel)``, the static gain ``× (1 ± gain_rel)``, and the design model itself). Two
-allowances are added that the design model cannot know, each stated: an x–y coupling of up to
-``coupling`` (the other axis's reference leaking in, the test tube's is −30 dB, −20 dB is allowed
-for), and the sensor noise, white at ``noise_m`` RMS through ``z^-1 K S``.
+``× (1 ± freq_rel)``, the static gain ``× (1 ± gain_rel)``, and the design model itself). Three
+allowances are added that a linear design model cannot know, each stated: an x–y coupling of up
+to ``coupling`` (the other axis's reference leaking in, the test tube's is −30 dB, −20 dB is
+allowed for), the sensor noise, white at ``noise_m`` RMS through ``z^-1 K S``, and, for
+``|u_fb|`` alone, a static gain off by ``NONLINEAR_GAIN`` (a PZT's hysteresis, which the loop
+removes at the raster's own frequencies).
 
 Two measures per axis, the ones the supervisor computes tick by tick:
 
-- ``peak_v``: the largest ``|u_fb|``;
+- ``peak_v``: the largest ``|u_fb|`` (the nonlinear gain allowance included);
 - ``band_rms_v``: the largest running RMS (exponential window ``window_s``) of ``u_fb`` through
   the second-order Butterworth high-pass at ``band_hz``: the energy above the raster's own
   content, where a loop that is losing its stability rings (an oscillation there, not a
@@ -34,9 +36,13 @@ from scipy.signal import butter, lfilter
 from plant_sim.modal import ModalModel
 from scanctl.feedback.laws import ControllerSettings
 
-__all__ = ["COUPLING", "Envelope", "highpass", "band_corner_hz", "running_rms", "predict_envelope"]
+__all__ = ["COUPLING", "NONLINEAR_GAIN", "Envelope", "highpass", "band_corner_hz", "running_rms",
+           "predict_envelope"]
 
 COUPLING = 0.1  # x-y coupling allowed for (-20 dB): the test tube's is -30 dB (tube-test.yaml)
+# a linear model's static gain off by this much for |u_fb|: a PZT's hysteresis spans 10-15 % of
+# its range open loop (the feedback removes it: a gain error at the raster's frequencies)
+NONLINEAR_GAIN = 0.15
 PAD_S = 0.05  # zero padding past the job: the loop's slowest designed pole (1 Hz) is not in u_fb's peak
 
 
@@ -81,8 +87,11 @@ def running_rms(x: np.ndarray, Ts: float, window_s: float) -> np.ndarray:
     return np.sqrt(lfilter([1.0 - a], [1.0, -a], x * x, axis=0))
 
 
-def _corners(freq_rel: float, gain_rel: float) -> list[tuple[float, float]]:
-    return [(d, g) for d in (-freq_rel, 0.0, freq_rel) for g in (-gain_rel, 0.0, gain_rel)]
+def _corners(freq_rel: float, gain_rel: float) -> list[tuple[float, float, bool]]:
+    """``(d, g, in the set)``: the set's corners, and the nonlinear gain allowance's (peak only)."""
+    gp = max(gain_rel, NONLINEAR_GAIN)
+    gains = sorted({-gp, -gain_rel, 0.0, gain_rel, gp})
+    return [(d, g, abs(g) <= gain_rel) for d in (-freq_rel, 0.0, freq_rel) for g in gains]
 
 
 def predict_envelope(model: ModalModel, s: ControllerSettings, Ts: float, u_ff: np.ndarray, ref: np.ndarray,
@@ -121,7 +130,7 @@ def predict_envelope(model: ModalModel, s: ControllerSettings, Ts: float, u_ff: 
     Hb = np.abs(np.fft.rfft(_impulse(b, a, nfft)))
     peak, band = np.zeros((N, 2)), np.zeros((N, 2))
     noise_pk, noise_band = np.zeros(2), np.zeros(2)
-    for d, g in _corners(freq_rel, gain_rel):
+    for d, g, in_set in _corners(freq_rel, gain_rel):
         m = scaled_model(model, d, g)
         for ax in range(2):
             L = _Siso.of(m, Ts, ax).loop_frf(None, zi)  # G z^-1
@@ -129,6 +138,8 @@ def predict_envelope(model: ModalModel, s: ControllerSettings, Ts: float, u_ff: 
             E0 = R[ax] - L / zi * U[ax]
             ufb = np.fft.irfft(KS * E0, nfft)[:N] + coupling * np.abs(np.fft.irfft(KS * C[ax], nfft)[:N])
             np.maximum(peak[:, ax], np.abs(ufb), out=peak[:, ax])
+            if not in_set:
+                continue
             np.maximum(band[:, ax], running_rms(lfilter(b, a, ufb), Ts, window_s), out=band[:, ax])
             # white noise of variance noise_m^2: the mean of |H|^2 over the bins is the variance gain
             g2 = np.abs(KS) ** 2

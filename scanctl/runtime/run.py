@@ -358,11 +358,16 @@ def _watchdog(s: RunSetup, Ts: float, controller, auto
 
     With feedback it holds the loop to the envelope the design model predicts for the frame's
     tables (:func:`scanctl.feedback.envelope.predict_envelope`) over the uncertainty set the
-    controller was designed for (an auto design's, else ``controller.auto``'s); in every mode the
+    controller was designed for (an auto design's; fixed gains: ``controller.auto``'s, else the
+    ±2 % / ±0.5 % ``scanctl tune`` designs for by default); in every mode the
     sensor to its full scale (the driver's input channels).
     """
     loop_model = s.design.with_input_gain(s.dac.amp_gain)
-    sets = s.controller.auto if auto is None else getattr(auto, "auto_settings", s.controller.auto)
+    sets = getattr(auto, "auto_settings", None)
+    if sets is None:  # fixed gains carry no set: the controller.auto one, else scanctl tune's default
+        a = s.controller.auto
+        sets = replace(a, uncertainty=0.02 if a.uncertainty is None else a.uncertainty,
+                       gain_uncertainty=0.005 if a.gain_uncertainty is None else a.gain_uncertainty)
     lsb = 2.0 * s.sensor.adc_range_m / 2**s.sensor.adc_bits if s.sensor.adc_bits else 0.0
     noise = float(np.hypot(s.sensor.noise_m, lsb / np.sqrt(12.0)))
 
