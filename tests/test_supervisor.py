@@ -379,13 +379,17 @@ def test_an_axis_predicted_worse_with_feedback_runs_without_it(monkeypatch):
     from plant_sim.schema import ConfigError
     from scanctl.runtime import run
 
-    design = SimpleNamespace(predicted={"family": {"x": 1.62, "y": 0.4}})
+    design = SimpleNamespace(predicted={"family": {"x": 1.62, "y": 0.4}, "coupling": {"x": 0.3, "y": 0.5}})
     monkeypatch.setattr(run, "model_hash", lambda m: "h")
     monkeypatch.setattr(run, "controller_for", lambda *a: ("K", design))
     s = SimpleNamespace(design=None, dac=SimpleNamespace(amp_gain=1.0))
     notes = []
     ctrl, d, fb, axes = run._auto_controller(s, None, None, 2e-5, None, "2dof", notes)
-    assert fb and axes == (False, True) and "x runs without feedback" in notes[0] and "1.62" in notes[0]
+    assert fb and axes == (False, True) and "x runs without feedback" in notes[0] and "1.620" in notes[0]
+    design.predicted["coupling"]["y"] = 1.08  # the loop would amplify what a coupling carries into y
+    notes.clear()
+    assert run._auto_controller(s, None, None, 2e-5, None, "2dof", notes)[2:] == (False, (False, False))
+    assert "y runs without feedback" in notes[1] and "coupling" in notes[1]
 
     def no_design(*a):
         raise ConfigError("controller.gains", "auto: the design at 50000 Hz is unstable on the family")

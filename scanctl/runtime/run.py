@@ -324,8 +324,9 @@ def _auto_controller(s: RunSetup, controller, loop_model: ModalModel, Ts: float,
 
     No controller meeting the bounds over the design model's set: a 2dof job runs its
     feedforward alone (a feedback job cannot, and is refused). An axis whose predicted error
-    fraction is above 1 (the loop would leave more of the feedforward's error than it found, on
-    the design model's own set) runs without feedback: the better of the two.
+    fraction is above 1 (the loop would leave more of the feedforward's error, or of what a
+    coupling carries in, than it found, on the design model's own set) runs without feedback:
+    the better of the two.
     """
     try:
         ctrl, auto = controller_for(controller, loop_model, Ts, table, mode, model_hash(s.design),
@@ -340,12 +341,13 @@ def _auto_controller(s: RunSetup, controller, loop_model: ModalModel, Ts: float,
     axes = [True, True]
     if mode != "feedback":
         for i, ax in enumerate("xy"):
-            frac = auto.predicted["family"][ax]
+            group, frac = max(((g, auto.predicted[g][ax]) for g in ("family", "coupling")),
+                              key=lambda v: v[1])
             if frac > 1.0:
                 axes[i] = False
-                notes.append(f"{ax} runs without feedback: the design predicts it would leave {frac:.2f} of "
-                             f"the feedforward's error on {ax} (on the design model's uncertainty set), more "
-                             f"than none")
+                what = "the feedforward's error" if group == "family" else "what an x-y coupling carries in"
+                notes.append(f"{ax} runs without feedback: the design predicts it would leave {frac:.3f} of "
+                             f"{what} on {ax} (on the design model's uncertainty set), more than none")
                 log.warning("auto gains: %s", notes[-1])
     if not any(axes):
         return ctrl, auto, False, (False, False)
