@@ -297,14 +297,14 @@ def test_no_false_alarm_on_the_shipped_cases(test_model, nominal_model):
 
 # ----- the design on the design model's own uncertainty set -----------------------------------------
 
-FE_RASTERS = [(50e3, 20, 250, 8, 0.5), (20e3, 10, 250, 8, 0.5)]
+FE_RASTERS = [(50e3, 20, 250, 8, 0.5), (50e3, 20, 250, 16, 0.5)]
 
 
 @pytest.fixture(scope="module")
 def fe_family(plants, nominal_model, tmp_path_factory):
     """The family's plants under scanners that leave the uncertainty set to the design model (the
-    FE nominal tube: ±12 % frequency, ±15 % gain): two rasters (a design on the wide set takes
-    several seconds)."""
+    FE nominal tube: ±12 % frequency, ±15 % gain): 8 and 16 lines of the paper's raster (a design
+    on the wide set takes several seconds)."""
     where = tmp_path_factory.mktemp("fe-scanners")
     rows = []
     for spec in FE_RASTERS:
@@ -339,6 +339,18 @@ def fe_family(plants, nominal_model, tmp_path_factory):
 def test_the_design_on_the_fe_set_knows_what_it_was_designed_on(fe_family):
     for w in fe_family:
         assert w["fb"]["auto_gains"]["uncertainty"] == {"frequency": 0.12, "gain": 0.15, "source": "fe"}
+
+
+def test_on_the_fe_set_the_loop_runs_where_it_is_predicted_to_help(fe_family):
+    """8 lines: the design on the wide set predicts no axis better with feedback (x leaves 0.83 of
+    the feedforward's error but 1.08 of the coupling's, y 1.11): the feedforward runs alone, and
+    says so. 16 lines: the resonators have time to act, and the loop runs."""
+    for w in fe_family:
+        notes = " ".join(w["fb"].get("auto_notes") or [])
+        if w["spec"][3] == 8:
+            assert "x runs without feedback" in notes and "y runs without feedback" in notes
+        else:
+            assert w["fb"]["feedback_axes"] == {"x": True, "y": True}, (w["plant"], notes)
 
 
 def test_on_the_fe_set_no_unstable_loop_exits_0_and_2dof_is_never_worse_than_feedforward(fe_family):
