@@ -16,6 +16,7 @@ import json
 
 import numpy as np
 import pytest
+import test_daemon
 import yaml
 from conftest import CONFIGS, scanner_copy
 from scipy.signal import lfilter
@@ -32,6 +33,7 @@ from scanctl.runtime import supervisor as sv
 from scanctl.runtime.run import execute, mode_tables, plan_job, run_job, setup
 
 JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
+daemon, client = test_daemon.daemon, test_daemon.client  # the daemon's fixtures, for the outcome it records
 # tube-test.yaml (the SIL plant: eccentric, rotated electrodes, -30 dB coupling) with one change each
 PLANTS = {
     "tube 9 % longer": {"tube": {"length": 0.0545}},
@@ -429,3 +431,22 @@ def test_the_loop_closes_only_the_axes_it_is_given(nominal_model):
     loop.run()
     ufb = loop.rec.trimmed()["u_fb"]
     assert np.all(ufb[:, 0] == 0.0) and np.abs(ufb[:, 1]).max() > 0
+
+
+def test_the_daemon_records_and_publishes_the_supervisors_stop(daemon, client, tmp_path):
+    """Through the daemon: the job record and its failed event carry the outcome, the field is
+    ``supervisor``, and ``submit --wait`` exits 5 as ``scanctl run`` does."""
+    d = daemon("--scanner", str(test_daemon.scanner_file(tmp_path, sensor={"adc_range_m": 8e-6})))
+    c = client(d)
+    ev = test_daemon.Events(c)
+    job = raster_job(50e3, 20, 250, 4, 0.5, mode="feedforward").to_dict()
+    (tmp_path / "j.yaml").write_text(yaml.safe_dump(job))
+    r = test_daemon.scanctl("submit", str(tmp_path / "j.yaml"), "--wait", "--connect", d.endpoint)
+    assert r.returncode == 5, (r.stdout, r.stderr)
+    ok, listing = c.status()
+    (rec,) = listing["jobs"]
+    assert rec["state"] == "failed" and rec["field"] == "supervisor" and "sensor over-range" in rec["error"]
+    assert rec["outcome"] == "supervised" and rec["exit_code"] == 5
+    test_daemon.until(lambda: any(e["state"] == "failed" for e in ev.got), 10, "the failed event")
+    failed = next(e for e in ev.got if e["state"] == "failed")
+    assert failed["outcome"] == "supervised" and failed["field"] == "supervisor"
