@@ -237,8 +237,10 @@ def test_controller_sections_name_the_bad_field(raw, field):
 
 def test_the_shipped_scanners_design_their_gains():
     assert parse_controller("auto") == parse_controller({"gains": "auto"})
+    # they state their uncertainty set (without it, an FE design model's: scanctl/feedback/uncertainty.py)
+    stated = {"gains": "auto", "auto": {"uncertainty": 0.02, "gain_uncertainty": 0.005}}
     for name in ("scanner-sil.yaml", "scanner-nominal.yaml"):
-        assert load_scanner(CONFIGS / name).controller == parse_controller({"gains": "auto"})
+        assert load_scanner(CONFIGS / name).controller == parse_controller(stated)
     # fixed gains stay as they were
     assert not FIXED_50K.is_auto and FIXED_50K.velocity.gain == 1484.1
 
