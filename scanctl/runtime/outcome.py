@@ -51,10 +51,12 @@ def job_outcome(m: dict[str, Any], rows: list[dict[str, Any]], last) -> dict[str
     last : the last frame's :class:`scanctl.runtime.loop.RunOutcome`.
     """
     outs = [frame_outcome(r) for r in rows] or ["done"]
+    if m.get("saturated") and outs[-1] == "done":  # the last frame's commands sat at the limit
+        outs[-1] = "saturated"
     worst = max(range(len(outs)), key=lambda i: (_RANK[outs[i]], -i))
     out: dict[str, Any] = {"outcome": outs[worst], "exit_code": EXIT_CODES[outs[worst]],
                            "worst_frame": rows[worst]["frame"] if rows else None}
-    sat = [r["frame"] for r in rows if r.get("saturated")]
+    sat = [r["frame"] for r in rows if r.get("saturated") or (r is rows[-1] and m.get("saturated"))]
     out["saturated_frames"] = sat
     out["saturated"] = bool(m.get("saturated")) or bool(sat)
     sup = next(({**r["supervisor"], "frame": r["frame"]} for r in rows if r.get("supervisor")), None)
