@@ -225,7 +225,8 @@ class Job:
             del d["scan"]["frames"]
         # reset left out, and a default worse_factor (added later: the jobs before it keep their hash)
         later = {"worse_factor": Learning().worse_factor}
-        d["learning"] = {k: v for k, v in d["learning"].items() if k != "reset" and later.get(k, None) != v}
+        d["learning"] = {k: v for k, v in d["learning"].items()
+                         if k != "reset" and (k not in later or later[k] != v)}
         if d["learning"] == {k: v for k, v in vars(Learning()).items() if k != "reset" and k not in later}:
             del d["learning"]
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
