@@ -28,6 +28,7 @@ from plant_sim.schema import ConfigError
 from scanctl.config.job import Job
 from scanctl.config.scanner import ScannerConfig
 from scanctl.feedback.design import controller_for
+from scanctl.feedback.envelope import predict_envelope
 from scanctl.feedback.laws import ControllerSettings
 from scanctl.feedback.stability import require_stable
 from scanctl.learning.frames import FrameLearner
@@ -38,8 +39,10 @@ from scanctl.planning.hysteresis_inverse import compensates, inverse
 from scanctl.planning.planner import model_hash, plan
 from scanctl.planning.table import FeedforwardTable
 from scanctl.runtime.loop import ControlLoop, LoopSettings, RunOutcome, State
+from scanctl.runtime.outcome import job_outcome
 from scanctl.runtime.provenance import provenance
 from scanctl.runtime.results import rms_xy, run_arrays, saturation, save_json, tracking_metrics
+from scanctl.runtime.supervisor import Supervisor
 
 log = logging.getLogger(__name__)
 
@@ -181,7 +184,15 @@ def execute(
     could learn). With ``learning.mode: ilc`` the tables are updated between frames
     (:class:`scanctl.learning.FrameLearner`). A frame that does not end ``done`` (cancel, fault)
     ends the job. The top-level metrics are those of the last frame played (for ``frames: 1``
-    exactly today's), ``frames`` has one row per frame, ``learning`` what the learning did.
+    exactly today's), but for the job's outcome: ``outcome``, ``exit_code``, ``worst_frame``,
+    ``saturated`` (any frame's, ``saturated_frames``) and ``supervisor`` are the worst frame's
+    (:func:`scanctl.runtime.outcome.job_outcome`); ``frames`` has one row per frame, ``learning``
+    what the learning did (``learned_from``: the frames the tables were learned from).
+
+    Every frame runs under the loop's supervisor (:mod:`scanctl.runtime.supervisor`): with
+    feedback it holds the loop to the envelope its design predicts for the frame's tables, and in
+    every mode the sensor to its full scale; a frame it stops is faulted, ramped, and ends the job
+    with exit code 5.
 
     A design model with hysteresis or creep (identified: ``scanctl identify --hysteresis``) has the
     feedforward of ``feedforward`` and ``2dof`` played through their inverse
@@ -205,15 +216,18 @@ def execute(
     chk = None
     auto = None
     controller = s.controller
+    notes: list[str] = []
+    axes = (True, True)
     if feedback:
         loop_model = s.design.with_input_gain(s.dac.amp_gain)  # the loop commands the DAC
         if controller.is_auto:  # designed for this job from the design model (or from the cache)
-            controller, auto = controller_for(controller, loop_model, Ts, table, mode, model_hash(s.design),
-                                              s.dac.amp_gain)
-        chk = require_stable(loop_model, controller, Ts)
-        log.info("closed loop stable: spectral radius %.6f, first mode damped to %.3f",
-                 chk.spectral_radius, chk.first_mode_damping)
-    learner = frame_learner(s, table, u_ff, ref, controller if feedback else None, start_table)
+            controller, auto, feedback, axes = _auto_controller(s, controller, loop_model, Ts, table, mode,
+                                                                notes)
+        if feedback:
+            chk = require_stable(loop_model, controller, Ts)
+            log.info("closed loop stable: spectral radius %.6f, first mode damped to %.3f",
+                     chk.spectral_radius, chk.first_mode_damping)
+    learner = frame_learner(s, table, u_ff, ref, controller if feedback else None, start_table, axes)
     frames = job.scan.frames
     last = [time.perf_counter()]
 
@@ -224,22 +238,35 @@ def execute(
             log.info("running: %3d %% (%d/%d ticks)", 100 * n // N_, n, N_)
 
     rows: list[dict[str, Any]] = []
+    watch = _watchdog(s, Ts, controller if feedback else None, auto)
     with _FrameInterrupt(frames) as ctrl_c:
-        outcome, rec = _frames(s, table, Ts, frames, feedback, controller, learner, inverted, driver_factory,
-                               telemetry, on_loop, progress, say_progress, on_frame, rows, ctrl_c)
+        outcome, rec = _frames(s, table, Ts, frames, (feedback, axes), controller, learner, inverted,
+                               driver_factory, telemetry, on_loop, progress, say_progress, on_frame, rows,
+                               ctrl_c, watch)
     metrics = summarise(s, table, rec, outcome, plan_s, chk)
     metrics["frames"] = rows
+    metrics.update(job_outcome(metrics, rows, outcome))
     if job.learning.mode != "none" or start_table is not None:
         metrics["learning"] = learner.summary()
     if telemetry is not None and hasattr(telemetry, "log_frames"):
         telemetry.log_frames(rows)
     metrics["provenance"] = provenance(s, table)
     metrics["hysteresis_inverse"] = inverted
+    if feedback:
+        metrics["feedback_axes"] = {"x": axes[0], "y": axes[1]}
+    if notes:
+        metrics["auto_notes"] = notes
     if auto is not None:  # the scanner's section says auto; what ran is recorded next to it
-        metrics["auto_gains"] = {"cached": auto.cached, "design_s": auto.design_s, "key": auto.key,
+        sets = auto.auto_settings
+        metrics["auto_gains"] = {"uncertainty": None if sets is None else {
+                                     "frequency": sets.uncertainty, "gain": sets.gain_uncertainty,
+                                     "source": _set_source(s.controller.auto, s.design)},
+                                 "cached": auto.cached, "design_s": auto.design_s, "key": auto.key,
                                  "s_max": auto.s_max, "spectral_radius": auto.spectral_radius,
                                  "predicted_error_fraction": auto.predicted, "harmonics_hz": auto.harmonics}
         metrics["provenance"]["controller_designed"] = dataclasses.asdict(controller)
+    if metrics.get("supervisor"):
+        log.error("supervisor: %s", metrics["supervisor"]["message"])
     if metrics["saturation"]["saturated"]:
         log.warning("warning: the outputs saturated: %d commands clamped, %.3g / %.3g ms at the ±%g V "
                     "limit (x / y): this scan is not the planned one", metrics["clamps"],
@@ -282,11 +309,88 @@ class _FrameInterrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
-def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: bool, controller, learner, inverted: bool,
-            driver_factory, telemetry, on_loop, progress, say_progress, on_frame, rows: list,
-            ctrl_c: _FrameInterrupt):
-    """Play the frames of :func:`execute` (one loop run each); returns the last outcome and record."""
+def _set_source(auto, design: ModalModel) -> str:
+    """Where the design's uncertainty set came from: the scanner's ``controller.auto``, or the model."""
+    from scanctl.feedback.uncertainty import model_uncertainty
+
+    if auto.uncertainty is not None and auto.gain_uncertainty is not None:
+        return "controller.auto"
+    return model_uncertainty(design)[2]
+
+
+def _auto_controller(s: RunSetup, controller, loop_model: ModalModel, Ts: float, table, mode: str,
+                     notes: list[str]):
+    """The job's auto design, and where it runs: ``(controller, design, feedback, (x, y))``.
+
+    No controller meeting the bounds over the design model's set: a 2dof job runs its
+    feedforward alone (a feedback job cannot, and is refused). An axis whose predicted error
+    fraction is above 1 (the loop would leave more of the feedforward's error, or of what a
+    coupling carries in, than it found, on the design model's own set) runs without feedback:
+    the better of the two.
+    """
+    try:
+        ctrl, auto = controller_for(controller, loop_model, Ts, table, mode, model_hash(s.design),
+                                    s.dac.amp_gain)
+    except ConfigError as exc:
+        if exc.field != "controller.gains" or mode == "feedback":
+            raise
+        notes.append(f"no controller meets the bounds over the design model's uncertainty set "
+                     f"({exc.reason}): the feedforward runs alone, without feedback")
+        log.warning("auto gains: %s", notes[-1])
+        return controller, None, False, (False, False)
+    axes = [True, True]
+    if mode != "feedback":
+        for i, ax in enumerate("xy"):
+            group, frac = max(((g, auto.predicted[g][ax]) for g in ("family", "coupling")),
+                              key=lambda v: v[1])
+            if frac > 1.0:
+                axes[i] = False
+                what = "the feedforward's error" if group == "family" else "what an x-y coupling carries in"
+                notes.append(f"{ax} runs without feedback: the design predicts it would leave {frac:.3f} of "
+                             f"{what} on {ax} (on the design model's uncertainty set), more than none")
+                log.warning("auto gains: %s", notes[-1])
+    if not any(axes):
+        return ctrl, auto, False, (False, False)
+    return ctrl, auto, True, (axes[0], axes[1])
+
+
+def _watchdog(s: RunSetup, Ts: float, controller, auto
+              ) -> Callable[[Driver, np.ndarray, np.ndarray], Supervisor]:
+    """The supervisor of each frame: ``(driver, u_ff, ref) -> Supervisor``, the frame's linear tables.
+
+    With feedback it holds the loop to the envelope the design model predicts for the frame's
+    tables (:func:`scanctl.feedback.envelope.predict_envelope`) over the uncertainty set the
+    controller was designed for (an auto design's; fixed gains: ``controller.auto``'s, else the
+    ±2 % / ±0.5 % ``scanctl tune`` designs for by default); in every mode the
+    sensor to its full scale (the driver's input channels).
+    """
+    loop_model = s.design.with_input_gain(s.dac.amp_gain)
+    sets = getattr(auto, "auto_settings", None)
+    if sets is None:  # fixed gains carry no set: the controller.auto one, else scanctl tune's default
+        a = s.controller.auto
+        sets = replace(a, uncertainty=0.02 if a.uncertainty is None else a.uncertainty,
+                       gain_uncertainty=0.005 if a.gain_uncertainty is None else a.gain_uncertainty)
+    lsb = 2.0 * s.sensor.adc_range_m / 2**s.sensor.adc_bits if s.sensor.adc_bits else 0.0
+    noise = float(np.hypot(s.sensor.noise_m, lsb / np.sqrt(12.0)))
+
+    def make(driver: Driver, u_ff: np.ndarray, ref: np.ndarray) -> Supervisor:
+        fs = tuple(float(ch.limit) for ch in driver.info.inputs)
+        env = None
+        if controller is not None:
+            env = predict_envelope(loop_model, controller, Ts, u_ff, ref, sets.uncertainty,
+                                   sets.gain_uncertainty, noise)
+        return Supervisor(Ts, fs, env, s.scanner.command_limit_v)
+
+    return make
+
+
+def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: tuple[bool, tuple[bool, bool]], controller,
+            learner, inverted: bool, driver_factory, telemetry, on_loop, progress, say_progress, on_frame,
+            rows: list, ctrl_c: _FrameInterrupt, watch):
+    """Play the frames of :func:`execute` (one loop run each); returns the last outcome and record.
+    ``feedback``: whether the loop is closed, and on which axes."""
     job = s.job
+    feedback, axes = feedback
     N = table.t.size
     offset_s = 0.0
     for k in range(frames):
@@ -298,13 +402,14 @@ def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: bool, controll
         driver = driver_factory(s_k, Ts)
         check_driver(driver, s)
         u_k, r_k = learner.tables()
+        sup = watch(driver, u_k, r_k)  # the linear tables: what the design model predicts for
         if inverted:  # the inverse may reach past what the (clipped) linear table did: limited again
             u_k, clipped = limit_table(inverse(u_k, s.design, job.control.rate_hz, s.dac.amp_gain),
                                        learner.limit_v, learner.max_step_v)
             if clipped:
                 log.warning("frame %d: the inverse of the hysteresis/creep reached past the amplifier's "
                             "range or slew: %d samples limited", k + 1, clipped)
-        loop = ControlLoop(driver, Ts, u_k, r_k, feedback, controller, s.loop)
+        loop = ControlLoop(driver, Ts, u_k, r_k, feedback, controller, s.loop, sup, axes)
         loop.arm()
         if ctrl_c.requested:  # Ctrl-C while the frame was being set up: it stops at once, ramped
             loop.interrupt()
@@ -326,8 +431,8 @@ def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: bool, controll
         tm = tracking_metrics(rec["w"][:outcome.ticks], table.w_des, table.active)
         row = frame_row(k + 1, tm, outcome, s_k.sensor.seed)
         if done and tm["rms_error_m"]["x"] is not None:
-            score = float(np.hypot(tm["rms_error_m"]["x"], tm["rms_error_m"]["y"]))
-            row.update(learner.observe(k + 1, rec["w"][:N], score, last=k == frames - 1))
+            row.update(learner.observe(k + 1, rec["w"][:N], (tm["rms_error_m"]["x"], tm["rms_error_m"]["y"]),
+                                       last=k == frames - 1, clamped=outcome.clamps))
         rows.append(row)
         if frames > 1 and not done:
             log.info("frame %d/%d: %s %s", k + 1, frames, outcome.state.value, outcome.reason)
@@ -372,7 +477,8 @@ def learning_model(s: RunSetup) -> ModalModel:
 
 
 def frame_learner(s: RunSetup, table, u_ff: np.ndarray, ref: np.ndarray, controller,
-                  start_table: FeedforwardTable | None = None) -> FrameLearner:
+                  start_table: FeedforwardTable | None = None, axes: tuple[bool, bool] = (True, True)
+                  ) -> FrameLearner:
     """The tables of every frame: learned with ``learning.mode: ilc``, else the same each frame.
 
     Parameters
@@ -382,6 +488,7 @@ def frame_learner(s: RunSetup, table, u_ff: np.ndarray, ref: np.ndarray, control
     u_ff, ref : the mode's planned feedforward and reference.
     controller : the controller that runs (fixed gains), ``None`` without feedback.
     start_table : a learned table to start from.
+    axes : the axes the controller runs on.
     """
     L = s.job.learning
     Ts = 1.0 / s.job.control.rate_hz
@@ -390,19 +497,21 @@ def frame_learner(s: RunSetup, table, u_ff: np.ndarray, ref: np.ndarray, control
         t0 = time.perf_counter()
         law = build_law(learning_model(s), controller, Ts, table.t.size, gain=L.gain,
                         cutoff_hz=L.cutoff_hz(s.job.control.rate_hz), order=L.q_order,
-                        uncertainty=L.uncertainty)
+                        uncertainty=L.uncertainty, axes=axes)
         log.info("learning law: %d bins, learned up to %s Hz (x, y), built in %.3f s", law.q.shape[0],
                  "/".join(f"{v:.0f}" for v in law.learned_band_hz.values()), time.perf_counter() - t0)
     start = None if start_table is None else (start_table.u_ff, start_table.w_ref)
     max_step_v = s.scanner.slew_v_per_s / s.dac.amp_gain * Ts  # the slew limit, in commanded volts a tick
-    return FrameLearner(law, u_ff, ref, s.scanner.command_limit_v, max_step_v, L.growth_tolerance, start)
+    return FrameLearner(law, u_ff, ref, s.scanner.command_limit_v, max_step_v, L.growth_tolerance, start,
+                        L.worse_factor)
 
 
 def frame_row(frame: int, tm: dict[str, Any], out: RunOutcome, seed: int) -> dict[str, Any]:
     """One frame's row of ``metrics["frames"]``."""
     return {"frame": frame, "rms_x_m": tm["rms_error_m"]["x"], "rms_y_m": tm["rms_error_m"]["y"],
             "max_x_m": tm["max_error_m"]["x"], "max_y_m": tm["max_error_m"]["y"], "state": out.state.value,
-            "reason": out.reason, "ticks": out.ticks, "clamps": out.clamps, "seed": seed}
+            "reason": out.reason, "ticks": out.ticks, "clamps": out.clamps, "saturated": out.clamps > 0,
+            "seed": seed, "error": out.error, "supervisor": out.supervisor}
 
 
 def summarise(s: RunSetup, table, rec: dict[str, np.ndarray], out: RunOutcome, plan_s: float,
