@@ -14,6 +14,7 @@ from plant_sim.cache import model_from
 from plant_sim.schema import ConfigError
 from scanctl.config.job import MODES, load_job
 from scanctl.config.scanner import default_configs_dir, load_scanner
+from scanctl.runtime.admission import check_cost, estimate
 from scanctl.runtime.backends import BACKENDS, DEFAULT_BACKEND, driver_factory
 from scanctl.runtime.run import run_job, setup
 
@@ -71,6 +72,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         job = replace(job, control=replace(job.control, mode=args.mode))
     scanner = load_scanner(args.scanner or default_configs_dir() / "scanner-sil.yaml")
     out = results_folder(args.results, job.hash(), args.force)  # checked before anything runs
+    check_cost(job, estimate(job, rrd=bool(args.rrd)), scanner.limits, out)  # memory, disk: before planning
     if args.rrd:
         writable_file(args.rrd, "--rrd")
     start = start_table(args.start_table)  # checked against the planned table before anything runs

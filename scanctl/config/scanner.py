@@ -15,6 +15,7 @@
     loop: {...}                         # scanctl.runtime.loop.LoopSettings
     backend: {...}                      # plant_sim.sil.link.ZenohSettings
     daemon: {...}                       # scanctl.service.settings.DaemonSettings
+    limits: {...}                       # scanctl.runtime.admission.LimitSettings (memory, disk of a job)
 
 Every section is declared once, in the module that uses it, and the whole file is checked when
 it is loaded: a bad key anywhere fails at once with its dotted name and the reason.
@@ -32,13 +33,14 @@ from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError, check_keys, mapping, positive, read_yaml
 from plant_sim.sil.link import ZenohSettings, parse_backend
 from scanctl.feedback.laws import ControllerSettings, parse_controller
+from scanctl.runtime.admission import LimitSettings, parse_limits
 from scanctl.runtime.loop import LoopSettings, parse_loop
 from scanctl.service.settings import DaemonSettings, parse_daemon
 
 __all__ = ["SECTIONS", "KEY_CHARS", "ScannerConfig", "default_configs_dir", "check_scanner_name",
            "parse_scanner", "load_scanner"]
 
-SECTIONS = ("controller", "sensor", "dac", "loop", "backend", "daemon")
+SECTIONS = ("controller", "sensor", "dac", "loop", "backend", "daemon", "limits")
 
 
 def default_configs_dir() -> Path:
@@ -66,6 +68,7 @@ class ScannerConfig:
     loop: LoopSettings = field(default_factory=LoopSettings)
     backend: ZenohSettings = field(default_factory=ZenohSettings)
     daemon: DaemonSettings = field(default_factory=DaemonSettings)
+    limits: LimitSettings = field(default_factory=LimitSettings)
     sections: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
@@ -128,6 +131,7 @@ def parse_scanner(raw: Any, path: str | Path) -> ScannerConfig:
         loop=parse_loop(raw.get("loop")),
         backend=backend,
         daemon=parse_daemon(raw.get("daemon"), base),
+        limits=parse_limits(raw.get("limits")),
         sections=sections,
     )
 

@@ -37,6 +37,7 @@ from scanctl.learning.store import check_start_table, learned_table
 from scanctl.planning.hysteresis_inverse import compensates, inverse
 from scanctl.planning.planner import model_hash, plan
 from scanctl.planning.table import FeedforwardTable
+from scanctl.runtime.admission import estimate, hold_disk
 from scanctl.runtime.loop import ControlLoop, LoopSettings, RunOutcome, State
 from scanctl.runtime.provenance import provenance
 from scanctl.runtime.results import rms_xy, run_arrays, saturation, save_json, tracking_metrics
@@ -159,13 +160,19 @@ def execute(
     progress: Callable[[int, int], None] | None = None,
     start_table: FeedforwardTable | None = None,
     on_frame: Callable[[dict[str, Any]], None] | None = None,
+    results_field: str = "--results",
 ) -> dict[str, Any]:
     """Check the loop, run the planned table against a fresh driver, record and summarise.
 
     Parameters are those of :func:`run_job`, plus the table and the seconds its planning took,
     and ``progress(n, N)`` called every 5 % of the job (default: a log line twice a second),
     ``start_table`` a learned table to start from (checked against ``table``), and
-    ``on_frame(row)`` called with each frame's row of ``metrics["frames"]``.
+    ``on_frame(row)`` called with each frame's row of ``metrics["frames"]``, and
+    ``results_field`` the field a results folder that cannot take the results is charged to.
+
+    Before the first frame, the results folder must take a file and hold the results' estimated
+    size (:func:`scanctl.runtime.admission.hold_disk`, a :class:`ConfigError` otherwise);
+    the results are written after the loop has ramped (:func:`save_results`).
 
     With ``controller: {gains: auto}`` and a mode with feedback, the controller is designed for
     this job from the design model (:func:`scanctl.feedback.design.controller_for`, cached), then
@@ -214,6 +221,10 @@ def execute(
         log.info("closed loop stable: spectral radius %.6f, first mode damped to %.3f",
                  chk.spectral_radius, chk.first_mode_damping)
     learner = frame_learner(s, table, u_ff, ref, controller if feedback else None, start_table)
+    # the results' disk, checked and held before any voltage (a disk that fills meanwhile cannot
+    # take them from the run)
+    reserve = None if results_dir is None else hold_disk(
+        Path(results_dir), estimate(job, rrd=telemetry is not None).disk_bytes, results_field)
     frames = job.scan.frames
     last = [time.perf_counter()]
 
@@ -224,9 +235,15 @@ def execute(
             log.info("running: %3d %% (%d/%d ticks)", 100 * n // N_, n, N_)
 
     rows: list[dict[str, Any]] = []
-    with _FrameInterrupt(frames) as ctrl_c:
-        outcome, rec = _frames(s, table, Ts, frames, feedback, controller, learner, inverted, driver_factory,
-                               telemetry, on_loop, progress, say_progress, on_frame, rows, ctrl_c)
+    try:
+        with _FrameInterrupt(frames) as ctrl_c:
+            outcome, rec = _frames(s, table, Ts, frames, feedback, controller, learner, inverted,
+                                   driver_factory, telemetry, on_loop, progress, say_progress, on_frame, rows,
+                                   ctrl_c)
+    except BaseException:
+        if reserve is not None:
+            reserve.release()
+        raise
     metrics = summarise(s, table, rec, outcome, plan_s, chk)
     metrics["frames"] = rows
     if job.learning.mode != "none" or start_table is not None:
@@ -246,17 +263,57 @@ def execute(
                     1e3 * metrics["saturation"]["time_at_limit_s"]["x"],
                     1e3 * metrics["saturation"]["time_at_limit_s"]["y"], s.scanner.limit_v)
     if results_dir is not None:
-        results_dir = Path(results_dir)
-        table.save(results_dir / "table.npz")
+        if reserve is not None:
+            reserve.release()  # the space held for the results since before the first tick
+        save_results(Path(results_dir), table, rec, outcome, metrics, learner)
+    return metrics
+
+
+def save_results(results_dir: Path, table, rec: dict[str, np.ndarray], outcome: RunOutcome,
+                 metrics: dict[str, Any], learner) -> None:
+    """Write a run's files, the measurement first: ``run.npz``, ``metrics.json``, ``table.npz``
+    (which the job can plan again), the learned table.
+
+    A file that cannot be written (a full disk, a folder made read-only) is skipped and the
+    rest still tried; the run is then recorded ``faulted`` with the reason and what was kept
+    (``metrics["results"]``: ``kept``, ``lost``), and ``metrics.json`` is written again with it
+    if it can be. The loop has ramped to 0 V before any of this.
+    """
+    kept: list[str] = []
+    lost: dict[str, str] = {}
+
+    def write(name: str, fn) -> None:
+        try:
+            fn(results_dir / name)
+            kept.append(name)
+        except OSError as exc:
+            lost[name] = exc.strerror or str(exc)
+            log.error("results: could not write %s: %s", results_dir / name, exc)
+
+    metrics["result_path"] = str(results_dir)
+
+    def run_npz(path: Path) -> None:
         arrays = run_arrays(rec, table, outcome.ticks)
         arrays["meta"] = np.array(json.dumps(metrics["provenance"], sort_keys=True))
-        save_npz(results_dir / "run.npz", arrays)
-        if "learning" in metrics and learner.best is not None:
-            learned_table(table, learner.best.u_ff, learner.best.ref, metrics["learning"]).save(
-                results_dir / LEARNED_TABLE)
-        metrics["result_path"] = str(results_dir)
-        save_json(results_dir / "metrics.json", metrics)
-    return metrics
+        save_npz(path, arrays)
+
+    write("run.npz", run_npz)
+    write("metrics.json", lambda path: save_json(path, metrics))
+    write("table.npz", table.save)
+    if "learning" in metrics and learner.best is not None:
+        best = learned_table(table, learner.best.u_ff, learner.best.ref, metrics["learning"])
+        write(LEARNED_TABLE, best.save)
+    metrics["results"] = {"kept": kept, "lost": lost}
+    if lost:
+        why = "; ".join(f"{k}: {v}" for k, v in lost.items())
+        metrics.update(state=State.FAULTED.value, reason="fault",
+                       error=f"results: could not write {why} in {results_dir} (kept "
+                             f"{', '.join(kept) or 'nothing'})")
+        if "metrics.json" in kept:
+            try:
+                save_json(results_dir / "metrics.json", metrics)
+            except OSError as exc:
+                log.error("results: could not rewrite metrics.json: %s", exc)
 
 
 class _FrameInterrupt:

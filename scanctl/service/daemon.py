@@ -46,6 +46,7 @@ import logging
 import os
 import shutil
 import signal
+import socket
 import sys
 import threading
 import time
@@ -61,7 +62,9 @@ from scanctl.config.scanner import ScannerConfig
 from scanctl.learning.store import TableStore
 from scanctl.planning.planner import precheck
 from scanctl.planning.table import load_table
+from scanctl.runtime.admission import check_cost, estimate
 from scanctl.runtime.run import LEARNED_TABLE, RunSetup, execute, setup
+from scanctl.service.claim import check_name_free, lock_results
 from scanctl.service.session import listen_endpoints, open_session
 from scanctl.service.settings import DaemonSettings
 from scanctl.service.store import TERMINAL, Store
@@ -89,8 +92,19 @@ def error_body(exc: Exception, field: str | None = None) -> dict[str, Any]:
 
 
 def _fault_field(error: str | None) -> str:
-    """The field a loop fault is charged to: the overrun policy's own faults, else the backend."""
+    """The field a loop fault is charged to: the overrun policy's own faults, results that could
+    not be written the results folder, else the backend."""
+    if (error or "").startswith("results:"):
+        return "daemon.results_dir"
     return "loop.overrun_policy" if (error or "").startswith("overrun policy") else "backend"
+
+
+def _check_learning_model(job) -> None:
+    """A job learning on a model file: the file is there (as the daemon sees it), at submit."""
+    src = job.learning.model
+    if job.learning.mode != "none" and src != "design" and not Path(src).is_file():
+        raise ConfigError("learning.model", f"no model file {src} (as the daemon sees it: an absolute "
+                          f"path, or relative to {Path.cwd()})")
 
 
 class _Cancelled(Exception):
@@ -198,8 +212,16 @@ class Daemon:
         self.stopping = threading.Event()
         self.results = settings.results_dir
         self.results.mkdir(parents=True, exist_ok=True)
-        self.journal = Store(self.results / "jobs.db", scanner=scanner.name,
-                             legacy_journal=self.results / "journal.jsonl", on_error=log.error)
+        # one daemon per results folder: held before the store is touched (a second daemon
+        # would fail the first one's running jobs as lost)
+        self.folder_lock = lock_results(self.results, {"scanner": scanner.name, "listen": self.listen,
+                                                       "connect": self.connect})
+        try:
+            self.journal = Store(self.results / "jobs.db", scanner=scanner.name,
+                                 legacy_journal=self.results / "journal.jsonl", on_error=log.error)
+        except BaseException:
+            self.folder_lock.release()
+            raise
         self._recover()
         # everything a job needs that does not depend on the job, validated once at start
         self.clock = clock or scanner.loop.clock
@@ -281,6 +303,7 @@ class Daemon:
             self.session = open_session(listen=list(self.listen), config_file=self.zenoh_config)
         self.since = time.time()
         try:
+            check_name_free(self.session, self.scanner.name)  # one daemon per scanner name
             self.worker.start()  # spawned: it must not inherit a zenoh session or threads
             self.events = self.session.declare_publisher(f"{self.prefix}/events")
             self.state_pub = self.session.declare_publisher(f"{self.prefix}/state")
@@ -307,7 +330,8 @@ class Daemon:
                     "state": "running" if running else "planning" if planning else "idle",
                     "queued": len(self.queue) + len(self.ready), "running": running, "planning": planning,
                     "jobs": len(self.jobs), "state_hz": self.settings.state_hz, "pid": os.getpid(),
-                    "since": self.since}
+                    "since": self.since, "host": socket.gethostname(), "listen": list(self.listen),
+                    "connect": list(self.connect), "results": str(self.results)}
 
     def _on_info(self, query) -> None:
         reply = _QueryReply(query, f"{self.prefix}/info")  # its own key: a scanctl/*/info get hears all
@@ -357,20 +381,28 @@ class Daemon:
             raise ConfigError("payload", f"not a JSON job: {exc}") from exc
         job = parse_job(data)
         precheck(job, self.scanner, self.design)
+        _check_learning_model(job)
+        cost = estimate(job, rrd=self.settings.rrd)
         job_dict = job.to_dict()
         with self.lock:
             if len(self.queue) >= self.settings.queue_size:
                 raise ConfigError("queue", f"queue full: {len(self.queue)} jobs waiting "
                                   f"(daemon.queue_size {self.settings.queue_size})")
+            check_cost(job, cost, self.scanner.limits, self.results, pending_disk=self._pending_disk())
             jid = os.urandom(6).hex()  # 48 random bits, as uuid4().hex[:12]
             while jid in self.jobs:
                 jid = os.urandom(6).hex()
             rec = {"job_id": jid, "state": "queued", "progress": 0.0, "job": job_dict,
-                   "submitted_at": time.time()}
+                   "submitted_at": time.time(), "cost": cost.to_dict()}
             self.journal.append(rec, sync=False, then=lambda: self._accepted(jid))
             self.jobs[jid] = rec
             self.queue.append(jid)
         return {"job_id": jid, "state": "queued"}
+
+    def _pending_disk(self) -> float:
+        """Disk promised to the jobs not finished yet (their estimates), bytes; under the lock."""
+        return sum((self.jobs[j].get("cost") or {}).get("disk_bytes", 0.0) for j in self.jobs
+                   if self.jobs[j].get("state") not in TERMINAL)
 
     def _accepted(self, jid: str) -> None:
         """On the store's commit thread, once the job's commit is fsynced: announce, wake the planner."""
@@ -563,7 +595,8 @@ class Daemon:
         start = None if fresh else tables.load(self.scanner.name, table, s.job.hash())
         try:
             m = execute(s, table, plan_s, factory, results_dir=partial, telemetry=telemetry,
-                        on_loop=on_loop, progress=progress, start_table=start, on_frame=on_frame)
+                        on_loop=on_loop, progress=progress, start_table=start, on_frame=on_frame,
+                        results_field="daemon.results_dir")
         except _Cancelled:
             shutil.rmtree(partial, ignore_errors=True)
             self._set(jid, state="cancelled", finished_at=time.time())
@@ -646,6 +679,7 @@ class Daemon:
             pass
         self.worker.close()
         self.journal.close()
+        self.folder_lock.release()
 
 
 def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
@@ -672,6 +706,7 @@ def serve(d: Daemon) -> int:
         d.start()
     except BaseException:
         d.journal.close()
+        d.folder_lock.release()
         raise
     print(json.dumps({"ready": True, "scanner": d.scanner.name, "listen": list(d.listen),
                       "connect": list(d.connect)}), flush=True)
