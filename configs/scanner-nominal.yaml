@@ -53,7 +53,9 @@ backend:
   lease_ms: 1000           # Zenoh lease: a frozen peer is dropped after about this long
 daemon:
   listen: tcp/127.0.0.1:7447   # where clients reach the daemon (scanctl submit --connect)
-  results_dir: ../results      # relative to this file: one folder per job + jobs.db (the job store)
+  # results_dir: absent: one folder per job + jobs.db (the job store) in the user's data folder,
+  # ~/.local/share/scanctl/<scanner name> ($XDG_DATA_HOME, or $SCANCTL_DATA for the folder above
+  # <scanner name>); a relative path is taken from this file's folder
   queue_size: 16               # jobs waiting beyond this are refused, not dropped
   state_hz: 20                 # decimated live telemetry on scanctl/<scanner>/state
   rrd: true                    # a Rerun recording with every job's results

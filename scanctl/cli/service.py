@@ -38,7 +38,7 @@ def _out(args, ok: bool, body: dict[str, Any], human) -> int:
         human(body)
     if not ok:
         print(f"error: {body.get('field')}: {body.get('error')}", file=sys.stderr)
-        return 2
+        return 3 if body.get("service") else 2  # the daemon's own trouble (its store) is not bad input
     return 0
 
 
@@ -80,6 +80,7 @@ def cmd_status(args) -> int:
         rows = b["jobs"] if "jobs" in b else [b]
         for j in rows:
             extra = f"  {_failure(j)}" if j.get("error") else ""
+            extra += f"  ({j.get('lost') or j.get('note')})" if j.get("lost") or j.get("note") else ""
             print(f"{j['job_id']}  {j['state']:<9} {100 * (j.get('progress') or 0):5.1f} %{extra}")
     return _out(args, ok, body, human)
 
@@ -92,12 +93,14 @@ def cmd_cancel(args) -> int:
 
 def cmd_daemon(args) -> int:
     from scanctl.runtime.backends import driver_factory
-    from scanctl.service.daemon import Daemon, serve
+    from scanctl.service.daemon import Daemon, nonblocking_log, serve
 
+    nonblocking_log()  # no thread waits on a stderr nobody reads
     sc = load_scanner(args.scanner)
     settings = sc.daemon
     if args.results:
         settings = replace(settings, results_dir=Path(args.results).resolve())
+    print(f"scanctl daemon: results in {settings.results_dir}", file=sys.stderr)
     factory = driver_factory(args.backend, sc.backend_kind)
     # --listen, else the --zenoh-config file's listen/endpoints, else daemon.listen (a conflict is logged)
     d = Daemon(sc, settings, factory, zenoh_config=args.zenoh_config, clock=args.clock,

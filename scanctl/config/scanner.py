@@ -130,7 +130,7 @@ def parse_scanner(raw: Any, path: str | Path) -> ScannerConfig:
         dac=parse_dac(raw.get("dac")),
         loop=parse_loop(raw.get("loop")),
         backend=backend,
-        daemon=parse_daemon(raw.get("daemon"), base),
+        daemon=parse_daemon(raw.get("daemon"), base, name),
         limits=parse_limits(raw.get("limits")),
         sections=sections,
     )

@@ -27,8 +27,11 @@ raster, lockstep ``sim`` backend) and checked against the code's own arrays:
   recording, plus a learned table per learning job.
 
 The estimate is the measured slope times :data:`MARGIN` (the allocator's rounding, ``N``
-rounded up by a lengthened transition or approach): the measured peak is below the estimate and
-above ``estimate / MARGIN**2`` (``tests/test_service_robust.py`` checks it over a family of sizes).
+rounded up by a lengthened transition or approach) plus a base (:data:`PLAN_BASE_BYTES`,
+:data:`RUN_BASE_BYTES`: the auto-gains design, Rerun's buffers, imports' arrays): the measured
+peak is at most the estimate and at least ``(estimate - base) / MARGIN**2``
+(``tests/test_service_robust.py`` checks it on a family of job sizes; ``bench/admission.py``
+over larger ones). A frame of ``N`` samples is ≈ 0.9 KB/sample to plan and run with a recording.
 """
 
 from __future__ import annotations
@@ -44,21 +47,25 @@ from plant_sim.schema import ConfigError, optional, parse_section, real, setting
 from scanctl.config.job import Job
 
 __all__ = ["PLAN_BYTES_PER_SAMPLE", "RUN_BYTES_PER_SAMPLE", "RRD_BYTES_PER_SAMPLE", "DISK_BYTES_PER_SAMPLE",
-           "FRAME_BYTES_PER_SAMPLE", "ILC_BYTES_PER_SAMPLE", "MARGIN", "BASE_BYTES", "Cost", "LimitSettings",
+           "FRAME_BYTES_PER_SAMPLE", "ILC_BYTES_PER_SAMPLE", "MARGIN", "PLAN_BASE_BYTES", "RUN_BASE_BYTES",
+           "Cost", "LimitSettings",
            "parse_limits", "job_samples", "estimate", "available_memory", "free_disk", "check_cost",
            "human_bytes", "check_writable", "DiskHold", "hold_disk", "RESERVE_NAME"]
 
-# measured slopes, bytes per sample of one frame's table (bench/admission.py prints them)
-PLAN_BYTES_PER_SAMPLE = 300.0
-RUN_BYTES_PER_SAMPLE = 1000.0
-RRD_BYTES_PER_SAMPLE = 400.0
-FRAME_BYTES_PER_SAMPLE = 150.0
-ILC_BYTES_PER_SAMPLE = 200.0
-DISK_BYTES_PER_SAMPLE = 210.0
-RRD_DISK_BYTES_PER_SAMPLE = 100.0
-PLAN_S_PER_SAMPLE = 2.0e-6  # rough: the paper raster plans ~5e5 samples/s on one core
-MARGIN = 1.3  # estimate = slope x MARGIN; the measured peak lies in [estimate / MARGIN**2, estimate]
-BASE_BYTES = 64 << 20  # what a job costs whatever its size (metrics, provenance, small arrays)
+# measured slopes, bytes per sample of one frame's table (bench/admission.py prints them; the
+# numbers in the comments are its ru_maxrss peaks above start-up, paper raster, 2dof, lockstep sim)
+PLAN_BYTES_PER_SAMPLE = 230.0  # 58 MB at 2.0e5 samples, 227 MB at 1.0e6, 453 MB at 2.0e6
+RUN_BYTES_PER_SAMPLE = 670.0  # plan + run + results: 254 MB at 2.0e5, 1454 MB at 2.0e6
+RRD_BYTES_PER_SAMPLE = 530.0  # with a Rerun recording: 335 MB at 2.0e5, 1295 MB at 1.0e6
+FRAME_BYTES_PER_SAMPLE = 100.0  # + ILC: 3 frames of ilc 184 MB at 2.0e5, 578 MB at 6.0e5 (985 B/sample)
+ILC_BYTES_PER_SAMPLE = 215.0
+DISK_BYTES_PER_SAMPLE = 205.0  # table.npz + run.npz + metrics.json: 204 B/sample
+RRD_DISK_BYTES_PER_SAMPLE = 155.0  # a recording, per frame: 360 B/sample with it
+LEARNED_DISK_BYTES_PER_SAMPLE = 81.0  # learned_table.npz: 286 B/sample for an ilc job
+PLAN_S_PER_SAMPLE = 3.0e-6  # rough: 1e6 samples plan in ~3 s on one loaded core
+MARGIN = 1.3  # on the slopes; the measured peak lies in [(estimate - BASE) / MARGIN**2, estimate]
+PLAN_BASE_BYTES = 32 << 20  # what planning costs whatever the size
+RUN_BASE_BYTES = 96 << 20  # what a run costs whatever the size (the auto-gains design, Rerun's buffers)
 MEMORY_SHARE = 0.8  # default memory limit: this share of the memory available when checked
 DISK_SHARE = 0.95  # default disk limit: this share of the results folder's free space
 
@@ -103,8 +110,8 @@ class Cost:
 def job_samples(job: Job) -> int:
     """Samples of one frame's table, as the planner makes it with the job's own transition and
     approach: ``ceil((2 T_a + L T_l + 2 T) f_s) + 1`` (:func:`scanctl.planning.raster.build_raster`'s
-    duration). A transition the planner lengthens adds at most ``2 L`` ... samples; :data:`MARGIN`
-    covers the usual case."""
+    duration). A transition the planner lengthens to fit the amplifier adds ``2 ΔT f_s``
+    samples, a few per cent of a job; :data:`MARGIN` covers it."""
     s, rate = job.scan, job.control.rate_hz
     T = s.transition_s
     Ta = s.approach_s if s.approach_s is not None else max(s.line_s, 10 * T)
@@ -126,7 +133,9 @@ def estimate(job: Job, rrd: bool = False) -> Cost:
     if job.learning.mode != "none":
         run += ILC_BYTES_PER_SAMPLE
     disk = DISK_BYTES_PER_SAMPLE + (RRD_DISK_BYTES_PER_SAMPLE * job.scan.frames if rrd else 0.0)
-    return Cost(n, MARGIN * PLAN_BYTES_PER_SAMPLE * n + BASE_BYTES, MARGIN * run * n + BASE_BYTES,
+    if job.learning.mode != "none":
+        disk += LEARNED_DISK_BYTES_PER_SAMPLE
+    return Cost(n, MARGIN * PLAN_BYTES_PER_SAMPLE * n + PLAN_BASE_BYTES, MARGIN * run * n + RUN_BASE_BYTES,
                 MARGIN * disk * n + (1 << 20), PLAN_S_PER_SAMPLE * n)
 
 

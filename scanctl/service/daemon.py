@@ -43,10 +43,13 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import logging.handlers
 import os
+import queue
 import shutil
 import signal
 import socket
+import sqlite3
 import sys
 import threading
 import time
@@ -56,7 +59,8 @@ from typing import Any
 
 from drivers.base import DriverError
 from plant_sim.cache import model_from
-from plant_sim.schema import ConfigError
+from plant_sim.files import atomic_write
+from plant_sim.schema import ConfigError, ServiceError
 from scanctl.config.job import parse_job
 from scanctl.config.scanner import ScannerConfig
 from scanctl.learning.store import TableStore
@@ -66,15 +70,16 @@ from scanctl.runtime.admission import check_cost, estimate
 from scanctl.runtime.run import LEARNED_TABLE, RunSetup, execute, setup
 from scanctl.service.claim import check_name_free, lock_results
 from scanctl.service.session import listen_endpoints, open_session
-from scanctl.service.settings import DaemonSettings
+from scanctl.service.settings import DaemonSettings, data_dir
 from scanctl.service.store import TERMINAL, Store
 from scanctl.service.worker import PlannerGone, PlannerProcess
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CANCEL_MARGIN_S", "Daemon", "serve", "error_body"]
+__all__ = ["CANCEL_MARGIN_S", "CLEAN_STOP", "Daemon", "StoreError", "serve", "error_body", "nonblocking_log"]
 
 MAX_PAYLOAD = 1 << 20  # a job is a few hundred bytes; anything near this is garbage
+CLEAN_STOP = "clean-stop.json"  # in the results folder: the daemon stopped cleanly (close() wrote it)
 CANCEL_MARGIN_S = 3.0  # a running job's cancel is answered within loop.ramp_s + this, or an error says why
 
 
@@ -88,7 +93,13 @@ def error_body(exc: Exception, field: str | None = None) -> dict[str, Any]:
     """
     if isinstance(exc, ConfigError):
         return {"error": exc.reason, "field": exc.field}
+    if isinstance(exc, StoreError):  # the daemon's fault, not the job's: clients exit 3, not 2
+        return {"error": str(exc), "field": "daemon.store", "service": True}
     return {"error": str(exc) or type(exc).__name__, "field": field}
+
+
+class StoreError(ServiceError):
+    """The job store cannot take a change (a full disk): a service error, not bad input."""
 
 
 def _fault_field(error: str | None) -> str:
@@ -210,7 +221,7 @@ class Daemon:
         self.on_stopped: dict[str, list[Reply]] = {}  # cancels answered once their job has stopped
         self.cancel_reply_s = scanner.loop.ramp_s + CANCEL_MARGIN_S
         self.stopping = threading.Event()
-        self.results = settings.results_dir
+        self.results = settings.results_dir or data_dir() / scanner.name
         self.results.mkdir(parents=True, exist_ok=True)
         # one daemon per results folder: held before the store is touched (a second daemon
         # would fail the first one's running jobs as lost)
@@ -232,19 +243,43 @@ class Daemon:
     # ----- store and records ---------------------------------------------------------------
 
     def _recover(self) -> None:
-        """Load the store: finished jobs as they were, lost ones failed (daemon restarted) at the
-        progress they had reached."""
+        """Load the store: finished jobs as they were; after a clean stop (:meth:`close` left
+        :data:`CLEAN_STOP`), the jobs it left queued queued again, in submission order; after a
+        crash, the unfinished ones failed (daemon restarted) at the progress they had reached,
+        ``lost`` saying what they were doing."""
         jobs = self.journal.load()
-        lost = [j for j, r in jobs.items() if r.get("state") not in TERMINAL]
+        marker = self.results / CLEAN_STOP
+        clean = _read_marker(marker)
+        unfinished = [j for j, r in jobs.items() if r.get("state") not in TERMINAL]
         for partial in self.results.glob(".*.partial"):
             shutil.rmtree(partial, ignore_errors=True)
         self.jobs = jobs
-        for jid in lost:
-            change = {"state": "failed", "error": "daemon restarted", "field": "daemon",
-                      "finished_at": time.time()}
+        for jid in unfinished:
+            was = jobs[jid].get("state")
+            if clean is not None and was == "queued":
+                change = {"note": f"queued again: the daemon stopped cleanly at {_utc(clean)} with this job "
+                                  "waiting, and has started again"}
+                self.queue.append(jid)
+            else:
+                change = {"state": "failed", "error": "daemon restarted", "field": "daemon",
+                          "finished_at": time.time(),
+                          "lost": f"the daemon ended without a clean stop (killed, crashed or lost power) "
+                                  f"while this job was {was}"}
             jobs[jid].update(change)
-            self.journal.append({"job_id": jid, **change}, sync=False)
+            self._store({"job_id": jid, **change})
         self.journal.sync()
+        marker.unlink(missing_ok=True)  # from here, an end without close() is a crash again
+
+    def _store(self, entry: dict[str, Any], then: Callable[[], Any] | None = None) -> int | None:
+        """Commit one change; a store that cannot take it (a full disk) is logged, and the
+        daemon goes on with the change in memory (``None``: not committed)."""
+        try:
+            return self.journal.append(entry, sync=False, then=then)
+        except sqlite3.Error as exc:
+            log.error("job store %s: cannot record %s: %s", self.journal.path, entry, exc)
+            if then is not None:
+                then()
+            return None
 
     def _set(self, jid: str, **change: Any) -> None:
         """Change a job's record: store first, then memory, then the event.
@@ -260,14 +295,14 @@ class Daemon:
             rec = self.jobs[jid]
             event = {k: change[k] if k in change else rec.get(k)
                      for k in ("job_id", "state", "progress", "error", "field")}
-            n = self.journal.append({"job_id": jid, **change}, sync=False,
-                                    then=lambda: self._publish_event(event))
+            n = self._store({"job_id": jid, **change}, then=lambda: self._publish_event(event))
             rec.update(change)
             waiting = self.on_stopped.pop(jid, []) if change.get("state") in TERMINAL else []
             self.lock.notify_all()
         if progress_only:
             return
-        self.journal.wait(n)
+        if n is not None:
+            self.journal.wait(n)
         for reply in waiting:
             reply(True, self.public(jid))
 
@@ -287,7 +322,7 @@ class Daemon:
         rec = self.jobs[jid]
         out = {k: rec.get(k) for k in ("job_id", "state", "progress")}
         for k in ("error", "field", "metrics", "result", "submitted_at", "started_at", "first_tick_at",
-                  "finished_at"):
+                  "finished_at", "note", "lost"):
             if rec.get(k) is not None:
                 out[k] = rec[k]
         return out
@@ -394,7 +429,10 @@ class Daemon:
                 jid = os.urandom(6).hex()
             rec = {"job_id": jid, "state": "queued", "progress": 0.0, "job": job_dict,
                    "submitted_at": time.time(), "cost": cost.to_dict()}
-            self.journal.append(rec, sync=False, then=lambda: self._accepted(jid))
+            try:
+                self.journal.append(rec, sync=False, then=lambda: self._accepted(jid))
+            except sqlite3.Error as exc:  # a full disk: the job is not taken, and the daemon says why
+                raise StoreError(f"the job store {self.journal.path} cannot take the job: {exc}") from exc
             self.jobs[jid] = rec
             self.queue.append(jid)
         return {"job_id": jid, "state": "queued"}
@@ -669,6 +707,7 @@ class Daemon:
             self.on_stopped.clear()
         for jid, reply in waiting:
             reply(False, {"error": f"the daemon stopped before job {jid} did", "field": "daemon"})
+        self._leave_queued()
         try:
             self.token.undeclare()
         except Exception:  # noqa: BLE001
@@ -679,7 +718,37 @@ class Daemon:
             pass
         self.worker.close()
         self.journal.close()
+        try:
+            stamp = json.dumps({"at": time.time()}).encode()
+            atomic_write(self.results / CLEAN_STOP, lambda fh: fh.write(stamp))
+        except OSError as exc:
+            log.error("cannot mark the clean stop in %s (the next start fails the queued jobs): %s",
+                      self.results, exc)
         self.folder_lock.release()
+
+    def _leave_queued(self) -> None:
+        """On a clean stop: the jobs planned or being planned go back to ``queued`` (the next
+        start runs them with those queued); the running one has recorded itself stopped."""
+        with self.lock:
+            back = [j for j, r in self.jobs.items() if r.get("state") in ("planning", "queued")]
+            self.queue.clear()
+            self.ready.clear()
+        for jid in back:
+            if self.jobs[jid]["state"] != "queued":
+                self._set(jid, state="queued")
+
+
+def _utc(t: float) -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(t))
+
+
+def _read_marker(path: Path) -> float | None:
+    """The time of the clean stop a marker file records, or ``None`` (no marker: a crash)."""
+    try:
+        at = json.loads(path.read_text()).get("at")
+        return float(at) if isinstance(at, int | float) else None
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
@@ -692,13 +761,17 @@ def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
 def serve(d: Daemon) -> int:
     """Run until SIGTERM or SIGINT; the running job (if any) ramps to zero.
 
+    The signal handler does no I/O (a log line written to a full or broken stderr pipe could
+    block it, and with it the stop): it only sets the stop, and the log goes through
+    :func:`nonblocking_log`.
+
     Parameters
     ----------
     d : the daemon, not yet started.
     """
     def handler(signum, frame):
-        log.info("signal %d: stopping", signum)
-        d.stop()
+        d.stopping.set()
+        threading.Thread(target=d.stop, name="stop", daemon=True).start()
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
@@ -708,14 +781,48 @@ def serve(d: Daemon) -> int:
         d.journal.close()
         d.folder_lock.release()
         raise
-    print(json.dumps({"ready": True, "scanner": d.scanner.name, "listen": list(d.listen),
-                      "connect": list(d.connect)}), flush=True)
+    try:
+        print(json.dumps({"ready": True, "scanner": d.scanner.name, "listen": list(d.listen),
+                          "connect": list(d.connect), "results": str(d.results)}), flush=True)
+    except OSError:  # nobody reads stdout (any more): serve all the same
+        pass
     try:
         while not d.stopping.is_set():
             d.stopping.wait(0.5)
+        log.info("stopping")
     finally:
         d.close()
     return 0
+
+
+class _DropWhenFull(logging.handlers.QueueHandler):
+    """A queue handler that drops a record rather than wait for room."""
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        try:
+            self.queue.put_nowait(record)
+        except queue.Full:
+            pass
+
+
+def nonblocking_log(loggers: Sequence[str] = ("plant_sim", "drivers", "scanctl"), size: int = 10000) -> None:
+    """Let no thread of the daemon wait on its log stream: records go to a bounded queue that one
+    thread writes out (a record that finds it full is dropped), so a stderr whose reader has gone
+    (a broken pipe) or stopped reading (a full pipe) blocks only that thread, never a job, a reply
+    or the shutdown.
+
+    Parameters
+    ----------
+    loggers : the loggers whose handlers move behind the queue.
+    size : records the queue holds.
+    """
+    q: queue.Queue = queue.Queue(size)
+    handlers: list[logging.Handler] = []
+    for name in loggers:
+        lg = logging.getLogger(name)
+        handlers += [h for h in lg.handlers if h not in handlers]
+        lg.handlers[:] = [_DropWhenFull(q)]
+    logging.handlers.QueueListener(q, *handlers).start()  # a daemon thread: exit never waits for it
 
 
 if __name__ == "__main__":  # pragma: no cover
