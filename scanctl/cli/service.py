@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -100,7 +101,8 @@ def cmd_daemon(args) -> int:
     settings = sc.daemon
     if args.results:
         settings = replace(settings, results_dir=Path(args.results).resolve())
-    print(f"scanctl daemon: results in {settings.results_dir}", file=sys.stderr)
+    # through the log (a stderr nobody reads must not block the start); also in the ready line
+    logging.getLogger(__name__).info("scanctl daemon: results in %s", settings.results_dir)
     factory = driver_factory(args.backend, sc.backend_kind)
     # --listen, else the --zenoh-config file's listen/endpoints, else daemon.listen (a conflict is logged)
     d = Daemon(sc, settings, factory, zenoh_config=args.zenoh_config, clock=args.clock,

@@ -50,6 +50,7 @@ import shutil
 import signal
 import socket
 import sqlite3
+import stat
 import sys
 import threading
 import time
@@ -807,9 +808,10 @@ class _DropWhenFull(logging.handlers.QueueHandler):
 
 def nonblocking_log(loggers: Sequence[str] = ("plant_sim", "drivers", "scanctl"), size: int = 10000) -> None:
     """Let no thread of the daemon wait on its log stream: records go to a bounded queue that one
-    thread writes out (a record that finds it full is dropped), so a stderr whose reader has gone
-    (a broken pipe) or stopped reading (a full pipe) blocks only that thread, never a job, a reply
-    or the shutdown.
+    thread writes out (a record that finds it full is dropped), and a stderr that is a pipe is
+    made non-blocking (a line a full pipe cannot take is dropped), so a stderr whose reader has
+    gone (a broken pipe) or stopped reading (a full pipe) blocks no thread: not a job, a reply, the
+    shutdown, nor logging's flush at exit.
 
     Parameters
     ----------
@@ -823,6 +825,12 @@ def nonblocking_log(loggers: Sequence[str] = ("plant_sim", "drivers", "scanctl")
         handlers += [h for h in lg.handlers if h not in handlers]
         lg.handlers[:] = [_DropWhenFull(q)]
     logging.handlers.QueueListener(q, *handlers).start()  # a daemon thread: exit never waits for it
+    try:  # and that thread drops what a full pipe cannot take (logging's exit flush waits for it)
+        mode = os.fstat(2).st_mode
+        if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+            os.set_blocking(2, False)
+    except OSError:  # no stderr at all
+        pass
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,0 +1,367 @@
+"""The service survives what a lab does to it, as real processes on 127.0.0.1: a job too big for
+its memory, a second daemon on a name or a results folder, a results disk that fills mid-run, a
+stderr nobody reads, a clean restart with jobs waiting; and the cost model against measured peaks.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import test_daemon
+import yaml
+from test_daemon import (
+    CONFIGS,
+    JOB,
+    DaemonProcess,
+    PortTaken,
+    end,
+    long_job,
+    on_a_free_port,
+    scanctl,
+    scanner_file,
+    until,
+    wait_for,
+)
+
+from plant_sim.schema import ConfigError
+from scanctl.service.client import Client
+
+ROOT = Path(__file__).resolve().parents[1]
+daemon, client = test_daemon.daemon, test_daemon.client  # the fixtures: every process ended
+
+
+def job_with(**control) -> dict:
+    j = json.loads(json.dumps(JOB))
+    j["control"].update(control)
+    return j
+
+
+def started(results: Path, *extra: str, **kw) -> DaemonProcess:
+    return on_a_free_port(lambda port: DaemonProcess(results, *extra, port=port, **kw))
+
+
+# ----- admission by resources ------------------------------------------------------------------
+
+
+def test_a_job_over_its_memory_limit_is_refused_at_submit_and_the_daemon_keeps_serving(daemon, client,
+                                                                                      tmp_path):
+    # 1 GB: the 4-line job at 50 kHz needs ≈ 0.1 GB, at 1e9 Hz ≈ 7 GB (8e6 samples x ~0.9 kB)
+    sc = scanner_file(tmp_path, limits={"memory_bytes": 1.0e9})
+    d = daemon("--scanner", str(sc))
+    c = client(d)
+    ok, body = c.submit(job_with(rate_hz=1.0e9))
+    assert not ok and body["field"] == "control.rate_hz", body
+    assert "this job needs ≈" in body["error"] and "(limit 1 GB" in body["error"], body
+    ok, listing = c.status()
+    assert ok and listing["jobs"] == []  # refused, not queued
+    ok, small = c.submit(JOB)
+    assert ok, small
+    assert wait_for(c, small["job_id"])["state"] == "done"
+    # the command line says it with exit code 2
+    jf = tmp_path / "big.yaml"
+    jf.write_text(yaml.safe_dump(job_with(rate_hz=1.0e9)))
+    out = scanctl("submit", str(jf), "--connect", d.endpoint)
+    assert out.returncode == 2 and "error: control.rate_hz: this job needs" in out.stderr, out.stderr
+
+
+def test_scanctl_run_refuses_a_job_beyond_the_machines_memory_before_planning(tmp_path):
+    jf = tmp_path / "big.yaml"
+    big = job_with(rate_hz=1.0e9)  # 16 lines: 4.3e7 samples, ≈ 37 GB
+    big["scan"]["lines"] = 16
+    jf.write_text(yaml.safe_dump(big))
+    t0 = time.monotonic()
+    out = scanctl("run", str(jf), "--backend", "sim", "--results", str(tmp_path / "r"), timeout=60)
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.startswith("error: control.rate_hz: this job needs ≈") and "Traceback" not in out.stderr
+    assert time.monotonic() - t0 < 30  # refused before planning (which would take minutes, or die)
+
+
+def test_the_estimate_bounds_the_measured_peak_over_job_sizes():
+    """The cost model against the peak memory of real plans and runs in fresh processes.
+
+    Measured by ``bench/admission.py`` (ru_maxrss above the process's start-up): the estimate is
+    never below the peak, and the peak at least ``(estimate - base) / MARGIN**2``. Sizes: 3e5
+    and 1.5e6 samples planned, 6e4 run (the run's slope is checked by the bench over 2e5-2e6,
+    too slow for a test).
+    """
+    sys.path.insert(0, str(ROOT / "bench"))
+    from admission import measure
+
+    from scanctl.runtime.admission import MARGIN, PLAN_BASE_BYTES, RUN_BASE_BYTES
+
+    for lines, kind in ((3000, "plan"), (15000, "plan"), (600, "run")):
+        r = measure(lines, kind, timeout=120)
+        assert abs(r["estimated_samples"] - r["samples"]) <= 0.02 * r["samples"], r
+        est, base, got = ((r["estimate_plan_bytes"], PLAN_BASE_BYTES, r["plan_bytes"]) if kind == "plan"
+                          else (r["estimate_run_bytes"], RUN_BASE_BYTES, r["run_bytes"]))
+        assert got <= est, r
+        assert got >= (est - base) / MARGIN**2, r
+        if kind == "run":
+            assert r["disk_bytes"] <= r["estimate_disk_bytes"], r
+
+
+# ----- one daemon per name, one per results folder -----------------------------------------------
+
+
+def test_a_second_daemon_on_the_same_results_folder_refuses_to_start(daemon, client, tmp_path):
+    results = tmp_path / "results"
+    d = daemon("--clock", "realtime", results=results)
+    c = client(d)
+    ok, a = c.submit(long_job(400))
+    assert ok
+    until(lambda: c.status(a["job_id"])[1]["state"] == "running", 60, "the job running")
+    with pytest.raises(RuntimeError) as e:
+        started(results)
+    msg = str(e.value)
+    assert "daemon.results_dir" in msg and f"pid {d.p.pid}" in msg, msg
+    rec = wait_for(c, a["job_id"])
+    assert rec["state"] == "done", rec  # the first daemon's job was not touched
+    ok, hist = c.status(a["job_id"])
+    assert ok and hist["state"] == "done"
+
+
+def test_a_second_daemon_with_the_same_name_behind_a_router_refuses_to_start(tmp_path):
+    from test_router import RouterProcess
+
+    router = on_a_free_port(lambda port: RouterProcess(port, tmp_path))
+    first = None
+    try:
+        first = DaemonProcess(tmp_path / "a", "--connect", router.endpoint, listen=False)
+        with pytest.raises(RuntimeError) as e:
+            second = DaemonProcess(tmp_path / "b", "--connect", router.endpoint, listen=False)
+            second.stop()
+        msg = str(e.value)
+        assert "scanner.name" in msg and "tube0" in msg and f"pid {first.p.pid}" in msg, msg
+        with Client("tube0", router.endpoint) as c:  # the first one still serves every job
+            ok, body = c.submit(JOB)
+            assert ok and wait_for(c, body["job_id"])["state"] == "done"
+    finally:
+        if first is not None:
+            first.stop()
+        router.stop()
+
+
+# ----- no scan lost to a full disk ---------------------------------------------------------------
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 24 MB tmpfs (root only; skipped elsewhere), unmounted after the test."""
+    where = tmp_path / "disk"
+    where.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=24m", "tmpfs", str(where)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
+    yield where
+    subprocess.run(["umount", "-l", str(where)], check=False)
+
+
+def fill(folder: Path) -> int:
+    """Write into ``folder`` until the disk is full; bytes written."""
+    n = 0
+    with open(folder / "filler", "wb") as fh:
+        block = b"\0" * (1 << 16)
+        try:
+            while True:
+                n += fh.write(block)
+                fh.flush()
+        except OSError as exc:
+            assert exc.errno == errno.ENOSPC
+    return n
+
+
+def test_a_results_disk_that_fills_mid_run_keeps_the_scan(daemon, client, tmp_path, small_disk):
+    results = small_disk / "results"
+    sc = scanner_file(tmp_path, daemon={"rrd": False})
+    d = daemon("--scanner", str(sc), "--clock", "realtime", results=results)
+    c = client(d)
+    ok, a = c.submit(long_job(600))  # 6e4 samples: ≈ 12 MB of results, estimated ≈ 16 MB
+    assert ok, a
+    until(lambda: c.status(a["job_id"])[1].get("progress", 0) >= 0.2, 60, "the job running")
+    filled = fill(small_disk)  # another writer takes every byte left while the job runs
+    assert filled > 0
+    rec = wait_for(c, a["job_id"])
+    (small_disk / "filler").unlink()
+    assert rec["state"] == "done", rec  # its results' space was held before the first tick
+    with np.load(Path(rec["result"]) / "run.npz") as z:
+        assert z["t"].size == rec["metrics"]["ticks"] + rec["metrics"]["ramp_ticks"]
+
+
+def test_a_disk_full_before_the_run_refuses_the_job_before_any_voltage(daemon, client, tmp_path, small_disk):
+    results = small_disk / "results"
+    sc = scanner_file(tmp_path, daemon={"rrd": False})
+    d = daemon("--scanner", str(sc), results=results)
+    c = client(d)
+    fill(small_disk)
+    ok, body = c.submit(long_job(600))
+    assert not ok and body["field"] == "scan.lines" and "of disk" in body["error"], body
+
+
+def test_results_that_cannot_be_written_fault_the_run_and_keep_what_was(tmp_path, monkeypatch):
+    """An injected ENOSPC on ``table.npz`` (the last big file): ``run.npz`` and ``metrics.json``
+    are kept and readable, the run is faulted with the reason and what was kept."""
+    from scanctl.config.job import parse_job
+    from scanctl.config.scanner import load_scanner
+    from scanctl.planning.table import FeedforwardTable
+    from scanctl.runtime.run import run_job, setup
+
+    def no_space(self, path):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(FeedforwardTable, "save", no_space)
+    j = job_with(mode="feedforward")
+    s = setup(parse_job(j), load_scanner(CONFIGS / "scanner-sil.yaml"))
+    m = run_job(s, results_dir=tmp_path / "r")
+    assert m["state"] == "faulted" and m["error"].startswith("results: could not write table.npz"), m
+    assert m["results"] == {"kept": ["run.npz", "metrics.json"],
+                            "lost": {"table.npz": "No space left on device"}}
+    with np.load(tmp_path / "r" / "run.npz") as z:
+        assert z["t"].size == m["ticks"] + m["ramp_ticks"]
+    assert json.loads((tmp_path / "r" / "metrics.json").read_text())["state"] == "faulted"
+    assert not (tmp_path / "r" / ".results-reserve").exists()
+
+
+def test_a_full_job_store_is_a_service_error():
+    from scanctl.service.daemon import StoreError, error_body
+
+    body = error_body(StoreError("the job store x cannot take the job: database or disk is full"))
+    assert body["service"] is True and body["field"] == "daemon.store"
+
+
+# ----- signals and restarts ----------------------------------------------------------------------
+
+
+def daemon_with_stderr(port: int, fd: int, results: Path) -> subprocess.Popen:
+    """``scanctl daemon`` with stderr on ``fd``, once it serves (:class:`PortTaken` otherwise:
+    its stderr cannot be read to tell, so a failed start is tried again on another port)."""
+    cmd = [sys.executable, "-m", "scanctl.cli", "daemon", "--backend", "sim", "--scanner",
+           str(CONFIGS / "scanner-sil.yaml"), "--listen", f"tcp/127.0.0.1:{port}", "--results", str(results)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=fd, text=True)
+    line = p.stdout.readline()
+    if not line:
+        end(p)
+        p.stdout.close()
+        raise PortTaken(f"daemon on {port} did not start")
+    assert json.loads(line)["ready"] is True, line
+    p.endpoint = f"tcp/127.0.0.1:{port}"
+    return p
+
+
+def test_a_daemon_whose_stderr_nobody_reads_stops_on_sigterm(tmp_path, model_cache):
+    """stderr a pipe that is full (its reader stopped reading): every log line would block."""
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    try:
+        while True:
+            os.write(w, b"x" * 4096)  # fill the pipe to the brim
+    except BlockingIOError:
+        pass
+    os.set_blocking(w, True)
+    p = on_a_free_port(lambda port: daemon_with_stderr(port, w, tmp_path / "r"))
+    os.close(w)
+    try:
+        with Client("tube0", p.endpoint) as c:  # a job: log lines, all blocked
+            ok, body = c.submit(JOB)
+            assert ok
+            wait_for(c, body["job_id"])
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=30) == 0
+    finally:
+        os.close(r)
+        end(p, timeout=5)
+        p.stdout.close()
+
+
+def test_a_daemon_whose_stderr_reader_has_gone_stops_on_sigterm(tmp_path, model_cache):
+    r, w = os.pipe()
+    p = on_a_free_port(lambda port: daemon_with_stderr(port, w, tmp_path / "r"))
+    os.close(w)
+    os.close(r)  # the reader is gone: every write to stderr is a broken pipe
+    try:
+        with Client("tube0", p.endpoint) as c:  # a job: log lines, each a broken pipe
+            ok, body = c.submit(JOB)
+            assert ok
+            wait_for(c, body["job_id"])
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(timeout=30) == 0
+    finally:
+        end(p, timeout=5)
+        p.stdout.close()
+
+
+def test_queued_jobs_survive_a_clean_restart_and_run(daemon, client, tmp_path):
+    results = tmp_path / "results"
+    d = daemon("--clock", "realtime", results=results)
+    c = client(d)
+    ok, a = c.submit(long_job(1500))
+    ids = [c.submit(JOB)[1]["job_id"] for _ in range(2)]
+    until(lambda: c.status(a["job_id"])[1]["state"] == "running", 60, "the first job running")
+    d.kill(signal.SIGTERM)  # a clean stop: the running job ramps and is cancelled; the others wait
+    assert d.p.returncode == 0
+    d2 = daemon(results=results)
+    c2 = client(d2)
+    ok, first = c2.status(a["job_id"])
+    assert first["state"] == "cancelled", first
+    for jid in ids:
+        rec = wait_for(c2, jid)
+        assert rec["state"] == "done" and "stopped cleanly" in rec["note"], rec
+    out = scanctl("status", "--connect", d2.endpoint)
+    assert "queued again" in out.stdout, out.stdout
+
+
+def test_jobs_lost_to_a_crash_say_what_they_were_doing(daemon, client, tmp_path):
+    results = tmp_path / "results"
+    d = daemon("--clock", "realtime", results=results)
+    c = client(d)
+    ok, a = c.submit(long_job(1500))
+    ok, b = c.submit(JOB)
+    until(lambda: c.status(a["job_id"])[1]["state"] == "running", 60, "the first job running")
+    d.kill(signal.SIGKILL)
+    d2 = daemon(results=results)
+    c2 = client(d2)
+    for jid, was in ((a["job_id"], "running"), (b["job_id"], "queued")):
+        rec = c2.status(jid)[1]
+        assert rec["state"] == "failed" and rec["error"] == "daemon restarted", rec
+        assert rec["lost"].endswith(f"while this job was {was}"), rec
+
+
+def test_a_missing_learning_model_file_is_refused_at_submit(daemon, client, tmp_path):
+    d = daemon()
+    c = client(d)
+    j = job_with(mode="feedforward")
+    j["scan"]["frames"] = 2
+    j["learning"] = {"mode": "ilc", "model": str(tmp_path / "nowhere.npz")}
+    ok, body = c.submit(j)
+    assert not ok and body["field"] == "learning.model" and "no model file" in body["error"], body
+
+
+def test_scanctl_daemon_says_where_its_results_go_and_the_default_is_no_package_folder(tmp_path):
+    from scanctl.config.scanner import load_scanner
+
+    sc = load_scanner(CONFIGS / "scanner-sil.yaml")
+    pkg = Path(__import__("plant_sim").__file__).resolve().parent
+    assert pkg not in sc.daemon.results_dir.parents and ROOT not in sc.daemon.results_dir.parents
+    env = {**os.environ, "SCANCTL_DATA": str(tmp_path / "data")}
+    out = subprocess.run([sys.executable, "-c", "from scanctl.config.scanner import load_scanner;"
+                          f"print(load_scanner({str(CONFIGS / 'scanner-sil.yaml')!r}).daemon.results_dir)"],
+                         capture_output=True, text=True, env=env, timeout=60)
+    assert out.stdout.strip() == str((tmp_path / "data" / "tube0").resolve())
+
+
+def test_a_results_folder_that_is_a_file_is_refused(tmp_path):
+    from scanctl.runtime.admission import check_writable
+
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(ConfigError) as e:
+        check_writable(tmp_path / "f" / "r", "--results")
+    assert e.value.field == "--results"
+
