@@ -62,6 +62,12 @@ def _close_all() -> None:  # a session left open can hang the interpreter's exit
         d.close()
 
 
+
+class NoPlant(DriverTimeout):
+    """No plant answered at the endpoint before the connect timeout: nothing ran (a service
+    that did not answer: the command lines exit 3)."""
+
+
 class ZenohDriver(Driver):
     """A plant process on Zenoh behind the driver interface.
 
@@ -226,8 +232,8 @@ class ZenohDriver(Driver):
             if self.launcher is not None and self.launcher.poll() is not None:
                 raise DriverFault(f"{self.where} exited before serving: {self.launcher.tail()}")
             if time.monotonic() > deadline:
-                raise DriverTimeout(f"no {self.where}: its liveliness token {self.keys.alive} did not appear "
-                                    f"within {self.settings.connect_timeout_s:g} s")
+                raise NoPlant(f"no {self.where}: its liveliness token {self.keys.alive} did not appear "
+                              f"within {self.settings.connect_timeout_s:g} s")
 
     def _reset(self) -> None:
         fields = {"Ts": self.Ts, "seed": self.seed, "clock": self.clock}

@@ -172,3 +172,11 @@ def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
             print(json.dumps({"error": str(exc), "field": None}))
         print(f"error: {exc}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:  # Ctrl-C outside a loop (which ramps and reports by itself)
+        print("interrupted (Ctrl-C)", file=sys.stderr)
+        return 1
+    except MemoryError:  # a check let through more than the machine holds: one line, not a traceback
+        what = getattr(args, "cmd", None) or "memory"
+        print(f"error: {what}: out of memory: ask less of it (fewer lines, a lower rate, a coarser mesh)",
+              file=sys.stderr)
+        return 2

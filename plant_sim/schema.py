@@ -147,9 +147,11 @@ def read_yaml(path: str | Path, what: str) -> Any:
     """Read and parse a YAML file; an unreadable file or bad YAML names the file."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(str(path), f"cannot read {what}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), f"not a text {what}: byte {exc.start} is not UTF-8") from exc
     return load_yaml(text, str(path))
 
 

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import DriverError
+from drivers.zenoh_driver import NoPlant
 from plant_sim.files import save_npz
 from plant_sim.schema import ConfigError, integer, number
 from scanctl.config.scanner import default_configs_dir, load_scanner
@@ -84,7 +85,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps({"error": str(exc), "field": "backend"}))
         print(f"error: backend: {exc}", file=sys.stderr)
-        return 1
+        return 3 if isinstance(exc, NoPlant) else 1  # no plant answered: a service error
     frf = ident.frf
     # the FRF first, then the model: a model file is only there when everything is
     arrays = {"f_hz": frf.f_hz, "H_re": frf.H.real, "H_im": frf.H.imag, "coherence": frf.coherence,
@@ -148,7 +149,7 @@ def cmd_identify_hysteresis(args: argparse.Namespace, scanner: Any, factory: Any
         if args.json:
             print(json.dumps({"error": str(exc), "field": "backend"}))
         print(f"error: backend: {exc}", file=sys.stderr)
-        return 1
+        return 3 if isinstance(exc, NoPlant) else 1  # no plant answered: a service error
     fit.model.save(out)
     s = hysteresis_summary(fit, out)
     if args.json:

@@ -21,7 +21,7 @@ from scanctl.runtime.run import run_job, setup
 __all__ = ["add_run_command", "cmd_run", "print_run", "default_results_dir", "start_table"]
 
 
-EXIT_DONE, EXIT_FAILED, EXIT_SATURATED = 0, 1, 4  # 2: bad input, 3: a service did not answer
+EXIT_DONE, EXIT_FAILED, EXIT_SERVICE, EXIT_SATURATED = 0, 1, 3, 4  # 2: bad input
 
 
 def default_results_dir(job_hash: str) -> Path:
@@ -90,8 +90,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     except DriverError as exc:  # the backend could not be opened: nothing ran, nothing to ramp
         if args.json:
             print(json.dumps({"state": "faulted", "reason": "fault", "error": str(exc)}))
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+        print(f"error: backend: {exc}", file=sys.stderr)
+        return EXIT_SERVICE  # a plant (a service) that did not answer
     if args.json:
         print(json.dumps(m))
     else:

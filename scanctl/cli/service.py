@@ -53,7 +53,12 @@ def cmd_submit(args) -> int:
     with _client(args) as c:
         ok, body = c.submit(job)
         if ok and args.wait:
-            body = c.wait(body["job_id"], say=None if args.json else lambda m: print(m, file=sys.stderr))
+            try:
+                body = c.wait(body["job_id"], say=None if args.json else lambda m: print(m, file=sys.stderr))
+            except KeyboardInterrupt:  # only the waiting ends: the job is the daemon's
+                print(f"interrupted: job {body['job_id']} goes on at the daemon (scanctl cancel "
+                      f"{body['job_id']} stops it)", file=sys.stderr)
+                return 1
             ok = body.get("state") == "done"
             if not ok and args.json:
                 print(json.dumps(body))
@@ -74,6 +79,8 @@ def cmd_submit(args) -> int:
 
 
 def cmd_status(args) -> int:
+    if args.job_id is not None:
+        _job_id(args.job_id)
     with _client(args) as c:
         ok, body = c.status(args.job_id)
 
@@ -86,7 +93,18 @@ def cmd_status(args) -> int:
     return _out(args, ok, body, human)
 
 
+def _job_id(value: str) -> str:
+    """A job id as the daemon makes them: one Zenoh key chunk, not empty."""
+    from plant_sim.schema import ConfigError
+    from scanctl.config.scanner import KEY_CHARS
+
+    if not value or value != value.strip() or KEY_CHARS & set(value):
+        raise ConfigError("job_id", f"{value!r} is not a job id (12 hex digits, as submit printed)")
+    return value
+
+
 def cmd_cancel(args) -> int:
+    _job_id(args.job_id)
     with _client(args) as c:
         ok, body = c.cancel(args.job_id)
     return _out(args, ok, body, lambda b: print(f"job {b['job_id']}: {b['state']}"))
