@@ -181,8 +181,9 @@ def fill(folder: Path) -> int:
 
 def test_a_results_disk_that_fills_mid_run_keeps_the_scan(daemon, client, tmp_path, small_disk):
     results = small_disk / "results"
-    sc = scanner_file(tmp_path, daemon={"rrd": False})
-    d = daemon("--scanner", str(sc), "--clock", "realtime", results=results)
+    sc = scanner_file(tmp_path, daemon={"rrd": False},
+                      loop={"clock": "realtime", "overrun_policy": "continue"})
+    d = daemon("--scanner", str(sc), results=results)
     c = client(d)
     ok, a = c.submit(long_job(600))  # 6e4 samples: ≈ 12 MB of results, estimated ≈ 16 MB
     assert ok, a
