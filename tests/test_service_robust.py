@@ -366,3 +366,81 @@ def test_a_results_folder_that_is_a_file_is_refused(tmp_path):
         check_writable(tmp_path / "f" / "r", "--results")
     assert e.value.field == "--results"
 
+
+
+# ----- the rest of the list ----------------------------------------------------------------------
+
+
+def test_tune_without_a_job_caches_its_design_and_says_which_terms_it_uses(tmp_path, monkeypatch, capsys):
+    """The generic design (minutes of Nelder-Mead) stood in for by a fast one with ``kp = 0``: the
+    first call designs (and says so on stderr), the second comes from the cache, and the output
+    names the terms used, not a PI."""
+    import argparse
+    import logging
+
+    import scanctl.cli.tune as tune
+    from scanctl.feedback.laws import ControllerSettings, Velocity
+    from scanctl.feedback.tuning import Design
+
+    calls = []
+
+    def quick(model, Ts, damping, ms_max):
+        calls.append(Ts)
+        s = ControllerSettings(kp=0.0, ki=2.0e9, damping="velocity",
+                               velocity=Velocity(gain=1500.0, cutoff_hz=3000.0, zeta=0.05))
+        return Design(s, 1.9, 0.3, 0.01, 0.999)
+
+    monkeypatch.setattr(tune, "design_gains", quick)
+    args = argparse.Namespace(scanner=str(CONFIGS / "scanner-sil.yaml"), job=None, rate=43210.0,
+                              damping="velocity", ms_max=None, no_cache=False, json=False)
+    logging.getLogger("scanctl").setLevel(logging.INFO)
+    assert tune.cmd_tune(args) == 0
+    first = capsys.readouterr().out
+    assert tune.cmd_tune(args) == 0
+    second = capsys.readouterr().out
+    assert len(calls) == 1  # the second one from the cache
+    assert "(from the cache)" in second and "(from the cache)" not in first
+    assert "# uses: I + velocity damping; no proportional (kp 0) term" in second, second
+    args.json = True
+    assert tune.cmd_tune(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["cached"] is True and out["terms_used"].startswith("I + velocity damping")
+
+
+def test_cancel_and_status_of_an_empty_job_id_are_clear_errors():
+    for cmd in (("cancel", ""), ("status", " x")):
+        out = scanctl(*cmd, "--connect", "tcp/127.0.0.1:1", "--timeout", "1", timeout=60)
+        assert out.returncode == 2 and out.stderr.startswith("error: job_id: "), out.stderr
+        assert "Traceback" not in out.stderr
+
+
+def test_a_job_file_that_is_not_utf8_is_a_clear_error(tmp_path):
+    jf = tmp_path / "job.yaml"
+    jf.write_bytes(b"scan:\n  lines: 4\n\xff\xfe\x00garbage\n")
+    out = scanctl("run", str(jf), "--backend", "sim", "--results", str(tmp_path / "r"), timeout=60)
+    assert out.returncode == 2 and "not UTF-8" in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_run_with_no_plant_at_the_endpoint_exits_3(tmp_path):
+    sc = scanner_file(tmp_path, backend={"connect_timeout_s": 1.0})
+    jf = tmp_path / "job.yaml"
+    jf.write_text(yaml.safe_dump(JOB))
+    out = scanctl("run", str(jf), "--scanner", str(sc), "--plant-endpoint", "tcp/127.0.0.1:9",
+                  "--results", str(tmp_path / "r"), timeout=120)
+    assert out.returncode == 3 and "error: backend: no plant" in out.stderr, out.stderr
+
+
+def test_ctrl_c_while_submit_waits_says_the_job_goes_on(daemon, tmp_path):
+    d = daemon("--clock", "realtime")
+    jf = tmp_path / "job.json"
+    jf.write_text(json.dumps(long_job(1500)))
+    p = subprocess.Popen([sys.executable, "-m", "scanctl.cli", "submit", str(jf), "--wait", "--connect",
+                          d.endpoint], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = p.stderr.readline()  # "<id>: queued 0 %": it waits
+        assert ": " in line, line
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+        assert p.returncode == 1 and "goes on at the daemon" in err and "Traceback" not in err, err
+    finally:
+        end(p)

@@ -168,14 +168,82 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
     return 0
 
 
+GENERIC_VERSION = 1  # of the generic design's cache entries: bump when design_gains changes
+
+
+def terms_used(s) -> str:
+    """The terms a controller section actually has, for people: ``P + I + velocity damping + notch``;
+    a zero gain is no term (a design with ``kp: 0`` is I + damping, not PI)."""
+    used = [name for name, on in (("P", s.kp > 0), ("I", s.ki > 0)) if on]
+    if s.damping == "velocity" and s.velocity.gain > 0:
+        used.append("velocity damping")
+    elif s.damping == "ppf" and s.ppf.gain > 0:
+        used.append("PPF damping")
+    if s.notch.freq_hz > 0 and s.damping != "none":
+        used.append("notch on the damping path")
+    if s.terms:
+        used.append(f"{len(s.terms)} resonator/shaping terms")
+    out = " + ".join(used) or "no term at all"
+    missing = [n for n, on in (("proportional (kp 0)", s.kp <= 0), ("integral (ki 0)", s.ki <= 0)) if on]
+    return out + (f"; no {' and no '.join(missing)} term" if missing else "")
+
+
+def _generic_design(sc, loop_model, model, args):
+    """:func:`design_gains` for the scanner at ``--rate``, from ``$SCANCTL_CACHE/designs`` when it
+    was designed before (the key: the design model's hash, rate, damping, |S| bound, amplifier
+    gain); the minutes it takes otherwise show as a line on stderr every 10 s."""
+    import hashlib
+    import threading
+    from types import SimpleNamespace
+
+    from plant_sim.files import atomic_write
+    from scanctl.feedback.design import design_dir
+    from scanctl.feedback.laws import parse_controller
+    from scanctl.planning.planner import model_hash
+
+    ms_max = args.ms_max if args.ms_max is not None else 2.0
+    blob = json.dumps({"model": model_hash(model), "rate_hz": args.rate, "damping": args.damping,
+                       "ms_max": ms_max, "amp_gain": sc.amp_gain, "version": GENERIC_VERSION}, sort_keys=True)
+    path = design_dir() / f"generic-{hashlib.sha256(blob.encode()).hexdigest()[:16]}.json"
+    if not args.no_cache and path.is_file():
+        try:
+            c = json.loads(path.read_text())
+            d = SimpleNamespace(settings=parse_controller(c["controller"]), cached=True,
+                                **{k: c[k] for k in ("s_max", "s_band", "s_low", "spectral_radius")})
+            log.info("generic gains from the cache (%s)", path.name)
+            return d
+        except (OSError, ValueError, KeyError, TypeError, ConfigError) as exc:
+            log.warning("design cache entry %s unreadable (%s): designing again", path, exc)
+    done = threading.Event()
+    t0 = time.perf_counter()
+
+    def tick() -> None:
+        while not done.wait(10.0):
+            log.info("designing the gains at %g Hz (%s damping): %.0f s so far (minutes in all; cached "
+                     "afterwards)", args.rate, args.damping, time.perf_counter() - t0)
+
+    log.info("designing the gains at %g Hz on the design model (minutes; cached afterwards)", args.rate)
+    threading.Thread(target=tick, name="tune-progress", daemon=True).start()
+    try:
+        d = design_gains(loop_model, 1.0 / args.rate, args.damping, ms_max=ms_max)
+    finally:
+        done.set()
+    log.info("designed in %.0f s", time.perf_counter() - t0)
+    if not args.no_cache:
+        out = {"controller": settings_json(d.settings), "s_max": d.s_max, "s_band": d.s_band,
+               "s_low": d.s_low, "spectral_radius": d.spectral_radius, "key": json.loads(blob)}
+        atomic_write(path, lambda fh: fh.write(json.dumps(out, indent=1).encode()))
+    d = SimpleNamespace(**vars(d), cached=False)
+    return d
+
+
 def cmd_tune(args: argparse.Namespace) -> int:
     sc = load_scanner(args.scanner)
     model = sc.design_model()
     if args.job is not None:
         return cmd_tune_job(args, sc, model)
     loop_model = model.with_input_gain(sc.amp_gain)
-    d = design_gains(loop_model, 1.0 / args.rate, args.damping,
-                     ms_max=args.ms_max if args.ms_max is not None else 2.0)
+    d = _generic_design(sc, loop_model, model, args)
     G0 = float(loop_model.static_gain()[0, 0])
     if args.json:
         s = d.settings
@@ -183,10 +251,12 @@ def cmd_tune(args: argparse.Namespace) -> int:
             "controller": settings_json(s),
             "kp_g0": s.kp * G0, "ki_g0_rad_s": s.ki * G0, "s_max": d.s_max,
             "s_band_mean": d.s_band, "s_low_mean": d.s_low, "spectral_radius": d.spectral_radius,
-            "rate_hz": args.rate,
+            "rate_hz": args.rate, "terms_used": terms_used(s), "cached": d.cached,
         }))
         return 0
-    print(f"# gains for {sc.path.name} at {args.rate:g} Hz, designed on its design model only")
+    print(f"# gains for {sc.path.name} at {args.rate:g} Hz, designed on its design model only"
+          f"{' (from the cache)' if d.cached else ''}")
+    print(f"# uses: {terms_used(d.settings)}")
     print(f"# |S| max {d.s_max:.2f}; mean |S| around the first mode {d.s_band:.3f}, "
           f"below 100 Hz {d.s_low:.3f}; spectral radius {d.spectral_radius:.6f}")
     print(controller_yaml(d))
@@ -214,7 +284,7 @@ def add_tune_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stability-range", type=float, default=None,
                    help="with --job: stay stable for frequency errors up to this (default 0.05)")
     p.add_argument("--no-cache", action="store_true",
-                   help="with --job --method auto: design afresh, and store nothing")
+                   help="without --job, or with --job --method auto: design afresh, and store nothing")
     p.add_argument("--no-notch", action="store_true",
                    help="with --method search: no notch on the damping path")
     p.add_argument("--maxiter", type=int, default=60, help="with --method search: generations of the search")
