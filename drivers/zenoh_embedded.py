@@ -124,6 +124,7 @@ class EmbeddedPlant:
         if p.poll() is None:
             try:
                 os.kill(p.pid, signal.SIGTERM)
+                os.kill(p.pid, signal.SIGCONT)  # a stopped (frozen) plant acts on SIGTERM once continued
                 p.wait(timeout_s)
             except subprocess.TimeoutExpired:
                 p.kill()

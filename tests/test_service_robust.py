@@ -23,6 +23,8 @@ from test_daemon import (
     JOB,
     DaemonProcess,
     PortTaken,
+    alive,
+    descendants,
     end,
     long_job,
     on_a_free_port,
@@ -305,7 +307,7 @@ def test_queued_jobs_survive_a_clean_restart_and_run(daemon, client, tmp_path):
     c = client(d)
     ok, a = c.submit(long_job(1500))
     ids = [c.submit(JOB)[1]["job_id"] for _ in range(2)]
-    until(lambda: c.status(a["job_id"])[1]["state"] == "running", 60, "the first job running")
+    until(lambda: c.status(a["job_id"])[1].get("progress", 0) >= 0.05, 60, "the first job scanning")
     d.kill(signal.SIGTERM)  # a clean stop: the running job ramps and is cancelled; the others wait
     assert d.p.returncode == 0
     d2 = daemon(results=results)
@@ -444,3 +446,40 @@ def test_ctrl_c_while_submit_waits_says_the_job_goes_on(daemon, tmp_path):
         assert p.returncode == 1 and "goes on at the daemon" in err and "Traceback" not in err, err
     finally:
         end(p)
+
+
+def embedded_plants(pid: int) -> list[int]:
+    """The plant processes ``pid`` started (``plant_sim.sil.serve_cmd``)."""
+    out = []
+    for k in alive(descendants(pid)):
+        try:
+            if b"plant_sim.sil.serve_cmd" in Path(f"/proc/{k}/cmdline").read_bytes():
+                out.append(k)
+        except OSError:
+            pass
+    return out
+
+
+def test_a_frozen_embedded_plant_ends_the_run_at_its_reply_timeout(tmp_path, model_cache):
+    """SIGSTOP of the plant ``scanctl run`` started itself: the run faults at the 0.5 s reply
+    timeout and exits soon after (the frozen plant is continued to take its SIGTERM, not waited
+    for 2 s and killed). Bound: 0.5 s + 1.5 s for the ramp, the results and the exit on a loaded
+    machine; the 2 s SIGTERM wait it replaces alone would break it."""
+    from test_sil import Proc, scanctl_run, write_job, write_scanner
+
+    name = f"frz{os.getpid()}"
+    job, sc = write_job(tmp_path, 96), write_scanner(tmp_path, reply_timeout_s=0.5, name=name)
+    run = Proc(scanctl_run(job, sc, tmp_path / "r"))
+    try:
+        run.wait_for("running:", timeout=60)
+        (pid,) = until(lambda: embedded_plants(run.pid), 10, "the embedded plant")
+        os.kill(pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        rc, out = run.finish(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        run.kill()
+    m = json.loads(out)
+    assert rc == 1 and m["state"] == "faulted" and "within 0.5 s" in m["error"], m["error"]
+    assert took <= 2.0, f"exited {took:.2f} s after SIGSTOP"
+    assert pid not in alive({pid})

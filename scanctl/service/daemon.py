@@ -599,13 +599,13 @@ class Daemon:
         last = [0.0]
 
         def factory(setup_: RunSetup, Ts: float):
-            if self._cancel_requested(jid):
+            if self._cancel_requested(jid) or self.stopping.is_set():
                 raise _Cancelled
             return self.driver_factory(setup_, Ts)
 
         def on_loop(loop) -> None:
-            with self.lock:
-                cancel = bool(self.jobs[jid].get("cancel"))
+            with self.lock:  # a stop before the loop exists: it never starts (stop() saw no loop)
+                cancel = bool(self.jobs[jid].get("cancel")) or self.stopping.is_set()
                 if not cancel:
                     self.loop = loop  # from here a cancel goes to the loop
                     # the loop starts right after this (the first frame's: later frames keep it)
@@ -638,7 +638,10 @@ class Daemon:
                         results_field="daemon.results_dir")
         except _Cancelled:
             shutil.rmtree(partial, ignore_errors=True)
-            self._set(jid, state="cancelled", finished_at=time.time())
+            if self.stopping.is_set() and not self._cancel_requested(jid):
+                self._set(jid, state="queued")  # the daemon stopped before its first tick: it runs after
+            else:
+                self._set(jid, state="cancelled", finished_at=time.time())
             return
         except Exception as exc:  # noqa: BLE001 - the daemon outlives any one job
             stop_state.set()
