@@ -471,7 +471,7 @@ def test_a_frozen_embedded_plant_ends_the_run_at_its_reply_timeout(tmp_path, mod
     job, sc = write_job(tmp_path, 96), write_scanner(tmp_path, reply_timeout_s=0.5, name=name)
     run = Proc(scanctl_run(job, sc, tmp_path / "r"))
     try:
-        run.wait_for("running:", timeout=60)
+        run.wait_for("running:", timeout=300)  # the first test of a session builds the models
         (pid,) = until(lambda: embedded_plants(run.pid), 10, "the embedded plant")
         os.kill(pid, signal.SIGSTOP)
         t0 = time.monotonic()

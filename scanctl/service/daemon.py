@@ -34,8 +34,14 @@ Every accepted job, state change and progress step is committed to the job store
 ``journal``) before it is announced: a submission is in the kernel before its ack, and its fsync
 (power loss) follows at once on the store's commit thread, off the client's round trip; events go
 out from that thread once their commit is fsynced, in commit order. A restarted daemon reports the
-jobs it had, and those it lost mid-way as ``failed`` ("daemon restarted", field ``daemon``) at the
-progress they had reached.
+jobs it had; after a clean stop (SIGTERM, SIGINT: :meth:`Daemon.close` leaves
+:data:`CLEAN_STOP` in the results folder) the jobs that were waiting or being planned are queued
+again and run, while after a crash those it lost mid-way are ``failed`` ("daemon restarted",
+field ``daemon``, ``lost`` saying what they were doing) at the progress they had reached.
+
+What a daemon holds alone (:mod:`scanctl.service.claim`): its results folder (a ``flock``) and
+its scanner name (no other live ``scanctl/<s>/alive`` when it starts). What a job may cost
+(:mod:`scanctl.runtime.admission`): checked at submit against the scanner's ``limits``.
 """
 
 from __future__ import annotations
