@@ -483,3 +483,17 @@ def test_a_frozen_embedded_plant_ends_the_run_at_its_reply_timeout(tmp_path, mod
     assert rc == 1 and m["state"] == "faulted" and "within 0.5 s" in m["error"], m["error"]
     assert took <= 2.0, f"exited {took:.2f} s after SIGSTOP"
     assert pid not in alive({pid})
+
+
+def test_ctrl_c_in_model_build_is_one_line_and_exit_1(tmp_path):
+    env = {**os.environ, "SCANCTL_CACHE": str(tmp_path / "cache")}  # a real build, not the cache
+    cmd = [sys.executable, "-m", "scanctl.cli", "model", "build", str(CONFIGS / "tube-nominal.yaml")]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        first = p.stderr.readline()  # "mesh: … elements": it is building
+        assert "mesh" in first, first
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+        assert p.returncode == 1 and "interrupted" in err and "Traceback" not in err, err
+    finally:
+        end(p)
