@@ -445,9 +445,10 @@ class Daemon:
         return {"job_id": jid, "state": "queued"}
 
     def _pending_disk(self) -> float:
-        """Disk promised to the jobs not finished yet (their estimates), bytes; under the lock."""
+        """Disk promised to the jobs not finished yet (their estimates), bytes; under the lock. The
+        running job's is held on the disk already (:func:`scanctl.runtime.admission.hold_disk`)."""
         return sum((self.jobs[j].get("cost") or {}).get("disk_bytes", 0.0) for j in self.jobs
-                   if self.jobs[j].get("state") not in TERMINAL)
+                   if self.jobs[j].get("state") not in TERMINAL and j != self.running_id)
 
     def _accepted(self, jid: str) -> None:
         """On the store's commit thread, once the job's commit is fsynced: announce, wake the planner."""
