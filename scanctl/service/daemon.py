@@ -765,7 +765,7 @@ def _read_marker(path: Path) -> float | None:
 def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
     keys = ("mode", "ticks", "ticks_planned", "ticks_per_s", "rms_error_m", "max_error_m", "overruns",
             "lateness_us", "u_ff_rms_v", "u_fb_rms_v", "clamps", "reason", "error", "saturated",
-            "saturation", "ramp_ticks", "planner", "frames", "learning")
+            "saturation", "ramp_ticks", "planner", "frames", "learning", "results")
     return {k: m.get(k) for k in keys}
 
 
