@@ -210,27 +210,39 @@ def test_a_disk_full_before_the_run_refuses_the_job_before_any_voltage(daemon, c
 
 
 def test_results_that_cannot_be_written_fault_the_run_and_keep_what_was(tmp_path, monkeypatch):
-    """An injected ENOSPC on ``table.npz`` (the last big file): ``run.npz`` and ``metrics.json``
-    are kept and readable, the run is faulted with the reason and what was kept."""
+    """An injected ENOSPC for the big files of the results folder (``run.npz``, ``table.npz``):
+    ``metrics.json`` is kept there, the two others go to the rescue folder, readable, and the
+    run is faulted with the reason, what was kept and where the rest went."""
+    import plant_sim.files
+    import scanctl.runtime.run as run_mod
     from scanctl.config.job import parse_job
     from scanctl.config.scanner import load_scanner
-    from scanctl.planning.table import FeedforwardTable
     from scanctl.runtime.run import run_job, setup
 
-    def no_space(self, path):
-        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+    full = tmp_path / "r"
+    real = plant_sim.files.save_npz
 
-    monkeypatch.setattr(FeedforwardTable, "save", no_space)
-    j = job_with(mode="feedforward")
-    s = setup(parse_job(j), load_scanner(CONFIGS / "scanner-sil.yaml"))
-    m = run_job(s, results_dir=tmp_path / "r")
-    assert m["state"] == "faulted" and m["error"].startswith("results: could not write table.npz"), m
-    assert m["results"] == {"kept": ["run.npz", "metrics.json"],
-                            "lost": {"table.npz": "No space left on device"}}
-    with np.load(tmp_path / "r" / "run.npz") as z:
-        assert z["t"].size == m["ticks"] + m["ramp_ticks"]
-    assert json.loads((tmp_path / "r" / "metrics.json").read_text())["state"] == "faulted"
-    assert not (tmp_path / "r" / ".results-reserve").exists()
+    def save_npz(path, arrays):
+        if Path(path).parent == full:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, arrays)
+
+    monkeypatch.setattr(plant_sim.files, "save_npz", save_npz)
+    monkeypatch.setattr(run_mod, "save_npz", save_npz)
+    import scanctl.planning.table as table_mod
+    monkeypatch.setattr(table_mod, "save_npz", save_npz)
+    monkeypatch.setenv("SCANCTL_RESCUE", str(tmp_path / "rescue"))
+    s = setup(parse_job(job_with(mode="feedforward")), load_scanner(CONFIGS / "scanner-sil.yaml"))
+    m = run_job(s, results_dir=full)
+    assert m["state"] == "faulted" and m["error"].startswith("results: could not write run.npz"), m
+    res = m["results"]
+    assert res["kept"] == ["metrics.json"] and set(res["lost"]) == {"run.npz", "table.npz"}, res
+    assert res["rescued_to"] == str(tmp_path / "rescue" / "r") and "saved to" in m["error"]
+    with np.load(tmp_path / "rescue" / "r" / "run.npz") as z:
+        assert z["t"].size == m["ticks"] + m["ramp_ticks"] and m["ticks"] == m["ticks_planned"]
+    for where in (full, tmp_path / "rescue" / "r"):
+        assert json.loads((where / "metrics.json").read_text())["state"] == "faulted"
+    assert not (full / ".results-reserve").exists()
 
 
 def test_a_full_job_store_is_a_service_error():

@@ -241,8 +241,11 @@ class DiskHold:
     def release(self) -> None:
         """Free the held space (again: nothing)."""
         if self.path is not None:
-            self.path.unlink(missing_ok=True)
-            self.path = None
+            path, self.path = self.path, None
+            try:
+                path.unlink(missing_ok=True)
+            except OSError:  # the folder went read-only: nothing can be written there anyway
+                pass
 
 
 def hold_disk(folder: Path, nbytes: float, field: str) -> DiskHold:

@@ -275,9 +275,10 @@ def save_results(results_dir: Path, table, rec: dict[str, np.ndarray], outcome: 
     (which the job can plan again), the learned table.
 
     A file that cannot be written (a full disk, a folder made read-only) is skipped and the
-    rest still tried; the run is then recorded ``faulted`` with the reason and what was kept
-    (``metrics["results"]``: ``kept``, ``lost``), and ``metrics.json`` is written again with it
-    if it can be. The loop has ramped to 0 V before any of this.
+    rest still tried; the files it refused are then written to :func:`rescue_dir` (another disk,
+    usually), and the run is recorded ``faulted`` with the reason, what was kept and where the
+    rest went (``metrics["results"]``: ``kept``, ``lost``, ``rescued_to``), ``metrics.json``
+    written again with it where it can be. The loop has ramped to 0 V before any of this.
     """
     kept: list[str] = []
     lost: dict[str, str] = {}
@@ -297,23 +298,54 @@ def save_results(results_dir: Path, table, rec: dict[str, np.ndarray], outcome: 
         arrays["meta"] = np.array(json.dumps(metrics["provenance"], sort_keys=True))
         save_npz(path, arrays)
 
-    write("run.npz", run_npz)
-    write("metrics.json", lambda path: save_json(path, metrics))
-    write("table.npz", table.save)
+    files = {"run.npz": run_npz, "metrics.json": lambda path: save_json(path, metrics),
+             "table.npz": table.save}
     if "learning" in metrics and learner.best is not None:
         best = learned_table(table, learner.best.u_ff, learner.best.ref, metrics["learning"])
-        write(LEARNED_TABLE, best.save)
+        files[LEARNED_TABLE] = best.save
+    for name, fn in files.items():
+        write(name, fn)
     metrics["results"] = {"kept": kept, "lost": lost}
-    if lost:
-        why = "; ".join(f"{k}: {v}" for k, v in lost.items())
-        metrics.update(state=State.FAULTED.value, reason="fault",
-                       error=f"results: could not write {why} in {results_dir} (kept "
-                             f"{', '.join(kept) or 'nothing'})")
-        if "metrics.json" in kept:
+    if not lost:
+        return
+    rescue = _rescue(results_dir, {k: files[k] for k in lost})
+    why = "; ".join(f"{k}: {v}" for k, v in lost.items())
+    metrics["results"]["rescued_to"] = None if rescue is None else str(rescue)
+    metrics.update(state=State.FAULTED.value, reason="fault",
+                   error=f"results: could not write {why} in {results_dir} (kept "
+                         f"{', '.join(kept) or 'nothing'} there"
+                         + (f"; the rest saved to {rescue}" if rescue is not None else "") + ")")
+    for where in (results_dir, rescue):  # the rescue folder gets its own: it stands alone
+        if where is not None and (where is rescue or (where / "metrics.json").exists()):
             try:
-                save_json(results_dir / "metrics.json", metrics)
+                save_json(where / "metrics.json", metrics)
             except OSError as exc:
-                log.error("results: could not rewrite metrics.json: %s", exc)
+                log.error("results: could not rewrite %s: %s", where / "metrics.json", exc)
+
+
+def rescue_dir() -> Path:
+    """Where results go that their folder cannot take: ``$SCANCTL_RESCUE``, else
+    ``<tmp>/scanctl-rescue-<uid>``."""
+    import os
+    import tempfile
+
+    default = Path(tempfile.gettempdir()) / f"scanctl-rescue-{os.getuid()}"
+    return Path(os.environ["SCANCTL_RESCUE"]) if os.environ.get("SCANCTL_RESCUE") else default
+
+
+def _rescue(results_dir: Path, files: dict[str, Callable[[Path], Any]]) -> Path | None:
+    """Write the files a results folder refused into :func:`rescue_dir` / its name; the folder,
+    or ``None`` when that fails too."""
+    where = rescue_dir() / results_dir.name.lstrip(".")
+    try:
+        where.mkdir(parents=True, exist_ok=True)
+        for name, fn in files.items():
+            fn(where / name)
+    except OSError as exc:
+        log.error("results: the rescue folder %s cannot take them either: %s", where, exc)
+        return None
+    log.error("results: saved to %s instead", where)
+    return where
 
 
 class _FrameInterrupt:

@@ -657,7 +657,14 @@ class Daemon:
             self._set(jid, state="failed", finished_at=time.time(), **body)
             return
         stop_state.set()
-        partial.rename(final)  # the whole result directory appears at once
+        rescued = (m.get("results") or {}).get("rescued_to")
+        try:
+            partial.rename(final)  # the whole result directory appears at once
+        except OSError as exc:  # a results disk gone read-only: what was written stays where it is
+            log.error("results of job %s stay in %s: %s", jid, partial, exc)
+            final = partial
+        if rescued and not any(final.iterdir()):
+            final = Path(rescued)  # nothing could be written here: the rescue folder has it all
         if learn and m["state"] == "stopped" and (final / LEARNED_TABLE).exists():
             tables.save(self.scanner.name, load_table(final / LEARNED_TABLE), s.job.hash())
         m["result_path"] = str(final)
