@@ -237,6 +237,18 @@ class DiskHold:
     """Disk held for a run's results (a preallocated file), given back by :meth:`release`."""
 
     path: Path | None
+    made: Path | None = None  # the folder, when hold_disk made it
+
+    def abandon(self) -> None:
+        """Release, and remove the folder again if :func:`hold_disk` made it and it is empty
+        (a run refused before its first tick leaves no results folder behind)."""
+        self.release()
+        if self.made is not None:
+            try:
+                self.made.rmdir()
+            except OSError:  # not empty (something was written), or gone
+                pass
+            self.made = None
 
     def release(self) -> None:
         """Free the held space (again: nothing)."""
@@ -259,6 +271,7 @@ def hold_disk(folder: Path, nbytes: float, field: str) -> DiskHold:
     nbytes : the results' estimated size (:attr:`Cost.disk_bytes`).
     field : the field a folder that cannot hold them is charged to.
     """
+    made = None if Path(folder).exists() else Path(folder)
     check_writable(folder, field)
     path = Path(folder) / RESERVE_NAME
     try:
@@ -269,6 +282,7 @@ def hold_disk(folder: Path, nbytes: float, field: str) -> DiskHold:
             os.close(fd)
     except OSError as exc:
         path.unlink(missing_ok=True)
+        DiskHold(None, made).abandon()
         raise ConfigError(field, f"{folder} cannot hold this job's results: ≈ {human_bytes(nbytes)} needed, "
                           f"{human_bytes(free_disk(folder))} free ({exc.strerror or exc})") from exc
-    return DiskHold(path)
+    return DiskHold(path, made)

@@ -242,7 +242,7 @@ def execute(
                                    ctrl_c)
     except BaseException:
         if reserve is not None:
-            reserve.release()
+            reserve.abandon()  # refused (or lost) before anything was written: no folder left behind
         raise
     metrics = summarise(s, table, rec, outcome, plan_s, chk)
     metrics["frames"] = rows
