@@ -8,6 +8,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -261,6 +262,12 @@ def daemon_with_stderr(port: int, fd: int, results: Path) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "scanctl.cli", "daemon", "--backend", "sim", "--scanner",
            str(CONFIGS / "scanner-sil.yaml"), "--listen", f"tcp/127.0.0.1:{port}", "--results", str(results)]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=fd, text=True)
+    # a daemon blocked on its stderr never says ready: fail then, do not wait forever
+    ready, _, _ = select.select([p.stdout], [], [], 180.0)
+    if not ready:
+        end(p, timeout=5)
+        p.stdout.close()
+        raise AssertionError("the daemon did not get ready within 180 s (blocked on its stderr?)")
     line = p.stdout.readline()
     if not line:
         end(p)
