@@ -88,13 +88,14 @@ def test_scanctl_run_refuses_a_job_beyond_the_machines_memory_before_planning(tm
     assert time.monotonic() - t0 < 30  # refused before planning (which would take minutes, or die)
 
 
-def test_the_estimate_bounds_the_measured_peak_over_job_sizes():
+def test_the_estimate_bounds_the_measured_peak_over_job_sizes(nominal_model, test_model):
     """The cost model against the peak memory of real plans and runs in fresh processes.
 
     Measured by ``bench/admission.py`` (ru_maxrss above the process's start-up): the estimate is
     never below the peak, and the peak at least ``(estimate - base) / MARGIN**2``. Sizes: 3e5
     and 1.5e6 samples planned, 6e4 run (the run's slope is checked by the bench over 2e5-2e6,
-    too slow for a test).
+    too slow for a test). The models are in the session's cache first (the fixtures): an FE build
+    in the measuring process would raise its start-up peak above what the job adds.
     """
     sys.path.insert(0, str(ROOT / "bench"))
     from admission import measure
