@@ -1,8 +1,9 @@
 """Benchmark of the admission cost model: estimated against measured peak memory and disk.
 
 Each case runs in a fresh process (``python bench/admission.py --one LINES KIND``): the design
-model is loaded and the sim driver opened first, so that the peak ``ru_maxrss`` above that
-start-up is what planning and running the job add; the job is the paper raster with ``LINES``
+model is loaded and the sim driver opened first, then the peak RSS is reset (``VmHWM``, Linux's
+``/proc/self/clear_refs``), so that the peak above that start-up is what planning and running
+the job add; the job is the paper raster with ``LINES``
 lines, ``KIND`` one of ``plan`` (planning only), ``run`` (plan + lockstep sim run + results),
 ``rrd`` (the same with a Rerun recording, as the daemon makes), ``ilc`` (3 frames of
 ``learning.mode: ilc``). Prints one JSON object: per case the samples, the measured bytes per
@@ -40,8 +41,28 @@ def job_dict(lines: int, kind: str) -> dict:
     return raw
 
 
+def _status(key: str) -> float | None:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith(key + ":"):
+                return float(line.split()[1]) * 1024.0  # kB
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak() -> None:
+    """Start the peak RSS afresh from here (Linux: ``5`` to ``/proc/self/clear_refs``), so the
+    start-up's own transient peak (loading the models) does not hide a small job's."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+
+
 def _peak() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0  # Linux: kB
+    hwm = _status("VmHWM")  # the peak since _reset_peak
+    return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0
 
 
 def one(lines: int, kind: str, scanner: str | None = None) -> dict:
@@ -55,7 +76,8 @@ def one(lines: int, kind: str, scanner: str | None = None) -> dict:
     job = parse_job(job_dict(lines, kind))
     s = setup(job, sc)
     sim_driver(s, 1.0 / job.control.rate_hz).close()  # the plant model loaded: start-up, not the job
-    base = _peak()
+    _reset_peak()
+    base = _status("VmRSS") or _peak()
     table, _ = plan_job(s)
     plan_peak = _peak() - base
     disk = 0

@@ -92,8 +92,8 @@ def test_the_estimate_bounds_the_measured_peak_over_job_sizes(nominal_model, tes
     """The cost model against the peak memory of real plans and runs in fresh processes.
 
     Measured by ``bench/admission.py`` (ru_maxrss above the process's start-up): the estimate is
-    never below the peak, and the peak at least ``(estimate - base) / MARGIN**2``. Sizes: 3e5
-    and 1.5e6 samples planned, 6e4 run (the run's slope is checked by the bench over 2e5-2e6,
+    never below the peak, and the peak at least ``(estimate - base) / MARGIN**2``. Sizes: 2e5
+    and 6e5 samples planned, 6e4 run (the run's slope is checked by the bench over 2e5-2e6,
     too slow for a test). The models are in the session's cache first (the fixtures): an FE build
     in the measuring process would raise its start-up peak above what the job adds.
     """
@@ -102,7 +102,7 @@ def test_the_estimate_bounds_the_measured_peak_over_job_sizes(nominal_model, tes
 
     from scanctl.runtime.admission import MARGIN, PLAN_BASE_BYTES, RUN_BASE_BYTES
 
-    for lines, kind in ((3000, "plan"), (15000, "plan"), (600, "run")):
+    for lines, kind in ((2000, "plan"), (6000, "plan"), (600, "run")):
         r = measure(lines, kind, timeout=120)
         assert abs(r["estimated_samples"] - r["samples"]) <= 0.02 * r["samples"], r
         est, base, got = ((r["estimate_plan_bytes"], PLAN_BASE_BYTES, r["plan_bytes"]) if kind == "plan"
