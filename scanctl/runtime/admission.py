@@ -9,8 +9,8 @@ planned, queued or played.
 
 The cost model is linear in the samples ``N`` of one frame's table (a job's arrays are all of
 length ``N``; everything else is a few MB), with coefficients measured by ``bench/admission.py``
-(the peak ``ru_maxrss`` of a fresh process above its start-up, over 2e5-2e6 samples, paper
-raster, lockstep ``sim`` backend) and checked against the code's own arrays:
+(the peak RSS of a fresh process above its start-up, over 2e5-2e6 samples, paper raster,
+lockstep ``sim`` backend) and checked against the code's own arrays:
 
 - planning, :data:`PLAN_BYTES_PER_SAMPLE`: the table itself (t, u_ff, w_ref, w_des, u_unc, active,
   line: 81 B/sample) plus the planner's temporaries while it builds it (the half-sample time
@@ -53,7 +53,7 @@ __all__ = ["PLAN_BYTES_PER_SAMPLE", "RUN_BYTES_PER_SAMPLE", "RRD_BYTES_PER_SAMPL
            "human_bytes", "check_writable", "DiskHold", "hold_disk", "RESERVE_NAME"]
 
 # measured slopes, bytes per sample of one frame's table (bench/admission.py prints them; the
-# numbers in the comments are its ru_maxrss peaks above start-up, paper raster, 2dof, lockstep sim)
+# numbers in the comments are its peak RSS above start-up, paper raster, 2dof, lockstep sim)
 PLAN_BYTES_PER_SAMPLE = 230.0  # 58 MB at 2.0e5 samples, 227 MB at 1.0e6, 453 MB at 2.0e6
 RUN_BYTES_PER_SAMPLE = 670.0  # plan + run + results: 254 MB at 2.0e5, 1454 MB at 2.0e6
 RRD_BYTES_PER_SAMPLE = 530.0  # with a Rerun recording: 335 MB at 2.0e5, 1295 MB at 1.0e6
