@@ -240,7 +240,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--connect", action="append", default=None,
                    help="serve through the zenoh router at this endpoint (scanctl router) and listen "
                    "nowhere (default: the scanner's daemon.connect); repeat for several")
-    d.add_argument("--results", help="results directory (default: the scanner's daemon.results_dir)")
+    d.add_argument("--results", help="results directory (default: the scanner's daemon.results_dir, else "
+                   "the user's data folder ~/.local/share/scanctl/<scanner name>)")
     d.add_argument("--backend", choices=sorted(BACKENDS), default=None,
                    help="driver backend (default: the scanner's backend.kind, else zenoh)")
     d.add_argument("--clock", choices=("lockstep", "realtime"), default=None)
