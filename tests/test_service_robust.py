@@ -92,17 +92,18 @@ def test_the_estimate_bounds_the_measured_peak_over_job_sizes(nominal_model, tes
     """The cost model against the peak memory of real plans and runs in fresh processes.
 
     Measured by ``bench/admission.py`` (ru_maxrss above the process's start-up): the estimate is
-    never below the peak, and the peak at least ``(estimate - base) / MARGIN**2``. Sizes: 2e5
-    and 6e5 samples planned, 6e4 run (the run's slope is checked by the bench over 2e5-2e6,
-    too slow for a test). The models are in the session's cache first (the fixtures): an FE build
-    in the measuring process would raise its start-up peak above what the job adds.
+    never below the peak, and the peak at least ``(estimate - base) / MARGIN**2``. Sizes: 6e5
+    samples planned, 2e5 planned and run (~30 s: a smaller run is dominated by the base and
+    would not see a wrong slope; the bench checks 2e5-2e6). The models are in the session's
+    cache first (the fixtures): an FE build in the measuring process would raise its start-up
+    peak above what the job adds.
     """
     sys.path.insert(0, str(ROOT / "bench"))
     from admission import measure
 
     from scanctl.runtime.admission import MARGIN, PLAN_BASE_BYTES, RUN_BASE_BYTES
 
-    for lines, kind in ((2000, "plan"), (6000, "plan"), (600, "run")):
+    for lines, kind in ((6000, "plan"), (2000, "run")):
         r = measure(lines, kind, timeout=120)
         assert abs(r["estimated_samples"] - r["samples"]) <= 0.02 * r["samples"], r
         est, base, got = ((r["estimate_plan_bytes"], PLAN_BASE_BYTES, r["plan_bytes"]) if kind == "plan"
