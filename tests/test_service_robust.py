@@ -125,7 +125,7 @@ def test_a_second_daemon_on_the_same_results_folder_refuses_to_start(daemon, cli
     assert ok
     until(lambda: c.status(a["job_id"])[1]["state"] == "running", 60, "the job running")
     with pytest.raises(RuntimeError) as e:
-        started(results)
+        started(results).stop()  # (stopped, should it start after all)
     msg = str(e.value)
     assert "daemon.results_dir" in msg and f"pid {d.p.pid}" in msg, msg
     rec = wait_for(c, a["job_id"])
