@@ -169,7 +169,7 @@ def test_shipped_scanner_configs():
         assert sc.path.is_absolute() and sc.limit_v > 0 and sc.slew_v_per_s > 0
         # the paper raster needs ~52 V at the 20 µm edge (10 µm / 0.194 µm/V): limits leave room
         assert sc.limit_v >= 100
-        assert set(sc.sections) == {"controller", "sensor", "dac", "loop", "backend", "daemon"}
+        assert set(sc.sections) == {"controller", "sensor", "dac", "loop", "backend", "daemon", "limits"}
         # the runtime sections are complete and valid (parsed when the scanner is loaded)
 
         assert sc.controller.damping == "velocity"

@@ -72,7 +72,8 @@ def test_the_schema_carries_the_declared_defaults_and_meaning():
     assert scan["properties"]["range_mode"]["default"] == "image"
     assert "Hz" in scan["properties"]["fast_axis_hz"]["description"]
     auto = scanner_schema()["properties"]["controller"]["anyOf"][1]["anyOf"][0]["properties"]["auto"]
-    assert auto["anyOf"][0]["properties"]["uncertainty"]["exclusiveMinimum"] == 0.0
+    unc = auto["anyOf"][0]["properties"]["uncertainty"]  # a number in (0, 0.2], or null: the model's
+    assert unc["anyOf"] == [{"type": "number", "exclusiveMinimum": 0.0, "maximum": 0.2}, {"type": "null"}]
 
 
 def test_scanctl_schema_prints_and_checks(tmp_path):

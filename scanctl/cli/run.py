@@ -14,14 +14,15 @@ from plant_sim.cache import model_from
 from plant_sim.schema import ConfigError
 from scanctl.config.job import MODES, load_job
 from scanctl.config.scanner import default_configs_dir, load_scanner
+from scanctl.runtime.admission import check_cost, estimate
 from scanctl.runtime.backends import BACKENDS, DEFAULT_BACKEND, driver_factory
 from scanctl.runtime.run import run_job, setup
 
 __all__ = ["add_run_command", "cmd_run", "print_run", "default_results_dir", "start_table"]
 
 
-# 2: bad input, 3: a service did not answer
-EXIT_DONE, EXIT_FAILED, EXIT_SATURATED, EXIT_SUPERVISED = 0, 1, 4, 5
+# 2: bad input
+EXIT_DONE, EXIT_FAILED, EXIT_SERVICE, EXIT_SATURATED, EXIT_SUPERVISED = 0, 1, 3, 4, 5
 
 
 def default_results_dir(job_hash: str) -> Path:
@@ -72,6 +73,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         job = replace(job, control=replace(job.control, mode=args.mode))
     scanner = load_scanner(args.scanner or default_configs_dir() / "scanner-sil.yaml")
     out = results_folder(args.results, job.hash(), args.force)  # checked before anything runs
+    check_cost(job, estimate(job, rrd=bool(args.rrd)), scanner.limits, out)  # memory, disk: before planning
     if args.rrd:
         writable_file(args.rrd, "--rrd")
     start = start_table(args.start_table)  # checked against the planned table before anything runs
@@ -89,8 +91,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     except DriverError as exc:  # the backend could not be opened: nothing ran, nothing to ramp
         if args.json:
             print(json.dumps({"state": "faulted", "reason": "fault", "error": str(exc)}))
-        print(f"error: {exc}", file=sys.stderr)
-        return EXIT_FAILED
+        print(f"error: backend: {exc}", file=sys.stderr)
+        return EXIT_SERVICE  # a plant (a service) that did not answer
     if args.json:
         print(json.dumps(m))
     else:

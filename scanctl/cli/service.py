@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -49,7 +50,7 @@ def _out(args, ok: bool, body: dict[str, Any], human) -> int:
         human(body)
     if not ok:
         print(f"error: {body.get('field')}: {body.get('error')}", file=sys.stderr)
-        return 2
+        return 3 if body.get("service") else 2  # the daemon's own trouble (its store) is not bad input
     return 0
 
 
@@ -63,7 +64,12 @@ def cmd_submit(args) -> int:
     with _client(args) as c:
         ok, body = c.submit(job)
         if ok and args.wait:
-            body = c.wait(body["job_id"], say=None if args.json else lambda m: print(m, file=sys.stderr))
+            try:
+                body = c.wait(body["job_id"], say=None if args.json else lambda m: print(m, file=sys.stderr))
+            except KeyboardInterrupt:  # only the waiting ends: the job is the daemon's
+                print(f"interrupted: job {body['job_id']} goes on at the daemon (scanctl cancel "
+                      f"{body['job_id']} stops it)", file=sys.stderr)
+                return 1
             ok = body.get("state") == "done"
             if not ok and args.json:
                 print(json.dumps(body))
@@ -84,6 +90,8 @@ def cmd_submit(args) -> int:
 
 
 def cmd_status(args) -> int:
+    if args.job_id is not None:
+        _job_id(args.job_id)
     with _client(args) as c:
         ok, body = c.status(args.job_id)
 
@@ -91,6 +99,7 @@ def cmd_status(args) -> int:
         rows = b["jobs"] if "jobs" in b else [b]
         for j in rows:
             extra = f"  {_failure(j)}" if j.get("error") else ""
+            extra += f"  ({j.get('lost') or j.get('note')})" if j.get("lost") or j.get("note") else ""
             print(f"{j['job_id']}  {j['state']:<9} {100 * (j.get('progress') or 0):5.1f} %{_who(j)}{extra}")
     return _out(args, ok, body, human)
 
@@ -102,7 +111,18 @@ def _who(j: dict[str, Any]) -> str:
     return "  " + ", ".join(who) if who else ""
 
 
+def _job_id(value: str) -> str:
+    """A job id as the daemon makes them: one Zenoh key chunk, not empty."""
+    from plant_sim.schema import ConfigError
+    from scanctl.config.scanner import KEY_CHARS
+
+    if not value or value != value.strip() or KEY_CHARS & set(value):
+        raise ConfigError("job_id", f"{value!r} is not a job id (12 hex digits, as submit printed)")
+    return value
+
+
 def cmd_cancel(args) -> int:
+    _job_id(args.job_id)
     with _client(args) as c:
         ok, body = c.cancel(args.job_id)
     return _out(args, ok, body, lambda b: print(f"job {b['job_id']}: {b['state']}"))
@@ -110,12 +130,15 @@ def cmd_cancel(args) -> int:
 
 def cmd_daemon(args) -> int:
     from scanctl.runtime.backends import driver_factory
-    from scanctl.service.daemon import Daemon, serve
+    from scanctl.service.daemon import Daemon, nonblocking_log, serve
 
+    nonblocking_log()  # no thread waits on a stderr nobody reads
     sc = load_scanner(args.scanner)
     settings = sc.daemon
     if args.results:
         settings = replace(settings, results_dir=Path(args.results).resolve())
+    # through the log (a stderr nobody reads must not block the start); also in the ready line
+    logging.getLogger(__name__).info("scanctl daemon: results in %s", settings.results_dir)
     factory = driver_factory(args.backend, sc.backend_kind)
     if not (args.connect or settings.connect):  # where it will listen, checked before anything opens
         from scanctl.service.session import file_listen_endpoints
@@ -243,7 +266,8 @@ def add_daemon_commands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--connect", action="append", default=None,
                    help="serve through the zenoh router at this endpoint (scanctl router) and listen "
                    "nowhere (default: the scanner's daemon.connect); repeat for several")
-    d.add_argument("--results", help="results directory (default: the scanner's daemon.results_dir)")
+    d.add_argument("--results", help="results directory (default: the scanner's daemon.results_dir, else "
+                   "the user's data folder ~/.local/share/scanctl/<scanner name>)")
     d.add_argument("--backend", choices=sorted(BACKENDS), default=None,
                    help="driver backend (default: the scanner's backend.kind, else zenoh)")
     d.add_argument("--clock", choices=("lockstep", "realtime"), default=None)

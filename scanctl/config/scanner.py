@@ -15,6 +15,7 @@
     loop: {...}                         # scanctl.runtime.loop.LoopSettings
     backend: {...}                      # plant_sim.sil.link.ZenohSettings
     daemon: {...}                       # scanctl.service.settings.DaemonSettings
+    limits: {...}                       # scanctl.runtime.admission.LimitSettings (memory, disk of a job)
 
 Every section is declared once, in the module that uses it, and the whole file is checked when
 it is loaded: a bad key anywhere fails at once with its dotted name and the reason.
@@ -44,6 +45,7 @@ from plant_sim.schema import (
 )
 from plant_sim.sil.link import ZenohSettings, parse_backend
 from scanctl.feedback.laws import ControllerSettings, parse_controller
+from scanctl.runtime.admission import LimitSettings, parse_limits
 from scanctl.runtime.loop import LoopSettings, parse_loop
 from scanctl.service.settings import DaemonSettings, parse_daemon
 
@@ -53,7 +55,7 @@ __all__ = ["SECTIONS", "KEY_CHARS", "ScannerSection", "Amplifier", "ScannerConfi
 # the optional sections, each declared in the module that uses it
 SECTION_TYPES: dict[str, type] = {"controller": ControllerSettings, "sensor": SensorSettings,
                                   "dac": DacSettings, "loop": LoopSettings, "backend": ZenohSettings,
-                                  "daemon": DaemonSettings}
+                                  "daemon": DaemonSettings, "limits": LimitSettings}
 SECTIONS = tuple(SECTION_TYPES)
 KEY_CHARS = set("/*$#?")  # what a Zenoh key chunk may not hold
 
@@ -119,6 +121,7 @@ class ScannerConfig:
     loop: LoopSettings = field(default_factory=LoopSettings)
     backend: ZenohSettings = field(default_factory=ZenohSettings)
     daemon: DaemonSettings = field(default_factory=DaemonSettings)
+    limits: LimitSettings = field(default_factory=LimitSettings)
     sections: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
@@ -169,7 +172,8 @@ def parse_scanner(raw: Any, path: str | Path) -> ScannerConfig:
         dac=parse_dac(raw.get("dac")),
         loop=parse_loop(raw.get("loop")),
         backend=backend,
-        daemon=parse_daemon(raw.get("daemon"), base),
+        daemon=parse_daemon(raw.get("daemon"), base, sc.name),
+        limits=parse_limits(raw.get("limits")),
         sections=sections,
     )
 

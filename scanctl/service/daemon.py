@@ -37,8 +37,14 @@ Every accepted job, state change and progress step is committed to the job store
 ``journal``) before it is announced: a submission is in the kernel before its ack, and its fsync
 (power loss) follows at once on the store's commit thread, off the client's round trip; events go
 out from that thread once their commit is fsynced, in commit order. A restarted daemon reports the
-jobs it had, and those it lost mid-way as ``failed`` ("daemon restarted", field ``daemon``) at the
-progress they had reached.
+jobs it had; after a clean stop (SIGTERM, SIGINT: :meth:`Daemon.close` leaves
+:data:`CLEAN_STOP` in the results folder) the jobs that were waiting or being planned are queued
+again and run, while after a crash those it lost mid-way are ``failed`` ("daemon restarted",
+field ``daemon``, ``lost`` saying what they were doing) at the progress they had reached.
+
+What a daemon holds alone (:mod:`scanctl.service.claim`): its results folder (a ``flock``) and
+its scanner name (no other live ``scanctl/<s>/alive`` when it starts). What a job may cost
+(:mod:`scanctl.runtime.admission`): checked at submit against the scanner's ``limits``.
 """
 
 from __future__ import annotations
@@ -46,9 +52,14 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import logging.handlers
 import os
+import queue
 import shutil
 import signal
+import socket
+import sqlite3
+import stat
 import sys
 import threading
 import time
@@ -58,24 +69,28 @@ from typing import Any
 
 from drivers.base import DriverError
 from plant_sim.cache import model_from
-from plant_sim.schema import ConfigError
+from plant_sim.files import atomic_write
+from plant_sim.schema import ConfigError, ServiceError
 from scanctl.config.job import parse_job
 from scanctl.config.scanner import ScannerConfig
 from scanctl.learning.store import TableStore
 from scanctl.planning.planner import precheck
 from scanctl.planning.table import load_table
+from scanctl.runtime.admission import check_cost, estimate
 from scanctl.runtime.run import LEARNED_TABLE, RunSetup, execute, setup
 from scanctl.service.attribution import declare_attributed
+from scanctl.service.claim import check_name_free, lock_results
 from scanctl.service.session import listen_endpoints, open_session
-from scanctl.service.settings import DaemonSettings
+from scanctl.service.settings import DaemonSettings, data_dir
 from scanctl.service.store import TERMINAL, Store
 from scanctl.service.worker import PlannerGone, PlannerProcess
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CANCEL_MARGIN_S", "Daemon", "serve", "error_body"]
+__all__ = ["CANCEL_MARGIN_S", "CLEAN_STOP", "Daemon", "StoreError", "serve", "error_body", "nonblocking_log"]
 
 MAX_PAYLOAD = 1 << 20  # a job is a few hundred bytes; anything near this is garbage
+CLEAN_STOP = "clean-stop.json"  # in the results folder: the daemon stopped cleanly (close() wrote it)
 CANCEL_MARGIN_S = 3.0  # a running job's cancel is answered within loop.ramp_s + this, or an error says why
 
 
@@ -89,12 +104,29 @@ def error_body(exc: Exception, field: str | None = None) -> dict[str, Any]:
     """
     if isinstance(exc, ConfigError):
         return {"error": exc.reason, "field": exc.field}
+    if isinstance(exc, StoreError):  # the daemon's fault, not the job's: clients exit 3, not 2
+        return {"error": str(exc), "field": "daemon.store", "service": True}
     return {"error": str(exc) or type(exc).__name__, "field": field}
 
 
+class StoreError(ServiceError):
+    """The job store cannot take a change (a full disk): a service error, not bad input."""
+
+
 def _fault_field(error: str | None) -> str:
-    """The field a loop fault is charged to: the overrun policy's own faults, else the backend."""
+    """The field a loop fault is charged to: the overrun policy's own faults, results that could
+    not be written the results folder, else the backend."""
+    if (error or "").startswith("results:"):
+        return "daemon.results_dir"
     return "loop.overrun_policy" if (error or "").startswith("overrun policy") else "backend"
+
+
+def _check_learning_model(job) -> None:
+    """A job learning on a model file: the file is there (as the daemon sees it), at submit."""
+    src = job.learning.model
+    if job.learning.mode != "none" and src != "design" and not Path(src).is_file():
+        raise ConfigError("learning.model", f"no model file {src} (as the daemon sees it: an absolute "
+                          f"path, or relative to {Path.cwd()})")
 
 
 class _Cancelled(Exception):
@@ -200,10 +232,18 @@ class Daemon:
         self.on_stopped: dict[str, list[Reply]] = {}  # cancels answered once their job has stopped
         self.cancel_reply_s = scanner.loop.ramp_s + CANCEL_MARGIN_S
         self.stopping = threading.Event()
-        self.results = settings.results_dir
+        self.results = settings.results_dir or data_dir() / scanner.name
         self.results.mkdir(parents=True, exist_ok=True)
-        self.journal = Store(self.results / "jobs.db", scanner=scanner.name,
-                             legacy_journal=self.results / "journal.jsonl", on_error=log.error)
+        # one daemon per results folder: held before the store is touched (a second daemon
+        # would fail the first one's running jobs as lost)
+        self.folder_lock = lock_results(self.results, {"scanner": scanner.name, "listen": self.listen,
+                                                       "connect": self.connect})
+        try:
+            self.journal = Store(self.results / "jobs.db", scanner=scanner.name,
+                                 legacy_journal=self.results / "journal.jsonl", on_error=log.error)
+        except BaseException:
+            self.folder_lock.release()
+            raise
         self._recover()
         # everything a job needs that does not depend on the job, validated once at start
         self.clock = clock or scanner.loop.clock
@@ -214,19 +254,43 @@ class Daemon:
     # ----- store and records ---------------------------------------------------------------
 
     def _recover(self) -> None:
-        """Load the store: finished jobs as they were, lost ones failed (daemon restarted) at the
-        progress they had reached."""
+        """Load the store: finished jobs as they were; after a clean stop (:meth:`close` left
+        :data:`CLEAN_STOP`), the jobs it left queued queued again, in submission order; after a
+        crash, the unfinished ones failed (daemon restarted) at the progress they had reached,
+        ``lost`` saying what they were doing."""
         jobs = self.journal.load()
-        lost = [j for j, r in jobs.items() if r.get("state") not in TERMINAL]
+        marker = self.results / CLEAN_STOP
+        clean = _read_marker(marker)
+        unfinished = [j for j, r in jobs.items() if r.get("state") not in TERMINAL]
         for partial in self.results.glob(".*.partial"):
             shutil.rmtree(partial, ignore_errors=True)
         self.jobs = jobs
-        for jid in lost:
-            change = {"state": "failed", "error": "daemon restarted", "field": "daemon",
-                      "finished_at": time.time()}
+        for jid in unfinished:
+            was = jobs[jid].get("state")
+            if clean is not None and was == "queued":
+                change = {"note": f"queued again: the daemon stopped cleanly at {_utc(clean)} with this job "
+                                  "waiting, and has started again"}
+                self.queue.append(jid)
+            else:
+                change = {"state": "failed", "error": "daemon restarted", "field": "daemon",
+                          "finished_at": time.time(),
+                          "lost": f"the daemon ended without a clean stop (killed, crashed or lost power) "
+                                  f"while this job was {was}"}
             jobs[jid].update(change)
-            self.journal.append({"job_id": jid, **change}, sync=False)
+            self._store({"job_id": jid, **change})
         self.journal.sync()
+        marker.unlink(missing_ok=True)  # from here, an end without close() is a crash again
+
+    def _store(self, entry: dict[str, Any], then: Callable[[], Any] | None = None) -> int | None:
+        """Commit one change; a store that cannot take it (a full disk) is logged, and the
+        daemon goes on with the change in memory (``None``: not committed)."""
+        try:
+            return self.journal.append(entry, sync=False, then=then)
+        except sqlite3.Error as exc:
+            log.error("job store %s: cannot record %s: %s", self.journal.path, entry, exc)
+            if then is not None:
+                then()
+            return None
 
     def _set(self, jid: str, **change: Any) -> None:
         """Change a job's record: store first, then memory, then the event.
@@ -242,14 +306,14 @@ class Daemon:
             rec = self.jobs[jid]
             event = {k: change[k] if k in change else rec.get(k)
                      for k in ("job_id", "state", "progress", "error", "field", "outcome")}
-            n = self.journal.append({"job_id": jid, **change}, sync=False,
-                                    then=lambda: self._publish_event(event))
+            n = self._store({"job_id": jid, **change}, then=lambda: self._publish_event(event))
             rec.update(change)
             waiting = self.on_stopped.pop(jid, []) if change.get("state") in TERMINAL else []
             self.lock.notify_all()
         if progress_only:
             return
-        self.journal.wait(n)
+        if n is not None:
+            self.journal.wait(n)
         for reply in waiting:
             reply(True, self.public(jid))
 
@@ -269,7 +333,7 @@ class Daemon:
         rec = self.jobs[jid]
         out = {k: rec.get(k) for k in ("job_id", "state", "progress")}
         for k in ("error", "field", "outcome", "exit_code", "metrics", "result", "submitted_at", "started_at",
-                  "first_tick_at", "finished_at", "submitted_by", "cancelled_by"):
+                  "first_tick_at", "finished_at", "submitted_by", "cancelled_by", "note", "lost"):
             if rec.get(k) is not None:
                 out[k] = rec[k]
         return out
@@ -285,6 +349,7 @@ class Daemon:
             self.session = open_session(listen=list(self.listen), config_file=self.zenoh_config)
         self.since = time.time()
         try:
+            check_name_free(self.session, self.scanner.name)  # one daemon per scanner name
             self.worker.start()  # spawned: it must not inherit a zenoh session or threads
             self.events = self.session.declare_publisher(f"{self.prefix}/events")
             self.state_pub = self.session.declare_publisher(f"{self.prefix}/state")
@@ -312,7 +377,8 @@ class Daemon:
                     "state": "running" if running else "planning" if planning else "idle",
                     "queued": len(self.queue) + len(self.ready), "running": running, "planning": planning,
                     "jobs": len(self.jobs), "state_hz": self.settings.state_hz, "pid": os.getpid(),
-                    "since": self.since}
+                    "since": self.since, "host": socket.gethostname(), "listen": list(self.listen),
+                    "connect": list(self.connect), "results": str(self.results)}
 
     def _on_info(self, query) -> None:
         reply = _QueryReply(query, f"{self.prefix}/info")  # its own key: a scanctl/*/info get hears all
@@ -362,20 +428,32 @@ class Daemon:
             raise ConfigError("payload", f"not a JSON job: {exc}") from exc
         job = parse_job(data)
         precheck(job, self.scanner, self.design)
+        _check_learning_model(job)
+        cost = estimate(job, rrd=self.settings.rrd)
         job_dict = job.to_dict()
         with self.lock:
             if len(self.queue) >= self.settings.queue_size:
                 raise ConfigError("queue", f"queue full: {len(self.queue)} jobs waiting "
                                   f"(daemon.queue_size {self.settings.queue_size})")
+            check_cost(job, cost, self.scanner.limits, self.results, pending_disk=self._pending_disk())
             jid = os.urandom(6).hex()  # 48 random bits, as uuid4().hex[:12]
             while jid in self.jobs:
                 jid = os.urandom(6).hex()
             rec = {"job_id": jid, "state": "queued", "progress": 0.0, "job": job_dict,
-                   "submitted_at": time.time()}
-            self.journal.append(rec, sync=False, then=lambda: self._accepted(jid))
+                   "submitted_at": time.time(), "cost": cost.to_dict()}
+            try:
+                self.journal.append(rec, sync=False, then=lambda: self._accepted(jid))
+            except sqlite3.Error as exc:  # a full disk: the job is not taken, and the daemon says why
+                raise StoreError(f"the job store {self.journal.path} cannot take the job: {exc}") from exc
             self.jobs[jid] = rec
             self.queue.append(jid)
         return {"job_id": jid, "state": "queued"}
+
+    def _pending_disk(self) -> float:
+        """Disk promised to the jobs not finished yet (their estimates), bytes; under the lock. The
+        running job's is held on the disk already (:func:`scanctl.runtime.admission.hold_disk`)."""
+        return sum((self.jobs[j].get("cost") or {}).get("disk_bytes", 0.0) for j in self.jobs
+                   if self.jobs[j].get("state") not in TERMINAL and j != self.running_id)
 
     def _accepted(self, jid: str) -> None:
         """On the store's commit thread, once the job's commit is fsynced: announce, wake the planner."""
@@ -533,13 +611,13 @@ class Daemon:
         last = [0.0]
 
         def factory(setup_: RunSetup, Ts: float):
-            if self._cancel_requested(jid):
+            if self._cancel_requested(jid) or self.stopping.is_set():
                 raise _Cancelled
             return self.driver_factory(setup_, Ts)
 
         def on_loop(loop) -> None:
-            with self.lock:
-                cancel = bool(self.jobs[jid].get("cancel"))
+            with self.lock:  # a stop before the loop exists: it never starts (stop() saw no loop)
+                cancel = bool(self.jobs[jid].get("cancel")) or self.stopping.is_set()
                 if not cancel:
                     self.loop = loop  # from here a cancel goes to the loop
                     # the loop starts right after this (the first frame's: later frames keep it)
@@ -568,10 +646,14 @@ class Daemon:
         start = None if fresh else tables.load(self.scanner.name, table, s.job.hash())
         try:
             m = execute(s, table, plan_s, factory, results_dir=partial, telemetry=telemetry,
-                        on_loop=on_loop, progress=progress, start_table=start, on_frame=on_frame)
+                        on_loop=on_loop, progress=progress, start_table=start, on_frame=on_frame,
+                        results_field="daemon.results_dir")
         except _Cancelled:
             shutil.rmtree(partial, ignore_errors=True)
-            self._set(jid, state="cancelled", finished_at=time.time())
+            if self.stopping.is_set() and not self._cancel_requested(jid):
+                self._set(jid, state="queued")  # the daemon stopped before its first tick: it runs after
+            else:
+                self._set(jid, state="cancelled", finished_at=time.time())
             return
         except Exception as exc:  # noqa: BLE001 - the daemon outlives any one job
             stop_state.set()
@@ -580,7 +662,14 @@ class Daemon:
             self._set(jid, state="failed", finished_at=time.time(), **body)
             return
         stop_state.set()
-        partial.rename(final)  # the whole result directory appears at once
+        rescued = (m.get("results") or {}).get("rescued_to")
+        try:
+            partial.rename(final)  # the whole result directory appears at once
+        except OSError as exc:  # a results disk gone read-only: what was written stays where it is
+            log.error("results of job %s stay in %s: %s", jid, partial, exc)
+            final = partial
+        if rescued and not any(final.iterdir()):
+            final = Path(rescued)  # nothing could be written here: the rescue folder has it all
         if learn and m["state"] == "stopped" and (final / LEARNED_TABLE).exists():
             tables.save(self.scanner.name, load_table(final / LEARNED_TABLE), s.job.hash())
         m["result_path"] = str(final)
@@ -643,6 +732,7 @@ class Daemon:
             self.on_stopped.clear()
         for jid, reply in waiting:
             reply(False, {"error": f"the daemon stopped before job {jid} did", "field": "daemon"})
+        self._leave_queued()
         try:
             self.token.undeclare()
         except Exception:  # noqa: BLE001
@@ -653,26 +743,61 @@ class Daemon:
             pass
         self.worker.close()
         self.journal.close()
+        try:
+            stamp = json.dumps({"at": time.time()}).encode()
+            atomic_write(self.results / CLEAN_STOP, lambda fh: fh.write(stamp))
+        except OSError as exc:
+            log.error("cannot mark the clean stop in %s (the next start fails the queued jobs): %s",
+                      self.results, exc)
+        self.folder_lock.release()
+
+    def _leave_queued(self) -> None:
+        """On a clean stop: the jobs planned or being planned go back to ``queued`` (the next
+        start runs them with those queued); the running one has recorded itself stopped."""
+        with self.lock:
+            back = [j for j, r in self.jobs.items() if r.get("state") in ("planning", "queued")]
+            self.queue.clear()
+            self.ready.clear()
+        for jid in back:
+            if self.jobs[jid]["state"] != "queued":
+                self._set(jid, state="queued")
+
+
+def _utc(t: float) -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime(t))
+
+
+def _read_marker(path: Path) -> float | None:
+    """The time of the clean stop a marker file records, or ``None`` (no marker: a crash)."""
+    try:
+        at = json.loads(path.read_text()).get("at")
+        return float(at) if isinstance(at, int | float) else None
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def _metrics_summary(m: dict[str, Any]) -> dict[str, Any]:
     keys = ("mode", "ticks", "ticks_planned", "ticks_per_s", "rms_error_m", "max_error_m", "overruns",
             "lateness_us", "u_ff_rms_v", "u_fb_rms_v", "clamps", "reason", "error", "saturated",
             "saturation", "ramp_ticks", "planner", "frames", "learning", "outcome", "exit_code",
-            "worst_frame", "saturated_frames", "supervisor")
+            "worst_frame", "saturated_frames", "supervisor", "results")
     return {k: m.get(k) for k in keys}
 
 
 def serve(d: Daemon) -> int:
     """Run until SIGTERM or SIGINT; the running job (if any) ramps to zero.
 
+    The signal handler does no I/O (a log line written to a full or broken stderr pipe could
+    block it, and with it the stop): it only sets the stop, and the log goes through
+    :func:`nonblocking_log`.
+
     Parameters
     ----------
     d : the daemon, not yet started.
     """
     def handler(signum, frame):
-        log.info("signal %d: stopping", signum)
-        d.stop()
+        d.stopping.set()
+        threading.Thread(target=d.stop, name="stop", daemon=True).start()
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
@@ -680,15 +805,57 @@ def serve(d: Daemon) -> int:
         d.start()
     except BaseException:
         d.journal.close()
+        d.folder_lock.release()
         raise
-    print(json.dumps({"ready": True, "scanner": d.scanner.name, "listen": list(d.listen),
-                      "connect": list(d.connect)}), flush=True)
+    try:
+        print(json.dumps({"ready": True, "scanner": d.scanner.name, "listen": list(d.listen),
+                          "connect": list(d.connect), "results": str(d.results)}), flush=True)
+    except OSError:  # nobody reads stdout (any more): serve all the same
+        pass
     try:
         while not d.stopping.is_set():
             d.stopping.wait(0.5)
+        log.info("stopping")
     finally:
         d.close()
     return 0
+
+
+class _DropWhenFull(logging.handlers.QueueHandler):
+    """A queue handler that drops a record rather than wait for room."""
+
+    def enqueue(self, record: logging.LogRecord) -> None:
+        try:
+            self.queue.put_nowait(record)
+        except queue.Full:
+            pass
+
+
+def nonblocking_log(loggers: Sequence[str] = ("plant_sim", "drivers", "scanctl"), size: int = 10000) -> None:
+    """Let no thread of the daemon wait on its log stream: records go to a bounded queue that one
+    thread writes out (a record that finds it full is dropped), and a stderr that is a pipe is
+    made non-blocking (a line a full pipe cannot take is dropped), so a stderr whose reader has
+    gone (a broken pipe) or stopped reading (a full pipe) blocks no thread: not a job, a reply, the
+    shutdown, nor logging's flush at exit.
+
+    Parameters
+    ----------
+    loggers : the loggers whose handlers move behind the queue.
+    size : records the queue holds.
+    """
+    q: queue.Queue = queue.Queue(size)
+    handlers: list[logging.Handler] = []
+    for name in loggers:
+        lg = logging.getLogger(name)
+        handlers += [h for h in lg.handlers if h not in handlers]
+        lg.handlers[:] = [_DropWhenFull(q)]
+    logging.handlers.QueueListener(q, *handlers).start()  # a daemon thread: exit never waits for it
+    try:  # and that thread drops what a full pipe cannot take (logging's exit flush waits for it)
+        mode = os.fstat(2).st_mode
+        if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+            os.set_blocking(2, False)
+    except OSError:  # no stderr at all
+        pass
 
 
 if __name__ == "__main__":  # pragma: no cover
