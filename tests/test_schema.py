@@ -68,7 +68,8 @@ def test_the_schema_refuses_the_bad_scanners(tmp_path, edit, field, reason):
 
 def test_the_schema_carries_the_declared_defaults_and_meaning():
     scan = job_schema()["properties"]["scan"]
-    assert scan["required"] == ["range", "lines", "fast_axis_hz", "transition_s"]
+    assert scan["required"] == ["range"]  # the raster's own keys: required for the raster only
+    assert scan["anyOf"][0]["required"] == ["lines", "fast_axis_hz", "transition_s"]
     assert scan["properties"]["range_mode"]["default"] == "image"
     assert "Hz" in scan["properties"]["fast_axis_hz"]["description"]
     auto = scanner_schema()["properties"]["controller"]["anyOf"][1]["anyOf"][0]["properties"]["auto"]
@@ -87,5 +88,5 @@ def test_scanctl_schema_prints_and_checks(tmp_path):
     out = json.loads(r.stdout)
     assert r.returncode == 2 and not out["valid"]
     assert out["errors"][str(bad)] == ["scan.speed: unknown key (allowed: approach_s, center, fast_axis_hz, "
-                                       "frames, lines, range, range_mode, transition_s)"]
+                                       "frames, lines, path, pattern, range, range_mode, transition_s)"]
     assert out["errors"][str(CONFIGS / "jobs" / "paper-raster.yaml")] == []

@@ -34,13 +34,30 @@ A job knows nothing of the instrument (limits, gains and models are in the scann
 
 ``scan.frames: K`` (default 1) plays the scan K times; with ``learning.mode: ilc`` the tables
 are learned between frames (:mod:`scanctl.learning`).
+
+Beyond the raster, ``scan.pattern: spiral | lissajous | cycloid`` (with the section of that name)
+or ``scan.path: FILE`` (a user's own x/y(t), ``.npz`` with ``t, x, y`` or ``.csv`` with columns
+``t, x, y``) plays a smooth pattern; ``scan.range`` is then the image's frame, ``scan.approach_s``
+the entry and exit from and back to rest, and ``lines``, ``fast_axis_hz``, ``transition_s`` and
+``range_mode`` belong to the raster alone::
+
+    scan: {range: [10.0e-6, 10.0e-6], pattern: spiral}
+    spiral:
+      frequency_hz: 250            # revolutions per second (linear: at the outer radius)
+      pitch_m: 0.2e-6              # or revolutions: 25
+      velocity: angular            # angular (constant angular velocity) | linear
+      radius_m: 5.0e-6             # default: half the smaller side of scan.range
+    lissajous: {fx_hz: 260, fy_hz: 250, phase_deg: 90}   # or frame_s + resolution
+    cycloid: {frequency_hz: 250, pitch_m: 0.2e-6}        # radius_m: default range[1] / 2
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass, field, fields, replace
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -61,13 +78,17 @@ from plant_sim.schema import (
     whole,
 )
 
-__all__ = ["MODES", "RANGE_MODES", "MAX_RANGE_M", "STEPS", "MAX_SAMPLES", "MAX_FRAMES", "LEARNING_MODES",
+__all__ = ["MODES", "RANGE_MODES", "PATTERNS", "VELOCITIES", "Spiral", "Lissajous", "Cycloid", "MAX_RANGE_M", "STEPS", "MAX_SAMPLES", "MAX_FRAMES", "LEARNING_MODES",
            "Scan", "Control", "Planner", "Learning", "Job", "parse_job", "load_job", "job_schema"]
 
 MODES = ("uncompensated", "feedforward", "feedback", "2dof")
 RANGE_MODES = ("image", "path")
 STEPS = ("gevrey", "polynomial")
 LEARNING_MODES = ("none", "ilc")
+PATTERNS = ("raster", "spiral", "lissajous", "cycloid", "path")
+VELOCITIES = ("angular", "linear")
+RASTER_ONLY = ("lines", "fast_axis_hz", "transition_s")
+MIN_SAMPLES_PER_PERIOD = 8  # a pattern's fastest tone: fewer samples a period and the ZOH shapes it
 MAX_FRAMES = 10_000
 # A table longer than this is almost certainly a unit mistake (and would need > 2 GB).
 MAX_SAMPLES = 50_000_000
@@ -104,21 +125,174 @@ typed(_damped, {"anyOf": [{"type": "boolean"}, {"const": "auto"}]})
 
 
 _POSITIVE = real(lo=0.0, lo_open=True)
+_LENGTH = real(lo=0.0, hi=MAX_RANGE_M, lo_open=True)
+
+
+def _path_file(value: Any, field_: str) -> str:
+    if not isinstance(value, str) or not value.endswith((".npz", ".csv")):
+        raise ConfigError(field_, f"must be the path of a .npz (t, x, y) or .csv (t, x, y) file, got {value!r}")
+    return value
+
+
+typed(_path_file, {"type": "string", "pattern": r".+\.(npz|csv)$"})
+
+
+class _RasterDefaults:
+    lines = fast_axis_hz = transition_s = None
+    range_mode = "image"
+
+
+_RASTER_DEFAULTS = _RasterDefaults()
+
+
+def _one_of_two(obj: Any, a: str, b: str, field_: str) -> None:
+    if (getattr(obj, a) is None) == (getattr(obj, b) is None):
+        raise ConfigError(f"{field_}.{a}", f"give exactly one of {a} and {b}")
+
+
+@dataclass(frozen=True)
+class Spiral:
+    """The job's ``spiral`` section: an Archimedean spiral from the centre out (SI units)."""
+
+    frequency_hz: float = setting(parse=_POSITIVE, doc="revolutions per second (linear: at the outer radius), Hz")
+    pitch_m: float | None = setting(None, optional(_LENGTH), "radial distance between turns, m")
+    revolutions: float | None = setting(None, optional(real(lo=1.0)), "number of turns (instead of pitch_m)")
+    velocity: str = setting("angular", one_of(*VELOCITIES), "angular: constant angular velocity; linear: "
+                            "constant tip speed (the outer turn's) from inner_radius_m out")
+    radius_m: float | None = setting(None, optional(_LENGTH), "outer radius, m (default: half the smaller "
+                                     "side of scan.range)")
+    inner_radius_m: float | None = setting(None, optional(_LENGTH), "linear: where the spiral starts, m "
+                                           "(default: a quarter of the radius; not imaged inside)")
+
+    def check(self, field_: str) -> None:
+        _one_of_two(self, "pitch_m", "revolutions", field_)
+        if self.velocity == "angular" and self.inner_radius_m is not None:
+            raise ConfigError(f"{field_}.inner_radius_m", "only for velocity: linear")
+
+    def radius(self, scan: Scan) -> float:
+        return self.radius_m if self.radius_m is not None else 0.5 * min(scan.range)
+
+    def inner(self, scan: Scan) -> float:
+        """Where the spiral starts: 0 (angular), else ``inner_radius_m`` or a quarter of the radius."""
+        if self.velocity == "angular":
+            return 0.0
+        return self.inner_radius_m if self.inner_radius_m is not None else 0.25 * self.radius(scan)
+
+    def pitch(self, scan: Scan) -> float:
+        R, r0 = self.radius(scan), self.inner(scan)
+        return self.pitch_m if self.pitch_m is not None else (R - r0) / self.revolutions
+
+    def imaging_s(self, scan: Scan) -> float:
+        """Angular: ``n / f``; linear at tip speed ``v = 2π f R``: the arc ``π (R² - r0²) / p`` over v."""
+        R, r0, p = self.radius(scan), self.inner(scan), self.pitch(scan)
+        if self.velocity == "angular":
+            return R / p / self.frequency_hz
+        return math.pi * (R**2 - r0**2) / p / (2 * math.pi * self.frequency_hz * R)
+
+    def tones_hz(self, scan: Scan) -> tuple[float, ...]:
+        """The revolution rate (linear: the outer and, fastest, the inner turn's)."""
+        if self.velocity == "angular":
+            return (self.frequency_hz,)
+        return (self.frequency_hz, self.frequency_hz * self.radius(scan) / self.inner(scan))
+
+
+@dataclass(frozen=True)
+class Lissajous:
+    """The job's ``lissajous`` section: ``x ∝ sin(2π fx t + φ)``, ``y ∝ sin(2π fy t)`` over the frame."""
+
+    fx_hz: float | None = setting(None, optional(_POSITIVE), "x tone, Hz")
+    fy_hz: float | None = setting(None, optional(_POSITIVE), "y tone, Hz")
+    phase_deg: float = setting(90.0, real(-360.0, 360.0), "phase of x against y, degrees")
+    frame_s: float | None = setting(None, optional(_POSITIVE), "imaging time, s (default: the pattern's "
+                                    "period 1/gcd(fx, fy); with resolution it chooses the tones)")
+    resolution: int | None = setting(None, optional(whole(4, 10_000)),
+                                     "pixels a side the frame must resolve (with frame_s, instead of the tones)")
+
+    def check(self, field_: str) -> None:
+        if self.resolution is not None:
+            if self.frame_s is None or self.fx_hz is not None or self.fy_hz is not None:
+                raise ConfigError(f"{field_}.resolution", "goes with frame_s and without fx_hz, fy_hz")
+        elif self.fx_hz is None or self.fy_hz is None:
+            raise ConfigError(f"{field_}.fx_hz", "give fx_hz and fy_hz, or frame_s and resolution")
+        else:
+            self.base_hz(field_)
+
+    def tones_hz(self, scan: Scan | None = None) -> tuple[float, float]:
+        """``(fx, fy)``; from ``frame_s`` and ``resolution``: ``fx = n / T``, ``fy = (n - 1) / T``
+        with ``n = ceil(π N / 4)``. A Lissajous frame of tones ``n, n - 1`` times ``1/T`` crosses
+        the frame ``2n`` times a side, its widest gap (at the centre, where the sine is fastest) is
+        ``π/2`` times the mean ``R / 2n``: ``n >= π N / 4`` keeps it within the pixel pitch ``R/N``
+        (Tuma et al., IEEE/ASME TMECH 2013, design of Lissajous scans by frame rate and resolution)."""
+        if self.resolution is None:
+            return self.fx_hz, self.fy_hz
+        n = max(2, math.ceil(math.pi * self.resolution / 4))
+        return n / self.frame_s, (n - 1) / self.frame_s
+
+    def base_hz(self, field_: str = "lissajous") -> float:
+        """The frame rate ``f0``: ``fx = p f0``, ``fy = q f0`` with whole p, q (the pattern's period)."""
+        fx, fy = self.tones_hz()
+        r = Fraction(fx / fy).limit_denominator(10_000)
+        if abs(r.numerator / r.denominator - fx / fy) > 1e-9 * fx / fy:
+            raise ConfigError(f"{field_}.fy_hz", f"fx_hz / fy_hz = {fx / fy:.12g} is not a ratio of whole "
+                              f"numbers up to 10000: the pattern would never repeat")
+        return fx / r.numerator
+
+    def imaging_s(self, scan: Scan | None = None) -> float:
+        return self.frame_s if self.frame_s is not None else 1.0 / self.base_hz()
+
+
+@dataclass(frozen=True)
+class Cycloid:
+    """The job's ``cycloid`` section: a circle whose centre drifts along x across the frame."""
+
+    frequency_hz: float = setting(parse=_POSITIVE, doc="revolutions per second, Hz")
+    pitch_m: float | None = setting(None, optional(_LENGTH), "x drift per revolution, m")
+    revolutions: float | None = setting(None, optional(real(lo=1.0)), "number of turns (instead of pitch_m)")
+    radius_m: float | None = setting(None, optional(_LENGTH), "circle radius, m (default: half of scan.range[1])")
+
+    def check(self, field_: str) -> None:
+        _one_of_two(self, "pitch_m", "revolutions", field_)
+
+    def radius(self, scan: Scan) -> float:
+        return self.radius_m if self.radius_m is not None else 0.5 * scan.range[1]
+
+    def turns(self, scan: Scan) -> float:
+        return self.revolutions if self.revolutions is not None else scan.range[0] / self.pitch_m
+
+    def imaging_s(self, scan: Scan) -> float:
+        return self.turns(scan) / self.frequency_hz
+
+    def tones_hz(self, scan: Scan) -> tuple[float, ...]:
+        return (self.frequency_hz,)
+
+
+PATTERN_SECTIONS = {"spiral": Spiral, "lissajous": Lissajous, "cycloid": Cycloid}
 
 
 @dataclass(frozen=True)
 class Scan:
     """The job's ``scan`` section: the raster (SI units)."""
 
-    range: tuple[float, float] = setting(parse=_pair(True), doc="full range x (slow) and y (fast), m")
-    lines: int = setting(parse=whole(lo=2), doc="number of x positions")
-    fast_axis_hz: float = setting(parse=_POSITIVE, doc="triangle frequency of y, Hz")
-    transition_s: float = setting(parse=_POSITIVE, doc="each x step / y velocity reversal, s")
+    range: tuple[float, float] = setting(parse=_pair(True), doc="full range x (slow) and y (fast), m "
+                                         "(a pattern's: the image frame)")
+    lines: int | None = setting(None, optional(whole(lo=2)), "number of x positions (raster: required)")
+    fast_axis_hz: float | None = setting(None, optional(_POSITIVE), "triangle frequency of y, Hz "
+                                         "(raster: required)")
+    transition_s: float | None = setting(None, optional(_POSITIVE), "each x step / y velocity reversal, s "
+                                         "(raster: required)")
     center: tuple[float, float] = setting((0.0, 0.0), _pair(False), "centre of the raster, m")
     approach_s: float | None = setting(None, optional(_POSITIVE), "move from rest to the start and back, s")
     range_mode: str = setting("image", one_of(*RANGE_MODES),
                               "image: range is the imaged region; path: the sharp triangle's")
     frames: int = setting(1, whole(1, MAX_FRAMES), "how many times the scan is played (learning between)")
+    pattern: str = setting("raster", one_of(*PATTERNS), "raster | spiral | lissajous | cycloid | path "
+                           "(path: scan.path's own x/y(t))")
+    path: str | None = setting(None, optional(_path_file), "a user's own path: .npz (t, x, y) or .csv "
+                               "(t, x, y columns), SI units; relative to the job file")
+
+    @property
+    def is_raster(self) -> bool:
+        return self.pattern == "raster"
 
     @property
     def line_s(self) -> float:
@@ -138,6 +312,19 @@ class Scan:
         return rx, ry
 
     def check(self, field_: str) -> None:
+        if not self.is_raster:
+            for k in (*RASTER_ONLY, "range_mode"):
+                if getattr(self, k) != getattr(_RASTER_DEFAULTS, k):
+                    raise ConfigError(f"{field_}.{k}", f"belongs to the raster, not to pattern: {self.pattern}")
+            if (self.pattern == "path") != (self.path is not None):
+                raise ConfigError(f"{field_}.path" if self.path is not None else f"{field_}.pattern",
+                                  "scan.path goes with pattern: path (leave pattern out), and only with it")
+            return
+        if self.path is not None:
+            raise ConfigError(f"{field_}.path", "a user path is pattern: path, not a raster")
+        for k in RASTER_ONLY:
+            if getattr(self, k) is None:
+                raise ConfigError(f"{field_}.{k}", "required key is missing (pattern: raster)")
         if self.transition_s >= self.line_s:
             raise ConfigError(f"{field_}.transition_s",
                               f"{self.transition_s:g} s is not shorter than a line (1/(2·fast_axis_hz) = "
@@ -207,17 +394,31 @@ class Job:
     control: Control
     planner: Planner = field(default_factory=Planner)
     learning: Learning = field(default_factory=Learning)
+    spiral: Spiral | None = None
+    lissajous: Lissajous | None = None
+    cycloid: Cycloid | None = None
+
+    @property
+    def pattern(self) -> Spiral | Lissajous | Cycloid | None:
+        """The section of ``scan.pattern`` (None for the raster and a user path)."""
+        return getattr(self, self.scan.pattern, None) if self.scan.pattern in PATTERN_SECTIONS else None
 
     def to_dict(self) -> dict[str, Any]:
         """All fields, defaults filled in: parsing this gives the same job back.
 
         Each section is a flat frozen dataclass of numbers, strings and tuples, so shallow copies
-        suffice (a third of ``dataclasses.asdict``'s cost; the daemon calls this before an ack)."""
-        d = {f.name: dict(vars(getattr(self, f.name))) for f in fields(self)}
+        suffice (a third of ``dataclasses.asdict``'s cost; the daemon calls this before an ack).
+        Unset optional keys (``None``) and absent pattern sections are left out."""
+        d = {f.name: dict(vars(getattr(self, f.name))) for f in fields(self)
+             if getattr(self, f.name) is not None}
         scan = d["scan"]
         scan["range"], scan["center"] = list(self.scan.range), list(self.scan.center)
-        if scan["approach_s"] is None:
-            del scan["approach_s"]
+        for k in ("approach_s", "path", *RASTER_ONLY):
+            if scan[k] is None:
+                del scan[k]
+        for name in PATTERN_SECTIONS:
+            if name in d:
+                d[name] = {k: v for k, v in d[name].items() if v is not None}
         return d
 
     def hash(self) -> str:
@@ -230,11 +431,45 @@ class Job:
         d = self.to_dict()
         if d["scan"]["frames"] == 1:
             del d["scan"]["frames"]
+        if d["scan"]["pattern"] == "raster":  # every raster job keeps the hash it had before patterns
+            del d["scan"]["pattern"]
+        if self.scan.path is not None:  # a user path is its file's content, not its name
+            d["scan"]["path"] = _file_digest(self.scan.path)
         d["learning"] = {k: v for k, v in d["learning"].items() if k != "reset"}
         if d["learning"] == {k: v for k, v in vars(Learning()).items() if k != "reset"}:
             del d["learning"]
         blob = json.dumps(d, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _file_digest(path: str) -> str:
+    try:
+        return "sha256:" + hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    except OSError:
+        return path  # not readable here: the planner names the problem
+
+
+def _pattern_sections(raw: Any, scan: Scan, control: Control) -> dict[str, Any]:
+    """The pattern's section (and only that one), with its sampling and size checked."""
+    out = {}
+    for name, cls in PATTERN_SECTIONS.items():
+        if name in raw and scan.pattern != name:
+            raise ConfigError(name, f"this section belongs to scan.pattern: {name}, not {scan.pattern}")
+        if scan.pattern == name:
+            if name not in raw:
+                raise ConfigError(name, f"required section is missing (scan.pattern: {name})")
+            out[name] = parse_section(cls, raw[name], name)
+    for name, sec in out.items():
+        f_max = max(sec.tones_hz(scan))
+        if control.rate_hz < MIN_SAMPLES_PER_PERIOD * f_max:
+            raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives {control.rate_hz / f_max:.3g} "
+                              f"samples a period of the {name}'s {f_max:g} Hz tone: at least "
+                              f"{MIN_SAMPLES_PER_PERIOD} are needed")
+        n = sec.imaging_s(scan) * control.rate_hz
+        if n > MAX_SAMPLES:
+            raise ConfigError(name, f"the {sec.imaging_s(scan):.4g} s {name} at {control.rate_hz:g} Hz needs "
+                              f"{n:.3g} samples (limit {MAX_SAMPLES:.0e})")
+    return out
 
 
 def parse_job(raw: Any) -> Job:
@@ -248,14 +483,20 @@ def parse_job(raw: Any) -> Job:
         unknown control mode, or a job whose table would exceed ``MAX_SAMPLES``.
     """
     raw = mapping(raw, "job")
-    check_keys(raw, "", {"scan", "control"}, {"planner", "learning"})
-    scan = parse_section(Scan, raw["scan"], "scan")
+    check_keys(raw, "", {"scan", "control"}, {"planner", "learning", *PATTERN_SECTIONS})
+    raw_scan = raw["scan"]
+    if isinstance(raw_scan, dict) and raw_scan.get("path") is not None and "pattern" not in raw_scan:
+        raw_scan = {**raw_scan, "pattern": "path"}
+    scan = parse_section(Scan, raw_scan, "scan")
     control = parse_section(Control, raw["control"], "control")
     planner = parse_section(Planner, raw.get("planner"), "planner")
     learning = parse_section(Learning, raw.get("learning"), "learning")
     if learning.q_cutoff_hz is not None and learning.q_cutoff_hz >= control.rate_hz / 2:
         raise ConfigError("learning.q_cutoff_hz", f"{learning.q_cutoff_hz:g} Hz is not below the Nyquist "
                           f"frequency of control.rate_hz ({control.rate_hz / 2:g} Hz)")
+    patterns = _pattern_sections(raw, scan, control)
+    if not scan.is_raster:
+        return Job(scan, control, planner, learning, **patterns)
     samples_per_line = scan.line_s * control.rate_hz
     if samples_per_line < 4:
         raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives {samples_per_line:.2g} "
@@ -271,8 +512,11 @@ def load_job(path: str | Path) -> Job:
     path is taken relative to the job file's folder, as the scanner's model paths are to theirs."""
     job = parse_job(read_yaml(path, "job file"))
     m = job.learning.model
+    here = Path(path).resolve().parent
     if m != "design" and not Path(m).is_absolute():
-        job = replace(job, learning=replace(job.learning, model=str(Path(path).resolve().parent / m)))
+        job = replace(job, learning=replace(job.learning, model=str(here / m)))
+    if job.scan.path is not None and not Path(job.scan.path).is_absolute():
+        job = replace(job, scan=replace(job.scan, path=str(here / job.scan.path)))
     return job
 
 
@@ -280,8 +524,15 @@ def job_schema() -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a job file or message, from the same declarations
     :func:`parse_job` checks with. What joins several fields (a transition shorter than a line, at
     least 4 samples a line, the table's size, Q below Nyquist) is checked by :func:`parse_job` only."""
-    props = {"scan": section_schema(Scan), "control": section_schema(Control),
-             "planner": section_schema(Planner), "learning": section_schema(Learning)}
+    scan = section_schema(Scan)
+    # the raster's own keys are required for the raster (pattern left out or raster) only
+    scan["anyOf"] = [{"properties": {"pattern": {"const": "raster"}}, "required": list(RASTER_ONLY)},
+                     {"properties": {"pattern": {"enum": [p for p in PATTERNS if p != "raster"]}},
+                      "required": ["pattern"]},
+                     {"required": ["path"]}]
+    props = {"scan": scan, "control": section_schema(Control),
+             "planner": section_schema(Planner), "learning": section_schema(Learning),
+             **{name: section_schema(cls, nullable=False) for name, cls in PATTERN_SECTIONS.items()}}
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "scanctl scan job",
             "type": "object", "properties": props, "required": ["scan", "control"],
             "additionalProperties": False}
