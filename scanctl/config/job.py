@@ -78,7 +78,8 @@ from plant_sim.schema import (
     whole,
 )
 
-__all__ = ["MODES", "RANGE_MODES", "PATTERNS", "VELOCITIES", "Spiral", "Lissajous", "Cycloid", "MAX_RANGE_M", "STEPS", "MAX_SAMPLES", "MAX_FRAMES", "LEARNING_MODES",
+__all__ = ["MODES", "RANGE_MODES", "PATTERNS", "VELOCITIES", "Spiral", "Lissajous", "Cycloid",
+           "MAX_RANGE_M", "STEPS", "MAX_SAMPLES", "MAX_FRAMES", "LEARNING_MODES",
            "Scan", "Control", "Planner", "Learning", "Job", "parse_job", "load_job", "job_schema"]
 
 MODES = ("uncompensated", "feedforward", "feedback", "2dof")
@@ -130,7 +131,8 @@ _LENGTH = real(lo=0.0, hi=MAX_RANGE_M, lo_open=True)
 
 def _path_file(value: Any, field_: str) -> str:
     if not isinstance(value, str) or not value.endswith((".npz", ".csv")):
-        raise ConfigError(field_, f"must be the path of a .npz (t, x, y) or .csv (t, x, y) file, got {value!r}")
+        raise ConfigError(field_, f"must be the path of a .npz (t, x, y) or .csv (t, x, y) file, "
+                          f"got {value!r}")
     return value
 
 
@@ -154,7 +156,8 @@ def _one_of_two(obj: Any, a: str, b: str, field_: str) -> None:
 class Spiral:
     """The job's ``spiral`` section: an Archimedean spiral from the centre out (SI units)."""
 
-    frequency_hz: float = setting(parse=_POSITIVE, doc="revolutions per second (linear: at the outer radius), Hz")
+    frequency_hz: float = setting(parse=_POSITIVE,
+                                  doc="revolutions per second (linear: at the outer radius), Hz")
     pitch_m: float | None = setting(None, optional(_LENGTH), "radial distance between turns, m")
     revolutions: float | None = setting(None, optional(real(lo=1.0)), "number of turns (instead of pitch_m)")
     velocity: str = setting("angular", one_of(*VELOCITIES), "angular: constant angular velocity; linear: "
@@ -206,7 +209,8 @@ class Lissajous:
     frame_s: float | None = setting(None, optional(_POSITIVE), "imaging time, s (default: the pattern's "
                                     "period 1/gcd(fx, fy); with resolution it chooses the tones)")
     resolution: int | None = setting(None, optional(whole(4, 10_000)),
-                                     "pixels a side the frame must resolve (with frame_s, instead of the tones)")
+                                     "pixels a side the frame must resolve (with frame_s, instead of "
+                                     "the tones)")
 
     def check(self, field_: str) -> None:
         if self.resolution is not None:
@@ -248,7 +252,8 @@ class Cycloid:
     frequency_hz: float = setting(parse=_POSITIVE, doc="revolutions per second, Hz")
     pitch_m: float | None = setting(None, optional(_LENGTH), "x drift per revolution, m")
     revolutions: float | None = setting(None, optional(real(lo=1.0)), "number of turns (instead of pitch_m)")
-    radius_m: float | None = setting(None, optional(_LENGTH), "circle radius, m (default: half of scan.range[1])")
+    radius_m: float | None = setting(None, optional(_LENGTH),
+                                     "circle radius, m (default: half of scan.range[1])")
 
     def check(self, field_: str) -> None:
         _one_of_two(self, "pitch_m", "revolutions", field_)
@@ -315,7 +320,8 @@ class Scan:
         if not self.is_raster:
             for k in (*RASTER_ONLY, "range_mode"):
                 if getattr(self, k) != getattr(_RASTER_DEFAULTS, k):
-                    raise ConfigError(f"{field_}.{k}", f"belongs to the raster, not to pattern: {self.pattern}")
+                    raise ConfigError(f"{field_}.{k}",
+                                      f"belongs to the raster, not to pattern: {self.pattern}")
             if (self.pattern == "path") != (self.path is not None):
                 raise ConfigError(f"{field_}.path" if self.path is not None else f"{field_}.pattern",
                                   "scan.path goes with pattern: path (leave pattern out), and only with it")
@@ -462,8 +468,9 @@ def _pattern_sections(raw: Any, scan: Scan, control: Control) -> dict[str, Any]:
     for name, sec in out.items():
         f_max = max(sec.tones_hz(scan))
         if control.rate_hz < MIN_SAMPLES_PER_PERIOD * f_max:
-            raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives {control.rate_hz / f_max:.3g} "
-                              f"samples a period of the {name}'s {f_max:g} Hz tone: at least "
+            raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives "
+                              f"{control.rate_hz / f_max:.3g} samples a period of the {name}'s {f_max:g} Hz tone: "
+                              f"at least "
                               f"{MIN_SAMPLES_PER_PERIOD} are needed")
         n = sec.imaging_s(scan) * control.rate_hz
         if n > MAX_SAMPLES:

@@ -254,6 +254,10 @@ def axis_plans(model: ModalModel, modes: int, damped: bool, residual: bool, Ts: 
 def precheck(job: Job, scanner: ScannerConfig, model: ModalModel) -> None:
     """The checks that need no table (a model able to give the subsystems, rest voltages, the
     fast-axis slope against the slew rate): cheap enough to run when a job is submitted."""
+    if not job.scan.is_raster:
+        from scanctl.planning.pattern_planner import pattern_precheck
+
+        return pattern_precheck(job, scanner, model)
     pl = job.planner
     plans = axis_plans(model, pl.modes, resolve_damped(pl.damped, model), pl.residual)
     make_step(pl.step, pl.sigma, pl.modes)
@@ -282,7 +286,14 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
         ``planner.modes`` for a model that cannot give the subsystem; ``scan.range``,
         ``scan.center``, ``scan.fast_axis_hz``, ``scan.transition_s`` or ``scan.approach_s``
         with the numbers when no plan fits the amplifier.
+
+    A spiral, Lissajous, cycloid or user path (``scan.pattern``) is planned by
+    :func:`scanctl.planning.pattern_planner.plan_pattern` instead.
     """
+    if not job.scan.is_raster:
+        from scanctl.planning.pattern_planner import plan_pattern
+
+        return plan_pattern(job, scanner, model)
     pl = job.planner
     damped = resolve_damped(pl.damped, model)
     rate = job.control.rate_hz
