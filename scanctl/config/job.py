@@ -469,9 +469,8 @@ def _pattern_sections(raw: Any, scan: Scan, control: Control) -> dict[str, Any]:
         f_max = max(sec.tones_hz(scan))
         if control.rate_hz < MIN_SAMPLES_PER_PERIOD * f_max:
             raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives "
-                              f"{control.rate_hz / f_max:.3g} samples a period of the {name}'s {f_max:g} Hz tone: "
-                              f"at least "
-                              f"{MIN_SAMPLES_PER_PERIOD} are needed")
+                              f"{control.rate_hz / f_max:.3g} samples a period of the {name}'s "
+                              f"{f_max:g} Hz tone: at least {MIN_SAMPLES_PER_PERIOD} are needed")
         n = sec.imaging_s(scan) * control.rate_hz
         if n > MAX_SAMPLES:
             raise ConfigError(name, f"the {sec.imaging_s(scan):.4g} s {name} at {control.rate_hz:g} Hz needs "

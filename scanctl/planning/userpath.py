@@ -3,7 +3,8 @@
 The samples are about ``scan.center``. The CSV has three columns ``t, x, y`` (s, m, m; a header
 line of names is allowed, ``#`` starts a comment). Samples need not fall on the control ticks:
 the path is a cubic spline through them (``scipy.interpolate.CubicSpline``, C² and exact on the
-samples), evaluated on the ticks and continued as its end cubics for the flat entry and exit of :mod:`scanctl.planning.patterns`.
+samples), evaluated on the ticks and continued as its end cubics for the flat entry and exit
+of :mod:`scanctl.planning.patterns`.
 """
 
 from __future__ import annotations
