@@ -100,7 +100,8 @@ def pattern_precheck(job: Job, scanner: ScannerConfig, model: ModalModel) -> Non
 def _default_entry(job: Job, p: PatternPath) -> float:
     if job.scan.approach_s is not None:
         return job.scan.approach_s
-    return min(max(ENTRY_PERIODS / min(p.tones_hz), 2.0e-3), p.entry_limit_s)
+    te = min(max(ENTRY_PERIODS / min(p.tones_hz), 2.0e-3), p.entry_limit_s)
+    return min(te, 0.25 * p.imaging_s) if p.warp else te
 
 
 def _first_bad(u: np.ndarray, rate: float, scanner: ScannerConfig) -> int | None:
@@ -135,7 +136,8 @@ def _limits(job: Job, scanner: ScannerConfig, model: ModalModel, p: PatternPath,
         lim = f"(limits ±{scanner.limit_v:g} V, {scanner.slew_v_per_s:.3g} V/s)"
         if sp.kinds[n] == 2:
             ax = int(np.argmax(np.abs(u[n])))
-            raise ConfigError(p.field, f"{_where(p, up, sp.t[n] - sp.t0)}, table sample {n}: the inverted "
+            at = _where(p, up, sp.t[n] - sp.t0 + (0.5 * Te if p.warp else 0.0))
+            raise ConfigError(p.field, f"{at}, table sample {n}: the inverted "
                               f"plan needs {u[n, ax]:.1f} V on {AXES[ax]} (peak {peak:.1f} V, "
                               f"slew {slew:.3g} V/s) {lim}: ask a smaller size or a lower frequency")
         if Te >= min(APPROACH_MAX_S, p.entry_limit_s):

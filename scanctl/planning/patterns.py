@@ -18,6 +18,12 @@ Entry and exit (:func:`sample_pattern`) blend the pattern with rest by the plann
 ``w = c + (1 - Ψ((t - T)/T_e)) p(t)`` after it (``c`` the centre, reached from 0 by the same
 blend). Every derivative of Ψ vanishes at both ends of its window, so ``w`` and all its
 derivatives are 0 at rest and equal ``p``'s at the imaging interval's ends: no jump anywhere.
+
+A user's path has no formula to continue (a spline's end cubic runs away), so it is entered
+instead by a rest-to-rest move ``Ψ`` to its first point and a speed-up: the path is played at
+its own time ``σ(t)`` with ``σ' = Ψ((t - t_a)/T_e)`` rising from 0 to 1 (at rest, every
+derivative of ``w = p(σ)`` is 0; at full speed they are ``p``'s), which takes up the path's first
+``T_e/2``; the exit mirrors it. The imaging interval is what is played at full speed.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ class PatternPath:
     fn: Callable[[np.ndarray], np.ndarray]
     entry_limit_s: float = math.inf  # longest entry the continuation is valid for
     field: str = "scan"  # the job field to name in refusals of its size or speed
+    warp: bool = False  # no continuation (a user's samples): enter by a move and a speed-up
 
 
 def _spiral(job: Job) -> PatternPath:
@@ -112,6 +119,8 @@ def sample_pattern(p: PatternPath, center: tuple[float, float], rate: float, ent
                    half_sample: float = 0.0) -> SampledPattern:
     """``w_des`` at ``n / rate + half_sample``: rest for ``lead_s``, the entry (``entry_s``), the
     imaging interval, the exit (``entry_s``), rest for ``tail_s``."""
+    if p.warp:
+        return _sample_warped(p, center, rate, entry_s, step, lead_s, tail_s, half_sample)
     T = p.imaging_s
     t0 = lead_s + entry_s
     n = int(math.ceil((t0 + T + entry_s + tail_s) * rate)) + 1
@@ -124,3 +133,38 @@ def sample_pattern(p: PatternPath, center: tuple[float, float], rate: float, ent
     active = kinds == 2
     line = np.where(active, np.minimum(np.floor(tau * p.base_hz), max(math.ceil(T * p.base_hz) - 1, 0)), -1)
     return SampledPattern(t, w, active, line.astype(np.int64), t0, entry_s, kinds)
+
+
+def _ramp_integral(step: SmoothStep, tau: np.ndarray) -> np.ndarray:
+    """``∫_0^τ Ψ`` for any τ (0 before, ``τ - 1/2`` after the window)."""
+    inside = step.integral(np.clip(tau, 0.0, 1.0))
+    return np.where(tau <= 0, 0.0, np.where(tau >= 1, tau - 0.5, inside))
+
+
+def _sample_warped(p: PatternPath, center: tuple[float, float], rate: float, entry_s: float,
+                   step: SmoothStep, lead_s: float, tail_s: float, half_sample: float) -> SampledPattern:
+    """Rest, move to ``p(0)``, speed-up, full speed, slow-down, move back to 0, rest."""
+    T, Te = p.imaging_s, entry_s
+    if T <= Te:
+        raise ConfigError(p.field, f"a {T * 1e3:.4g} ms path is not longer than its {Te * 1e3:.4g} ms "
+                          f"speed-up and slow-down: give a longer path or a shorter scan.approach_s")
+    a = lead_s + Te  # speed-up starts
+    t0 = a + Te  # full speed from here (path time Te/2)
+    t1 = t0 + (T - Te)  # slow-down starts (path time T - Te/2)
+    end = t1 + Te + Te  # slow-down and the move back
+    n = int(math.ceil((end + tail_s) * rate)) + 1
+    t = np.arange(n) / rate
+    th = t + half_sample
+    up = Te * _ramp_integral(step, (th - a) / Te)
+    down = Te * (_ramp_integral(step, (th - t1) / Te))
+    sigma = np.clip(up - down, 0.0, T)  # path time: speed Ψ up, then 1 - Ψ down (σ = T at the end)
+    c = np.asarray(center)[None]
+    w = p.fn(sigma) + c
+    move_in = step((th - lead_s) / Te)[:, None]
+    move_out = 1.0 - step((th - t1 - Te) / Te)[:, None]
+    w = np.where((th < a)[:, None], move_in * (p.fn(np.zeros(1)) + c), w)
+    w = np.where((th > t1 + Te)[:, None], move_out * (p.fn(np.full(1, T)) + c), w)
+    kinds = np.select([th < lead_s, th < t0, th <= t1, th <= end], [0, 1, 2, 3], 0)
+    active = kinds == 2
+    line = np.where(active, np.minimum(np.floor(sigma * p.base_hz), max(math.ceil(T * p.base_hz) - 1, 0)), -1)
+    return SampledPattern(t, w, active, line.astype(np.int64), t0, Te, kinds)

@@ -3,8 +3,9 @@
 The samples are about ``scan.center``. The CSV has three columns ``t, x, y`` (s, m, m; a header
 line of names is allowed, ``#`` starts a comment). Samples need not fall on the control ticks:
 the path is a cubic spline through them (``scipy.interpolate.CubicSpline``, C² and exact on the
-samples), evaluated on the ticks and continued as its end cubics for the flat entry and exit
-of :mod:`scanctl.planning.patterns`.
+samples), evaluated on the ticks; it is entered from rest and left to rest as
+:mod:`scanctl.planning.patterns` says (a move and a speed-up, the path's first and last
+``scan.approach_s / 2`` played slower and not imaged).
 """
 
 from __future__ import annotations
@@ -111,4 +112,5 @@ def user_pattern(up: UserPath) -> PatternPath:
 
     cs = CubicSpline(up.t, up.xy, axis=0, bc_type="natural", extrapolate=True)
     f = _dominant_hz(up.t, up.xy)
-    return PatternPath("path", float(up.t[-1]), f, (f,), lambda tau: cs(tau), field=FIELD)
+    return PatternPath("path", float(up.t[-1]), f, (f,), lambda tau: cs(np.clip(tau, 0.0, up.t[-1])),
+                       0.5 * float(up.t[-1]), field=FIELD, warp=True)
