@@ -162,9 +162,10 @@ def test_the_auto_design_puts_resonators_on_both_lissajous_tones(sil):
 
     s = setup(parse_job(raw_job("lissajous")), sil)
     tab = plan(s.job, sil, s.design)
-    _, d = controller_for(sil.controller, s.design.with_input_gain(sil.amp_gain), 1 / RATE, tab, "2dof",
-                          model_hash(s.design), sil.amp_gain)
-    assert {250.0, 260.0} <= {round(f, 6) for f in d.resonators}, d.resonators
+    ctl, _ = controller_for(sil.controller, s.design.with_input_gain(sil.amp_gain), 1 / RATE, tab, "2dof",
+                            model_hash(s.design), sil.amp_gain)
+    resonators = {round(t.freq_hz, 6) for t in ctl.terms if t.zeta == 0}
+    assert {250.0, 260.0} <= resonators, resonators
 
 
 def test_a_pattern_beyond_the_amplifier_is_refused_with_the_limit(sil, nominal_model):

@@ -119,6 +119,9 @@ def _invert(job: Job, model: ModalModel, p: PatternPath, gains: np.ndarray, Te: 
     step = make_step(pl.step, pl.sigma, pl.modes)
     sp = sample_pattern(p, job.scan.center, rate, Te, step, LEAD_S, TAIL_S)
     u, info = coupling_correction(model, 1.0 / rate, sp.w_des / gains[None], sp.w_des, passes=PASSES)
+    # the last sample acts on no tick of the table (its response is the tick after): the inversion
+    # leaves it free, so it is held at the one before (the rest the tail ends in)
+    u[-1] = u[-2]
     return sp, u, info
 
 

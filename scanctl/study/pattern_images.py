@@ -43,8 +43,7 @@ def fig_pattern(path: Path, grid: PixelGrid, w_des: np.ndarray, w: np.ndarray, a
             (axs[2], image - ideal, "image − ideal image", None, "RdBu_r", True)):
         if vmax is None:
             vmax = max(float(np.nanmax(np.abs(img))) * 1e9 if np.isfinite(img).any() else 0.0, 1e-3)
-        cm = plt.get_cmap(cmap).copy()
-        cm.set_bad("0.6")
+        cm = plt.get_cmap(cmap).with_extremes(bad="0.6")
         im = _image_axes(ax, grid, np.ma.masked_invalid(img), title, vmax, cm, sym=sym)
         fig.colorbar(im, ax=ax, label="[nm]", shrink=0.8)
     fig.suptitle(f"{label}: RMS height error {_nm(d['rms_height_error_m'])}, RMS edge error "
