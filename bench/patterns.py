@@ -38,7 +38,8 @@ FAMILY = {
     "lissajous 32 px in 50 ms 100 kHz": job("lissajous", (10e-6, 10e-6), 100e3, frame_s=0.05, resolution=32),
     "lissajous 5 µm 110/100 Hz 20 kHz": job("lissajous", (5e-6, 5e-6), 20e3, fx_hz=110, fy_hz=100),
     "cycloid 10 µm 250 Hz 50 kHz": job("cycloid", (10e-6, 10e-6), 50e3, frequency_hz=250, revolutions=10),
-    "cycloid 15x10 µm 400 Hz 200 kHz": job("cycloid", (15e-6, 10e-6), 200e3, frequency_hz=400, revolutions=16),
+    "cycloid 15x10 µm 400 Hz 200 kHz": job("cycloid", (15e-6, 10e-6), 200e3, frequency_hz=400,
+                                           revolutions=16),
     "user path: rosette": str(CONFIGS / "jobs" / "rosette.yaml"),
 }
 REFUSED = {

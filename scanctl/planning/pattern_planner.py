@@ -104,12 +104,16 @@ def _default_entry(job: Job, p: PatternPath) -> float:
     return min(te, 0.25 * p.imaging_s) if p.warp else te
 
 
-def _first_bad(u: np.ndarray, rate: float, scanner: ScannerConfig) -> int | None:
-    """The first sample over the range or the slew (from and back to 0 V), or None."""
+def _first_bad(u: np.ndarray, rate: float, scanner: ScannerConfig, kinds: np.ndarray) -> int | None:
+    """The first sample over the range or the slew (from and back to 0 V) while imaging, else the
+    first anywhere, or None: a pattern beyond the amplifier also breaks it in its entry, which no
+    longer entry cures."""
     du = np.abs(np.diff(u, axis=0, prepend=0.0, append=0.0)) * rate
     bad = np.any(np.abs(u) > scanner.limit_v, axis=1) | np.any(du[:-1] > scanner.slew_v_per_s, axis=1) \
         | np.any(du[1:] > scanner.slew_v_per_s, axis=1)
-    hit = np.flatnonzero(bad)
+    hit = np.flatnonzero(bad & (kinds == 2))
+    if not hit.size:
+        hit = np.flatnonzero(bad)
     return int(hit[0]) if hit.size else None
 
 
@@ -132,7 +136,7 @@ def _limits(job: Job, scanner: ScannerConfig, model: ModalModel, p: PatternPath,
     Te = _default_entry(job, p)
     for iterations in range(64):
         sp, u, info = _invert(job, model, p, gains, Te)
-        n = _first_bad(u, rate, scanner)
+        n = _first_bad(u, rate, scanner, sp.kinds)
         if n is None:
             return sp, u, info, Te, iterations
         peak, slew = np.abs(u).max(), np.abs(np.diff(u, axis=0)).max() * rate
