@@ -178,6 +178,15 @@ def test_a_pattern_beyond_the_amplifier_is_refused_with_the_limit(sil, nominal_m
     raw["spiral"]["frequency_hz"] = 20e3  # 20 kHz turns of 5 µm: 0.63 m/s, ~3e6 V/s: beyond the slew
     with pytest.raises(ConfigError, match="slew rate 2e"):
         plan(parse_job(raw), sil, nominal_model)
+    # turns at 1.8 kHz, above the first mode: the static gain asks 52 V and 0.6e6 V/s for 10 µm,
+    # but past the resonance the tube answers ~3x weaker and the inverse needs ~3x the voltage:
+    # only the check of the inverted table sees it
+    raw = raw_job("spiral", rate=100e3)
+    raw["spiral"].update(frequency_hz=1800.0, radius_m=10e-6)
+    with pytest.raises(ConfigError) as e:
+        plan(parse_job(raw), sil, nominal_model)
+    assert e.value.field == "spiral" and "the inverted plan needs" in e.value.reason
+    assert "table sample" in e.value.reason and "±150 V" in e.value.reason
 
 
 # ----- tracking and learning on the test tube ------------------------------------------------------
