@@ -262,15 +262,17 @@ def test_the_image_from_the_measured_positions(runs, tmp_path):
     # the spiral fills its inscribed disc: pi/4 of the square frame, less the pixels its 0.625 µm
     # turns leave farther than a 0.42 µm pixel from every sample
     assert 0.5 < d["reached_fraction"] < np.pi / 4 + 0.03
-    g = load_gwy(d["files"]["png"].replace(".png", ".gwy"))
+    assert Path(d["files"]["png"]).stat().st_size > 10_000
+    g = load_gwy(d["files"]["gwy"])
     assert set(g) == {"perfect (measured positions)", "ideal", "reached"}
     assert g["reached"]["data"].mean() == pytest.approx(d["reached_fraction"])
     # the 2dof run: placed where the sensor saw the tip, the image differs from the ideal one by
     # the interpolation of sub-nm position differences on the 0.2 µm/nm sidewalls (100 nm over
     # 0.5 µm): well under a nanometre; and the feedforward run's 100 nm errors, placed where they
     # were meant (as a raster bins them), move its edges by tens of nm
-    d = pattern_images(tab, w, grating, 24, tmp_path, "spiral-2dof")
+    d = pattern_images(tab, w, grating, 24, tmp_path, "spiral-2dof", figure=False)
     assert d["rms_height_error_m"] < 1e-9 and d["edges_missing"] == 0
     tab_ff, w_ff = runs["spiral", "feedforward", "run"]
-    d_ff = pattern_images(tab_ff, w_ff, grating, 24, tmp_path, "spiral-ff", placement="intended")
+    d_ff = pattern_images(tab_ff, w_ff, grating, 24, tmp_path, "spiral-ff", placement="intended",
+                          figure=False)
     assert d_ff["rms_edge_error_m"] > 10 * d["other"]["intended"]["rms_edge_error_m"]

@@ -54,7 +54,8 @@ def fig_pattern(path: Path, grid: PixelGrid, w_des: np.ndarray, w: np.ndarray, a
 
 
 def pattern_images(table: Any, w: np.ndarray, grating: Grating, pixels: int, out_dir: str | Path,
-                   label: str = "pattern", placement: str = "measured") -> dict[str, Any]:
+                   label: str = "pattern", placement: str = "measured", figure: bool = True
+                   ) -> dict[str, Any]:
     """Image a pattern run: ``<label>.png``, ``<label>.gwy`` in ``out_dir``; returns the figures.
 
     Parameters
@@ -66,6 +67,7 @@ def pattern_images(table: Any, w: np.ndarray, grating: Grating, pixels: int, out
     out_dir : where the files go.
     label : the files' stem and the figure's title.
     placement : where the image puts each sample (``measured`` or ``intended``).
+    figure : write the PNG (matplotlib: ~2 s); the ``.gwy`` is always written.
 
     Returns
     -------
@@ -88,8 +90,10 @@ def pattern_images(table: Any, w: np.ndarray, grating: Grating, pixels: int, out
          "other": {k: v[1] for k, v in figures.items() if k != placement}}
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    png = fig_pattern(out / f"{label}.png", grid, w_des, w, act, image, ideal, label, d, grating.height_m)
     gwy = save_gwy(out / f"{label}.gwy", {f"{label} ({placement} positions)": image, "ideal": ideal,
                                           "reached": reached.astype(float)}, grid.size_m)
-    d["files"] = {"png": str(png), "gwy": str(gwy)}
+    d["files"] = {"gwy": str(gwy)}
+    if figure:
+        d["files"]["png"] = str(fig_pattern(out / f"{label}.png", grid, w_des, w, act, image, ideal, label, d,
+                                            grating.height_m))
     return d
