@@ -168,6 +168,17 @@ def test_the_auto_design_puts_resonators_on_both_lissajous_tones(sil):
     assert {250.0, 260.0} <= resonators, resonators
 
 
+def test_the_loop_design_tells_patterns_apart(runs):
+    """The spiral and the cycloid share base tone, entry and length; their designs (cached by
+    the table's features) must not be taken for each other's, nor for a raster's."""
+    from scanctl.feedback.design import features_of
+
+    f = {p: features_of(runs[p, "2dof", "run"][0], "2dof") for p in ("spiral", "cycloid")}
+    assert f["spiral"].fast_axis_hz == f["cycloid"].fast_axis_hz == 250.0
+    assert f["spiral"].lines == f["cycloid"].lines == 16 and f["spiral"].range_mode == "pattern"
+    assert f["spiral"] != f["cycloid"]
+
+
 def test_a_pattern_beyond_the_amplifier_is_refused_with_the_limit(sil, nominal_model):
     raw = raw_job("spiral")
     raw["spiral"]["radius_m"] = 40e-6  # 40 µm: beyond ±150 V at the static gain (~0.2 µm/V)
