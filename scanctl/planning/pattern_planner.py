@@ -170,7 +170,7 @@ def plan_pattern(job: Job, scanner: ScannerConfig, model: ModalModel) -> Feedfor
         The pattern's section (or ``scan.path``) with the sample and the limit when the pattern
         needs more than the amplifier; ``scan.approach_s`` when no entry fits.
     """
-    from scanctl.planning.planner import model_hash, resolve_damped
+    from scanctl.planning.planner import model_hash
 
     pl, rate = job.planner, job.control.rate_hz
     Ts = 1.0 / rate
@@ -182,7 +182,19 @@ def plan_pattern(job: Job, scanner: ScannerConfig, model: ModalModel) -> Feedfor
     step = make_step(pl.step, pl.sigma, pl.modes)
     held = sample_pattern(p, job.scan.center, rate, Te, step, LEAD_S, TAIL_S, 0.5 * Ts)
     u_unc = held.w_des / gains[None]
+    meta = _meta(job, scanner, model, p, up, sp, u, u_unc, gains, info, Te, iterations)
     amp = scanner.amp_gain
+    return FeedforwardTable(sp.t, u / amp, w_ref, sp.w_des, u_unc / amp, sp.active, sp.line, rate,
+                            job.hash(), model_hash(model), meta)
+
+
+def _meta(job: Job, scanner: ScannerConfig, model: ModalModel, p: PatternPath, up: UserPath | None,
+          sp: SampledPattern, u: np.ndarray, u_unc: np.ndarray, gains: np.ndarray, info: dict, Te: float,
+          iterations: int) -> dict[str, Any]:
+    """The table's ``meta``: the pattern's, and the raster's keys in the pattern's terms."""
+    from scanctl.planning.planner import resolve_damped
+
+    pl, rate = job.planner, job.control.rate_hz
     du = np.abs(np.diff(u, axis=0, prepend=0.0, append=0.0)).max(axis=0) * rate
     w_img = sp.w_des[sp.active]
     span = w_img.max(axis=0) - w_img.min(axis=0)
@@ -226,7 +238,6 @@ def plan_pattern(job: Job, scanner: ScannerConfig, model: ModalModel) -> Feedfor
         "job": job.to_dict(),
         "warnings": warnings,
         "notes": notes,
-        "amp_gain": amp,
+        "amp_gain": scanner.amp_gain,
     }
-    return FeedforwardTable(sp.t, u / amp, w_ref, sp.w_des, u_unc / amp, sp.active, sp.line, rate,
-                            job.hash(), model_hash(model), meta)
+    return meta

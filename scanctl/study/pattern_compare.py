@@ -10,7 +10,7 @@ measured positions and, for comparison, at the intended ones), the peak voltage 
 per second (imaging time, and the whole table with entry and exit). A figure shows the paths
 and the images.
 
-    python -m scanctl.study.pattern_compare OUT_DIR [--pixels 32] [--frame-s 0.064]
+    python -m scanctl.study.pattern_compare OUT_DIR [--pixels 32] [--frame-s 0.064] [--scanner FILE]
 """
 
 from __future__ import annotations
@@ -135,8 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--pixels", type=int, default=32)
     p.add_argument("--frame-s", type=float, default=0.064)
     p.add_argument("--rate-hz", type=float, default=50e3)
+    p.add_argument("--scanner", type=Path, default=None,
+                   help="scanner config (default: the study's, configs/scanner-sil.yaml: the test tube)")
     a = p.parse_args(argv)
-    rows = compare(a.out_dir, a.pixels, a.frame_s, rate_hz=a.rate_hz)
+    rows = compare(a.out_dir, a.pixels, a.frame_s, rate_hz=a.rate_hz, scanner_path=a.scanner)
     print(json.dumps(rows, indent=1, default=str))
     return 0
 
