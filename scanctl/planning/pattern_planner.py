@@ -35,7 +35,8 @@ from scanctl.planning.smoothstep import make_step
 from scanctl.planning.table import FeedforwardTable
 from scanctl.planning.userpath import UserPath, read_path, user_pattern
 
-__all__ = ["PASSES", "APPROACH_MAX_S", "ENTRY_PERIODS", "path_of", "pattern_precheck", "plan_pattern"]
+__all__ = ["PASSES", "APPROACH_MAX_S", "ENTRY_PERIODS", "path_of", "pattern_samples", "pattern_precheck",
+           "plan_pattern"]
 
 PASSES = 3  # inversion passes: each shrinks the residual by ~1e-3 where G is well conditioned
 APPROACH_MAX_S = 1.0  # longest entry/exit the limit iteration tries
@@ -102,6 +103,14 @@ def _default_entry(job: Job, p: PatternPath) -> float:
         return job.scan.approach_s
     te = min(max(ENTRY_PERIODS / min(p.tones_hz), 2.0e-3), p.entry_limit_s)
     return min(te, 0.25 * p.imaging_s) if p.warp else te
+
+
+def pattern_samples(job: Job) -> int:
+    """Samples of the table :func:`plan_pattern` makes with the default entry and exit (an entry
+    lengthened to fit the amplifier adds a few per cent): rest, entry, imaging, exit, rest."""
+    p, _ = path_of(job)
+    Te = _default_entry(job, p)
+    return int(math.ceil((LEAD_S + 2 * Te + p.imaging_s + TAIL_S) * job.control.rate_hz)) + 1
 
 
 def _first_bad(u: np.ndarray, rate: float, scanner: ScannerConfig, kinds: np.ndarray) -> int | None:

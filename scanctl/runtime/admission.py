@@ -111,8 +111,13 @@ def job_samples(job: Job) -> int:
     """Samples of one frame's table, as the planner makes it with the job's own transition and
     approach: ``ceil((2 T_a + L T_l + 2 T) f_s) + 1`` (:func:`scanctl.planning.raster.build_raster`'s
     duration). A transition the planner lengthens to fit the amplifier adds ``2 ΔT f_s``
-    samples, a few per cent of a job; :data:`MARGIN` covers it."""
+    samples, a few per cent of a job; :data:`MARGIN` covers it. A non-raster pattern's is its
+    table's (:func:`scanctl.planning.pattern_planner.pattern_samples`)."""
     s, rate = job.scan, job.control.rate_hz
+    if not s.is_raster:
+        from scanctl.planning.pattern_planner import pattern_samples
+
+        return pattern_samples(job)
     T = s.transition_s
     Ta = s.approach_s if s.approach_s is not None else max(s.line_s, 10 * T)
     return int(math.ceil((2 * Ta + s.lines * s.line_s + 2 * T) * rate - 1e-9)) + 1
