@@ -23,6 +23,7 @@ near it (:func:`_peak`): the FE model says which modes there are, the measuremen
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,9 +31,12 @@ from scipy.optimize import least_squares
 
 from plant_sim.fe.fem import tag_axes
 from plant_sim.modal import ModalModel
+from plant_sim.schema import ConfigError
 from scanctl.identify.frf import Frf
 
-__all__ = ["ModalFit", "PEAK_SPAN", "ALIASED", "ABOVE_BAND", "SPLITS", "ROTATIONS", "mode_basis", "weights",
+log = logging.getLogger(__name__)
+
+__all__ = ["ModalFit", "ALIASED", "SPLITS", "ROTATIONS", "STOP_MISFIT", "mode_basis", "weights", "misfit",
            "alias", "fit_modal_model"]
 
 
@@ -45,11 +49,20 @@ class ModalFit:
     model : the identified ModalModel (input: tube volts; output: m).
     fit_error : weighted RMS misfit relative to the weighted data (dimensionless).
     used_bins : how many FRF bins the fit used.
+    misfit : the weighted misfit against the measured noise, ``sqrt(mean |H - Ĥ|² / σ²)`` over every
+        entry of every bin (1: at the noise; NaN without a measured noise).
+    f_ci_rel : (n,) 95 % confidence half-width of each mode's frequency, relative.
+    zeta_ci_rel : (n,) the same of each mode's damping.
+    gain_ci_rel : (2,) 95 % confidence half-width of the static gains ``G_xx``, ``G_yy``, relative.
     """
 
     model: ModalModel
     fit_error: float
     used_bins: int
+    misfit: float = float("nan")
+    f_ci_rel: np.ndarray | None = None
+    zeta_ci_rel: np.ndarray | None = None
+    gain_ci_rel: np.ndarray | None = None
 
 
 def _zoh_step(omega: np.ndarray, zeta: np.ndarray, Ts: float) -> tuple[np.ndarray, np.ndarray]:
@@ -147,11 +160,13 @@ def _target(H: np.ndarray, wt: np.ndarray) -> np.ndarray:
 
 
 def _solve(f: np.ndarray, H: np.ndarray, wt: np.ndarray, Ts: float, w0: np.ndarray, z0: np.ndarray,
-           th0: np.ndarray, ps0: np.ndarray, extra: np.ndarray | None = None, max_nfev: int = 200
-           ) -> tuple[np.ndarray, ...]:
+           th0: np.ndarray, ps0: np.ndarray, extra: np.ndarray | None = None, max_nfev: int = 200,
+           span: float = 0.03) -> tuple[np.ndarray, ...]:
     """Nonlinear least squares over ``(log ω, log ζ, θ, ψ)`` with the mode amplitudes and ``D``
-    projected out (and ``extra`` real background columns per entry). Returns ω, ζ, θ, ψ, the
-    linear coefficients and the cost."""
+    projected out (and ``extra`` real background columns per entry), each ``ω`` within ``± span``
+    of its start. Returns ω, ζ, θ, ψ, the linear coefficients, the cost and the covariance of
+    ``(log ω, log ζ)`` (the Gauss–Newton ``s² (JᵀJ)⁻¹`` of the projected functional: Golub &
+    Pereyra 1973; ``s²`` the residual variance, so a misfit above the noise widens it)."""
     n = w0.size
     y = _target(H, wt)
     scale = np.sqrt(np.sum(y**2))
@@ -163,16 +178,28 @@ def _solve(f: np.ndarray, H: np.ndarray, wt: np.ndarray, Ts: float, w0: np.ndarr
         return coef, M @ coef - y
 
     x0 = np.concatenate([np.log(w0), np.log(z0), th0, ps0])
-    lo = np.concatenate([np.log(w0 * 0.97), np.full(n, np.log(1e-5)), th0 - np.pi, ps0 - np.pi])
-    hi = np.concatenate([np.log(w0 * 1.03), np.full(n, np.log(0.3)), th0 + np.pi, ps0 + np.pi])
+    lo = np.concatenate([np.log(w0 * (1 - span)), np.full(n, np.log(1e-5)), th0 - np.pi, ps0 - np.pi])
+    hi = np.concatenate([np.log(w0 * (1 + span)), np.full(n, np.log(0.3)), th0 + np.pi, ps0 + np.pi])
+    # a mode stays on its side of each multiple of Nyquist: its mirror image there has the same
+    # sampled poles, and a continuous-time model must not trade one for the other
+    nyq = np.pi / Ts
+    fold = np.floor(w0 / nyq)
+    lo[:n] = np.maximum(lo[:n], np.log(np.maximum(fold * nyq * (1 + 1e-4), 1e-9)))
+    hi[:n] = np.minimum(hi[:n], np.log((fold + 1) * nyq * (1 - 1e-4)))
     sol = least_squares(lambda x: linear(x)[1] / scale, np.clip(x0, lo + 1e-12, hi - 1e-12),
                         bounds=(lo, hi), x_scale=np.concatenate([np.full(n, 1e-4), np.full(n, 0.05),
                                                                  np.full(2 * n, 0.05)]),
                         xtol=1e-12, ftol=1e-12, max_nfev=max_nfev)
     coef, _ = linear(sol.x)
     x = sol.x
+    J = sol.jac[:, :2 * n]
+    dof = max(sol.fun.size - 4 * n - coef.size, 1)
+    try:
+        cov = np.linalg.pinv(J.T @ J) * (2 * sol.cost / dof)
+    except np.linalg.LinAlgError:
+        cov = np.full((2 * n, 2 * n), np.inf)
     return (np.exp(x[:n]), np.exp(x[n:2 * n]), x[2 * n:3 * n], x[3 * n:], coef,
-            float(np.sqrt(2 * sol.cost)))
+            float(np.sqrt(2 * sol.cost)), cov)
 
 
 def alias(f_hz: float, fs_hz: float) -> tuple[float, int, int]:
@@ -183,148 +210,237 @@ def alias(f_hz: float, fs_hz: float) -> tuple[float, int, int]:
     return abs(r), k, (1 if r >= 0 else -1)
 
 
-def _peak(F: np.ndarray, H: np.ndarray, f_centre: float, half_width_hz: float
-          ) -> tuple[float | None, float]:
-    """The measured resonance within ±``half_width_hz`` of ``f_centre``: the peak of
-    ``Σ_ij |H_ij|²`` and the width of its half-power band, ``Δf`` (so ``ζ ≈ Δf / (2 f)``; a
-    split pair reads as one wider peak). ``(None, 0)`` when the peak is at the window's edge
-    (no resonance inside it)."""
-    sel = np.flatnonzero(np.abs(F - f_centre) <= half_width_hz)
-    if sel.size < 5:
-        return None, 0.0
-    power = np.sum(np.abs(H[sel]) ** 2, axis=(1, 2))
-    k = int(np.argmax(power))
-    if k in (0, sel.size - 1):
-        return None, 0.0
-    half = power >= power[k] / 2
-    lo, hi = k, k
-    while lo > 0 and half[lo - 1]:
-        lo -= 1
-    while hi < sel.size - 1 and half[hi + 1]:
-        hi += 1
-    width = max(float(F[sel[min(hi + 1, sel.size - 1)]] - F[sel[max(lo - 1, 0)]]) / 2, float(F[1] - F[0]))
-    return float(F[sel[k]]), width
-
-
-PEAK_SPAN = 0.1  # a measured resonance is looked for within ±10 % of the design model's
 ALIASED = 2.0  # modes below this factor × the sampling rate are fitted: their aliases are in band
 ROTATIONS = np.deg2rad([0.0, 45.0, 90.0, 135.0])  # a pair's orientations tried
-ABOVE_BAND = 1.3  # modes up to this factor above the band are fitted too
 SPLITS = (3e-4, 1e-3, 3e-3)  # relative splits a pair's local fit starts from
+MAX_PAIRS = 10  # at most this many pairs (a tube's lateral modes come in x-y pairs)
+TAKEN = 0.03  # no other pair is looked for within this (relative) of a pair's (a tube's are far apart)
+STOP_MISFIT = 1.25  # pairs are added until the misfit is this close to the noise (1: at it)
+
+
+@dataclass
+class _Modes:
+    """The pairs found so far (each a pair of modes, in order), and the bins near them."""
+
+    w: np.ndarray
+    z: np.ndarray
+    th: np.ndarray
+    ps: np.ndarray
+    taken: np.ndarray  # no other pair is looked for here
+    near: np.ndarray  # the bins the refinement uses
+
+    def add(self, w, z, th, ps, taken: np.ndarray, near: np.ndarray) -> None:
+        self.w, self.z = np.append(self.w, w), np.append(self.z, z)
+        self.th, self.ps = np.append(self.th, th), np.append(self.ps, ps)
+        self.taken |= taken
+        self.near |= near
+
+
+def _window(F: np.ndarray, fa: float, fc: float, zeta: float, frac: float) -> np.ndarray:
+    """The bins within ``± max(frac, 4 ζ)`` × the mode's frequency of where it shows."""
+    return np.abs(F - fa) <= min(max(frac, 4 * zeta), 0.1) * fc
+
+
+def _start_cost(f, H, wt, Ts, w, z, th, ps, extra) -> float:
+    """The projected cost of one start (the linear part solved, nothing searched)."""
+    y = _target(H, wt)
+    M = _design(mode_basis(w, z, Ts, f), th, ps, wt, extra)
+    return float(np.sum((M @ _lsq(M, y) - y) ** 2))
+
+
+def _local_pair(F, H, wt, Ts, fc, zeta, sel, keep: int = 2) -> tuple[np.ndarray, ...]:
+    """A pair fitted alone on its window ``sel``, the other modes a smooth real background: the
+    splits and orientations tried are ranked by their projected cost at the start, the best
+    ``keep`` searched, the best result kept."""
+    f = F[sel]
+    fa = alias(fc, 1.0 / Ts)[0]
+    extra = np.column_stack([np.ones(f.size), (f / max(fa, f[-1])) ** 2])
+    z0 = np.full(2, zeta)
+    starts = [(2 * np.pi * fc * (1 + d * np.array([-1.0, 1.0])), np.array([0.0, np.pi / 2]) + rot)
+              for d in SPLITS for rot in ROTATIONS]
+    costs = [_start_cost(f, H[sel], wt[sel], Ts, w, z0, a, a, extra) for w, a in starts]
+    best = None
+    for i in np.argsort(costs)[:keep]:
+        w, a = starts[i]
+        r = _solve(f, H[sel], wt[sel], Ts, w, z0, a, a, extra, max_nfev=30, span=0.05)
+        if best is None or r[5] < best[5]:
+            best = r
+    return best
+
+
+def _project(F, H, wt, Ts, m: _Modes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The amplitudes and ``D`` for the modes ``m`` on every bin (weighted least squares): the
+    coefficients, their design matrix and the complex residual ``H - Ĥ`` (F, 2, 2)."""
+    phi = mode_basis(m.w, m.z, Ts, F)
+    M = _design(phi, m.th, m.ps, wt, None)
+    coef = _lsq(M, _target(H, wt))
+    n = m.w.size
+    out_dir = np.stack([np.cos(m.ps), np.sin(m.ps)])
+    in_dir = np.stack([np.cos(m.th), np.sin(m.th)])
+    R = coef[:n][None, :] * out_dir[:, None, :] * in_dir[None, :, :]  # (2, 2, n)
+    Hm = np.einsum("fn,ijn->fij", phi[:, :n], R) + phi[:, n, None, None] * coef[n:n + 4].reshape(2, 2)
+    return coef, M, H - Hm
+
+
+def misfit(E: np.ndarray, wt: np.ndarray) -> float:
+    """``sqrt(mean_ij,f |E_ij w_ij|²)``: the residual against the measured noise (1: at it)."""
+    return float(np.sqrt(np.mean(np.abs(E * wt) ** 2)))
+
+
+def _place(peak, fs: float, predicted: np.ndarray, F: np.ndarray) -> float | None:
+    """The frequency of the mode behind ``peak``: unfolded (:func:`unfold`); a peak at the band's
+    top is the rise of a mode above it, placed where the scaled design model puts the nearest one
+    whose alias lies above the band (``None``: there is none)."""
+    from scanctl.identify.modes import unfold
+
+    if not peak.edge:
+        return unfold(peak.f_hz, fs, predicted, ALIASED * fs)
+    seen = np.array([alias(p, fs)[0] for p in predicted])
+    above = predicted[seen > F[-1]]
+    if above.size == 0:
+        return None
+    return float(above[np.argmin(np.abs(np.array([alias(p, fs)[0] for p in above]) - F[-1]))])
+
+
+def _grow(F, H, wt, Ts, m: _Modes, design_centres: np.ndarray, scale: list[float]) -> bool:
+    """Add the pair behind the strongest resonance left; ``False`` when none is left (or the
+    misfit is at the noise already)."""
+    from scanctl.identify.modes import next_peak
+
+    _, _, E = _project(F, H, wt, Ts, m) if m.w.size else (None, None, H)
+    if misfit(E, wt) <= STOP_MISFIT:
+        return False
+    peak = next_peak(F, E, wt, m.taken)
+    if peak is None:
+        return False
+    fs = 1.0 / Ts
+    if not scale:  # the first (strongest) resonance sets the design model's scale
+        near = design_centres[np.argmin(np.abs(np.log(peak.f_hz / design_centres)))]
+        scale.append(peak.f_hz / near)
+    fc = _place(peak, fs, design_centres * scale[0], F)
+    fa = alias(fc, fs)[0] if fc is not None else peak.f_hz
+    log.debug("fit: a resonance at %.1f Hz (%.0f x the noise, zeta %.4f%s): a pair at %s Hz", peak.f_hz,
+              peak.snr, peak.zeta, ", the band's top" if peak.edge else "", fc)
+    if fc is None:  # nothing can be placed there: look elsewhere
+        m.taken |= _window(F, fa, fa, peak.zeta, 0.02)
+        return True
+    sel = _window(F, fa, fc, peak.zeta, 0.03)
+    if sel.sum() < 8:
+        m.taken |= sel | (np.abs(F - fa) <= 2 * (F[1] - F[0]))
+        return True
+    w, z, th, ps, *_ = _local_pair(F, H, wt, Ts, fc, peak.zeta, sel)
+    zm = float(z.max())
+    m.add(w, z, th, ps, _window(F, fa, fc, zm, TAKEN), _window(F, fa, fc, 1.5 * zm, 0.005))
+    return True
+
+
+def _refine(F, H, wt, Ts, m: _Modes) -> np.ndarray:
+    """All modes together (the ML refinement) on the resonant bins and ~300 log-spaced others;
+    ``m`` updated in place; returns the covariance of ``(log ω, log ζ)``."""
+    logsel = np.unique(np.searchsorted(F, np.geomspace(F[0], F[-1], 300)).clip(0, F.size - 1))
+    use = m.near.copy()
+    use[logsel] = True
+    m.w, m.z, m.th, m.ps, _, _, cov = _solve(F[use], H[use], wt[use], Ts, m.w, m.z, m.th, m.ps,
+                                              max_nfev=40)
+    return cov
+
+
+def _gain_ci(coef: np.ndarray, M: np.ndarray, y: np.ndarray, m: _Modes) -> np.ndarray:
+    """(2,) 95 % half-widths of ``G_xx``, ``G_yy`` relative: the static gain is linear in the
+    amplitudes and ``D`` (``G_jj = Σ_k a_k cos... / ω_k² + D_jj``), whose covariance is the
+    least-squares ``s² (MᵀM)⁻¹``."""
+    n = m.w.size
+    s2 = float(np.sum((M @ coef - y) ** 2) / max(M.shape[0] - M.shape[1], 1))
+    cov = np.linalg.pinv(M.T @ M) * s2
+    out = []
+    for j in range(2):
+        trig = (np.cos, np.sin)[j]
+        a = np.zeros(coef.size)
+        a[:n] = trig(m.ps) * trig(m.th) / m.w**2
+        a[n + 3 * j] = 1.0  # D_xx or D_yy
+        out.append(1.96 * np.sqrt(max(a @ cov @ a, 0.0)) / max(abs(a @ coef), 1e-300))
+    return np.array(out)
+
+
+def _find_modes(F, H, wt, Ts, start: ModalModel) -> tuple[_Modes, np.ndarray]:
+    """Pairs added at the residual's peaks until the misfit reaches the noise, refined together
+    (twice at most: a refined fit may show what the first one hid)."""
+    from scanctl.identify.modes import design_clusters
+    from scanctl.planning.flatness import relative_participation
+
+    centres = design_clusters(start, relative_participation(start), np.inf)
+    m = _Modes(np.empty(0), np.empty(0), np.empty(0), np.empty(0), np.zeros(F.size, bool),
+               np.zeros(F.size, bool))
+    scale: list[float] = []
+    cov = np.empty((0, 0))
+    for _ in range(2):
+        grown = False
+        for _ in range(3 * MAX_PAIRS):
+            if m.w.size >= 2 * MAX_PAIRS or not _grow(F, H, wt, Ts, m, centres, scale):
+                break
+            grown = True
+        if m.w.size == 0:
+            raise ConfigError("sensor.noise_m", "no resonance stands above the measured noise: the FRF "
+                                                "is noise (raise --amplitude, or a quieter sensor)")
+        if not grown and cov.size:
+            break
+        cov = _refine(F, H, wt, Ts, m)
+    return m, cov
 
 
 def fit_modal_model(frf: Frf, start: ModalModel, f_max_hz: float, meta: dict | None = None) -> ModalFit:
-    """Fit the modes of ``start`` below ``f_max_hz`` (and a residual compliance) to ``frf``.
+    """Fit a modal model (and a residual compliance) to ``frf`` below ``f_max_hz``.
 
-    Each cluster of the design model's modes (a pair, or a single mode) starts at the measured
-    resonance within ±10 % of it (or half the way to the next cluster) and is first fitted on
-    the bins within ±3 % of that, with the other modes as a smooth real background and, for a
-    pair, several starting splits (the best kept); then all of them together on every resonant
-    bin and a log-spaced set of the others. The amplitudes and ``D`` come last, from every bin
-    with its weight (without a measured noise: from the same bins, the static gain anchored to
-    the bins far below the first mode).
+    The modes come from the measurement (:mod:`scanctl.identify.modes`): a pair at the strongest
+    resonance of the weighted residual (its frequency and half-power damping the start), fitted
+    alone on its window from several splits and orientations, the other modes a smooth real
+    background; pairs are added until the misfit against the measured noise is at it
+    (``STOP_MISFIT``) or nothing stands above the noise; then all of them are refined together on
+    every resonant bin and a log-spaced set of the others, with the maximum-likelihood weights.
+    The amplitudes and ``D`` come last, from every bin with its weight (without a measured noise:
+    the static gain anchored to the bins far below the first mode). ``start``, the design model,
+    only says which branch of the sampling's fold a resonance near Nyquist belongs to, scaled by
+    the measured first resonance: a tube anywhere from half to twice it is found.
 
     Parameters
     ----------
     frf : the measured FRF.
-    start : the design model: where the modes are expected, and their damping.
-    f_max_hz : the highest frequency used (modes above it are left to ``D``).
+    start : the design model (the order of magnitude of the modes).
+    f_max_hz : the highest frequency used.
     meta : stored in the identified model's ``meta``.
     """
-    from scanctl.planning.flatness import relative_participation
-
-    part = relative_participation(start)
-    # the modes in band, those just above it, whose rise the band's top sees (a constant D
-    # cannot stand for them), and those above Nyquist, whose aliases are sharp resonances in the
-    # band (under ZOH; beyond twice the rate its sinc leaves little); the FE says where they
-    # are, the bounds keep them near
-    fs = 1.0 / frf.Ts
-    modes = np.flatnonzero((start.f_hz < max(ABOVE_BAND * f_max_hz, ALIASED * fs)) & (part >= 1e-3))
-    w0 = start.omega_rad_s[modes].astype(float)
-    z0 = np.clip(start.zeta[modes].astype(float), 1e-4, 0.3)
     inband = frf.f_hz <= f_max_hz
     F, Hall = frf.f_hz[inband], frf.H[inband]
     wt_all = weights(frf, inband)
-    # clusters: modes within 2 % of each other
-    clusters: list[list[int]] = []
-    for k in range(w0.size):
-        if clusters and w0[k] <= 1.02 * w0[clusters[-1][-1]]:
-            clusters[-1].append(k)
-        else:
-            clusters.append([k])
-    th0 = np.arctan2(start.b[modes, 1], start.b[modes, 0])
-    ps0 = np.arctan2(start.c[1, modes], start.c[0, modes])
-    w, z, th, ps = w0.copy(), z0.copy(), th0.copy(), ps0.copy()
-    near = np.zeros(F.size, bool)
-    centres = np.array([w0[cl].mean() for cl in clusters]) / (2 * np.pi)
-    seen = np.array([alias(c, fs)[0] for c in centres])  # where each cluster shows in the band
-    scale = 1.0  # measured / designed frequency of the last cluster found
-    for c_i, cl in enumerate(clusters):
-        fd = centres[c_i]
-        fa, k, sgn = alias(fd, fs)
-        gaps = np.abs(np.delete(seen, c_i) - fa)
-        half = min(PEAK_SPAN * fd, 0.5 * gaps.min()) if gaps.size else PEAK_SPAN * fd
-        fa_m, width = _peak(F, Hall, fa, half)
-        if fa_m is not None:  # the measured resonance: where the design model's modes start from
-            fc = k * fs + sgn * fa_m
-            scale = fc / fd
-            z0[cl] = np.clip(width / (2 * fc), 1e-4, 0.3)
-        else:  # not seen (above the band): as far off as the cluster below it
-            fc = fd * scale
-        w0[cl] *= fc / fd
-        w[cl], z[cl] = w0[cl], z0[cl]
-        fa = alias(fc, fs)[0]
-        sel = np.abs(F - fa) <= 0.03 * fc
-        near |= np.abs(F - fa) <= 0.04 * fc
-        if sel.sum() < 4 * len(cl):
-            continue
-        f = F[sel]
-        extra = np.column_stack([np.ones(f.size), (f / max(fa, f[-1])) ** 2])
-        splits = (0.0,) if len(cl) == 1 else SPLITS
-        rots = (0.0,) if len(cl) == 1 else ROTATIONS
-        best = None
-        for d in splits:
-            ws = w0[cl].mean() * (1 + d * np.linspace(-1, 1, len(cl))) if len(cl) > 1 else w0[cl]
-            for rot in rots:
-                r = _solve(f, Hall[sel], wt_all[sel], frf.Ts, ws, z0[cl], th0[cl] + rot, ps0[cl] + rot,
-                           extra, max_nfev=30)
-                if best is None or r[-1] < best[-1]:
-                    best = r
-        w[cl], z[cl], th[cl], ps[cl] = best[0], best[1], best[2], best[3]
-    # the global fit: the resonant bins and ~300 log-spaced others
-    logsel = np.unique(np.searchsorted(F, np.geomspace(F[0], F[-1], 300)).clip(0, F.size - 1))
-    use = near.copy()
-    use[logsel] = True
-    omega, zeta, th, ps, coef, _ = _solve(F[use], Hall[use], wt_all[use], frf.Ts, w, z, th, ps,
-                                          max_nfev=100)
+    m, cov = _find_modes(F, Hall, wt_all, frf.Ts, start)
+    omega, zeta, th, ps = m.w, m.z, m.th, m.ps
     n = omega.size
     # the amplitudes and D: with measured noise, on every bin with its maximum-likelihood weight
-    # (more data, less variance); without, on the same bins (log-spaced away from the modes, so
-    # the many bins of the band's top do not outweigh the static gain), and the misfit there
-    fin = np.ones(F.size, bool) if frf.sigma is not None else use
-    phi = mode_basis(omega, zeta, frf.Ts, F[fin])
+    # (more data, less variance); without, on the bins near the modes and log-spaced away
+    fin = np.ones(F.size, bool) if frf.sigma is not None else m.near | (
+        np.isin(np.arange(F.size), np.searchsorted(F, np.geomspace(F[0], F[-1], 300)).clip(0, F.size - 1)))
     y = _target(Hall[fin], wt_all[fin])
-    M = _design(phi, th, ps, wt_all[fin], None)
-    coef = _lsq(M, y)
+    coef, M, E = _project(F[fin], Hall[fin], wt_all[fin], frf.Ts, m)
     resid = M @ coef - y
     amp = coef[:n]
     b = np.stack([np.cos(th), np.sin(th)], axis=1) * np.sqrt(np.abs(amp))[:, None]
     c = np.stack([np.cos(ps), np.sin(ps)]) * (np.sign(amp) * np.sqrt(np.abs(amp)))[None, :]
     D = coef[n:n + 4].reshape(2, 2)
     # without a noise estimate the static gain is measured, not extrapolated: far below the first
-    # mode the response is G0 + G2 f² (to (f/f1)^4), fitted on the bins below f1/10; D takes what
-    # the modes leave (with one, the weighted fit of every bin already holds the static gain)
-    f1 = omega.min() / (2 * np.pi)
-    low = F <= 0.1 * f1
+    # mode the response is G0 + G2 f² (to (f/f1)^4), fitted on the bins below f1/10
+    low = F <= 0.1 * omega.min() / (2 * np.pi)
     if frf.sigma is None and low.sum() >= 3:
         X = np.column_stack([np.ones(low.sum()), F[low] ** 2])
         G0 = np.linalg.lstsq(X, Hall[low].real.reshape(low.sum(), 4), rcond=None)[0][0].reshape(2, 2)
-        modal = (c / omega**2) @ b
-        D = G0 - modal
+        D = G0 - (c / omega**2) @ b
+    sd = np.sqrt(np.clip(np.diag(cov), 0.0, None)) if cov.size else np.full(2 * n, np.nan)
+    f_ci, z_ci = 1.96 * sd[:n], 1.96 * sd[n:]
+    g_ci = _gain_ci(coef, M, y, m)
     order = np.argsort(omega)
     omega, zeta, b, c = omega[order], zeta[order], b[order], c[:, order]
     meta = dict(meta or {})
     probe = ModalModel(omega, b, c, zeta, tag_axes(b), np.full((2, 2), np.nan), meta, D)
     model = ModalModel(omega, b, c, zeta, tag_axes(b), probe.static_gain(), meta, D)
     err = float(np.sqrt(np.sum(resid**2) / np.sum(y**2)))
-    return ModalFit(model, err, int(F.size))
+    mis = misfit(E, wt_all[fin]) if frf.sigma is not None else float("nan")
+    return ModalFit(model, err, int(F.size), mis, f_ci[order], z_ci[order], g_ci)
