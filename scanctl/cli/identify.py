@@ -39,6 +39,10 @@ def summary(ident: Any, path: Path) -> dict[str, Any]:
         "coupling_db": {"x_to_y": float(20 * np.log10(abs(g[1, 0]) / abs(g[0, 0]))),
                         "y_to_x": float(20 * np.log10(abs(g[0, 1]) / abs(g[1, 1])))},
         "fit_error": ident.fit.fit_error,
+        "misfit": ident.fit.misfit,
+        "verdict": ident.verdict.as_dict() if ident.verdict is not None else None,
+        "uncertainty": m.meta.get("uncertainty"),
+        "forced": bool(m.meta.get("forced", False)),
         "bins": int(ident.frf.f_hz.size),
         "resolution_hz": float(ident.frf.f_hz[0]),
         "amplitude_v": ident.experiment.amplitude_v,
@@ -47,6 +51,21 @@ def summary(ident: Any, path: Path) -> dict[str, Any]:
         "model_path": str(path),
         "frf_path": str(frf_path(path)),
     }
+
+
+REFUSED = 2  # the model does not fit the measurement: nothing is written (as bad input)
+
+
+def refuse(ident: Any, as_json: bool) -> int:
+    """A model that fails the gate (:mod:`scanctl.identify.validate`): what failed and what to do,
+    nothing written; exit ``REFUSED``."""
+    v = ident.verdict
+    reason = "; ".join(v.reasons) + (f"; {v.remedy}" if v.remedy else "")
+    if as_json:
+        print(json.dumps({"error": reason, "field": "identify", "verdict": v.as_dict()}))
+    print(f"error: identify: the model is refused, nothing written: {reason} (--force writes it, marked)",
+          file=sys.stderr)
+    return REFUSED
 
 
 def frf_path(model_path: Path) -> Path:
@@ -70,6 +89,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
     rate = number(rate, "--rate-hz", lo=1e3, hi=1e7)  # a tube's modes need kHz sampling
     periods = args.periods if args.periods is not None else (2 if args.hysteresis else 4)
     periods = integer(periods, "--periods", lo=1, hi=100)
+    settle = integer(args.settle_periods, "--settle-periods", lo=0, hi=100)
+    amplitude = None if args.amplitude is None else number(args.amplitude, "--amplitude", lo=1e-9, hi=1e4)
     if args.hysteresis:
         options = hysteresis_options(args, periods)
     scanner = load_scanner(args.scanner or default_configs_dir() / "scanner-sil.yaml")
@@ -79,12 +100,16 @@ def cmd_identify(args: argparse.Namespace) -> int:
         return cmd_identify_hysteresis(args, scanner, factory, rate, options, out)
     try:
         ident = identify(scanner, scanner.design_model(), factory, rate_hz=rate, clock=args.clock,
-                         periods=periods)
+                         periods=periods, settle_periods=settle, amplitude_v=amplitude)
     except DriverError as exc:  # the plant did not answer, or was lost: nothing is written
         if args.json:
             print(json.dumps({"error": str(exc), "field": "backend"}))
         print(f"error: backend: {exc}", file=sys.stderr)
         return 1
+    if not ident.verdict.ok and not args.force:
+        return refuse(ident, args.json)
+    if args.force and not ident.verdict.ok:
+        ident.fit.model.meta["forced"] = True
     frf = ident.frf
     # the FRF first, then the model: a model file is only there when everything is
     arrays = {"f_hz": frf.f_hz, "H_re": frf.H.real, "H_im": frf.H.imag, "coherence": frf.coherence,
@@ -102,7 +127,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
         print(json.dumps(s))
         return 0
     print(f"identified {len(s['f_hz'])} modes of the tube behind {scanner.name} in {s['plant_time_s']:.2f} s "
-          f"of plant time ({s['wall_s']:.1f} s wall), fit error {100 * s['fit_error']:.2f} %")
+          f"of plant time ({s['wall_s']:.1f} s wall), misfit {s['misfit']:.2f} x the noise"
+          + (" (FORCED: it failed the gate)" if s["forced"] else ""))
     for f, z, a in zip(s["f_hz"], s["zeta"], s["axis"], strict=True):
         print(f"  {f:10.2f} Hz  zeta {z:.5f}  {a}")
     g = s["static_gain_m_per_v"]
@@ -177,6 +203,14 @@ def add_identify_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--periods", type=int, default=None,
                    help="multisine periods averaged per axis, default 4 (--hysteresis: triangle periods, "
                         "default 2)")
+    p.add_argument("--settle-periods", type=int, default=2,
+                   help="multisine periods dropped while the modes settle (default 2)")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="commanded volts per multisine bin (default: sized by the design model; at most "
+                        "what the amplifier's range and slew allow)")
+    p.add_argument("--force", action="store_true",
+                   help="write a model that fails the gate (misfit above the noise, too wide intervals), "
+                        "marked meta.forced")
     p.add_argument("--hysteresis", action="store_true",
                    help="measure hysteresis and creep (a hold and a slow full-range triangle per axis) and "
                         "write the design model carrying them")

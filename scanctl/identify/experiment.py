@@ -24,6 +24,7 @@ from scanctl.feedback.laws import ControllerSettings
 from scanctl.identify.excitation import Multisine, multisine, schedule
 from scanctl.identify.fit import ModalFit, fit_modal_model
 from scanctl.identify.frf import Frf, estimate_frf
+from scanctl.identify.validate import Verdict, stamp, validate
 from scanctl.planning.hysteresis_inverse import inverse
 from scanctl.runtime.loop import ControlLoop
 from scanctl.runtime.run import RunSetup
@@ -32,7 +33,6 @@ log = logging.getLogger(__name__)
 
 __all__ = ["Experiment", "Identified", "design_experiment", "aliased_modes", "identify"]
 
-MIN_COHERENCE = 0.9  # of the direct terms, on 90 % of the bins used, or the data are refused
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,7 @@ class Experiment:
     Ts: float
     table: np.ndarray  # (N, 2) commanded volts
     predicted_peak_m: float
+    max_amplitude_v: float = float("inf")  # the most the amplifier's range and slew allow
 
 
 @dataclass(frozen=True)
@@ -57,11 +58,13 @@ class Identified:
     experiment: Experiment
     plant_time_s: float
     wall_s: float
+    verdict: Verdict | None = None
 
 
 def design_experiment(design: ModalModel, scanner: ScannerConfig, rate_hz: float, period: int = 32768,
                       f_max_frac: float = 0.49, settle_periods: int = 2, periods: int = 4,
-                      travel_frac: float = 0.1, voltage_frac: float = 0.3) -> Experiment:
+                      travel_frac: float = 0.1, voltage_frac: float = 0.3,
+                      amplitude_v: float | None = None) -> Experiment:
     """A multisine per axis from DC to ``f_max_frac`` × the rate, as strong as the limits allow.
 
     Parameters
@@ -76,6 +79,8 @@ def design_experiment(design: ModalModel, scanner: ScannerConfig, rate_hz: float
     periods : periods averaged.
     travel_frac : the predicted peak displacement stays below this fraction of the ADC range.
     voltage_frac : the peak voltage stays below this fraction of the range (and so the slew).
+    amplitude_v : commanded volts per bin, instead of the sizing above: checked against the
+        amplifier's range and slew (``ConfigError`` on ``--amplitude`` beyond them).
     """
     Ts = 1.0 / rate_hz
     k_max = int(f_max_frac * period)
@@ -85,10 +90,19 @@ def design_experiment(design: ModalModel, scanner: ScannerConfig, rate_hz: float
     w_unit = simulate(design.with_input_gain(g), unit, Ts)
     u_peak = np.abs(unit).max()
     slew = np.abs(np.diff(unit, axis=0)).max() * rate_hz * g
-    a = min(voltage_frac * scanner.command_limit_v / u_peak,
-            travel_frac * scanner.sensor.adc_range_m / np.abs(w_unit).max(),
-            voltage_frac * scanner.slew_v_per_s / slew)
-    return Experiment(ms, a, settle_periods, periods, Ts, unit * a, float(np.abs(w_unit).max() * a))
+    a_max = 0.9 * min(scanner.command_limit_v / u_peak, scanner.slew_v_per_s / slew)
+    if amplitude_v is not None:
+        if not 0 < amplitude_v <= a_max:
+            raise ConfigError("--amplitude", (
+                f"{amplitude_v:g} V per bin: at most {a_max:.4g} V (the multisine's peak is "
+                f"{u_peak:.0f} x it, within 90 % of the amplifier's ±{scanner.command_limit_v:g} V and "
+                f"{scanner.slew_v_per_s:.3g} V/s)"))
+        a = amplitude_v
+    else:
+        a = min(voltage_frac * scanner.command_limit_v / u_peak,
+                travel_frac * scanner.sensor.adc_range_m / np.abs(w_unit).max(),
+                voltage_frac * scanner.slew_v_per_s / slew)
+    return Experiment(ms, a, settle_periods, periods, Ts, unit * a, float(np.abs(w_unit).max() * a), a_max)
 
 
 def aliased_modes(design: ModalModel, rate_hz: float, min_participation: float = 1e-3) -> np.ndarray:
@@ -143,19 +157,15 @@ def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz
     frf = estimate_frf(ex.table, w, ex.ms, ex.settle_periods, ex.periods, ex.Ts)
     frf = frf.scaled(scanner.amp_gain)  # per tube volt
     f_max = frf.f_hz[-1]
-    direct = np.concatenate([frf.coherence[:, 0, 0], frf.coherence[:, 1, 1]])
-    if False and np.mean(direct >= MIN_COHERENCE) < 0.9:
-        raise ConfigError("sensor.noise_m", (
-            f"too little coherence: only {100 * np.mean(direct >= MIN_COHERENCE):.0f} % of the bins "
-            f"reach {MIN_COHERENCE} (the sensor noise swamps a {ex.amplitude_v:.3g} V excitation, or "
-            f"the response had not settled after {ex.settle_periods} period(s)): more periods, or a "
-            f"quieter sensor"))
     meta = {"identified": True, "rate_hz": rate_hz, "bins": int(frf.f_hz.size),
             "resolution_hz": float(frf.f_hz[0]), "amplitude_v": ex.amplitude_v,
-            "periods": ex.periods, "scanner": str(scanner.path),
+            "periods": ex.periods, "settle_periods": ex.settle_periods, "scanner": str(scanner.path),
             "design_model": str(scanner.design_model_path)}
     fit = fit_modal_model(frf, design, 0.999 * f_max, meta)
     fit.model.meta["fit_error"] = fit.fit_error
+    verdict = validate(fit, frf, ex.amplitude_v, ex.max_amplitude_v)
+    stamp(fit.model.meta, verdict, fit)
     fit = replace(fit, model=fit.model.with_nonlinearity(design.hysteresis, design.creep))  # kept with it
-    log.info("identify: fitted %d modes, fit error %.3g", fit.model.n_modes, fit.fit_error)
-    return Identified(fit, frf, ex, N * ex.Ts, time.perf_counter() - t_wall)
+    log.info("identify: fitted %d modes, misfit %.3g x the noise, %s", fit.model.n_modes, fit.misfit,
+             "accepted" if verdict.ok else "refused: " + "; ".join(verdict.reasons))
+    return Identified(fit, frf, ex, N * ex.Ts, time.perf_counter() - t_wall, verdict)
