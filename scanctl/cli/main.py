@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from plant_sim.commands import add_model_commands, run_cli
+from scanctl.cli.commission import add_commission_command
 from scanctl.cli.identify import add_identify_command
 from scanctl.cli.plan import add_plan_command
 from scanctl.cli.run import add_run_command
@@ -24,6 +25,7 @@ def parser() -> argparse.ArgumentParser:
     add_run_command(sub)
     add_tune_command(sub)
     add_identify_command(sub)
+    add_commission_command(sub)
     add_daemon_commands(sub)
     add_study_command(sub)
     return p
