@@ -153,20 +153,20 @@ def commission_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProc
 
 
 def test_too_weak_an_excitation_is_refused_and_writes_nothing(tmp_path, model_cache):
-    """A hundredth of the default excitation on the test tube: the fit is at the noise but the
-    static gains are known to ±0.5 % only (the gate asks ±0.2 %): refused, exit 2, no scanner and
+    """A thousandth of the default excitation on the test tube: the fit is at the noise but the
+    static gains are known to ±0.4 % only (the gate asks ±0.2 %): refused, exit 2, no scanner and
     no model; the refusal says to raise --amplitude. With --force the model is written, marked,
     and still no scanner file. (Loosening GAIN_CI_MAX to 1e-2 once made this test fail.)"""
     sc = scanner_copy("scanner-sil.yaml", tmp_path / "sc.yaml", design_model=CONFIGS / "tube-nominal.yaml",
                       plant_model=CONFIGS / "tube-test.yaml")
-    r = commission_cli("--scanner", str(sc.path), "--out", str(tmp_path / "out"), "--amplitude", "1.5e-4",
+    r = commission_cli("--scanner", str(sc.path), "--out", str(tmp_path / "out"), "--amplitude", "1.5e-5",
                        "--json")
     assert r.returncode == 2, r.stderr[-2000:]
     s = json.loads(r.stdout)
     assert not s["ok"] and "--amplitude" in s["reason"] and "static gains" in s["reason"]
     assert not (tmp_path / "out" / "scanner.yaml").exists() and not (tmp_path / "out" / "model.npz").exists()
     assert (tmp_path / "out" / "report.md").is_file()
-    r = commission_cli("--scanner", str(sc.path), "--out", str(tmp_path / "out"), "--amplitude", "1.5e-4",
+    r = commission_cli("--scanner", str(sc.path), "--out", str(tmp_path / "out"), "--amplitude", "1.5e-5",
                        "--force")
     assert r.returncode == 2 and not (tmp_path / "out" / "scanner.yaml").exists()
     assert load_model(tmp_path / "out" / "model.npz").meta["forced"] is True

@@ -169,15 +169,20 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
     assert not list(tmp_path.glob("m*"))
 
 
-def test_too_little_coherence_is_refused(model_cache, tmp_path):
-    """A sensor 10⁴ times noisier than the shipped one: the FRF is noise, and no model is made."""
+def test_an_frf_that_is_noise_is_refused(model_cache, tmp_path):
+    """A sensor 10⁴ times noisier than the shipped one: the FRF is noise. Either no resonance
+    stands above it (a ConfigError on the sensor noise) or the gate refuses the fit, with raising
+    the excitation as the remedy (the coherence gate it replaced refused good noisy data too)."""
     from scanctl.identify.experiment import identify
 
     sc = load_scanner(CONFIGS / "scanner-sil.yaml")
     sc = replace(sc, sensor=replace(sc.sensor, noise_m=2e-6))
-    with pytest.raises(ConfigError) as exc:
-        identify(sc, sc.design_model(), sim_driver, period=4096, periods=2)
-    assert exc.value.field == "sensor.noise_m" and "coherence" in exc.value.reason
+    try:
+        ident = identify(sc, sc.design_model(), sim_driver, period=4096, periods=2)
+    except ConfigError as exc:
+        assert exc.field == "sensor.noise_m" and "above the measured noise" in exc.reason
+    else:
+        assert not ident.verdict.ok and "--amplitude" in ident.verdict.remedy
 
 
 def test_the_rerun_view_holds_every_entry_measured_and_fitted(identified, tmp_path):
