@@ -196,3 +196,25 @@ def test_ten_times_the_sensor_noise_commissions_and_scans(tmp_path, model_cache)
     assert r.returncode == 0, r.stderr[-2000:]
     e = json.loads(r.stdout)["rms_error_m"]
     assert e["x"] <= 1.2 * 2e-9 and e["y"] <= 1.2 * 2e-9, e
+
+
+def test_a_refusal_names_a_split_pair_that_cancels(model_cache):
+    """A design model whose first resonance is two modes 0.1 % apart with opposing x residues (a
+    fit of the wrong tube; its x static gain a tenth of a tube's): the raster asks 357 V, and
+    the refusal says the pair is the cause, not the range or the transitions. (Without the
+    diagnosis the message named only the voltage: asserting on it failed.)"""
+    from plant_sim.schema import ConfigError
+    from scanctl.planning.planner import plan
+
+    f = np.array([830.0, 830.8, 831.5, 5400.0, 5401.0, 14000.0, 14001.0])
+    w = 2 * np.pi * f
+    on_x = np.array([1.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
+    b = np.column_stack([on_x, 1.0 - on_x])
+    share = np.array([1.0, -0.96, 1.0, 0.05, 0.05, 0.01, 0.01]) * 2.8e-7 * w**2  # m/V per mode at DC
+    c = np.stack([share * on_x, share * (1.0 - on_x)])
+    m = ModalModel(w, b, c, np.full(f.size, 0.005), ("x", "x", "y", "x", "y", "x", "y"))
+    sc = load_scanner(CONFIGS / "scanner-sil.yaml")
+    job = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
+    with pytest.raises(ConfigError) as exc:
+        plan(job, sc, m)
+    assert "closely split pair" in exc.value.reason and "830.00 and 830.80 Hz" in exc.value.reason

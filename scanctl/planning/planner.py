@@ -129,6 +129,24 @@ def _default_approach(job: Job, T: float) -> float:
     return job.scan.approach_s if job.scan.approach_s is not None else max(job.scan.line_s, 10 * T)
 
 
+def _cause(plan: AxisPlan, need_v: float, limit_v: float) -> str:
+    """Why a rest voltage is out of reach, when the model says: a first mode that is a closely
+    split pair (within 1 %) whose contributions to the static gain nearly cancel (under 30 % of
+    their sum) is a model that split one resonance into opposing modes (a fit of another tube),
+    not a tube; empty otherwise (or when the voltage is within the range)."""
+    sub = plan.sub
+    if sub.m < 2 or need_v <= limit_v or sub.omega[1] > 1.01 * sub.omega[0]:
+        return ""
+    parts = sub.c[:2] * sub.b[:2] / sub.omega[:2] ** 2
+    if abs(parts.sum()) >= 0.3 * np.abs(parts).sum():
+        return ""
+    f = sub.omega[:2] / (2 * np.pi)
+    return (f"; the design model's first mode is a closely split pair ({f[0]:.2f} and {f[1]:.2f} Hz) whose "
+            f"{sub.axis} contributions cancel to {100 * abs(parts.sum()) / np.abs(parts).sum():.0f} % of "
+            f"their sum, so its static gain is far too low: the model does not describe a tube (identify "
+            f"it again, e.g. scanctl commission), no transition or range fixes this")
+
+
 def _static_checks(job: Job, plans: dict[str, AxisPlan], scanner: ScannerConfig) -> None:
     """Limits that no transition time can fix: rest voltages and the fast-axis ramp slope."""
     s = job.scan
@@ -142,12 +160,14 @@ def _static_checks(job: Job, plans: dict[str, AxisPlan], scanner: ScannerConfig)
                 f"the {1e6 * s.range[1]:.4g} µm image's y turnarounds reach {1e6 * reach:.4g} µm from "
                 f"rest and need {need:.1f} V at the static gain {abs(g) * 1e6:.4g} µm/V, beyond the "
                 f"amplifier's ±{scanner.limit_v:g} V with {s.transition_s * 1e3:.4g} ms transitions: "
-                f"ask a smaller range, shorter transitions, or range_mode: path"))
+                f"ask a smaller range, shorter transitions, or range_mode: path"
+                + _cause(plans[ax], need, scanner.limit_v)))
         if need > scanner.limit_v:
             fld = "scan.center" if abs(s.center[i]) / abs(g) > scanner.limit_v else "scan.range"
             raise ConfigError(fld, f"the {ax} edge at {reach * 1e6:.3g} µm from rest needs "
                               f"{need:.1f} V at the static gain {abs(g) * 1e6:.4g} µm/V, beyond the "
-                              f"amplifier's ±{scanner.limit_v:g} V")
+                              f"amplifier's ±{scanner.limit_v:g} V"
+                              + _cause(plans[ax], need, scanner.limit_v))
     ramp = s.path_range(s.transition_s)[1] / s.line_s / abs(plans["y"].sub.static_gain_full)
     if ramp > scanner.slew_v_per_s:
         raise ConfigError("scan.fast_axis_hz", f"the y ramp alone needs {ramp:.3g} V/s, beyond "
@@ -319,17 +339,24 @@ def plan(job: Job, scanner: ScannerConfig, model: ModalModel) -> FeedforwardTabl
                 # the y run-up starts from rest at the sharp corner: no transition gets it closer,
                 # and a longer one only pushes an image's corners further out
                 ex = _excursion(job, raster, t, _reference(plans, tracks, t, step))
+                done = (f" (the planner lengthened them from {T_req * 1e3:.4g} ms to fit the slew: "
+                        f"shorter ones do not fit)" if T > T_req else "")
+                advice = "a smaller range or range_mode: path" if T > T_req else \
+                    "a smaller range, shorter transitions, or range_mode: path"
                 raise ConfigError("scan.range", (
                     f"the {1e6 * job.scan.range[1]:.4g} µm image's y turnarounds reach "
                     f"{1e6 * ex[1]:.4g} µm from the centre and need {reach_v:.1f} V, beyond "
-                    f"the amplifier's ±{scanner.limit_v:g} V with {T * 1e3:.4g} ms transitions: "
-                    f"ask a smaller range, shorter transitions, or range_mode: path"))
+                    f"the amplifier's ±{scanner.limit_v:g} V with {T * 1e3:.4g} ms transitions{done}: "
+                    f"ask {advice}" + _cause(plans["y"], reach_v, scanner.limit_v)))
             if T >= T_max:
                 raise ConfigError("scan.transition_s", (
                     f"no transition up to {T_max * 1e3:.4g} ms (the longest that leaves pixels in a "
-                    f"{job.scan.line_s * 1e3:.4g} ms line) fits the amplifier: there the plan needs "
+                    f"{job.scan.line_s * 1e3:.4g} ms line; the planner lengthened them from "
+                    f"{T_req * 1e3:.4g} ms already) fits the amplifier: there the plan needs "
                     f"{chk.peak.max():.1f} V peak (limit ±{scanner.limit_v:g} V) and "
-                    f"{chk.slew.max():.3g} V/s (limit {scanner.slew_v_per_s:.3g} V/s)"))
+                    f"{chk.slew.max():.3g} V/s (limit {scanner.slew_v_per_s:.3g} V/s): ask a "
+                    f"smaller range or a slower fast axis"
+                    + _cause(plans["y"], float(chk.peak.max()), scanner.limit_v)))
             T = min(T * GROWTH, T_max)
             if job.scan.approach_s is None:
                 Ta = max(Ta, _default_approach(job, T))
