@@ -156,7 +156,9 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
     r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "-o",
                         str(tmp_path / "m.txt")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "error: -o: " in r.stderr
-    for flag, value in (("--rate-hz", "-5"), ("--periods", "0")):
+    # an excitation beyond the amplifier's range and slew is refused before any voltage
+    for flag, value in (("--rate-hz", "-5"), ("--periods", "0"), ("--settle-periods", "-1"),
+                        ("--amplitude", "100")):
         r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "-o",
                             str(tmp_path / "m.npz"), flag, value],
                            capture_output=True, text=True, timeout=120)

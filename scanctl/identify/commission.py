@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from plant_sim.schema import ConfigError
 from scanctl.config.scanner import ScannerConfig
 
 log = logging.getLogger(__name__)
@@ -162,9 +163,14 @@ def commission(scanner: ScannerConfig, factory, out: Path, jobs: list[Path], hys
             model.meta["forced"] = True
         _save_model(ident, out, res)
     if ident.verdict.ok:
-        res.loops = _design_loops(scanner, model, jobs)
+        try:
+            res.loops = _design_loops(scanner, model, jobs)
+        except ConfigError as exc:  # a job that cannot be planned on the model: not commissioned
+            res.reason = f"a job cannot be planned on the identified model: {exc.field}: {exc.reason}"
         bad = [lp for lp in res.loops if not lp.stable]
-        if bad:
+        if res.reason:
+            pass
+        elif bad:
             res.reason = "; ".join(f"the auto design for {Path(lp.job).name} is not stable on the model's "
                                    f"uncertainty set (spectral radius {lp.worst_radius:.6f})" for lp in bad)
         else:
