@@ -156,7 +156,8 @@ def test_too_weak_an_excitation_is_refused_and_writes_nothing(tmp_path, model_ca
     """A thousandth of the default excitation on the test tube: the fit is at the noise but the
     static gains are known to ±0.4 % only (the gate asks ±0.2 %): refused, exit 2, no scanner and
     no model; the refusal says to raise --amplitude. With --force the model is written, marked,
-    and still no scanner file. (Loosening GAIN_CI_MAX to 1e-2 once made this test fail.)"""
+    and still no scanner file. (Loosening GAIN_CI_MAX to 1e-2 once made this test fail: the
+    two-mode model was accepted, and the raster could not be planned on it.)"""
     sc = scanner_copy("scanner-sil.yaml", tmp_path / "sc.yaml", design_model=CONFIGS / "tube-nominal.yaml",
                       plant_model=CONFIGS / "tube-test.yaml")
     r = commission_cli("--scanner", str(sc.path), "--out", str(tmp_path / "out"), "--amplitude", "1.5e-5",

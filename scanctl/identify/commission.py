@@ -168,12 +168,10 @@ def commission(scanner: ScannerConfig, factory, out: Path, jobs: list[Path], hys
         except ConfigError as exc:  # a job that cannot be planned on the model: not commissioned
             res.reason = f"a job cannot be planned on the identified model: {exc.field}: {exc.reason}"
         bad = [lp for lp in res.loops if not lp.stable]
-        if res.reason:
-            pass
-        elif bad:
+        if bad and not res.reason:
             res.reason = "; ".join(f"the auto design for {Path(lp.job).name} is not stable on the model's "
                                    f"uncertainty set (spectral radius {lp.worst_radius:.6f})" for lp in bad)
-        else:
+        if not res.reason:
             raw = scanner_yaml(scanner, "model.npz", model.meta["uncertainty"])
             (out / "scanner.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
             res.files["scanner"] = str(out / "scanner.yaml")
