@@ -290,15 +290,15 @@ def misfit(E: np.ndarray, wt: np.ndarray) -> float:
 def _place(peak, fs: float, predicted: np.ndarray, F: np.ndarray) -> float | None:
     """The frequency of the mode behind ``peak``: unfolded (:func:`unfold`); a peak at the band's
     top is the rise of a mode above it, placed where the scaled design model puts the nearest one
-    whose alias lies above the band (``None``: there is none)."""
+    whose alias lies above the band, else between the band's top and Nyquist."""
     from scanctl.identify.modes import unfold
 
     if not peak.edge:
         return unfold(peak.f_hz, fs, predicted, ALIASED * fs)
     seen = np.array([alias(p, fs)[0] for p in predicted])
     above = predicted[seen > F[-1]]
-    if above.size == 0:
-        return None
+    if above.size == 0:  # between the band's top and Nyquist: the local fit moves it
+        return 0.5 * (F[-1] + 0.5 * fs)
     return float(above[np.argmin(np.abs(np.array([alias(p, fs)[0] for p in above]) - F[-1]))])
 
 
