@@ -175,8 +175,8 @@ def test_too_weak_an_excitation_is_refused_and_writes_nothing(tmp_path, model_ca
 
 def test_ten_times_the_sensor_noise_commissions_and_scans(tmp_path, model_cache):
     """2 nm of sensor noise (10x the shipped): commissioned with the default excitation, and the
-    scanner written runs the paper raster (``scanctl run``) with its feedforward at that plant's
-    own floor: the run's RMS error is its 2 nm sensor noise (measured 2.0x nm)."""
+    scanner written runs the paper raster (``scanctl run``, 4 modes, coupling-aware) with its
+    feedforward at that plant's own floor: the run's RMS error is its 2 nm sensor noise."""
     raw = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
     raw["scanner"].update(design_model=str(CONFIGS / "tube-nominal.yaml"),
                           plant_model=str(CONFIGS / "tube-test.yaml"))
@@ -191,8 +191,11 @@ def test_ten_times_the_sensor_noise_commissions_and_scans(tmp_path, model_cache)
     sc = load_scanner(out / "scanner.yaml")
     assert sc.design_model_path == out / "model.npz"
     assert sc.plant_model_path == CONFIGS / "tube-test.yaml"
-    r = subprocess.run([PY, "-m", "scanctl.cli", "run", "--scanner", str(out / "scanner.yaml"),
-                        "--backend", "sim", "--mode", "feedforward", "--json"],
+    job = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
+    job["planner"].update(modes=4, coupling=True)
+    (tmp_path / "job.yaml").write_text(yaml.safe_dump(job))
+    r = subprocess.run([PY, "-m", "scanctl.cli", "run", str(tmp_path / "job.yaml"), "--scanner",
+                        str(out / "scanner.yaml"), "--backend", "sim", "--mode", "feedforward", "--json"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     e = json.loads(r.stdout)["rms_error_m"]
