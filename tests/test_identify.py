@@ -156,7 +156,9 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
     r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "-o",
                         str(tmp_path / "m.txt")], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "error: -o: " in r.stderr
-    for flag, value in (("--rate-hz", "-5"), ("--periods", "0")):
+    # an excitation beyond the amplifier's range and slew is refused before any voltage
+    for flag, value in (("--rate-hz", "-5"), ("--periods", "0"), ("--settle-periods", "-1"),
+                        ("--amplitude", "100")):
         r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "-o",
                             str(tmp_path / "m.npz"), flag, value],
                            capture_output=True, text=True, timeout=120)
@@ -169,15 +171,20 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
     assert not list(tmp_path.glob("m*"))
 
 
-def test_too_little_coherence_is_refused(model_cache, tmp_path):
-    """A sensor 10⁴ times noisier than the shipped one: the FRF is noise, and no model is made."""
+def test_an_frf_that_is_noise_is_refused(model_cache, tmp_path):
+    """A sensor 10⁴ times noisier than the shipped one: the FRF is noise. Either no resonance
+    stands above it (a ConfigError on the sensor noise) or the gate refuses the fit, with raising
+    the excitation as the remedy (the coherence gate it replaced refused good noisy data too)."""
     from scanctl.identify.experiment import identify
 
     sc = load_scanner(CONFIGS / "scanner-sil.yaml")
     sc = replace(sc, sensor=replace(sc.sensor, noise_m=2e-6))
-    with pytest.raises(ConfigError) as exc:
-        identify(sc, sc.design_model(), sim_driver, period=4096, periods=2)
-    assert exc.value.field == "sensor.noise_m" and "coherence" in exc.value.reason
+    try:
+        ident = identify(sc, sc.design_model(), sim_driver, period=4096, periods=2)
+    except ConfigError as exc:
+        assert exc.field == "sensor.noise_m" and "above the measured noise" in exc.reason
+    else:
+        assert not ident.verdict.ok and "--amplitude" in ident.verdict.remedy
 
 
 def test_the_rerun_view_holds_every_entry_measured_and_fitted(identified, tmp_path):
