@@ -132,6 +132,22 @@ def test_commands_before_a_reset_are_refused(test_model):
     assert not ok and json.loads(body)["field"] == "ctl.clock"  # a lockstep plant says what it is
 
 
+def test_realtime_core_holds_only_a_newer_tick(test_model):
+    """Realtime: the plant holds the last accepted command. A command repeating that tick (a
+    duplicate: a retransmission, or a second client on the same epoch) or an older one is
+    refused and changes nothing: the voltage held stays the one of the first."""
+    c, rep = core(test_model, clock="realtime")
+    ep = rep["epoch"]
+    assert c.command(encode_command(ep, 0, 10.0, -5.0)) is None  # accepted: realtime has no reply
+    assert c.command(encode_command(ep, 1, 20.0, -6.0)) is None
+    for tick, code in ((1, Status.DUPLICATE_TICK), (0, Status.STALE_TICK)):
+        r = decode_reply(c.command(encode_command(ep, tick, 140.0, 140.0)))
+        assert r.code == code and r.tick == tick and r.text, (tick, r)
+        assert c.held == (20.0, -6.0) and c.commands == 2
+    assert c.command(encode_command(ep, 5, 1.0, 2.0)) is None  # later ticks may skip: held
+    assert c.held == (1.0, 2.0) and c.commands == 3 and c.errors == 2
+
+
 @pytest.fixture(scope="module")
 def served(test_model):
     c = PlantCore(test_model, OPTS)
