@@ -101,6 +101,63 @@ def test_a_late_loop_faults_and_ramps_what_the_plant_gets_to_zero(nominal_model,
     assert tuple(ramp[-1]) == (0.0, 0.0)
 
 
+class FakeClock:
+    """The wall clock as the loop reads it (``time.perf_counter``, ``monotonic``, ``sleep`` and
+    their ``_ns`` forms), made virtual: every read moves it on by ``step`` s (a spin ends), a sleep
+    by exactly its argument, and :meth:`lose` by a stretch of time a tick took (late on purpose,
+    however loaded the machine is)."""
+
+    def __init__(self, step: float = 2e-6):
+        self.t, self.step = 1000.0, step
+
+    def now(self) -> float:
+        self.t += self.step
+        return self.t
+
+    def sleep(self, d: float) -> None:
+        self.t += max(0.0, d)
+
+    def lose(self, d: float) -> None:
+        self.t += d
+
+    def install(self, monkeypatch) -> FakeClock:
+        for name in ("perf_counter", "monotonic"):
+            monkeypatch.setattr(time, name, self.now)
+            monkeypatch.setattr(time, f"{name}_ns", lambda: int(self.now() * 1e9))
+        monkeypatch.setattr(time, "sleep", self.sleep)
+        return self
+
+
+def test_scattered_late_ticks_do_not_fault_a_realtime_loop(nominal_model, monkeypatch):
+    """``max_consecutive_overruns: 3`` is about late ticks *in a row*: ten late ticks, each on its
+    own (the next tick on time again), under ``max_overruns: 100`` run to the end, and every one
+    is counted. On a virtual clock: tick ``t`` loses 2.5 periods, so tick ``t + 1`` starts 1.5
+    periods late (an overrun) and tick ``t + 2`` on time (the schedule is absolute)."""
+    clock = FakeClock().install(monkeypatch)
+    Ts, n = 1e-3, 120
+    late = set(range(5, 105, 10))
+    policy = {"max_overruns": 100, "max_consecutive_overruns": 3}
+    lp, drv = small_loop(nominal_model, Ts, n=n, clock="realtime", **policy)
+    read = drv.read
+
+    def slow_read(tick):
+        if tick in late:
+            clock.lose(2.5 * Ts)
+        return read(tick)
+
+    drv.read = slow_read
+    out = lp.run()
+    assert out.state.value == "stopped" and out.reason == "done", out.error
+    assert out.ticks == n and out.overruns == len(late)
+    # four late ticks in a row (each losing 2.5 periods) fault it
+    clock = FakeClock().install(monkeypatch)
+    lp, drv = small_loop(nominal_model, Ts, n=n, clock="realtime", **policy)
+    read2 = drv.read
+    drv.read = lambda tick: (clock.lose(2.5 * Ts) if 40 <= tick < 44 else None, read2(tick))[1]
+    out = lp.run()
+    assert out.state.value == "faulted" and "in a row" in out.error and out.ticks < n
+
+
 def test_the_ramp_is_paced_in_realtime_and_not_in_lockstep(nominal_model):
     Ts = 2e-3
     lp, drv = small_loop(nominal_model, Ts, n=20, clock="realtime", ramp_s=10 * Ts)
