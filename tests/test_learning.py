@@ -272,6 +272,60 @@ def test_ctrl_c_between_frames_stops_the_job_ramped_and_keeps_what_it_learned(si
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # given back
 
 
+def test_the_stored_table_is_the_one_the_best_frame_played(sil, tmp_path):
+    """What a learning job keeps (``learned_table.npz``: ``--start-table`` and the daemon's next
+    identical job start from it) is the table the frame ``best_frame`` names *played*, also when
+    Ctrl-C comes between two frames: the table learned after the last finished frame was never
+    played, and is not kept."""
+    import os
+    import signal
+
+    played: list[np.ndarray] = []
+    s = setup(job_of(4, lines=2), sil)
+    table, _ = plan_job(s)
+
+    def on_frame(row):
+        if row["frame"] == 2:  # between frames 2 and 3, while frame 3's tables are learned
+            os.kill(os.getpid(), signal.SIGINT)
+
+    m = execute(s, table, results_dir=tmp_path / "r", on_loop=lambda lp: played.append(lp.u_ff.copy()),
+                on_frame=on_frame)
+    assert [r["reason"] for r in m["frames"]] == ["done", "done", "interrupted"]
+    best = m["learning"]["best_frame"]
+    scores = [np.hypot(r["rms_x_m"], r["rms_y_m"]) for r in m["frames"][:2]]
+    assert best == 1 + int(np.argmin(scores))  # the best of the frames that finished
+    learned = load_table(tmp_path / "r" / LEARNED_TABLE)
+    assert learned.meta["learning"]["best_frame"] == best
+    assert np.array_equal(learned.u_ff, played[best - 1])  # exactly what that frame played
+    assert not np.array_equal(learned.u_ff, played[2])  # not frame 3's, learned but never played
+    # the daemon stores that file as the next identical job's start (TableStore), unchanged
+    stored = TableStore(tmp_path / "learned")
+    stored.save("tube0", learned, s.job.hash())
+    assert np.array_equal(stored.load("tube0", table, s.job.hash()).u_ff, played[best - 1])
+
+
+def test_every_frame_measures_with_its_own_sensor_noise(sil):
+    """Frame ``k`` measures with noise seed ``seed + k``, as a real sensor's noise is never the
+    same twice: without learning every frame plays the same table from the same rest, so two
+    frames' measurements differ by the noise alone, sqrt(2) x the sensor's RMS per sample
+    (0.2 nm; the 95 pm ADC step adds 27 pm RMS). One seed for all would make them equal, and
+    let learning learn the noise."""
+    raw = json.loads(json.dumps(RASTER))
+    raw["scan"].update(frames=3, lines=2)
+    raw["control"]["mode"] = "feedforward"
+    loops = []
+    m = run_job(setup(parse_job(raw), sil), sim_driver, on_loop=loops.append)
+    assert [r["reason"] for r in m["frames"]] == ["done"] * 3
+    N = m["ticks_planned"]
+    w = [lp.rec.w[:N] for lp in loops]
+    sigma = np.hypot(sil.sensor.noise_m, 2 * sil.sensor.adc_range_m / 2**sil.sensor.adc_bits / np.sqrt(12))
+    for a, b in ((0, 1), (1, 2), (0, 2)):
+        d = w[a] - w[b]
+        rms_d = np.sqrt(np.mean(d**2, axis=0))
+        assert np.all(rms_d > 0.7 * np.sqrt(2) * sigma) and np.all(rms_d < 1.4 * np.sqrt(2) * sigma), rms_d
+    assert len({r["seed"] for r in m["frames"]}) == 3
+
+
 def test_what_the_inverse_adds_is_limited_again(sil, tmp_path, monkeypatch):
     """The learned table is clipped to the amplifier, then played through the hysteresis inverse,
     which may reach further (its slope up to 1/p_0 on a fresh branch): what is played is limited
