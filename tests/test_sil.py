@@ -366,6 +366,24 @@ def test_bad_messages_get_error_replies_and_the_plant_then_serves_a_job(tmp_path
     assert m["ticks"] == 1038
 
 
+def test_a_plant_with_a_smaller_range_is_refused_before_any_voltage(tmp_path, model_cache):
+    """A plant started with ``--limit-v 40`` (another amplifier, or the wrong plant) under a
+    ±150 V scanner: the paper raster's 51 V would be refused by the plant mid-scan, so the
+    driver refuses the plant when it opens, naming both ranges, and no command ever reaches it."""
+    job, sc = write_job(tmp_path, 2), write_scanner(tmp_path)
+    with plant(sc, "small", "--limit-v", "40") as (_pl, endpoint):
+        with started(scanctl_run(job, sc, tmp_path / "z", "--plant-endpoint", endpoint,
+                                 "--plant-name", "small")) as p:
+            rc, out = p.finish(timeout=120)
+        with raw_session(connect=[endpoint]) as s:
+            ok, st = ctl(s, plant_keys("small").ctl, "status")
+    m = json.loads(out)
+    assert rc in (1, 2) and m["state"] == "faulted", (rc, "".join(p.err))
+    assert "±40 V" in m["error"] and "±150 V" in m["error"], m
+    assert ok and st["limit_v"] == 40.0 and st["commands"] == 0 and st["errors"] == 0, st
+    assert "Traceback" not in "".join(p.err)
+
+
 def test_two_plants_on_one_network_two_jobs_at_once_no_cross_talk(tmp_path, model_cache):
     """Plant B connects to plant A (one Zenoh network); both drivers connect to A only, so
     tubeB's traffic crosses the network. Different plants, seeds and hence trajectories."""
