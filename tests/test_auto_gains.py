@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import scanctl.feedback.design as design_module
 from plant_sim.schema import ConfigError
 from scanctl.config.job import load_job, parse_job
 from scanctl.config.scanner import load_scanner
@@ -154,6 +155,10 @@ def test_modes_without_feedback_design_nothing_at_20khz(model_cache):
         assert m["reason"] == "done" and "auto_gains" not in m and "loop_check" not in m
 
 
+def _no_design(*a, **k):
+    raise AssertionError("designed again: the cache did not answer")
+
+
 @pytest.fixture(scope="module")
 def rate_designs(model_cache):
     design = SIL.design_model()
@@ -167,29 +172,85 @@ def rate_designs(model_cache):
         args = (SIL.controller, loop_model, 1 / rate, table, "2dof", model_hash(design), SIL.amp_gain)
         controller_for(*args)  # designed and stored (or stored already, by a run of the same job)
         t0 = time.perf_counter()
-        s2, d2 = controller_for(*args)
+        with pytest.MonkeyPatch.context() as mp:  # the cache answers: nothing is designed again
+            mp.setattr(design_module, "design_controller", _no_design)
+            s2, d2 = controller_for(*args)
         out[rate] = (d.settings, d, cold, s2, d2, time.perf_counter() - t0, loop_model)
     return out
 
 
+def family_of(auto: AutoSettings, n: int = 9) -> list[tuple[float, float]]:
+    """The models a design with ``auto`` claims to be stable on, as (frequency, gain) errors:
+    every mode frequency moved over ±stability_range (``n`` steps, and ±uncertainty, where |S| is
+    bounded too), the static gain at both ends of ±gain_uncertainty and at 0."""
+    d = np.union1d(np.linspace(-auto.stability_range, auto.stability_range, n),
+                   [-auto.uncertainty, auto.uncertainty])
+    return [(float(dd), g) for dd in d for g in (-auto.gain_uncertainty, 0.0, auto.gain_uncertainty)]
+
+
+def unstable_on(loop_model, s, Ts, family) -> list[tuple[float, float, float]]:
+    out = []
+    for dd, g in family:
+        chk = check_loop(scaled_model(loop_model, dd, g), s, Ts)
+        if not chk.stable:
+            out.append((dd, g, chk.spectral_radius))
+    return out
+
+
 @pytest.mark.parametrize("rate", [10e3, 20e3, 50e3, 100e3, 200e3])
-def test_a_design_per_rate_is_stable_on_21_points_and_cached(rate_designs, rate):
-    """The loop check (both axes, ZOH, delay) on every mode frequency moved by 21 steps over ±5 %
-    with the static gain ±0.5 %: the design checked 5 of them; the cache gives back the same
-    design in milliseconds."""
+def test_a_design_per_rate_is_stable_on_its_family_and_cached(rate_designs, rate):
+    """The loop check (both axes, ZOH, delay) on every model of the family the design's settings
+    name (the scanner's ``controller.auto``: 9 frequency steps over ±stability_range and
+    ±uncertainty, the gain at both ends and the middle of its range: 33 models, of which the
+    design checked 10); the cache
+    gives back the same design in milliseconds."""
     s, d, cold, s2, d2, warm, loop_model = rate_designs[rate]
     Ts = 1 / rate
-    for dd in np.linspace(-0.05, 0.05, 21):
-        for g in (-0.005, 0.005):
-            chk = check_loop(scaled_model(loop_model, dd, g), s, Ts)
-            assert chk.stable, (rate, dd, g, chk.spectral_radius)
+    assert not unstable_on(loop_model, s, Ts, family_of(SIL.controller.auto)), rate
     assert d2.cached and s2 == s  # and the same design as a cold one: the method is deterministic
     assert d.s_max <= SIL.controller.auto.ms_max and d.spectral_radius < 1
-    # a ratio in the same run, not a time: the cache reads one JSON file (~1 ms) where the cold
-    # design searches (0.3-1.3 s measured); 20x is a margin any load leaves
-    assert warm * 20 < cold, (warm, cold)
     print(f"{rate / 1e3:.0f} kHz: cold {cold:.2f} s, cached {1e3 * warm:.1f} ms, |S| max {d.s_max:.2f}, "
           f"predicted {d.predicted}")
+
+
+def test_a_design_unstable_on_part_of_its_family_is_refused(model_cache, monkeypatch):
+    """Whatever the design's iterations end with, what it returns is stable on every model of
+    its family, or it is refused naming ``controller.gains`` before any voltage. Its last stage is
+    spoiled here: every gain scaled up just past where the family's extreme corners (mode
+    frequencies ±stability_range, static gain ±gain_uncertainty) go unstable, while the design
+    model itself (all a run checks) stays stable. (No job was found where the method itself ends
+    there: measured, the worst spectral radius over the family is 0.9993 at 100 kHz with 12 %
+    frequency and 15 % gain uncertainty.)"""
+    auto = SIL.controller.auto
+    design = SIL.design_model()
+    loop_model = design.with_input_gain(SIL.amp_gain)
+    rate = 50e3
+    Ts = 1 / rate
+    table = plan(with_mode(replace(JOB, scan=replace(JOB.scan, lines=8)), "2dof", rate), SIL, design)
+    corners = [(d, g) for d in (-auto.stability_range, auto.stability_range)
+               for g in (-auto.gain_uncertainty, auto.gain_uncertainty)]
+    last_stage = design_module._prune
+    spoiled = {}
+
+    def spoil(P, theta, *a, **k):
+        theta = last_stage(P, theta, *a, **k)
+        lo, hi = 1.0, 2.0  # gain scale: stable on the corners at lo, unstable at hi
+        while not unstable_on(loop_model, P.basis.settings(theta * hi), Ts, corners):
+            lo, hi = hi, 2 * hi
+        for _ in range(12):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if not unstable_on(loop_model, P.basis.settings(theta * mid), Ts, corners) \
+                else (lo, mid)
+        spoiled["settings"] = P.basis.settings(theta * hi)
+        return theta * hi
+
+    monkeypatch.setattr(design_module, "_prune", spoil)
+    with pytest.raises(ConfigError) as err:
+        design_controller(loop_model, Ts, table, "2dof", auto)
+    assert err.value.field == "controller.gains" and "family" in err.value.reason
+    s = spoiled["settings"]
+    assert check_loop(loop_model, s, Ts).stable  # the run's own check would have let it through
+    assert unstable_on(loop_model, s, Ts, corners)
 
 
 def test_the_cache_key_names_what_a_design_depends_on(model_cache):
