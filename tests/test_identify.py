@@ -53,6 +53,18 @@ def test_the_identified_model_is_the_plant(identified, test_model):
     assert 0 < s["fit_error"] < 0.05
 
 
+def test_the_identified_coupling_has_the_plants_sign(identified, test_model):
+    """The x-y coupling compared signed, not in dB (a dB figure is blind to its sign, and a
+    coupling-aware feedforward with the wrong sign doubles the coupling instead of removing it):
+    each cross term of the static gain, relative to its axis's own, within 6 % (0.5 dB) of the
+    plant's, the same sign included."""
+    g, gp = load_model(identified[1]).static_gain(), test_model.static_gain()
+    for i, j in ((1, 0), (0, 1)):
+        ratio, plant_ratio = g[i, j] / g[j, j], gp[i, j] / gp[j, j]
+        assert abs(plant_ratio) > 1e-3  # the test tube does couple (-30 dB)
+        assert ratio == pytest.approx(plant_ratio, rel=0.06), (i, j, ratio, plant_ratio)
+
+
 def scanner_on(model_path: Path, where: Path):
     """scanner-sil with ``model_path`` as its design model (the plant stays the test tube)."""
     return scanner_copy("scanner-sil.yaml", where, design_model=model_path,
