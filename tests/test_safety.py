@@ -81,6 +81,21 @@ def ramp_of(drv: Spy, ticks: int) -> np.ndarray:
     return np.array([(ux, uy) for _, ux, uy in drv.applied[ticks:]])
 
 
+def test_every_axis_and_sign_is_clamped_at_the_plant(nominal_model):
+    """A command beyond the range on either axis, either sign, reaches the plant as exactly that
+    sign's limit (a negative y too), each clamp counted; one within the range passes unchanged."""
+    drv = Spy(nominal_model, 1e-3, 20.0)
+    drv.prepare(8)
+    drv.open()
+    cmds = [(25.0, 0.0), (-25.0, 0.0), (0.0, 25.0), (0.0, -25.0), (-1e6, -30.0), (19.5, -19.5)]
+    for n, (ux, uy) in enumerate(cmds):
+        drv.read(n)
+        drv.write(n, ux, uy)
+    got = [(ux, uy) for _, ux, uy in drv.applied]
+    assert got == [(20.0, 0.0), (-20.0, 0.0), (0.0, 20.0), (0.0, -20.0), (-20.0, -20.0), (19.5, -19.5)]
+    assert drv.clamps == 6
+
+
 @pytest.mark.parametrize("policy, late_ticks, expect", [
     ({"max_overruns": 100, "max_consecutive_overruns": 3}, range(10, 60), "in a row"),  # 4 in a row
     ({"max_overruns": 4, "max_consecutive_overruns": 100}, range(10, 60, 2), "5 ticks later"),  # 5 in all
