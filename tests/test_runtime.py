@@ -66,10 +66,12 @@ class CancelAt(SimDriver):
         super().__init__(*a, **k)
         self.at = at
         self.loop = None
+        self.sent: list[tuple[float, float]] = []  # what the plant received, tick by tick
 
     def _write(self, tick, ux, uy):
         if tick == self.at and self.loop is not None:
             self.loop.cancel()
+        self.sent.append((ux, uy))
         super()._write(tick, ux, uy)
 
 
@@ -109,6 +111,17 @@ def test_cancel_ramps_to_zero():
     assert m["ticks"] == 701 < m["ticks_planned"]
     d = drivers[0]
     assert d.last_command == (0.0, 0.0)
+    # the whole ramp the plant received after the cancel: every tick nearer 0 V on the same side
+    # (no overshoot through 0), no step beyond the amplifier's slew nor twice the linear ramp's
+    # (|u0| / n_ramp a tick; a smooth ramp's steepest is 1.5x that), exactly 0 V at its end
+    sent = np.array(d.sent)
+    u0, ramp = sent[700], sent[701:]
+    assert len(ramp) == d.loop.n_ramp and np.abs(u0).max() > 1.0  # it was driving the tube
+    steps = np.abs(np.diff(sent[700:], axis=0))
+    assert np.all(np.diff(np.abs(sent[700:]), axis=0) <= 1e-12) and np.all(ramp * np.sign(u0) >= 0.0)
+    assert steps.max() <= sc.slew_v_per_s / sc.dac.amp_gain / JOB.control.rate_hz
+    assert np.all(steps <= 2 * np.abs(u0) / d.loop.n_ramp + 1e-12)
+    assert tuple(ramp[-1]) == (0.0, 0.0)
 
 
 def test_ramp_is_monotone_and_reaches_zero(tmp_path):
