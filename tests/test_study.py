@@ -7,7 +7,9 @@ The study runs once for the module (in process, on the session's model cache, â‰
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,8 +20,20 @@ import pytest
 from plant_sim.schema import ConfigError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-pytest.importorskip("matplotlib")
-pytest.importorskip("gwyfile")
+MISSING = [m for m in ("matplotlib", "gwyfile") if importlib.util.find_spec(m) is None]
+
+
+def needs_study_extra() -> None:
+    """The study writes its figures and ``.gwy`` files with the ``study`` extra (in the ``test``
+    extra): without it, the tests that run the study fail in CI (``CI=true``, where the test
+    extra is installed, so a missing one is a broken install) and are skipped, saying why,
+    elsewhere. The tests that need no extra (shapers, bad input) run either way."""
+    if not MISSING:
+        return
+    why = f"the study extra is not installed (no {', '.join(MISSING)}): pip install -e '.[study]'"
+    if os.environ.get("CI", "").lower() in ("true", "1", "yes"):
+        pytest.fail(f"in CI the test extra must be installed: {why}", pytrace=False)
+    pytest.skip(why)
 
 
 def scanctl(*args):
@@ -29,6 +43,7 @@ def scanctl(*args):
 @pytest.fixture(scope="module")
 def study(tmp_path_factory, nominal_model, test_model):
     """``scanctl study --json`` as a user runs it (the models from the session's cache)."""
+    needs_study_extra()
     out = tmp_path_factory.mktemp("study")
     r = subprocess.run(scanctl("study", "--out", str(out), "--json"), capture_output=True, text=True,
                        timeout=600)
