@@ -40,6 +40,23 @@ def test_model(model_cache):
     return build_cached(load_tube_config(CONFIGS / "tube-test.yaml"))[0]
 
 
+# the first of design_gains' velocity starts: the one its search keeps for the nominal tube at
+# 50 kHz (measured: mean log|S| over the band and the low band -2.39 against -1.63 from the other
+# two, which both end at one design), so from it alone the search gives the same design in a third
+# of the time
+GENERIC_START = [0.0, 50.0, 0.2, 2.0, 0.5]
+
+
+@pytest.fixture(scope="session")
+def generic_design(nominal_model):
+    """The generic |S| design (``design_gains``, velocity damping, ms_max 2) of the nominal tube at
+    50 kHz: what ``scanctl tune --scanner configs/scanner-sil.yaml`` computes, designed once a
+    session (a Nelder-Mead search over the loop check: the slowest single computation of the suite)."""
+    from scanctl.feedback.tuning import design_gains
+
+    return design_gains(nominal_model, 2e-5, "velocity", starts=[GENERIC_START])
+
+
 def scanner_copy(name: str, where: Path, **models: str | Path):
     """The shipped scanner ``name`` written to ``where`` with its ``scanner`` keys replaced
     (e.g. ``design_model=...``, ``plant_model=...``, as absolute paths), loaded."""

@@ -13,7 +13,7 @@ from scanctl.config.scanner import load_scanner
 from scanctl.feedback.laws import ControllerSettings, Velocity, parse_controller
 from scanctl.feedback.robust_tuning import JobObjective, scaled_model
 from scanctl.feedback.stability import check_loop
-from scanctl.feedback.tuning import design_gains, sensitivity
+from scanctl.feedback.tuning import sensitivity
 from scanctl.planning.planner import plan
 from scanctl.runtime.loop import ControlLoop, LoopSettings
 from scanctl.runtime.run import run_job, setup
@@ -49,8 +49,10 @@ def test_sensitivity_predicts_the_running_loop(nominal_model):
         assert measured == pytest.approx(predicted, rel=0.02), f
 
 
-def test_design_meets_its_constraints(nominal_model):
-    d = design_gains(nominal_model, TS, "velocity")
+def test_design_meets_its_constraints(nominal_model, generic_design):
+    """The generic design (shared with the tour's ``scanctl tune``, tests/conftest.py) keeps its
+    |S| bounds on a fine grid, is stable, and damps the first mode's band."""
+    d = generic_design
     f = np.geomspace(2, 24000, 3000)
     a = np.abs(sensitivity(nominal_model, d.settings, TS, f))
     f1 = nominal_model.f_hz[0]

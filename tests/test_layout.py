@@ -14,6 +14,7 @@ import sys
 import venv
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -200,18 +201,58 @@ def scanctl_json(*args: str, cwd: Path, python: str = sys.executable) -> dict:
     return json.loads(r.stdout)
 
 
-def test_the_tour_keeps_its_json_keys(tmp_path, model_cache):
+def tune_json(generic_design, nominal_model, monkeypatch, capsys) -> dict:
+    """``scanctl tune --json`` (the tour's: SIL scanner, 50 kHz, velocity) in process, its search
+    the session's one (tests/conftest.py ``generic_design``: the same model, rate and bounds,
+    checked here); the rest of the command, its JSON included, runs as it is."""
+    import scanctl.cli.tune as tune
+
+    def shared(model, Ts, damping, ms_max):
+        assert (Ts, damping, ms_max) == (2e-5, "velocity", 2.0)
+        assert np.array_equal(model.f_hz, nominal_model.f_hz) and np.array_equal(model.b, nominal_model.b)
+        return generic_design
+
+    monkeypatch.setattr(tune, "design_gains", shared)
+    from scanctl.cli import main
+
+    capsys.readouterr()
+    assert main(["tune", "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_the_tour_keeps_its_json_keys(tmp_path, model_cache, generic_design, nominal_model, monkeypatch,
+                                      capsys):
+    """The tour's commands on the cheapest input that runs their whole code path: a 2-line job
+    for ``plan`` and ``run``; ``tune`` with the session's generic design. The keys must all be
+    there, and their values those of a sane run of that input."""
+    import yaml
+
     c = REPO / "configs"
+    job = yaml.safe_load((c / "jobs" / "paper-raster.yaml").read_text())
+    job["scan"]["lines"] = 2
+    (tmp_path / "short.yaml").write_text(yaml.safe_dump(job))
     got = {
         "model build": scanctl_json("model", "build", str(c / "tube-nominal.yaml"), "-q", cwd=tmp_path),
         "model frf": scanctl_json("model", "frf", str(c / "tube-test.yaml"), cwd=tmp_path),
-        "plan": scanctl_json("plan", str(c / "jobs" / "paper-raster.yaml"), "-o", str(tmp_path / "t.npz"),
+        "plan": scanctl_json("plan", str(tmp_path / "short.yaml"), "-o", str(tmp_path / "t.npz"),
                              cwd=tmp_path),
-        "run": scanctl_json("run", "--backend", "sim", "-q", "--results", str(tmp_path / "r"), cwd=tmp_path),
-        "tune": scanctl_json("tune", cwd=tmp_path),
+        "run": scanctl_json("run", str(tmp_path / "short.yaml"), "--backend", "sim", "-q", "--results",
+                            str(tmp_path / "r"), cwd=tmp_path),
+        "tune": tune_json(generic_design, nominal_model, monkeypatch, capsys),
     }
     for cmd, keys in TOUR_KEYS.items():
         assert keys <= set(got[cmd]), f"scanctl {cmd} --json lost {sorted(keys - set(got[cmd]))}"
+    build, plan, run, tune = got["model build"], got["plan"], got["run"], got["tune"]
+    assert Path(build["model_path"]).is_file() and build["f_hz"][0] > 0
+    assert plan["lines"] == 2 and Path(plan["table_path"]).is_file()
+    assert plan["samples"] == run["ticks_planned"] == run["ticks"] and plan["job_hash"] == run["job_hash"]
+    assert run["state"] == "stopped" and run["reason"] == "done" and run["final_command_v"] == [0.0, 0.0]
+    assert max(run["u_peak_v"].values()) <= plan["limits"]["limit_v"]
+    assert run["loop_check"]["spectral_radius"] < 1
+    assert 0 < run["rms_error_m"]["x"] < run["max_error_m"]["x"] < 1e-6  # a tracked 2dof scan
+    assert tune["rate_hz"] == 50000 and tune["spectral_radius"] < 1 and tune["s_max"] <= 2.05
+    assert tune["controller"]["damping"] == "velocity"
+    assert tune["kp_g0"] == pytest.approx(generic_design.settings.kp * nominal_model.static_gain()[0, 0])
 
 
 # ----- an installed wheel works from anywhere --------------------------------------------------
