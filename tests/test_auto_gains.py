@@ -35,7 +35,7 @@ from scanctl.feedback.laws import (
 )
 from scanctl.feedback.stability import check_loop
 from scanctl.planning.planner import model_hash, plan
-from scanctl.runtime.run import run_job, setup
+from scanctl.runtime.run import execute, plan_job, run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SIL = load_scanner(CONFIGS / "scanner-sil.yaml")
@@ -76,11 +76,16 @@ def with_mode(job, mode, rate=None):
 
 @pytest.fixture(scope="module")
 def family(model_cache):
+    """Each raster of the family run feedforward and 2dof, from one plan (the table does not
+    depend on the mode; each mode plays its part of it) and one loaded design model."""
+    design = SIL.design_model()
     rows = []
     for spec in FAMILY:
-        ff = run_job(setup(family_job(*spec, "feedforward"), SIL))
+        s_fb = setup(family_job(*spec, "2dof"), SIL, design=design)
+        table, plan_s = plan_job(s_fb)
+        ff = execute(setup(family_job(*spec, "feedforward"), SIL, design=design), table, plan_s)
         t0 = time.perf_counter()
-        fb = run_job(setup(family_job(*spec, "2dof"), SIL))
+        fb = execute(s_fb, table, plan_s)
         rows.append((spec, ff, fb, time.perf_counter() - t0))
     print("\n  rate   range  fast  lines trans |  feedforward x / y  |   2dof x / y (nm)   | "
           "ratio x / y  | design")

@@ -22,6 +22,7 @@ from typing import TypeVar
 import numpy as np
 import pytest
 import yaml
+from ports import PortTaken, on_a_free_port, random_port, taken
 
 from scanctl.service.client import Client, NoReply
 
@@ -31,35 +32,11 @@ JOB["scan"]["lines"] = 4  # a short job: ~0.02 s of scan at 50 kHz
 TERMINAL = ("done", "failed", "cancelled")
 T = TypeVar("T")
 
-# ----- ports: random ones below the ephemeral range (32768-60999 here), a clash retried ---------
-
-_PORTS = random.Random()  # seeded from the OS: concurrent test runs draw different ports
-
-
-class PortTaken(RuntimeError):
-    """The process could not listen: its endpoint is taken."""
-
-
-def random_port() -> int:
-    # below the kernel's ephemeral range, so no outgoing connection is ever given it meanwhile
-    return _PORTS.randrange(20000, 32000)
-
-
-def on_a_free_port(start: Callable[[int], T], ports=None, attempts: int = 10) -> T:
-    """``start(port)`` on a random port, and again on another while it raises :class:`PortTaken`."""
-    ports = iter(ports) if ports is not None else iter(random_port, None)
-    taken = []
-    for _ in range(attempts):
-        port = next(ports)
-        try:
-            return start(port)
-        except PortTaken:
-            taken.append(port)
-    raise AssertionError(f"every port tried was taken: {taken}")
+# ----- ports: from tests/ports.py (random ones below the ephemeral range, a clash retried) -----
 
 
 def _taken(stderr: str) -> bool:
-    return "Address already in use" in stderr
+    return taken(stderr)
 
 
 def descendants(pid: int) -> set[int]:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import scanner_copy
+from ports import closed_port
 
 from plant_sim.modal import load_model
 from plant_sim.schema import ConfigError
@@ -175,7 +176,7 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
         assert r.returncode == 2 and f"error: {flag}: " in r.stderr and "Traceback" not in r.stderr
     # a plant that does not answer: nothing is written
     r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "zenoh", "--plant-endpoint",
-                        "tcp/127.0.0.1:9", "-o", str(tmp_path / "m.npz")],
+                        f"tcp/127.0.0.1:{closed_port()}", "-o", str(tmp_path / "m.npz")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "error: backend: " in r.stderr and "Traceback" not in r.stderr
     assert not list(tmp_path.glob("m*"))

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
+from ports import closed_port
 from test_daemon import (
     JOB,
     TERMINAL,
@@ -328,7 +329,8 @@ def test_watch_records_two_concurrent_jobs_at_the_daemons_state_rate(lab, client
 
 def test_daemon_refuses_listen_and_connect_together(lab, tmp_path):
     out = scanctl("daemon", "--backend", "sim", "--scanner", str(lab.files[NAMES[0]]), "--listen",
-                  "tcp/127.0.0.1:1", "--connect", lab.router.endpoint, "--results", str(tmp_path / "r"),
+                  f"tcp/127.0.0.1:{closed_port()}", "--connect", lab.router.endpoint,
+                  "--results", str(tmp_path / "r"),
                   timeout=60)
     assert out.returncode == 2 and "listen" in out.stderr and "Traceback" not in out.stderr, out.stderr
     assert not (tmp_path / "r").exists()  # refused before anything was made

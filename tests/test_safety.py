@@ -18,6 +18,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from ports import closed_port
 
 from drivers.base import DriverFault
 from drivers.sim import SimDriver
@@ -327,10 +328,11 @@ def test_bad_input_is_a_field_and_a_reason_before_any_voltage(tmp_path, model_ca
         field = "scan.range[0]"
         assert "SI units" in r.stderr
     elif case == "status_without_tcp":
-        r = run_cli("status", "--connect", "127.0.0.1:1", "--timeout", "1")
+        r = run_cli("status", "--connect", f"127.0.0.1:{closed_port()}", "--timeout", "1")  # no tcp/
         field = "endpoint"
     else:
-        r = run_cli("daemon", "--listen", "127.0.0.1:1", "--backend", "sim", "--results", str(tmp_path / "d"),
+        r = run_cli("daemon", "--listen", f"127.0.0.1:{closed_port()}", "--backend", "sim",
+                    "--results", str(tmp_path / "d"),
                     timeout=60)
         field = "endpoint"
     assert r.returncode == 2, (r.returncode, r.stderr[-1500:])

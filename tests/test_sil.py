@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from ports import PortTaken, closed_port, on_a_free_port, taken
 
-from drivers.zenoh_embedded import free_port
 from plant_sim.sil.session import open_session, session_config
 from plant_sim.sil.wire import (
     MEASUREMENT,
@@ -142,20 +142,23 @@ def started(cmd: list[str]):
 
 
 @contextmanager
-def plant(scanner: Path, name: str, *extra: str, attempts: int = 3):
-    """A plant process from a scanner config on a free loopback port, until the block ends; a
-    port taken between picking it and listening on it is retried on another."""
-    for attempt in range(attempts):
-        endpoint = f"tcp/127.0.0.1:{free_port()}"
+def plant(scanner: Path, name: str, *extra: str):
+    """A plant process from a scanner config on a loopback port (tests/ports.py: a taken one is
+    retried on another), until the block ends."""
+    def start(port: int) -> tuple[Proc, str]:
+        endpoint = f"tcp/127.0.0.1:{port}"
         p = Proc([PY, "-m", "plant_sim.sil.serve_cmd", "--scanner", str(scanner), "--name", name,
                   "--listen", endpoint, *extra])
         try:
-            p.wait_for(": ready: ", timeout=30)
-            break
+            p.wait_for(": ready: ", timeout=60)
         except AssertionError:
             p.kill()
-            if attempt == attempts - 1 or "in use" not in "".join(p.err).lower():
-                raise
+            if taken("".join(p.err)):
+                raise PortTaken("".join(p.err)) from None
+            raise
+        return p, endpoint
+
+    p, endpoint = on_a_free_port(start)
     try:
         yield p, endpoint
     finally:
@@ -258,7 +261,7 @@ def test_lost_plant_faults_the_job_and_the_last_command_is_zero(tmp_path, model_
                                                                  bound_s, says):
     job = write_job(tmp_path, 96)  # ~10 500 ticks: several seconds at lockstep SIL speed
     sc = write_scanner(tmp_path, reply_timeout_s=reply_timeout_s)
-    spy_port = free_port()
+    spy_port = closed_port()  # nobody listens there yet: the spy session below does
     zcfg = tmp_path / "zenoh.json5"  # the driver connects to the spy as well as to the plant
     zcfg.write_text(json.dumps({"connect": {"endpoints": [f"tcp/127.0.0.1:{spy_port}"]}}))
     with plant(sc, "tube0") as (pl, endpoint), \
