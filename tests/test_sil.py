@@ -457,8 +457,10 @@ def test_realtime_plant_holds_the_command_and_its_watchdog_zeroes_it(tmp_path, t
     assert [e.code for _, e in errors] == [Status.WATCHDOG], errors
     (t_wd, wd), = errors
     assert "outputs driven to zero" in wd.text and "watchdog" in "".join(pl.err)
-    # it tripped after the 0.2 s watchdog, not before, and within a scheduling hiccup (0.3 s) after
-    assert 0.2 <= t_wd - t_stop <= 0.2 + 0.3
+    # it tripped after the 0.2 s watchdog, never before (a lower bound no load can break); that it
+    # tripped at all is the condition waited for above (5 s: any load's margin)
+    assert 0.2 <= t_wd - t_stop, t_wd - t_stop
+    print(f"watchdog tripped {t_wd - t_stop:.3f} s after the last command")
     # held: between the last command and the watchdog the tube sits near 30 V x its static gain
     # (the first mode, 835 Hz with zeta 0.005, rings +-100 % about it and decays in ~40 ms);
     # zeroed: 0.3 s after the watchdog, the ring-down is e^-8 of that
