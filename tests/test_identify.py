@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import scanner_copy
+from ports import closed_port
 
 from plant_sim.modal import load_model
 from plant_sim.schema import ConfigError
@@ -51,6 +52,18 @@ def test_the_identified_model_is_the_plant(identified, test_model):
     assert coupling_db(g) == pytest.approx(coupling_db(gp), abs=0.5)
     assert s["coupling_db"]["x_to_y"] == pytest.approx(coupling_db(g))
     assert 0 < s["fit_error"] < 0.05
+
+
+def test_the_identified_coupling_has_the_plants_sign(identified, test_model):
+    """The x-y coupling compared signed, not in dB (a dB figure is blind to its sign, and a
+    coupling-aware feedforward with the wrong sign doubles the coupling instead of removing it):
+    each cross term of the static gain, relative to its axis's own, within 6 % (0.5 dB) of the
+    plant's, the same sign included."""
+    g, gp = load_model(identified[1]).static_gain(), test_model.static_gain()
+    for i, j in ((1, 0), (0, 1)):
+        ratio, plant_ratio = g[i, j] / g[j, j], gp[i, j] / gp[j, j]
+        assert abs(plant_ratio) > 1e-3  # the test tube does couple (-30 dB)
+        assert ratio == pytest.approx(plant_ratio, rel=0.06), (i, j, ratio, plant_ratio)
 
 
 def scanner_on(model_path: Path, where: Path):
@@ -165,7 +178,7 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
         assert r.returncode == 2 and f"error: {flag}: " in r.stderr and "Traceback" not in r.stderr
     # a plant that does not answer: nothing is written
     r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "zenoh", "--plant-endpoint",
-                        "tcp/127.0.0.1:9", "-o", str(tmp_path / "m.npz")],
+                        f"tcp/127.0.0.1:{closed_port()}", "-o", str(tmp_path / "m.npz")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "error: backend: " in r.stderr and "Traceback" not in r.stderr
     assert not list(tmp_path.glob("m*"))

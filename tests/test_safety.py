@@ -18,6 +18,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from ports import closed_port
 
 from drivers.base import DriverFault
 from drivers.sim import SimDriver
@@ -81,6 +82,21 @@ def ramp_of(drv: Spy, ticks: int) -> np.ndarray:
     return np.array([(ux, uy) for _, ux, uy in drv.applied[ticks:]])
 
 
+def test_every_axis_and_sign_is_clamped_at_the_plant(nominal_model):
+    """A command beyond the range on either axis, either sign, reaches the plant as exactly that
+    sign's limit (a negative y too), each clamp counted; one within the range passes unchanged."""
+    drv = Spy(nominal_model, 1e-3, 20.0)
+    drv.prepare(8)
+    drv.open()
+    cmds = [(25.0, 0.0), (-25.0, 0.0), (0.0, 25.0), (0.0, -25.0), (-1e6, -30.0), (19.5, -19.5)]
+    for n, (ux, uy) in enumerate(cmds):
+        drv.read(n)
+        drv.write(n, ux, uy)
+    got = [(ux, uy) for _, ux, uy in drv.applied]
+    assert got == [(20.0, 0.0), (-20.0, 0.0), (0.0, 20.0), (0.0, -20.0), (-20.0, -20.0), (19.5, -19.5)]
+    assert drv.clamps == 6
+
+
 @pytest.mark.parametrize("policy, late_ticks, expect", [
     ({"max_overruns": 100, "max_consecutive_overruns": 3}, range(10, 60), "in a row"),  # 4 in a row
     ({"max_overruns": 4, "max_consecutive_overruns": 100}, range(10, 60, 2), "5 ticks later"),  # 5 in all
@@ -99,6 +115,63 @@ def test_a_late_loop_faults_and_ramps_what_the_plant_gets_to_zero(nominal_model,
     # the plant got a linear ramp from the last command to exactly 0 V
     np.testing.assert_allclose(ramp, np.outer(1 - np.arange(1, 6) / 5, start), atol=1e-12)
     assert tuple(ramp[-1]) == (0.0, 0.0)
+
+
+class FakeClock:
+    """The wall clock as the loop reads it (``time.perf_counter``, ``monotonic``, ``sleep`` and
+    their ``_ns`` forms), made virtual: every read moves it on by ``step`` s (a spin ends), a sleep
+    by exactly its argument, and :meth:`lose` by a stretch of time a tick took (late on purpose,
+    however loaded the machine is)."""
+
+    def __init__(self, step: float = 2e-6):
+        self.t, self.step = 1000.0, step
+
+    def now(self) -> float:
+        self.t += self.step
+        return self.t
+
+    def sleep(self, d: float) -> None:
+        self.t += max(0.0, d)
+
+    def lose(self, d: float) -> None:
+        self.t += d
+
+    def install(self, monkeypatch) -> FakeClock:
+        for name in ("perf_counter", "monotonic"):
+            monkeypatch.setattr(time, name, self.now)
+            monkeypatch.setattr(time, f"{name}_ns", lambda: int(self.now() * 1e9))
+        monkeypatch.setattr(time, "sleep", self.sleep)
+        return self
+
+
+def test_scattered_late_ticks_do_not_fault_a_realtime_loop(nominal_model, monkeypatch):
+    """``max_consecutive_overruns: 3`` is about late ticks *in a row*: ten late ticks, each on its
+    own (the next tick on time again), under ``max_overruns: 100`` run to the end, and every one
+    is counted. On a virtual clock: tick ``t`` loses 2.5 periods, so tick ``t + 1`` starts 1.5
+    periods late (an overrun) and tick ``t + 2`` on time (the schedule is absolute)."""
+    clock = FakeClock().install(monkeypatch)
+    Ts, n = 1e-3, 120
+    late = set(range(5, 105, 10))
+    policy = {"max_overruns": 100, "max_consecutive_overruns": 3}
+    lp, drv = small_loop(nominal_model, Ts, n=n, clock="realtime", **policy)
+    read = drv.read
+
+    def slow_read(tick):
+        if tick in late:
+            clock.lose(2.5 * Ts)
+        return read(tick)
+
+    drv.read = slow_read
+    out = lp.run()
+    assert out.state.value == "stopped" and out.reason == "done", out.error
+    assert out.ticks == n and out.overruns == len(late)
+    # four late ticks in a row (each losing 2.5 periods) fault it
+    clock = FakeClock().install(monkeypatch)
+    lp, drv = small_loop(nominal_model, Ts, n=n, clock="realtime", **policy)
+    read2 = drv.read
+    drv.read = lambda tick: (clock.lose(2.5 * Ts) if 40 <= tick < 44 else None, read2(tick))[1]
+    out = lp.run()
+    assert out.state.value == "faulted" and "in a row" in out.error and out.ticks < n
 
 
 def test_the_ramp_is_paced_in_realtime_and_not_in_lockstep(nominal_model):
@@ -255,10 +328,11 @@ def test_bad_input_is_a_field_and_a_reason_before_any_voltage(tmp_path, model_ca
         field = "scan.range[0]"
         assert "SI units" in r.stderr
     elif case == "status_without_tcp":
-        r = run_cli("status", "--connect", "127.0.0.1:1", "--timeout", "1")
+        r = run_cli("status", "--connect", f"127.0.0.1:{closed_port()}", "--timeout", "1")  # no tcp/
         field = "endpoint"
     else:
-        r = run_cli("daemon", "--listen", "127.0.0.1:1", "--backend", "sim", "--results", str(tmp_path / "d"),
+        r = run_cli("daemon", "--listen", f"127.0.0.1:{closed_port()}", "--backend", "sim",
+                    "--results", str(tmp_path / "d"),
                     timeout=60)
         field = "endpoint"
     assert r.returncode == 2, (r.returncode, r.stderr[-1500:])
