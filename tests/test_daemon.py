@@ -697,8 +697,9 @@ def test_job_dict_is_the_deep_asdict():
         job = parse_job(raw)
         want = asdict(job)
         want["scan"]["range"], want["scan"]["center"] = list(job.scan.range), list(job.scan.center)
-        if want["scan"]["approach_s"] is None:
-            del want["scan"]["approach_s"]
+        # the documented omissions: unset optional scan keys and the absent pattern sections
+        want["scan"] = {k: v for k, v in want["scan"].items() if v is not None}
+        want = {k: v for k, v in want.items() if v is not None}
         assert job.to_dict() == want
         assert parse_job(job.to_dict()) == job
 

@@ -176,11 +176,11 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
                             str(tmp_path / "m.npz"), flag, value],
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 2 and f"error: {flag}: " in r.stderr and "Traceback" not in r.stderr
-    # a plant that does not answer: nothing is written
+    # a plant that does not answer: a service error (exit 3), nothing is written
     r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "zenoh", "--plant-endpoint",
                         f"tcp/127.0.0.1:{closed_port()}", "-o", str(tmp_path / "m.npz")],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 1 and "error: backend: " in r.stderr and "Traceback" not in r.stderr
+    assert r.returncode == 3 and "error: backend: " in r.stderr and "Traceback" not in r.stderr
     assert not list(tmp_path.glob("m*"))
 
 

@@ -41,8 +41,11 @@ __all__ = ["COUPLING", "NONLINEAR_GAIN", "Envelope", "highpass", "band_corner_hz
 
 COUPLING = 0.1  # x-y coupling allowed for (-20 dB): the test tube's is -30 dB (tube-test.yaml)
 # a linear model's static gain off by this much for |u_fb|: a PZT's hysteresis spans 10-15 % of
-# its range open loop (the feedback removes it: a gain error at the raster's frequencies)
-NONLINEAR_GAIN = 0.15
+# its range open loop and creep adds a few per cent (the feedback removes both: a gain error at
+# the raster's frequencies), on top of an FE model's own static-gain spread (piezo coefficients
+# vary 10-20 % between batches). 15 % alone tripped a healthy 2-line raster on the hysteretic tube
+# with a linear design model, the first day of every lab's tube.
+NONLINEAR_GAIN = 0.3
 PAD_S = 0.05  # zero padding past the job: the loop's slowest designed pole (1 Hz) is not in u_fb's peak
 
 

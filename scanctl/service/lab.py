@@ -391,6 +391,7 @@ def exposure(endpoints: Sequence[str], config_file: str | Path | None) -> list[s
         mtls = bool(tls.get("enable_mtls")) if isinstance(tls, dict) else False
     out = []
     for ep in endpoints:
+        parse_endpoint(ep, "endpoint")  # <protocol>/<address> before its host is read
         if _loopback(_host_of(ep)):
             continue
         if not ep.startswith(("tls/", "quic/")):
