@@ -122,6 +122,25 @@ def test_the_raster_planned_on_the_identified_tube_tracks(family, name, tmp_path
         assert e["x"] <= 2e-9 and e["y"] <= 2e-9, (mode, e)
 
 
+
+def test_learning_on_the_identified_tube_reaches_1_nm_by_frame_10(family, tmp_path):
+    """The issue's bound: the shipped 10-frame learning job, planned (4 modes, coupling-aware) and
+    learned on the identified model of the tube farthest from the design model (-27 % in f1),
+    ends at <= 1 nm RMS on both axes by frame 10; no frame is stopped or clamps. What is left is
+    the run's 0.2 nm sensor noise and the part of it the learning keeps (gamma / (2 - gamma))."""
+    sc, _ = family["longer-20pc"]
+    m = identified(family, "longer-20pc").fit.model
+    on = scanner_copy("scanner-sil.yaml", tmp_path / "s.yaml", design_model=m.save(tmp_path / "m.npz"),
+                      plant_model=sc.plant_model_path)
+    job = load_job(CONFIGS / "jobs" / "paper-raster-ilc.yaml")
+    job = replace(job, planner=replace(job.planner, modes=4, coupling=True))
+    metrics = run_job(setup(job, on))
+    rows = metrics["frames"]
+    assert len(rows) == 10 and metrics["reason"] == "done", metrics.get("error")
+    assert not any(r.get("saturated") for r in rows)
+    last = rows[-1]
+    assert last["rms_x_m"] <= 1e-9 and last["rms_y_m"] <= 1e-9, [(r["rms_x_m"], r["rms_y_m"]) for r in rows]
+
 def test_a_triplet_the_pairs_cannot_hold_is_refused(model_cache):
     """A resonance of three modes within 1 % (the fit puts one pair per resonance): the misfit
     stays far above the noise and the gate refuses it, naming the misfit."""

@@ -21,7 +21,6 @@ import zenoh
 from test_daemon import (
     CONFIGS,
     JOB,
-    TERMINAL,
     DaemonProcess,
     PortTaken,
     _taken,
@@ -30,6 +29,7 @@ from test_daemon import (
     scanctl,
     until,
 )
+from test_router import wait_done as done
 
 from plant_sim.sil.session import session_config
 from plant_sim.sil.wire import encode_command
@@ -173,14 +173,6 @@ def users(lab):
     yield make
     for c in made:
         c.close()
-
-
-def done(c: Client, jid: str, timeout: float = 60.0) -> dict:
-    def reached():
-        ok, body = c.status(jid)
-        assert ok, body
-        return body if body["state"] in TERMINAL else None
-    return until(reached, timeout, f"job {jid} to finish", poll_s=0.05)
 
 
 def test_operators_submit_and_cancel_on_their_scanners_and_the_store_names_who(lab, users):
