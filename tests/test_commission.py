@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import test_daemon
 import yaml
 from conftest import scanner_copy
 
@@ -23,6 +24,7 @@ from scanctl.config.scanner import load_scanner
 from scanctl.runtime.run import run_job, setup, sim_driver
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+daemon, client = test_daemon.daemon, test_daemon.client  # a daemon runs the commissioned scanner
 PY = sys.executable
 
 # one key of the test tube changed (f1 of the nominal FE tube: 848.1 Hz)
@@ -192,10 +194,11 @@ def test_too_weak_an_excitation_is_refused_and_writes_nothing(tmp_path, model_ca
     assert load_model(tmp_path / "out" / "model.npz").meta["forced"] is True
 
 
-def test_ten_times_the_sensor_noise_commissions_and_scans(tmp_path, model_cache):
+def test_ten_times_the_sensor_noise_commissions_and_scans(tmp_path, model_cache, daemon, client):
     """2 nm of sensor noise (10x the shipped): commissioned with the default excitation, and the
     scanner written runs the paper raster (``scanctl run``, 4 modes, coupling-aware) with its
-    feedforward at that plant's own floor: the run's RMS error is its 2 nm sensor noise."""
+    feedforward at that plant's own floor: the run's RMS error is its 2 nm sensor noise. And
+    ``scanctl daemon --scanner DIR/scanner.yaml`` runs a 2dof job on it."""
     raw = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
     raw["scanner"].update(design_model=str(CONFIGS / "tube-nominal.yaml"),
                           plant_model=str(CONFIGS / "tube-test.yaml"))
@@ -219,6 +222,17 @@ def test_ten_times_the_sensor_noise_commissions_and_scans(tmp_path, model_cache)
     assert r.returncode == 0, r.stderr[-2000:]
     e = json.loads(r.stdout)["rms_error_m"]
     assert e["x"] <= 1.2 * 2e-9 and e["y"] <= 1.2 * 2e-9, e
+    d = daemon("--scanner", str(out / "scanner.yaml"))
+    c = client(d)
+    short = {**test_daemon.JOB, "planner": {"modes": 4, "coupling": True}}
+    ok, ack = c.submit(short)
+    assert ok, ack
+    def finished():
+        body = c.status(ack["job_id"])[1]
+        return body if body["state"] in test_daemon.TERMINAL else None
+
+    rec = test_daemon.until(finished, 300, "the job on the commissioned scanner")
+    assert rec["state"] == "done" and rec.get("exit_code", 0) == 0, rec
 
 
 def test_a_refusal_names_a_split_pair_that_cancels(model_cache):
