@@ -32,7 +32,8 @@ def random_port() -> int:
 
 def taken(stderr: str) -> bool:
     """Whether a process's stderr says its endpoint was taken."""
-    return "address already in use" in stderr.lower() or "in use" in stderr.lower()
+    # the OS's words only: "in use" alone is also how a daemon refuses a results folder another holds
+    return "address already in use" in stderr.lower()
 
 
 def on_a_free_port(start: Callable[[int], T], ports=None, attempts: int = 10) -> T:

@@ -1,7 +1,8 @@
 """Identification with no close prior, its gate, and ``scanctl commission``, on a family of tubes.
 
 Every tube is identified through the driver (in-process) with the FE *nominal* tube as the
-design model, which sits 8-27 % from them: the fit must find the modes from the measurement.
+design model, which sits 9-30 % from them in f1 (-30 % to +20 %): the fit must find the modes
+from the measurement.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ PY = sys.executable
 
 # one key of the test tube changed (f1 of the nominal FE tube: 848.1 Hz)
 FAMILY = {
-    "longer-20pc": {"tube": {"length": 0.060}},  # f1 615.7 Hz: -27 %
+    "longer-23pc": {"tube": {"length": 0.0615}},  # f1 590.5 Hz: -30.4 %
     "longer-5pc": {"tube": {"length": 0.0525}},  # 769.9 Hz: -9 %
-    "shorter-9pc": {"tube": {"length": 0.0455}},  # 973.8 Hz: +15 %
+    "shorter-11pc": {"tube": {"length": 0.0443}},  # 1016.9 Hz: +19.9 %
     "heavy-sample": {"holder": {"sample_mass": 0.0012}},  # 727.5 Hz: -14 %
     "damped-x4": {"damping": 0.02},
     "rotated-4deg": {"tube": {"electrode_rotation_deg": 4.0}},  # coupling -22.6 dB
@@ -109,7 +110,7 @@ def raster(sc, mode: str) -> dict[str, float]:
     return run_job(setup(j, sc))["rms_error_m"]
 
 
-@pytest.mark.parametrize("name", ["longer-20pc", "shorter-9pc"])
+@pytest.mark.parametrize("name", ["longer-23pc", "shorter-11pc"])
 def test_the_raster_planned_on_the_identified_tube_tracks(family, name, tmp_path):
     """The issue's bound: planned on the identified model (4 modes, coupling-aware), feedforward
     and 2dof track the paper raster to <= 2 nm on both axes, on the tubes farthest from the
@@ -127,11 +128,11 @@ def test_the_raster_planned_on_the_identified_tube_tracks(family, name, tmp_path
 
 def test_learning_on_the_identified_tube_reaches_1_nm_by_frame_10(family, tmp_path):
     """The issue's bound: the shipped 10-frame learning job, planned (4 modes, coupling-aware) and
-    learned on the identified model of the tube farthest from the design model (-27 % in f1),
+    learned on the identified model of the tube farthest from the design model (-30 % in f1),
     ends at <= 1 nm RMS on both axes by frame 10; no frame is stopped or clamps. What is left is
     the run's 0.2 nm sensor noise and the part of it the learning keeps (gamma / (2 - gamma))."""
-    sc, _ = family["longer-20pc"]
-    m = identified(family, "longer-20pc").fit.model
+    sc, _ = family["longer-23pc"]
+    m = identified(family, "longer-23pc").fit.model
     on = scanner_copy("scanner-sil.yaml", tmp_path / "s.yaml", design_model=m.save(tmp_path / "m.npz"),
                       plant_model=sc.plant_model_path)
     job = load_job(CONFIGS / "jobs" / "paper-raster-ilc.yaml")

@@ -10,6 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from drivers.base import DriverError
+from drivers.zenoh_driver import NoPlant
 from plant_sim.cache import model_from
 from plant_sim.schema import ConfigError
 from scanctl.config.job import MODES, load_job
@@ -92,7 +93,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.json:
             print(json.dumps({"state": "faulted", "reason": "fault", "error": str(exc)}))
         print(f"error: backend: {exc}", file=sys.stderr)
-        return EXIT_SERVICE  # a plant (a service) that did not answer
+        # no plant answered: a service error; one that answered and refused (a smaller range): faulted
+        return EXIT_SERVICE if isinstance(exc, NoPlant) else EXIT_FAILED
     if args.json:
         print(json.dumps(m))
     else:
