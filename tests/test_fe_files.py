@@ -50,6 +50,8 @@ def bad(path: str, value):
         (bad("holder.sample_mass", "heavy"), "holder.sample_mass", "number"),
         (bad("mesh.n_theta", 18), "mesh.n_theta", "multiple of 4"),
         (bad("mesh.n_z", 1.5), "mesh.n_z", "integer"),
+        # each count within its bounds, together far past any machine's memory
+        (bad("mesh", {"n_theta": 256, "n_z": 400, "n_r": 8}), "mesh", "819200 elements"),
         (bad("modes", 0), "modes", ">= 1"),
         (bad("damping", float("nan")), "damping", "finite"),
     ],

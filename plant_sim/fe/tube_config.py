@@ -79,9 +79,9 @@ from plant_sim.schema import (
     whole,
 )
 
-__all__ = ["QUADRANTS", "Tube", "Holder", "Mesh", "TubeConfig", "MAX_MISALIGN_DEG", "MATERIAL_KEYS",
-           "TUBE_LENGTH_M", "TUBE_DIAMETER_M", "TUBE_WALL_M", "plausible", "default_materials_path",
-           "load_materials", "parse_tube_config", "load_tube_config"]
+__all__ = ["QUADRANTS", "Tube", "Holder", "Mesh", "TubeConfig", "MAX_MISALIGN_DEG", "MAX_ELEMENTS",
+           "MATERIAL_KEYS", "TUBE_LENGTH_M", "TUBE_DIAMETER_M", "TUBE_WALL_M", "plausible",
+           "default_materials_path", "load_materials", "parse_tube_config", "load_tube_config"]
 
 QUADRANTS = ("x+", "y+", "x-", "y-")  # counter-clockwise from +x: the order of quadrant_offsets_deg
 
@@ -150,6 +150,11 @@ def _n_theta(value: Any, field: str) -> int:
     return n
 
 
+# 25x the default mesh's 480 elements: Hex2 with u and phi is ~49 DOF an element, and 320 elements
+# (16 x 20 x 1) take 0.5 GB with the saddle factorisation, which grows faster than the element count
+MAX_ELEMENTS = 12_000
+
+
 @dataclass(frozen=True)
 class Mesh:
     """The ``mesh`` section: elements around, along (graded towards the base) and through."""
@@ -159,6 +164,13 @@ class Mesh:
     n_r: int = setting(1, whole(1, 8), "elements through the wall")
     grading: float = setting(1.5, real(1.0, 3.0), "z = L s^grading: finer towards the clamped base")
     quad_order: int = setting(4, whole(4, 12), "quadrature order (4 suffices for Hex2)")
+
+    def check(self, field: str) -> None:
+        n = self.n_theta * self.n_z * self.n_r
+        if n > MAX_ELEMENTS:
+            raise ConfigError(field, f"{self.n_theta} x {self.n_z} x {self.n_r} = {n} elements (n_theta x "
+                              f"n_z x n_r) is more than {MAX_ELEMENTS}: a model that size needs tens of GB "
+                              f"and hours; the default 24 x 20 x 1 already has f1 within 0.05 % of converged")
 
 
 @dataclass(frozen=True)
