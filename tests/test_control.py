@@ -111,7 +111,7 @@ def four_modes(model_cache):
     for mode in ("uncompensated", "feedforward", "feedback", "2dof"):
         out[mode] = run_job(setup(replace(JOB, control=replace(JOB.control, mode=mode)), sc))
     # the paper's PI alone (no damping loop): integral gain at 70 % of its stability limit
-    # ki*G0 <= ~57 rad/s (DESIGN.md §4, tests/test_runtime.py)
+    # ki*G0 <= ~57 rad/s (measured on this model, tests/test_runtime.py)
     G0 = 1.93e-7
     s = setup(replace(JOB, control=replace(JOB.control, mode="2dof")), sc)
     s.controller = ControllerSettings(kp=0.0, ki=40.0 / G0, damping="none")

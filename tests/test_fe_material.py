@@ -1,4 +1,4 @@
-"""Material data and the radial-poling rotation (DESIGN.md §2 checks)."""
+"""Material data and the radial-poling rotation (the checks of the FE model's material law)."""
 
 import numpy as np
 import pytest

@@ -50,7 +50,7 @@ def test_bare_tube_first_bending_vs_timoshenko(bare):
 def test_bare_tube_static_deflection_vs_chen(bare):
     c, m = bare
     # Chen's formula assumes full quadrants; the 5 deg gaps remove ~2 % of the drive:
-    # measured FE/Chen = 0.979 (0.96 with 10 deg gaps, DESIGN.md §2). Bound +-0.01, half the
+    # measured FE/Chen = 0.979 (0.96 with 10 deg gaps, measured). Bound +-0.01, half the
     # effect of the gaps
     ratio = m.static_gain_fe[0, 0] / chen_deflection(c)
     assert ratio == pytest.approx(0.979, abs=0.01)

@@ -150,7 +150,7 @@ def test_subsystem_and_parameterisation(model):
                 xk = P.polymul(xk, sub.factor(j))
         lhs = P.polymul([sub.omega[k] ** 2, 2 * sub.zeta[k] * sub.omega[k], 1.0], xk)
         assert lhs == pytest.approx(sub.b[k] * sub.d_u(), rel=1e-12)
-    # the truncation's static share: ~0.3 % of the 12-mode gain (DESIGN.md §3)
+    # the truncation's static share: ~0.3 % of the 12-mode gain (measured)
     assert 0 < sub.residual_gain / sub.static_gain_full < 0.01
 
 

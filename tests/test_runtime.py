@@ -34,7 +34,7 @@ def test_driver_clamps_and_counts(nominal_model):
 
 
 def test_pi_stability_limits_match_measurement(nominal_model):
-    # DESIGN.md §4 measured on the 850 Hz, 0.5 %-damped mode with 1.5 samples of delay at
+    # measured on the 850 Hz, 0.5 %-damped mode with 1.5 samples of delay at
     # 50 kHz: P alone stable for kp*G0 <= 0.0675, I alone for ki*G0 <= ~57 rad/s
     G0 = nominal_model.static_gain()[0, 0]
     Ts = 2e-5

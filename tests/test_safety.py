@@ -406,7 +406,7 @@ def test_a_plan_the_planner_changed_is_said_by_run(tmp_path, model_cache):
 
 
 def test_realtime_zenoh_refuses_a_rate_it_cannot_serve(tmp_path, model_cache):
-    """50 kHz is a 20 µs period; the Zenoh SIL round trip is hundreds of µs (DESIGN.md §5): the
+    """50 kHz is a 20 µs period; the Zenoh SIL round trip is hundreds of µs (measured here: bench/sil.py): the
     run is refused, with the measured numbers, before any command is sent."""
     r = run_cli("run", "--clock", "realtime", "--json", "--results", str(tmp_path / "r"), timeout=120)
     assert r.returncode == 2, r.stderr[-1500:]

@@ -45,7 +45,7 @@ def test_filter_and_state_update_agree(nominal_model):
 
 def test_the_model_carries_the_fe_static_compliance(nominal_model, test_model, tmp_path):
     """d_static = G_FE - sum c b^T / w^2: the model's static gain is the full FE solve's, the
-    dropped modes' share is a few tenths of a per cent (DESIGN.md §2: ten modes carry 98 %)."""
+    dropped modes' share is a few tenths of a per cent (measured: ten modes carry 98 %)."""
     for m in (nominal_model, test_model):
         np.testing.assert_allclose(m.static_gain(), m.static_gain_fe, rtol=1e-12, atol=1e-24)
         share = m.d_static[0, 0] / m.static_gain_fe[0, 0]

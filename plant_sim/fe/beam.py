@@ -1,4 +1,4 @@
-"""Beam-theory references for the tube (validation of the FE model, DESIGN.md §2).
+"""Beam-theory references for the tube (validation of the FE model).
 
 * Euler–Bernoulli clamped-free tube, optionally with a tip mass (:func:`euler_bernoulli_f1`).
 * Timoshenko clamped-free tube with a rigid tip body whose centre of mass sits above the tube

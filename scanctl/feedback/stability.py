@@ -1,4 +1,4 @@
-"""Closed-loop check of the discrete loop before a job runs (paper Fig. 3, DESIGN.md §4).
+"""Closed-loop check of the discrete loop before a job runs (paper Fig. 3, §4).
 
 The closed loop is the design model under ZOH, the controllers of :mod:`scanctl.feedback.laws`
 on both axes, and the one-sample computational delay; it is stable iff the spectral radius

@@ -1,7 +1,7 @@
 """The model-inverse ILC law with a zero-phase Q filter, FFT-based over the whole frame.
 
 The loop plays a feedforward ``u_ff`` and (with feedback) tracks a reference ``r``. The law
-learns on the reference channel with a *consistent pair* (DESIGN.md §9): a learned reference
+learns on the reference channel with a *consistent pair*: a learned reference
 ``δr`` and the feedforward that makes the learning model follow it, ``δu = P_l⁻¹ δr``, so the
 tables played in frame ``k`` are ``r_k = r_0 + δr_k`` and ``u_k = u_0 + δu_k``. Per axis (SISO,
 own-axis response ``P``, controller ``K`` with the loop's one-sample delay ``z⁻¹``) the output

@@ -42,7 +42,7 @@ __all__ = ["AXES", "MIN_TRANSITION_SAMPLES", "APPROACH_MAX_S", "GROWTH", "AxisPl
            "resolve_damped", "model_hash", "step_voltage", "axis_plans", "precheck", "plan"]
 
 AXES = ("x", "y")
-MIN_TRANSITION_SAMPLES = 25  # below this the plan is sampling-limited (DESIGN.md §3)
+MIN_TRANSITION_SAMPLES = 25  # below this the plan is sampling-limited (measured: below 0.5 ms at 50 kHz)
 APPROACH_MAX_S = 1.0  # longest approach/return the limit iteration will try
 GROWTH = 1.15  # transition lengthening factor per limit iteration
 

@@ -6,7 +6,7 @@ Both steps are written in normalised time ``τ = t/T`` on ``[0, 1]``: ``Ψ(τ) =
 
 - :class:`GevreyStep` (eq. 14): ``Ψ(τ) = ∫_0^τ h / ∫_0^1 h`` with the Gevrey bump
   ``h(τ) = exp(-(τ(1-τ))^-σ)`` (Gevrey order ``1 + 1/σ``). Its derivatives come from the exact
-  recursion for ``g = v^-σ``, ``h = e^-g``, ``v = τ(1-τ)`` (DESIGN.md §3); its integral from
+  recursion for ``g = v^-σ``, ``h = e^-g``, ``v = τ(1-τ)``; its integral from
   ``∫_0^τ Ψ = (τ H(τ) - S(τ)) / H(1)`` with ``H = ∫ h`` and ``S = ∫ s h(s) ds`` tabulated once by
   Gauss-Legendre quadrature and completed by a Gauss-Legendre rule on the last partial panel.
 - :class:`PolynomialStep`: ``Ψ(τ) = I_τ(r+1, r+1)`` (regularised incomplete beta), the
@@ -65,7 +65,7 @@ class GevreyStep(SmoothStep):
     Parameters
     ----------
     sigma : float
-        Exponent σ > 0; Gevrey order ``1 + 1/σ``. σ = 1 is the measured best (DESIGN.md §3).
+        Exponent σ > 0; Gevrey order ``1 + 1/σ``. σ = 1 is the measured best on a 3-mode model.
     panels, nodes : int
         Quadrature of ``H`` and ``S``: ``panels`` equal panels on [0, 1] with ``nodes``-point
         Gauss-Legendre rules (the defaults integrate ``h`` to ~1e-15 relative).

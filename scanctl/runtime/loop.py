@@ -1,4 +1,4 @@
-"""The fixed-period control loop (paper Fig. 3; DESIGN.md §4).
+"""The fixed-period control loop (paper Fig. 3, §4).
 
 One cycle every period Ts, in this order: **read** (driver) → **update** (reference from the
 table, error, PI + damping, saturation with anti-windup) → **write** (driver) → record.
