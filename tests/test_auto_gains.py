@@ -98,7 +98,7 @@ def family(model_cache):
 
 
 def test_2dof_is_never_worse_than_feedforward_and_halves_it_on_most_rasters(family):
-    """The issue's bar: never worse than the feedforward on either axis, and at most half of it
+    """The bar: never worse than the feedforward on either axis, and at most half of it
     on both axes for 80 % of the jobs. What limits x is the coupling: x's error is mostly the y
     triangle (its harmonics f_fast, 3 f_fast, ...) leaking in at −30 dB, which a SISO loop can only
     reject where it has gain. The resonators at the fast axis's harmonics give it that gain in the
@@ -117,7 +117,7 @@ def test_2dof_is_never_worse_than_feedforward_and_halves_it_on_most_rasters(fami
 
 def test_every_design_keeps_its_promises(family):
     """Each job's design: |S| <= ms_max on the frequency family (fine grid), all closed-loop poles
-    of the stability family inside the unit circle. (The issue's cold budget, 2 s, is measured by
+    of the stability family inside the unit circle. (The cold budget, 2 s, is measured by
     ``bench/tune.py``, not here: a test asserts no wall-clock time.)"""
     for spec, _, fb, _ in family:
         ag = fb["auto_gains"]

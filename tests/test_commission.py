@@ -85,7 +85,7 @@ def identified(family, name: str):
 
 @pytest.mark.parametrize("name", list(FAMILY))
 def test_a_tube_far_from_its_design_model_is_found(family, name):
-    """The issue's bounds: first pair within 0.1 %, static gains within 1 %, static coupling
+    """The required bounds: first pair within 0.1 %, static gains within 1 %, static coupling
     within 1 dB and of the same sign, the fit at the noise and accepted. Measured (these short
     on the in-process fits): frequencies within 1e-6, gains within 2e-5, coupling within 0.002 dB."""
     _, plant = family[name]
@@ -112,7 +112,7 @@ def raster(sc, mode: str) -> dict[str, float]:
 
 @pytest.mark.parametrize("name", ["longer-23pc", "shorter-11pc"])
 def test_the_raster_planned_on_the_identified_tube_tracks(family, name, tmp_path):
-    """The issue's bound: planned on the identified model (4 modes, coupling-aware), feedforward
+    """The required bound: planned on the identified model (4 modes, coupling-aware), feedforward
     and 2dof track the paper raster to <= 2 nm on both axes, on the tubes farthest from the
     design model (from the FE nominal they are tens to hundreds of nm off). Measured 0.21-0.24 nm:
     the run's own 0.2 nm sensor noise."""
@@ -127,7 +127,7 @@ def test_the_raster_planned_on_the_identified_tube_tracks(family, name, tmp_path
 
 
 def test_learning_on_the_identified_tube_reaches_1_nm_by_frame_10(family, tmp_path):
-    """The issue's bound: the shipped 10-frame learning job, planned (4 modes, coupling-aware) and
+    """The required bound: the shipped 10-frame learning job, planned (4 modes, coupling-aware) and
     learned on the identified model of the tube farthest from the design model (-30 % in f1),
     ends at <= 1 nm RMS on both axes by frame 10; no frame is stopped or clamps. What is left is
     the run's 0.2 nm sensor noise and the part of it the learning keeps (gamma / (2 - gamma))."""

@@ -133,7 +133,7 @@ def test_test_plant_feedback_helps_and_stays_small(four_modes):
 
 
 def test_test_plant_2dof_halves_the_feedforward_error(four_modes):
-    """Issue 4's bar: with gains designed on the nominal model only (robust to ±2 % on the mode
+    """The bar: with gains designed on the nominal model only (robust to ±2 % on the mode
     frequencies and ±0.5 % on the static gain), the loop at least halves the feedforward's error
     on the test tube: on y (measured 20.5 against 203 nm; the former fixed gains 21.7 nm)."""
     ff, tdof = four_modes["feedforward"], four_modes["2dof"]

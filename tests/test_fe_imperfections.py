@@ -1,4 +1,4 @@
-"""First-order x/y coupling of a real tube: electrode misalignment and drive imbalance (issue 11).
+"""First-order x/y coupling of a real tube: electrode misalignment and drive imbalance.
 
 The static gains here are the full FE static solve (what a model's ``static_gain_fe`` is),
 on a coarse mesh (16 elements around, 8 along: ~0.5 s each) so that the file stays fast.

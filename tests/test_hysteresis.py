@@ -109,7 +109,7 @@ def test_the_per_tick_operator_is_the_pi_operator_and_its_inverse_undoes_it():
 # -- the plant -------------------------------------------------------------------------------
 
 def test_a_slow_full_range_triangle_shows_the_configured_loop_width(real_model):
-    """2 Hz at ±150 V open loop through the driver: the issue's bound, 10 % of the width. The
+    """2 Hz at ±150 V open loop through the driver: the required bound, 10 % of the width. The
     creep adds a little (its lag opens the loop by ≈ 0.4 % of the range at 2 Hz): measured
     12.4 %; a linear tube shows < 0.1 %."""
     rate = 5000.0
@@ -178,7 +178,7 @@ def test_identify_writes_the_operators_into_the_model_file(identified, nominal_m
 
 
 def test_the_identified_inverse_closes_the_loop_to_one_percent(identified, real_model):
-    """The issue's bound: a 2 Hz triangle (±135 V of linear command) through the identified
+    """The required bound: a 2 Hz triangle (±135 V of linear command) through the identified
     inverse shows a loop ≤ 1 % of the range (measured 0.1 %), against ≈ 11 % without."""
     _, path = identified
     design = load_model(path)
@@ -217,7 +217,7 @@ def test_the_run_plays_the_feedforward_through_the_inverse(identified, tmp_path)
 
 
 def test_2dof_and_learning_on_the_real_tube(identified, tmp_path):
-    """The issue's target for learning on scanner-real: the paper raster, 2dof + ILC over 10
+    """The target for learning on scanner-real: the paper raster, 2dof + ILC over 10
     frames (configs/jobs/paper-raster-ilc.yaml) with the identified operators inverted under the
     learned table, <= 2 nm RMS by frame 10 on both axes. Frame 1 is plain 2dof with the inverse
     (34 / 24 nm measured: the FE nominal tube's linear error); measured at frame 10 0.4 / 0.7 nm."""

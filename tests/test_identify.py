@@ -37,7 +37,7 @@ def identified(tmp_path_factory, model_cache):
 
 
 def test_the_identified_model_is_the_plant(identified, test_model):
-    """The issue's bounds: first pair within 0.05 % of the plant's frequencies, damping within
+    """The required bounds: first pair within 0.05 % of the plant's frequencies, damping within
     20 %, static gains (residual compliance included) within 0.2 %, the split and the -30 dB
     coupling resolved. Measured: 1e-6, 0.4 %, 0.01 %, 0.02 dB."""
     s, path = identified
@@ -91,7 +91,7 @@ def identified_ff(identified):
 
 
 def test_the_identified_model_plans_the_raster(identified, identified_ff):
-    """The issue's bound: planned on the identified model with the coupling-aware feedforward, the
+    """The required bound: planned on the identified model with the coupling-aware feedforward, the
     test tube tracks the paper raster to <= 2 nm on both axes, feedforward alone and 2dof (from
     117 / 203 nm on the FE design model, and 98 / 188 nm with the SISO plan on the same model).
     Measured: 0.20-0.21 nm feedforward, 0.23-0.24 nm 2dof over five sensor seeds, at the floor."""
@@ -121,7 +121,7 @@ def test_the_identified_model_plans_other_rates_and_rasters(identified, tmp_path
 
 def test_the_identification_is_repeatable(identified_ff, tmp_path, model_cache):
     """Another noise seed, another model: its feedforward result within 20 % of the first (the
-    issue's bound; measured within 5 %, both at the floor)."""
+    required bound; measured within 5 %, both at the floor)."""
     from scanctl.identify.experiment import identify
 
     sc = load_scanner(CONFIGS / "scanner-sil.yaml")

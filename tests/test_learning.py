@@ -1,9 +1,9 @@
-"""Iterative learning control across frames (issue 15): the law, the safety rule, the store, and
+"""Iterative learning control across frames: the law, the safety rule, the store, and
 the same numbers through the in-process plant, the Zenoh SIL and the daemon.
 
 The paper raster on the SIL scanner (plant: the eccentric, coupled test tube; design and learning
 model: the FE nominal tube) at 50 kHz with the scanner's sensor noise (0.2 nm RMS per sample).
-Bounds are the issue's; where a bound is ours, the comment says where it comes from.
+Bounds are the required ones; where a bound is ours, the comment says where it comes from.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def ilc_2dof(sil):
     return run_job(setup(job_of(10), sil), sim_driver)
 
 
-# ----- the issue's claims ------------------------------------------------------------------------
+# ----- the claims ---------------------------------------------------------------------------------
 
 def test_single_frame_job_keeps_todays_numbers_and_hash(plain_2dof, sil):
     """A job without frames or learning is today's job: same hash, same numbers (the frame loop
@@ -136,7 +136,7 @@ def test_feedforward_ilc_converges_without_feedback(sil):
     x, y = rms(m["frames"], "x"), rms(m["frames"], "y")
     assert x[-1] < x[0] / 4 and y[-1] < y[0] / 4, (x, y)
     lr = m["learning"]
-    if lr["stopped"]:  # allowed by the issue; then it must say why and play the best table
+    if lr["stopped"]:  # allowed; then it must say why and play the best table
         assert "grew two frames in a row" in lr["stop_reason"]
     else:
         assert np.all(x[1:] <= 1.1 * x[:-1]) and np.all(y[1:] <= 1.1 * y[:-1]), (x, y)

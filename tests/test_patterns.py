@@ -204,7 +204,7 @@ def test_a_pattern_beyond_the_amplifier_is_refused_with_the_limit(sil, nominal_m
 
 @pytest.mark.parametrize("pattern", list(SHORT))
 def test_each_pattern_tracks_within_the_issue_bound_with_2dof(runs, pattern):
-    """The issue's bound: 2dof RMS error <= 0.3 % of the range without learning, at 250 Hz
+    """The required bound: 2dof RMS error <= 0.3 % of the range without learning, at 250 Hz
     (0.3 f1), on the test tube (a plant the design never saw); and no worse than feedforward."""
     ff, fb = runs[pattern, "feedforward"], runs[pattern, "2dof"]
     for ax in "xy":

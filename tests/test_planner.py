@@ -1,6 +1,6 @@
 """The planner against an independent simulation of the design model (exact ZOH, all modes).
 
-The requirements of issue 3, each with its bound derived or explained where it is asserted.
+The planner's requirements, each with its bound derived or explained where it is asserted.
 The paper raster is 20 µm × 20 µm, so the 0.1 % RMS bound is 20 nm on each axis.
 """
 
@@ -28,8 +28,8 @@ from scanctl.planning.table import FeedforwardTable, load_table
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PAPER = CONFIGS / "jobs" / "paper-raster.yaml"
-RMS_FRACTION = 1e-3  # issue 3: RMS error over active samples <= 0.1 % of the scan range
-RESIDUAL_FRACTION = 1e-3  # issue 3: residual vibration after each x step <= 1e-3 of the step
+RMS_FRACTION = 1e-3  # required: RMS error over active samples <= 0.1 % of the scan range
+RESIDUAL_FRACTION = 1e-3  # required: residual vibration after each x step <= 1e-3 of the step
 
 
 @pytest.fixture(scope="module")
@@ -182,7 +182,7 @@ def test_feedforward_tracks_the_design_model(paper_table, paper_job, model):
     print(f"RMS error feedforward {e * 1e9} nm, uncompensated {e_unc * 1e9} nm, "
           f"ratio {e_unc / e}")
     assert np.all(e <= bound)
-    assert np.all(e_unc >= 20 * e)  # issue 3: the baseline at least 20x worse
+    assert np.all(e_unc >= 20 * e)  # required: the baseline at least 20x worse
 
 
 def test_reference_equals_desired_on_active_samples(paper_table):
@@ -277,7 +277,7 @@ def test_residual_mode_correction(paper_job, scanner, model):
 # --- convergence in m --------------------------------------------------------------------------
 
 def test_modes_3_to_4_and_why_not_5(paper_job, scanner, model):
-    """Issue 3 asks m = 3 -> 5. The design model has only 4 x (and 4 y) modes: m = 5 is
+    """m = 3 -> 5 is asked for. The design model has only 4 x (and 4 y) modes: m = 5 is
     refused with that reason. 3 -> 4 adds the 25.4 kHz mode (ω·T = 80 ≫ 1), above the 25 kHz
     Nyquist frequency of the 50 kHz grid (ω·Ts = 3.2 > π): its factor 1 + s²/ω4² changes u_ff
     by far less than 2 % of the peak, the x error by < 10 %; the y errors of both plans are
@@ -443,7 +443,7 @@ def test_cli_plan_human_and_errors(tmp_path, capsys):
     assert "error: scan.lines: must be >= 2" in capsys.readouterr().err
 
 
-# ----- scan.range means the image (issue 11 §3) ------------------------------------------------
+# ----- scan.range means the image ------------------------------------------------------------
 
 RASTERS = [  # (range x, range y) m, lines, fast axis Hz, transition as a fraction of a line
     ((20e-6, 20e-6), 16, 250.0, 0.25), ((5e-6, 5e-6), 8, 1000.0, 0.2), ((40e-6, 30e-6), 32, 100.0, 0.1),
@@ -481,7 +481,7 @@ def test_the_range_is_the_imaged_region(rng, lines, fast, frac, scanner, model):
 
 def test_the_paper_raster_keeps_its_path_meaning(paper_table):
     """``configs/jobs/paper-raster.yaml`` asks ``range_mode: path``: 20 µm is the triangle's, the
-    0.5 ms reversals leave a 15 µm image and turnarounds at 9.15 µm (the issue's 9.16 µm, taken
+    0.5 ms reversals leave a 15 µm image and turnarounds at 9.15 µm (the required 9.16 µm, taken
     between samples)."""
     m = paper_table.meta
     assert m["range_mode"] == "path"
@@ -504,7 +504,7 @@ def test_an_image_whose_turnarounds_do_not_fit_is_refused_with_the_numbers(scann
     assert path.meta["u_peak_v"]["y"] <= 150.0
 
 
-# ----- plan on any modal model; coupling-aware feedforward (issue 14 §1) -------------------------
+# ----- plan on any modal model; coupling-aware feedforward ----------------------------------------
 
 def test_the_planner_plans_on_a_coupled_split_model(test_model, scanner):
     """The test tube's bending pairs lie along the diagonals (every mode tagged xy): the axes
@@ -521,7 +521,7 @@ def test_the_planner_plans_on_a_coupled_split_model(test_model, scanner):
 
 def test_coupling_aware_feedforward_reaches_the_noise_on_an_oracle(model_cache, capsys):
     """Design model = plant (the test tube, -30 dB coupling): the SISO plan leaves the coupling
-    (about 100 / 190 nm); the 2x2 stable inversion tracks to the 0.2 nm sensor noise (issue 14:
+    (about 100 / 190 nm); the 2x2 stable inversion tracks to the 0.2 nm sensor noise (required:
     <= 1 nm on both axes)."""
     from scanctl.runtime.run import run_job, setup
 

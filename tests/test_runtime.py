@@ -50,7 +50,7 @@ def test_nominal_feedforward_tracks_paper_raster():
     ff = run_job(setup(with_mode(JOB, "feedforward"), sc))
     unc = run_job(setup(with_mode(JOB, "uncompensated"), sc))
     for ax in ("x", "y"):
-        # issue bound: <= 10 nm (damped design) and >= 30x below the uncompensated baseline
+        # the bound: <= 10 nm (damped design) and >= 30x below the uncompensated baseline
         assert ff["rms_error_m"][ax] <= 10e-9
         assert unc["rms_error_m"][ax] >= 30 * ff["rms_error_m"][ax]
     assert ff["ticks"] == ff["ticks_planned"] and ff["state"] == "stopped"

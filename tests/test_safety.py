@@ -1,4 +1,4 @@
-"""Never report success on a wrecked scan (issue 12): what the *plant* receives stays in range,
+"""Never report success on a wrecked scan: what the *plant* receives stays in range,
 every stop ramps to 0 V while the driver lives (paced in real time), a loop that cannot keep its
 period faults, saturation is a result, bad input is refused before any voltage, provenance."""
 

@@ -191,7 +191,7 @@ def trajectories(results: Path) -> dict:
 
 def assert_same(a: dict, b: dict) -> None:
     assert a["w"].shape == b["w"].shape
-    assert np.abs(a["w"] - b["w"]).max() <= 1e-12  # the issue's bound (in fact bit-equal)
+    assert np.abs(a["w"] - b["w"]).max() <= 1e-12  # the required bound (in fact bit-equal)
     assert np.abs(a["u"] - b["u"]).max() <= 1e-12
     assert np.array_equal(a["w"], b["w"]) and np.array_equal(a["u"], b["u"])  # to the last bit
 
@@ -217,7 +217,7 @@ def processes_with(arg: str) -> list[int]:
     return out
 
 
-# -- the issue's tests ----------------------------------------------------------------------------
+# -- the required behaviour -------------------------------------------------------------------------
 
 def test_zenoh_lockstep_equals_sim_and_the_embedded_plant_is_ended(tmp_path, model_cache):
     """Default backend (zenoh), no endpoint: scanctl starts its own plant, runs, ends it."""
@@ -250,7 +250,7 @@ def test_zenoh_equals_sim_with_the_feedback_on(tmp_path, model_cache):
 
 
 @pytest.mark.parametrize("sig, reply_timeout_s, bound_s, says", [
-    # killed: the link closes, the token goes within ~20 ms; the issue's bound is 2 s to exit
+    # killed: the link closes, the token goes within ~20 ms; the required bound is 2 s to exit
     (signal.SIGKILL, 0.5, 2.0, "liveliness token"),
     # frozen, reply timeout longer than the lease: the lease (1 s) must catch it; issue: lease + 2 s
     (signal.SIGSTOP, 5.0, LEASE_S + 2.0, "liveliness token"),

@@ -47,7 +47,7 @@ They do not change the FE model: the cache builds the FE model once and stores t
 its nonlinearity as a second file (:func:`plant_sim.cache.build_cached`).
 
 The electrode pattern is modelled in the FE mesh (the element edges in theta fall on the
-rotated gaps) and the imbalance in the electrode input patterns (:mod:`plant_sim.fem`).
+rotated gaps) and the imbalance in the electrode input patterns (:mod:`plant_sim.fe.fem`).
 """
 
 from __future__ import annotations

@@ -223,7 +223,7 @@ def _excursion(job: Job, raster: Raster, t: np.ndarray, w_ref: np.ndarray,
 
 
 def _sampling_warnings(job: Job, plans: dict[str, AxisPlan], T: float) -> list[str]:
-    """Where sampling, not the model, limits the plan (issue 3).
+    """Where sampling, not the model, limits the plan.
 
     A transition of fewer than 25 samples; a retained mode with ``ω·T ≫ 1`` to the point
     ``ω·T > T/Ts``, i.e. ``ω·Ts > 1``: its period is under 2π samples, so the half-sample

@@ -15,7 +15,7 @@ farther than ``reach`` (default one pixel pitch) from every sample (a gap betwee
 than a pixel, the hole inside a constant-linear-velocity spiral) — a triangle across such a gap
 would otherwise paint a surface nobody measured.
 
-``placement`` says where a sample is put: ``measured`` (the sensor's position: what the issue's
+``placement`` says where a sample is put: ``measured`` (the sensor's position: what
 "imaged from where the tip was" means, and what such instruments do) or ``intended`` (the
 planned position, as the raster's image is binned: tracking errors then move features).
 The ideal image is the same construction with the intended positions as both, so a perfect
