@@ -297,7 +297,8 @@ def test_files_named_in_the_docs_exist(page):
 
 
 def source_files() -> list[Path]:
-    return [p for pkg in ("plant_sim", "drivers", "scanctl", "bench", "tests") for p in (REPO / pkg).rglob("*.py")]
+    packages = ("plant_sim", "drivers", "scanctl", "bench", "tests")
+    return [p for pkg in packages for p in (REPO / pkg).rglob("*.py")]
 
 
 def test_module_references_in_docstrings_resolve():
