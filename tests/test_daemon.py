@@ -249,7 +249,7 @@ def test_submit_runs_to_done_with_results(daemon, client):
     assert rec["state"] == "done", rec
     m = rec["metrics"]
     assert m["ticks"] == m["ticks_planned"] > 0
-    assert m["rms_error_m"]["y"] < 200e-9  # the SIL test tube under 2DOF: ~50 nm (README table)
+    assert m["rms_error_m"]["y"] < 200e-9  # the SIL test tube under 2DOF: ~50 nm (the feedback page's table)
     res = Path(rec["result"])
     assert {"table.npz", "run.npz", "metrics.json", "run.rrd"} <= {p.name for p in res.iterdir()}
     assert json.loads((res / "metrics.json").read_text())["ticks"] == m["ticks"]

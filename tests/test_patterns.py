@@ -3,7 +3,7 @@ design model, flat entry and exit, the amplifier's refusals), tracking and learn
 scanner (design: FE nominal tube; plant: the test tube), and the image from the measured positions.
 
 Jobs are short (a few tens of ms) so the file stays cheap; the shipped example jobs are checked
-for validity only (they run in the README's commands).
+for validity only (they run in docs/patterns.md's commands).
 """
 
 from __future__ import annotations
