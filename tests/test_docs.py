@@ -332,3 +332,29 @@ def test_no_text_points_outside_the_repository():
     hits = [f"{p.relative_to(REPO)}:{n}: {line.strip()}"
             for p in files for n, line in enumerate(p.read_text().splitlines(), 1) if OUTSIDE.search(line)]
     assert not hits, "\n".join(hits)
+
+
+def schema_keys(schema: dict) -> set[str]:
+    """The keys a section's schema declares (through ``anyOf`` / ``oneOf`` / ``allOf``)."""
+    out = set(schema.get("properties", {}))
+    for alt in ("anyOf", "oneOf", "allOf"):
+        for sub in schema.get(alt, []):
+            if isinstance(sub, dict):
+                out |= schema_keys(sub)
+    return out
+
+
+def test_the_configuration_reference_names_every_section_and_key():
+    """Every section of the job and scanner schemas, and every key of each, is in
+    docs/configuration.md (the schemas come from the same declarations the loaders check with)."""
+    from scanctl.config.job import job_schema
+    from scanctl.config.scanner import scanner_schema
+
+    text = (REPO / "docs" / "configuration.md").read_text()
+    named = set(re.findall(r"`([\w.]+)`", text))
+    missing = []
+    for what, schema in (("job", job_schema()), ("scanner", scanner_schema())):
+        for section, sub in schema["properties"].items():
+            missing += [f"{what}: {section}"] if section not in named else []
+            missing += [f"{what}: {section}.{key}" for key in sorted(schema_keys(sub)) if key not in named]
+    assert not missing, f"not in docs/configuration.md: {missing}"
