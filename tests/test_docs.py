@@ -358,3 +358,29 @@ def test_the_configuration_reference_names_every_section_and_key():
             missing += [f"{what}: {section}"] if section not in named else []
             missing += [f"{what}: {section}.{key}" for key in sorted(schema_keys(sub)) if key not in named]
     assert not missing, f"not in docs/configuration.md: {missing}"
+
+
+PYTHON_BLOCK = re.compile(r"^```python[ \t]*\n(.*?)^```", re.M | re.S)
+
+
+def test_the_python_snippets_name_what_the_package_exports():
+    """Every ``scanctl.<name>`` and ``from scanctl... import <name>`` of a ```` ```python ```` block
+    exists (the snippets are not run: they need a daemon or a run)."""
+    import ast
+    import importlib
+
+    import scanctl
+
+    missing = []
+    for page in DOCS:
+        for body in PYTHON_BLOCK.findall(page.read_text()):
+            tree = ast.parse(body)
+            for node in ast.walk(tree):
+                if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("scanctl"):
+                    mod = importlib.import_module(node.module)
+                    missing += [f"{page.name}: {node.module}.{a.name}" for a in node.names
+                                if not hasattr(mod, a.name)]
+                elif (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                      and node.value.id == "scanctl" and not hasattr(scanctl, node.attr)):
+                    missing.append(f"{page.name}: scanctl.{node.attr}")
+    assert not missing, missing
