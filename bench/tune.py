@@ -35,7 +35,7 @@ from scanctl.feedback.design import controller_for, design_controller  # noqa: E
 from scanctl.planning.planner import model_hash, plan  # noqa: E402
 
 RATES = (10e3, 20e3, 50e3, 100e3, 200e3)
-SEARCH_RECORDED_S = 240.0  # `tune --job --method search`: ≈ 4 min for 60 generations, as measured on this machine
+SEARCH_RECORDED_S = 240.0  # `tune --job --method search`: ≈ 4 min for 60 generations, measured here
 
 
 def main() -> None:

@@ -137,8 +137,8 @@ CASES: list[Case] = [
         "test",
         "feedback",
         "#9467bd",
-        "the job's auto-designed loop without u_ff (docs/feedback.md: PI + resonators + damped shaping terms); "
-        "PI + damping as in the survey of Devasia, Eleftheriou & Moheimani, IEEE TCST 15, 2007",
+        "the job's auto-designed loop without u_ff (docs/feedback.md: PI + resonators + damped shaping "
+        "terms); PI + damping as in the survey of Devasia, Eleftheriou & Moheimani, IEEE TCST 15, 2007",
         image=True,
     ),
     Case(
