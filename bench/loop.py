@@ -29,8 +29,9 @@ sys.path.insert(0, str(ROOT))
 from drivers.sim import SimDriver  # noqa: E402
 from plant_sim.cache import model_from  # noqa: E402
 from plant_sim.chain import ModalPlant, SensorSettings  # noqa: E402
-from scanctl.feedback.laws import PPF, ControllerSettings, Notch  # noqa: E402
-from scanctl.runtime.loop import ControlLoop, LoopSettings  # noqa: E402
+from scanctl.config.controller import PPF, ControllerSettings, Notch  # noqa: E402
+from scanctl.config.loop import LoopSettings  # noqa: E402
+from scanctl.runtime.loop import ControlLoop  # noqa: E402
 
 TS = 2e-5
 

@@ -151,8 +151,9 @@ def loop_run(model: Path, clock: str, rate_hz: float, n: int, spin_s: float = 20
     the plant free-running at ``rate_hz`` and the loop paced at it (feedforward only)."""
     from plant_sim.cache import model_from
     from plant_sim.schema import ConfigError
-    from scanctl.feedback.laws import PPF, ControllerSettings
-    from scanctl.runtime.loop import ControlLoop, LoopSettings
+    from scanctl.config.controller import PPF, ControllerSettings
+    from scanctl.config.loop import LoopSettings
+    from scanctl.runtime.loop import ControlLoop
 
     Ts = 1.0 / rate_hz
     G0 = model_from(model).static_gain()[0, 0]

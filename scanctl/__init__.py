@@ -39,10 +39,10 @@ _EXPORTS = {
     "plan": "scanctl.planning.planner", "FeedforwardTable": "scanctl.planning.table",
     "load_table": "scanctl.planning.table",
     # feedback
-    "ControllerSettings": "scanctl.feedback.laws", "check_loop": "scanctl.feedback.stability",
+    "ControllerSettings": "scanctl.config.controller", "check_loop": "scanctl.feedback.stability",
     "require_stable": "scanctl.feedback.stability",
     # runtime
-    "ControlLoop": "scanctl.runtime.loop", "LoopSettings": "scanctl.runtime.loop",
+    "ControlLoop": "scanctl.runtime.loop", "LoopSettings": "scanctl.config.loop",
     "RunSetup": "scanctl.runtime.run", "setup": "scanctl.runtime.run", "run_job": "scanctl.runtime.run",
     "sim_driver": "scanctl.runtime.run", "zenoh_driver": "scanctl.runtime.backends",
     "RerunTelemetry": "scanctl.runtime.telemetry",

@@ -16,6 +16,7 @@ import pytest
 
 import scanctl.feedback.design as design_module
 from plant_sim.schema import ConfigError
+from scanctl.config.controller import AutoSettings, ControllerSettings, Term, parse_controller
 from scanctl.config.job import load_job, parse_job
 from scanctl.config.scanner import load_scanner
 from scanctl.feedback.design import (
@@ -26,13 +27,7 @@ from scanctl.feedback.design import (
     features_of,
     scaled_model,
 )
-from scanctl.feedback.laws import (
-    AutoSettings,
-    ControllerSettings,
-    Term,
-    controller_ss,
-    parse_controller,
-)
+from scanctl.feedback.laws import controller_ss
 from scanctl.feedback.stability import check_loop
 from scanctl.planning.planner import model_hash, plan
 from scanctl.runtime.run import execute, plan_job, run_job, setup

@@ -8,14 +8,15 @@ import numpy as np
 import pytest
 
 from drivers.sim import SimDriver
+from scanctl.config.controller import ControllerSettings, Velocity, parse_controller
 from scanctl.config.job import load_job
+from scanctl.config.loop import LoopSettings
 from scanctl.config.scanner import load_scanner
-from scanctl.feedback.laws import ControllerSettings, Velocity, parse_controller
 from scanctl.feedback.robust_tuning import JobObjective, scaled_model
 from scanctl.feedback.stability import check_loop
 from scanctl.feedback.tuning import sensitivity
 from scanctl.planning.planner import plan
-from scanctl.runtime.loop import ControlLoop, LoopSettings
+from scanctl.runtime.loop import ControlLoop
 from scanctl.runtime.run import run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

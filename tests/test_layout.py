@@ -1,5 +1,27 @@
 """The house keeps its plan: one-way imports, a public API with honest docstrings, an installable
-package, and the public contracts (``--json`` keys) unchanged."""
+package, and the public contracts (``--json`` keys) unchanged.
+
+One way between the packages, ``plant_sim`` <- ``drivers`` <- ``scanctl``, and one way inside
+``scanctl``, layer on layer (a part imports only parts below it; :data:`LAYERS` says exactly which)::
+
+    5  cli                                  the commands
+    4  service     identify     study       the daemon | identification | the study
+    3  runtime                              a run: plan, design, play, record
+    2  learning                             learned tables (ILC) and their store
+    1  feedback    planning                 laws, loop check, gain design | feedforward tables
+    0  config      metrics      errors      every section declared | shared leaf helpers | errors
+    -- drivers, plant_sim (below scanctl) --------------------------------------------------------
+
+``config`` is the bottom: the job, the scanner and every section of the scanner file
+(controller, loop, limits, daemon) are declared there, so each stage reads its own settings from
+below instead of the scanner reaching up into the stages. ``scanctl/__init__.py`` is the facade
+over all of them (lazy, by name); nothing inside scanctl imports it.
+
+Every ``import`` counts, wherever it is: at the top of a module, inside a function (a deferred
+import is still a dependency: it only moves the cycle from import time to run time) or under
+``if TYPE_CHECKING:`` (a type named across layers couples them the same way; a lower layer that
+needs one declares a Protocol instead).
+"""
 
 from __future__ import annotations
 
@@ -67,6 +89,151 @@ def test_the_import_checker_sees_a_violation():
     tree = ast.parse("from scanctl.runtime.loop import ControlLoop\nfrom ..modal import ModalModel\n")
     names = [t for _, t in imported(tree, "plant_sim.sil.server", False)]
     assert names == ["scanctl.runtime.loop", "plant_sim.modal"]
+
+
+# ----- one way inside scanctl ------------------------------------------------------------------
+
+# what each part of scanctl imports from scanctl (a subpackage, or a top-level module), exactly:
+# every import must be allowed here, and everything allowed here is used (the table is the plan)
+LAYERS = {
+    "errors": set(),
+    "metrics": set(),
+    "config": set(),
+    "planning": {"config"},
+    "feedback": {"config", "metrics"},
+    "learning": {"feedback", "planning"},
+    "runtime": {"config", "feedback", "learning", "metrics", "planning"},
+    "service": {"config", "learning", "planning", "runtime"},
+    "identify": {"config", "feedback", "planning", "runtime"},
+    "study": {"config", "planning", "runtime"},
+    "cli": {"config", "feedback", "identify", "planning", "runtime", "service", "study"},
+}
+
+
+def part(module: str) -> str | None:
+    """The part of scanctl a module belongs to (``scanctl.runtime.loop`` -> ``runtime``);
+    ``"scanctl"`` for the package's facade; ``None`` outside scanctl."""
+    bits = module.split(".")
+    if bits[0] != "scanctl":
+        return None
+    return bits[1] if len(bits) > 1 else "scanctl"
+
+
+def scanctl_sources() -> dict[str, str]:
+    return {name: path.read_text() for name, path in modules() if name.split(".")[0] == "scanctl"}
+
+
+def part_edges(sources: dict[str, str]) -> dict[tuple[str, str], list[str]]:
+    """``(importer, imported) -> [where]`` between scanctl's parts, from the sources' ``import``
+    statements (all of them: module level, in functions, under ``TYPE_CHECKING``).
+
+    ``from scanctl import x`` names the submodule ``scanctl.x`` when there is one and the facade
+    (``scanctl``) otherwise; a relative import is resolved against the importing module."""
+    packages = {n for n, p in modules() if p.name == "__init__.py"} | {"scanctl"}
+    edges: dict[tuple[str, str], list[str]] = {}
+    for name, text in sources.items():
+        here = part(name)
+        tree = ast.parse(text)
+        for line, target in imported(tree, name, name in packages):
+            targets = [target]
+            if target == "scanctl":  # from scanctl import errors, load_job, ...
+                node = next(n for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.lineno == line)
+                targets = [f"scanctl.{a.name}" if REPO.joinpath("scanctl", a.name).exists()
+                           or REPO.joinpath("scanctl", f"{a.name}.py").exists() else "scanctl"
+                           for a in node.names]
+            for t in targets:
+                there = part(t)
+                if there is not None and there != here and name != "scanctl":
+                    edges.setdefault((here, there), []).append(f"{name}:{line} imports {t}")
+    return edges
+
+
+def cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One cycle of ``graph`` (``[a, b, ..., a]``), or ``None`` when it is acyclic (depth-first)."""
+    state: dict[str, int] = {}  # 1: on the path, 2: done
+    path: list[str] = []
+
+    def visit(v: str) -> list[str] | None:
+        state[v] = 1
+        path.append(v)
+        for w in sorted(graph.get(v, ())):
+            if state.get(w) == 1:
+                return path[path.index(w):] + [w]
+            if w not in state and (found := visit(w)):
+                return found
+        path.pop()
+        state[v] = 2
+        return None
+
+    for v in sorted(graph):
+        if v not in state and (found := visit(v)):
+            return found
+    return None
+
+
+def layer_problems(sources: dict[str, str], table: dict[str, set[str]]) -> list[str]:
+    """What breaks the plan: an import the table does not allow (with where it is), a part the
+    table does not know, the facade imported from inside, an allowed import nothing uses, a
+    cycle in the table or in the imports."""
+    edges = part_edges(sources)
+    problems = [f"{w}: {a} may not import {b}" for (a, b), where in sorted(edges.items())
+                if b not in table.get(a, set()) for w in where]
+    problems += [f"{a}: a part of scanctl the table does not know" for a in
+                 sorted({a for a, _ in edges} | {b for _, b in edges}) if a not in table and a != "scanctl"]
+    problems += [f"{a} -> {b}: allowed, but nothing imports it (drop it from the table)"
+                 for a, allowed in sorted(table.items()) for b in sorted(allowed) if (a, b) not in edges]
+    for graph, what in ((table, "the table"), (_graph(edges), "the imports")):
+        if (c := cycle(graph)) is not None:
+            problems.append(f"a cycle in {what}: {' -> '.join(c)}")
+    return problems
+
+
+def _graph(edges) -> dict[str, set[str]]:
+    graph: dict[str, set[str]] = {}
+    for a, b in edges:
+        graph.setdefault(a, set()).add(b)
+    return graph
+
+
+def test_scanctl_parts_import_one_way_as_the_table_says():
+    problems = layer_problems(scanctl_sources(), LAYERS)
+    assert not problems, "imports against scanctl's layers:\n" + "\n".join(problems)
+    parts = {p.stem if p.is_file() else p.name for p in (REPO / "scanctl").iterdir()
+             if (p.suffix == ".py" and p.stem != "__init__") or (p / "__init__.py").is_file()}
+    assert parts == set(LAYERS), f"the table's parts are not scanctl's: {sorted(parts ^ set(LAYERS))}"
+
+
+BACK_DOORS = {
+    "module level": "from scanctl.runtime.loop import ControlLoop\n",
+    "in a function": "def loop_settings(raw):\n    from scanctl.runtime import loop\n    return loop\n",
+    "TYPE_CHECKING": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                     "    from scanctl.service.daemon import Daemon\n",
+    "relative": "from ..feedback.laws import AxisController\n",
+    "the facade": "from scanctl import ControlLoop\n",
+}
+
+
+@pytest.mark.parametrize("how", sorted(BACK_DOORS))
+def test_the_layer_check_catches_a_back_door(how):
+    """A config module that imports upwards (the back door the scanner once had, in every form an
+    import can take) fails the check, naming the module, the line and what it may not import."""
+    sources = scanctl_sources()
+    sources["scanctl.config.scanner"] += "\n" + BACK_DOORS[how]
+    problems = layer_problems(sources, LAYERS)
+    assert problems and all("scanctl.config.scanner:" in p or "a cycle in" in p for p in problems), problems
+    assert any(re.search(r"config may not import (runtime|service|feedback|scanctl)$", p) for p in problems)
+    if how != "the facade":  # the facade is refused by name; the others close a cycle
+        assert any(p.startswith("a cycle in the imports:") and "config" in p for p in problems), problems
+
+
+def test_the_layer_check_catches_a_cyclic_table_and_an_unused_entry():
+    table = {k: set(v) for k, v in LAYERS.items()}
+    table["config"] = {"runtime"}  # would allow the back door
+    problems = layer_problems(scanctl_sources(), table)
+    assert "config -> runtime: allowed, but nothing imports it (drop it from the table)" in problems
+    assert any(p.startswith("a cycle in the table:") for p in problems), problems
+    assert cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert cycle({"a": {"b"}, "b": set()}) is None
 
 
 def test_every_module_declares_its_public_names():

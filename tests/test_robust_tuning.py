@@ -9,24 +9,17 @@ import pytest
 
 from drivers.sim import SimDriver
 from plant_sim.schema import ConfigError
+from scanctl.config.controller import PPF, ControllerSettings, Notch, Term, Velocity
 from scanctl.config.job import load_job
+from scanctl.config.loop import LoopSettings
 from scanctl.config.scanner import load_scanner
-from scanctl.feedback.laws import (
-    PPF,
-    AxisController,
-    ControllerSettings,
-    Notch,
-    Term,
-    Velocity,
-    controller_ss,
-    notch_discrete,
-)
+from scanctl.feedback.laws import AxisController, controller_ss, notch_discrete
 from scanctl.feedback.robust_tuning import JobObjective, LinearPlant, closed_loop_run, scaled_model
 from scanctl.feedback.stability import closed_loop_matrix
 from scanctl.feedback.tuning import controller_response
+from scanctl.metrics import active_rms
 from scanctl.planning.planner import plan
-from scanctl.runtime.loop import ControlLoop, LoopSettings
-from scanctl.runtime.results import active_rms
+from scanctl.runtime.loop import ControlLoop
 from scanctl.runtime.run import run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -193,7 +186,7 @@ def obj_params(obj, s):
     ({"freq_hz": "high"}, "controller.notch.freq_hz", ""),
 ])
 def test_bad_notch_settings_name_their_field(notch, field, reason):
-    from scanctl.feedback.laws import parse_controller
+    from scanctl.config.controller import parse_controller
 
     with pytest.raises(ConfigError) as err:
         parse_controller({"damping": "velocity", "notch": notch})

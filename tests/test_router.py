@@ -338,7 +338,7 @@ def test_daemon_refuses_listen_and_connect_together(lab, tmp_path):
 
 def test_bad_router_flags_and_settings_are_clear_errors(lab, tmp_path):
     from plant_sim.schema import ConfigError
-    from scanctl.service.settings import parse_daemon
+    from scanctl.config.daemon import parse_daemon
 
     assert parse_daemon({"connect": "tcp/127.0.0.1:7447"}, tmp_path).connect == ("tcp/127.0.0.1:7447",)
     assert parse_daemon(None, tmp_path).connect == ()  # a daemon listens itself unless told

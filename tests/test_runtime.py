@@ -8,9 +8,9 @@ import pytest
 
 from drivers.sim import SimDriver
 from plant_sim.schema import ConfigError
+from scanctl.config.controller import ControllerSettings
 from scanctl.config.job import load_job
 from scanctl.config.scanner import load_scanner
-from scanctl.feedback.laws import ControllerSettings
 from scanctl.feedback.stability import check_loop, require_stable
 from scanctl.runtime.run import run_job, setup
 
@@ -180,7 +180,8 @@ class Slow(SimDriver):
 
 
 def test_overrun_policy_fault_stops_a_late_loop(nominal_model):
-    from scanctl.runtime.loop import ControlLoop, LoopSettings
+    from scanctl.config.loop import LoopSettings
+    from scanctl.runtime.loop import ControlLoop
 
     Ts = 1e-3
     n = 200
@@ -198,7 +199,8 @@ def test_overrun_policy_fault_stops_a_late_loop(nominal_model):
 def test_cpu_affinity_is_applied_when_permitted(nominal_model):
     import os
 
-    from scanctl.runtime.loop import ControlLoop, LoopSettings
+    from scanctl.config.loop import LoopSettings
+    from scanctl.runtime.loop import ControlLoop
 
     before = os.sched_getaffinity(0)
     cpu = min(before)

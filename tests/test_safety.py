@@ -23,10 +23,12 @@ from ports import closed_port
 from drivers.base import DriverFault
 from drivers.sim import SimDriver
 from plant_sim.schema import ConfigError
+from scanctl.config.controller import ControllerSettings
 from scanctl.config.job import load_job, parse_job
+from scanctl.config.loop import LoopSettings
 from scanctl.config.scanner import load_scanner
-from scanctl.feedback.laws import AxisController, ControllerSettings
-from scanctl.runtime.loop import ControlLoop, LoopSettings
+from scanctl.feedback.laws import AxisController
+from scanctl.runtime.loop import ControlLoop
 from scanctl.runtime.run import run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -423,7 +425,7 @@ def test_feedforward_and_uncompensated_need_no_controller_at_any_rate(model_cach
         m = run_job(setup(job, sc))
         assert m["reason"] == "done", m["error"]
     # fixed gains for 50 kHz do not suit 20 kHz (their notch is above Nyquist): a clear error
-    from scanctl.feedback.laws import parse_controller
+    from scanctl.config.controller import parse_controller
 
     fixed = parse_controller({"damping": "velocity", "velocity": {"gain": 1484.1, "cutoff_hz": 3022.37},
                               "notch": {"freq_hz": 10156.3, "zeta_zero": 0.0164, "zeta_pole": 1.3}})

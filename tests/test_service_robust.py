@@ -402,7 +402,7 @@ def test_tune_without_a_job_caches_its_design_and_says_which_terms_it_uses(tmp_p
     import logging
 
     import scanctl.cli.tune as tune
-    from scanctl.feedback.laws import ControllerSettings, Velocity
+    from scanctl.config.controller import ControllerSettings, Velocity
     from scanctl.feedback.tuning import Design
 
     calls = []

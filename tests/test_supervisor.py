@@ -370,8 +370,8 @@ def test_on_the_fe_set_no_unstable_loop_exits_0_and_2dof_is_never_worse_than_fee
 def test_a_model_without_a_measured_set_is_an_fe_model(nominal_model):
     from dataclasses import replace
 
+    from scanctl.config.controller import AutoSettings
     from scanctl.feedback.design import design_key
-    from scanctl.feedback.laws import AutoSettings
     from scanctl.feedback.uncertainty import model_uncertainty, resolve_auto
 
     assert model_uncertainty(nominal_model) == (0.12, 0.15, "fe")
@@ -418,8 +418,9 @@ def test_an_axis_predicted_worse_with_feedback_runs_without_it(monkeypatch):
 
 def test_the_loop_closes_only_the_axes_it_is_given(nominal_model):
     from drivers.sim import SimDriver
-    from scanctl.feedback.laws import ControllerSettings
-    from scanctl.runtime.loop import ControlLoop, LoopSettings
+    from scanctl.config.controller import ControllerSettings
+    from scanctl.config.loop import LoopSettings
+    from scanctl.runtime.loop import ControlLoop
 
     Ts, N = 2e-5, 2000
     ref = np.full((N, 2), 1e-6)  # a 1 µm step on both axes, no feedforward

@@ -13,9 +13,9 @@ from typing import Any
 
 from plant_sim.schema import read_yaml
 from scanctl.cli.lab import check_exposure
+from scanctl.config.daemon import DEFAULT_ENDPOINT
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.service.client import Client
-from scanctl.service.settings import DEFAULT_ENDPOINT
 
 __all__ = ["add_daemon_commands"]
 

@@ -60,8 +60,8 @@ def cmd_tune_auto(args: argparse.Namespace, sc, model, job, table) -> int:
     flags say otherwise)."""
     from dataclasses import replace
 
+    from scanctl.config.controller import ControllerSettings
     from scanctl.feedback.design import controller_for
-    from scanctl.feedback.laws import ControllerSettings
     from scanctl.planning.planner import model_hash
 
     auto = sc.controller.auto
@@ -200,8 +200,8 @@ def _generic_design(sc, loop_model, model, args):
     from types import SimpleNamespace
 
     from plant_sim.files import atomic_write
+    from scanctl.config.controller import parse_controller
     from scanctl.feedback.design import design_dir
-    from scanctl.feedback.laws import parse_controller
     from scanctl.planning.planner import model_hash
 
     ms_max = args.ms_max if args.ms_max is not None else 2.0

@@ -9,16 +9,17 @@
     amplifier:
       limit_v: 150.0                    # output range ±limit_v
       slew_v_per_s: 2.0e6
-    controller: {...}                   # scanctl.feedback.laws.ControllerSettings
+    controller: {...}                   # scanctl.config.controller.ControllerSettings
     sensor: {...}                       # plant_sim.chain.SensorSettings
     dac: {...}                          # plant_sim.chain.DacSettings
-    loop: {...}                         # scanctl.runtime.loop.LoopSettings
+    loop: {...}                         # scanctl.config.loop.LoopSettings
     backend: {...}                      # plant_sim.sil.link.ZenohSettings
-    daemon: {...}                       # scanctl.service.settings.DaemonSettings
-    limits: {...}                       # scanctl.runtime.admission.LimitSettings (memory, disk of a job)
+    daemon: {...}                       # scanctl.config.daemon.DaemonSettings
+    limits: {...}                       # scanctl.config.limits.LimitSettings (memory, disk of a job)
 
-Every section is declared once, in the module that uses it, and the whole file is checked when
-it is loaded: a bad key anywhere fails at once with its dotted name and the reason.
+Every section is declared once, in this package (the plant's sensor, DAC and backend in
+``plant_sim``, below it), and the whole file is checked when it is loaded: a bad key anywhere
+fails at once with its dotted name and the reason.
 """
 
 from __future__ import annotations
@@ -44,15 +45,15 @@ from plant_sim.schema import (
     typed,
 )
 from plant_sim.sil.link import ZenohSettings, parse_backend
-from scanctl.feedback.laws import ControllerSettings, parse_controller
-from scanctl.runtime.admission import LimitSettings, parse_limits
-from scanctl.runtime.loop import LoopSettings, parse_loop
-from scanctl.service.settings import DaemonSettings, parse_daemon
+from scanctl.config.controller import ControllerSettings, parse_controller
+from scanctl.config.daemon import DaemonSettings, parse_daemon
+from scanctl.config.limits import LimitSettings, parse_limits
+from scanctl.config.loop import LoopSettings, parse_loop
 
 __all__ = ["SECTIONS", "KEY_CHARS", "ScannerSection", "Amplifier", "ScannerConfig", "default_configs_dir",
            "check_scanner_name", "parse_scanner", "load_scanner", "scanner_schema"]
 
-# the optional sections, each declared in the module that uses it
+# the optional sections, each declared once (here in scanctl.config, or in plant_sim)
 SECTION_TYPES: dict[str, type] = {"controller": ControllerSettings, "sensor": SensorSettings,
                                   "dac": DacSettings, "loop": LoopSettings, "backend": ZenohSettings,
                                   "daemon": DaemonSettings, "limits": LimitSettings}

@@ -76,7 +76,7 @@ import numpy as np
 from plant_sim.files import atomic_write
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
-from scanctl.feedback.laws import AutoSettings, ControllerSettings, Term
+from scanctl.config.controller import AutoSettings, ControllerSettings, Term
 from scanctl.feedback.uncertainty import resolve_auto
 
 log = logging.getLogger(__name__)

@@ -34,7 +34,7 @@ from scipy.ndimage import maximum_filter1d
 from scipy.signal import butter, lfilter
 
 from plant_sim.modal import ModalModel
-from scanctl.feedback.laws import ControllerSettings
+from scanctl.config.controller import ControllerSettings
 
 __all__ = ["COUPLING", "NONLINEAR_GAIN", "Envelope", "highpass", "band_corner_hz", "running_rms",
            "predict_envelope"]

@@ -35,11 +35,11 @@ from scipy.optimize import differential_evolution
 from plant_sim.chain import ModalPlant
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
+from scanctl.config.controller import ControllerSettings
 from scanctl.feedback.design import scaled_model
-from scanctl.feedback.laws import ControllerSettings
 from scanctl.feedback.stability import closed_loop, closed_loop_matrix
 from scanctl.feedback.tuning import axis_response, controller_response, params_from, settings_from
-from scanctl.runtime.results import active_rms
+from scanctl.metrics import active_rms
 
 __all__ = ["BOUNDS", "NOTCH_BOUNDS", "STABLE_BELOW", "INFEASIBLE", "scaled_model", "LinearPlant",
            "closed_loop_run", "JobObjective", "JobDesign", "design_for_job"]

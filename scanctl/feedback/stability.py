@@ -17,7 +17,8 @@ import numpy as np
 from plant_sim.chain import ModalPlant
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
-from scanctl.feedback.laws import ControllerSettings, controller_ss
+from scanctl.config.controller import ControllerSettings
+from scanctl.feedback.laws import controller_ss
 
 __all__ = ["LoopCheck", "closed_loop", "closed_loop_matrix", "eigenvalues", "check_loop", "describe_damping",
            "require_stable"]

@@ -19,7 +19,8 @@ from scipy.optimize import minimize
 
 from plant_sim.modal import ModalModel
 from plant_sim.zoh import discretize
-from scanctl.feedback.laws import PPF, ControllerSettings, Notch, Velocity, controller_ss
+from scanctl.config.controller import PPF, ControllerSettings, Notch, Velocity
+from scanctl.feedback.laws import controller_ss
 from scanctl.feedback.stability import check_loop
 
 __all__ = ["axis_response", "controller_response", "sensitivity", "params_from", "design_grid",

@@ -24,7 +24,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 from plant_sim.modal import ModalModel
-from scanctl.feedback.laws import AutoSettings
+from scanctl.config.controller import AutoSettings
 
 __all__ = ["FE_FREQUENCY", "FE_GAIN", "model_uncertainty", "resolve_auto"]
 

@@ -19,8 +19,8 @@ import numpy as np
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from plant_sim.zoh import simulate
+from scanctl.config.controller import ControllerSettings
 from scanctl.config.scanner import ScannerConfig
-from scanctl.feedback.laws import ControllerSettings
 from scanctl.identify.excitation import Multisine, multisine, schedule
 from scanctl.identify.fit import ModalFit, fit_modal_model
 from scanctl.identify.frf import Frf, estimate_frf

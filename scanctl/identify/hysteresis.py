@@ -37,8 +37,8 @@ from plant_sim.hysteresis import Creep, Hysteresis, creep_output, creep_states, 
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from plant_sim.zoh import discretize
+from scanctl.config.controller import ControllerSettings
 from scanctl.config.scanner import ScannerConfig
-from scanctl.feedback.laws import ControllerSettings
 from scanctl.runtime.loop import ControlLoop
 from scanctl.runtime.run import RunSetup
 

@@ -3,9 +3,9 @@
 Every job (``scanctl run``, and the daemon at submit) gets a :class:`Cost` from its own numbers
 (no planning, no model): the samples of its table, the memory its planning and its run will
 hold, the disk its results will take, and a rough planning time. It is checked against the
-scanner's ``limits`` section (:class:`LimitSettings`); a job over a limit is refused with the
-numbers (``control.rate_hz: this job needs ≈ 30 GB to run (limit 4 GB)``) before anything is
-planned, queued or played.
+scanner's ``limits`` section (:class:`scanctl.config.limits.LimitSettings`); a job over a limit
+is refused with the numbers (``control.rate_hz: this job needs ≈ 30 GB to run (limit 4 GB)``)
+before anything is planned, queued or played.
 
 The cost model is linear in the samples ``N`` of one frame's table (a job's arrays are all of
 length ``N``; everything else is a few MB), with coefficients measured by ``bench/admission.py``
@@ -41,15 +41,14 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from plant_sim.schema import ConfigError, optional, parse_section, real, setting
+from plant_sim.schema import ConfigError
 from scanctl.config.job import Job
+from scanctl.config.limits import LimitSettings
 
 __all__ = ["PLAN_BYTES_PER_SAMPLE", "RUN_BYTES_PER_SAMPLE", "RRD_BYTES_PER_SAMPLE", "DISK_BYTES_PER_SAMPLE",
            "FRAME_BYTES_PER_SAMPLE", "ILC_BYTES_PER_SAMPLE", "MARGIN", "PLAN_BASE_BYTES", "RUN_BASE_BYTES",
-           "Cost", "LimitSettings",
-           "parse_limits", "job_samples", "estimate", "available_memory", "free_disk", "check_cost",
+           "Cost", "job_samples", "estimate", "available_memory", "free_disk", "check_cost",
            "human_bytes", "check_writable", "DiskHold", "hold_disk", "RESERVE_NAME"]
 
 # measured slopes, bytes per sample of one frame's table (bench/admission.py prints them; the
@@ -68,23 +67,6 @@ PLAN_BASE_BYTES = 32 << 20  # what planning costs whatever the size
 RUN_BASE_BYTES = 96 << 20  # what a run costs whatever the size (the auto-gains design, Rerun's buffers)
 MEMORY_SHARE = 0.8  # default memory limit: this share of the memory available when checked
 DISK_SHARE = 0.95  # default disk limit: this share of the results folder's free space
-
-
-@dataclass(frozen=True)
-class LimitSettings:
-    """The scanner's ``limits`` section: what one job may cost (``null``: from the machine)."""
-
-    memory_bytes: float | None = setting(None, optional(real(1e6, lo_open=False)),
-                                         "memory one job's planning or run may hold, bytes "
-                                         "(null: 80 % of the memory available when it is checked)")
-    disk_bytes: float | None = setting(None, optional(real(0.0)),
-                                       "disk the results of the waiting jobs may take, bytes "
-                                       "(null: 95 % of the results folder's free space)")
-
-
-def parse_limits(raw: Any) -> LimitSettings:
-    """The ``limits`` section (absent: limits from the machine)."""
-    return parse_section(LimitSettings, raw, "limits")
 
 
 @dataclass(frozen=True)

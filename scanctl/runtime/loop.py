@@ -19,16 +19,17 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
 
 import numpy as np
 
 from drivers.base import Driver, DriverError, DriverLimit
-from plant_sim.schema import ConfigError, one_of, optional, parse_section, real, setting, whole
-from scanctl.feedback.laws import AxisController, ControllerSettings
+from plant_sim.schema import ConfigError
+from scanctl.config.controller import ControllerSettings
+from scanctl.config.loop import LoopSettings
+from scanctl.feedback.laws import AxisController
 from scanctl.runtime.supervisor import Supervised, Supervisor
 
-__all__ = ["State", "LoopSettings", "parse_loop", "Recording", "RunOutcome", "apply_sched",
+__all__ = ["State", "Recording", "RunOutcome", "apply_sched",
            "restore_sched", "ControlLoop"]
 
 
@@ -38,29 +39,6 @@ class State(StrEnum):
     RUNNING = "running"
     STOPPED = "stopped"
     FAULTED = "faulted"
-
-
-@dataclass(frozen=True)
-class LoopSettings:
-    """The scanner config's ``loop`` section: clock, stop ramp, overrun policy, scheduling."""
-
-    clock: str = setting("lockstep", one_of("lockstep", "realtime"),
-                         "lockstep: virtual time; realtime: the wall clock paces every tick")
-    ramp_s: float = setting(2e-3, real(0.0, 1.0), "ramp of the outputs to zero at every stop, s")
-    overrun_policy: str = setting("fault", one_of("continue", "fault"),
-                                  "what ticks later than one period do: fault (and ramp), or continue")
-    max_overruns: int = setting(100, whole(lo=0), "with policy fault: fault past this many late ticks")
-    max_consecutive_overruns: int = setting(3, whole(lo=0),
-                                            "with policy fault: fault past this many late ticks in a row")
-    spin_s: float = setting(200e-6, real(0.0, 0.1),
-                            "realtime: sleep until this long before a deadline, then spin, s")
-    cpu: int | None = setting(None, optional(whole(lo=0)), "pin the loop thread to this CPU when permitted")
-    fifo_priority: int | None = setting(None, optional(whole(1, 99)), "SCHED_FIFO priority when permitted")
-
-
-def parse_loop(raw: Any, field_: str = "loop") -> LoopSettings:
-    """Loop settings from a scanner config's ``loop`` section (``None``: defaults)."""
-    return parse_section(LoopSettings, raw, field_)
 
 
 @dataclass

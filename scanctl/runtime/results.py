@@ -9,18 +9,13 @@ from typing import Any
 import numpy as np
 
 from plant_sim.files import atomic_write
+from scanctl.metrics import active_rms
 
-__all__ = ["save_json", "active_rms", "tracking_metrics", "rms_xy", "saturation", "run_arrays"]
+__all__ = ["save_json", "tracking_metrics", "rms_xy", "saturation", "run_arrays"]
 
 
 def save_json(path: Path, obj: dict[str, Any]) -> Path:
     return atomic_write(path, lambda fh: fh.write(json.dumps(obj, indent=2).encode()))
-
-
-def active_rms(w: np.ndarray, w_des: np.ndarray, active: np.ndarray) -> np.ndarray:
-    """Per-axis RMS of ``w_des - w`` over the active (pixel) samples."""
-    e = (w_des - w)[active]
-    return np.sqrt(np.mean(e**2, axis=0))
 
 
 def tracking_metrics(w: np.ndarray, w_des: np.ndarray, active: np.ndarray) -> dict[str, Any]:

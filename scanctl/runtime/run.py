@@ -25,11 +25,12 @@ from plant_sim.chain import DacSettings, SensorSettings
 from plant_sim.files import save_npz
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
+from scanctl.config.controller import ControllerSettings
 from scanctl.config.job import Job
+from scanctl.config.loop import LoopSettings
 from scanctl.config.scanner import ScannerConfig
 from scanctl.feedback.design import controller_for
 from scanctl.feedback.envelope import predict_envelope
-from scanctl.feedback.laws import ControllerSettings
 from scanctl.feedback.stability import require_stable
 from scanctl.learning.frames import FrameLearner
 from scanctl.learning.law import build_law
@@ -39,7 +40,7 @@ from scanctl.planning.hysteresis_inverse import compensates, inverse
 from scanctl.planning.planner import model_hash, plan
 from scanctl.planning.table import FeedforwardTable
 from scanctl.runtime.admission import estimate, hold_disk
-from scanctl.runtime.loop import ControlLoop, LoopSettings, RunOutcome, State
+from scanctl.runtime.loop import ControlLoop, RunOutcome, State
 from scanctl.runtime.outcome import job_outcome
 from scanctl.runtime.provenance import provenance
 from scanctl.runtime.results import rms_xy, run_arrays, saturation, save_json, tracking_metrics

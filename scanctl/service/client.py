@@ -28,9 +28,9 @@ from typing import Any
 import zenoh
 
 from plant_sim.schema import ConfigError, NoReply
+from scanctl.config.daemon import DEFAULT_ENDPOINT
 from scanctl.service.lab import identity_key, lab_identity, refusal
 from scanctl.service.session import open_session
-from scanctl.service.settings import DEFAULT_ENDPOINT
 from scanctl.service.store import TERMINAL
 
 __all__ = ["TERMINAL", "NoReply", "NotPermitted", "client_session", "Client", "scanners", "live_scanners"]

@@ -71,6 +71,7 @@ from drivers.base import DriverError
 from plant_sim.cache import model_from
 from plant_sim.files import atomic_write
 from plant_sim.schema import ConfigError, ServiceError
+from scanctl.config.daemon import DaemonSettings, data_dir
 from scanctl.config.job import parse_job
 from scanctl.config.scanner import ScannerConfig
 from scanctl.learning.store import TableStore
@@ -81,7 +82,6 @@ from scanctl.runtime.run import LEARNED_TABLE, RunSetup, execute, setup
 from scanctl.service.attribution import declare_attributed
 from scanctl.service.claim import check_name_free, lock_results
 from scanctl.service.session import listen_endpoints, open_session
-from scanctl.service.settings import DaemonSettings, data_dir
 from scanctl.service.store import TERMINAL, Store
 from scanctl.service.worker import PlannerGone, PlannerProcess
 

@@ -17,8 +17,8 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+from scanctl.config.daemon import DEFAULT_ENDPOINT
 from scanctl.service.session import file_listen_endpoints, open_router
-from scanctl.service.settings import DEFAULT_ENDPOINT
 
 log = logging.getLogger(__name__)
 

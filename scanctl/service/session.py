@@ -35,7 +35,7 @@ import zenoh
 
 from plant_sim.sil.session import open_session as _open
 from plant_sim.sil.session import session_config
-from scanctl.service.settings import DEFAULT_ENDPOINT
+from scanctl.config.daemon import DEFAULT_ENDPOINT
 
 log = logging.getLogger(__name__)
 
