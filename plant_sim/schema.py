@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Callable, Mapping
-from dataclasses import MISSING, fields
+from dataclasses import MISSING, fields, is_dataclass
 from dataclasses import field as dc_field
 from pathlib import Path
 from typing import Any
@@ -19,7 +19,7 @@ import yaml
 __all__ = ["ConfigError", "ServiceError", "NoReply", "join", "mapping", "check_keys", "number", "positive",
            "integer", "vector", "choice", "load_yaml", "read_yaml", "setting", "parse_section", "real",
            "whole", "one_of", "flag", "optional", "section", "describe", "typed", "schema_of",
-           "section_schema", "schema_errors"]
+           "section_schema", "schema_errors", "to_builtins"]
 
 
 class ConfigError(ValueError):
@@ -282,6 +282,29 @@ def optional(parse: Parse) -> Parse:
 def section(cls: type) -> Parse:
     """Parser of a nested section (another declared dataclass)."""
     return typed(lambda v, f: parse_section(cls, v, f), section_schema(cls))
+
+
+def to_builtins(value: Any) -> Any:
+    """``value`` as JSON and YAML hold it: a dataclass becomes a dict of its fields (in their
+    order), a mapping a dict, a tuple, list or array a list, a :class:`~pathlib.Path` its string,
+    a numpy scalar its Python number; ``None``, booleans, numbers and strings stay as they are.
+
+    The one serialiser of the declared sections (what :func:`parse_section` reads, this writes):
+    a section's builtins parse back into the same section.
+    """
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_builtins(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, Mapping):
+        return {k: to_builtins(v) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return [to_builtins(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "tolist"):  # a numpy array or scalar
+        return value.tolist()
+    raise TypeError(f"no JSON form for {type(value).__name__} {value!r}")
 
 
 def _builtin(value: Any) -> Any:

@@ -17,7 +17,7 @@ import logging
 import time
 from pathlib import Path
 
-from plant_sim.schema import ConfigError
+from plant_sim.schema import ConfigError, to_builtins
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.feedback.tuning import design_gains
 
@@ -26,33 +26,43 @@ log = logging.getLogger(__name__)
 __all__ = ["add_tune_command"]
 
 
+# what ``scanctl tune`` prints of a controller, in this order, with these comments (the blocks the
+# damping law and the notch do not use are left out); the values are the settings' builtins
+_SHOWN = {"kp": "          # V/m", "ki": "      # V/(m s)", "damping": ""}
+_BLOCKS = {"velocity": {"gain": "        # V s/m", "cutoff_hz": "", "zeta": ""},
+           "ppf": {"gain": "        # V/m", "freq_hz": "", "zeta": ""},
+           "notch": {"freq_hz": "", "zeta_zero": "", "zeta_pole": ""}}
+_NOTCH_COMMENT = "                  # band-stop on the damping path"
+_TERM_KEYS = {"freq_hz": ".9g", "zeta": ".6g", "gain": ".9g", "phase_deg": ".9g"}
+_JSON_KEYS = ("kp", "ki", "damping", "velocity", "ppf", "notch", "terms")
+
+
+def _yaml_value(v, spec: str = ".6g") -> str:
+    return format(v, spec) if isinstance(v, int | float) and not isinstance(v, bool) else str(v)
+
+
 def controller_yaml(d) -> str:
-    s = d.settings
-    lines = ["controller:", f"  kp: {s.kp:.6g}          # V/m", f"  ki: {s.ki:.6g}      # V/(m s)",
-             f"  damping: {s.damping}"]
-    if s.damping == "velocity":
-        v = s.velocity
-        lines += ["  velocity:", f"    gain: {v.gain:.6g}        # V s/m",
-                  f"    cutoff_hz: {v.cutoff_hz:.6g}", f"    zeta: {v.zeta:.6g}"]
-    elif s.damping == "ppf":
-        p = s.ppf
-        lines += ["  ppf:", f"    gain: {p.gain:.6g}        # V/m", f"    freq_hz: {p.freq_hz:.6g}",
-                  f"    zeta: {p.zeta:.6g}"]
-    n = s.notch
-    if n.freq_hz > 0 and s.damping != "none":
-        lines += ["  notch:                  # band-stop on the damping path",
-                  f"    freq_hz: {n.freq_hz:.6g}", f"    zeta_zero: {n.zeta_zero:.6g}",
-                  f"    zeta_pole: {n.zeta_pole:.6g}"]
-    if s.terms:
+    """The designed controller as a scanner file's ``controller`` section, for people (6
+    significant digits, the terms' frequencies, gains and phases 9)."""
+    b = to_builtins(d.settings)
+    lines = ["controller:", *(f"  {k}: {_yaml_value(b[k])}{c}" for k, c in _SHOWN.items())]
+    blocks = [b["damping"]] if b["damping"] in ("velocity", "ppf") else []
+    if b["notch"]["freq_hz"] > 0 and b["damping"] != "none":
+        blocks.append("notch")
+    for name in blocks:
+        lines.append(f"  {name}:" + (_NOTCH_COMMENT if name == "notch" else ""))
+        lines += [f"    {k}: {_yaml_value(b[name][k])}{c}" for k, c in _BLOCKS[name].items()]
+    if b["terms"]:
         lines += ["  terms:                  # c/(s - p) + conj: resonators (zeta 0) and shaping terms"]
-        lines += [f"    - {{freq_hz: {t.freq_hz:.9g}, zeta: {t.zeta:.6g}, gain: {t.gain:.9g}, "
-                  f"phase_deg: {t.phase_deg:.9g}}}" for t in s.terms]
+        lines += ["    - {" + ", ".join(f"{k}: {_yaml_value(t[k], f)}" for k, f in _TERM_KEYS.items()) + "}"
+                  for t in b["terms"]]
     return "\n".join(lines)
 
 
 def settings_json(s) -> dict:
-    return {"kp": s.kp, "ki": s.ki, "damping": s.damping, "velocity": vars(s.velocity),
-            "ppf": vars(s.ppf), "notch": vars(s.notch), "terms": [vars(t) for t in s.terms]}
+    """The controller's gains and blocks for ``--json`` (:func:`~plant_sim.schema.to_builtins`)."""
+    b = to_builtins(s)
+    return {k: b[k] for k in _JSON_KEYS}
 
 
 def cmd_tune_auto(args: argparse.Namespace, sc, model, job, table) -> int:

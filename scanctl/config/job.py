@@ -57,7 +57,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
@@ -74,6 +74,7 @@ from plant_sim.schema import (
     real,
     section_schema,
     setting,
+    to_builtins,
     typed,
     vector,
     whole,
@@ -414,15 +415,11 @@ class Job:
         return getattr(self, self.scan.pattern, None) if self.scan.pattern in PATTERN_SECTIONS else None
 
     def to_dict(self) -> dict[str, Any]:
-        """All fields, defaults filled in: parsing this gives the same job back.
-
-        Each section is a flat frozen dataclass of numbers, strings and tuples, so shallow copies
-        suffice (a third of ``dataclasses.asdict``'s cost; the daemon calls this before an ack).
-        Unset optional keys (``None``) and absent pattern sections are left out."""
-        d = {f.name: dict(vars(getattr(self, f.name))) for f in fields(self)
-             if getattr(self, f.name) is not None}
+        """All fields, defaults filled in (:func:`~plant_sim.schema.to_builtins`): parsing this
+        gives the same job back. Unset optional keys (``None``) of ``scan`` and of the pattern
+        sections, and absent pattern sections, are left out."""
+        d = {k: v for k, v in to_builtins(self).items() if v is not None}
         scan = d["scan"]
-        scan["range"], scan["center"] = list(self.scan.range), list(self.scan.center)
         for k in ("approach_s", "path", *RASTER_ONLY):
             if scan[k] is None:
                 del scan[k]
