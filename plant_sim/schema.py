@@ -19,7 +19,7 @@ import yaml
 __all__ = ["ConfigError", "ServiceError", "NoReply", "join", "mapping", "check_keys", "number", "positive",
            "integer", "vector", "choice", "load_yaml", "read_yaml", "setting", "parse_section", "real",
            "whole", "one_of", "flag", "optional", "section", "describe", "typed", "schema_of",
-           "section_schema", "schema_errors", "to_builtins"]
+           "section_schema", "schema_errors", "schema_problems", "check_schema", "to_builtins"]
 
 
 class ConfigError(ValueError):
@@ -367,38 +367,54 @@ def schema_errors(value: Any, schema: Mapping[str, Any], field: str = "") -> lis
     ``const``, bounds, ``pattern``, ``items``, ``minItems``/``maxItems``, ``properties``,
     ``required``, ``additionalProperties: false``, ``anyOf``), so a job can be checked against
     the published schema without a JSON Schema library."""
-    where = field or "<root>"
+    return [f"{f or '<root>'}: {reason}" for f, reason in schema_problems(value, schema, field)]
+
+
+def check_schema(value: Any, schema: Mapping[str, Any], root: str) -> None:
+    """A :class:`ConfigError` naming the first field where ``value`` breaks ``schema`` and why
+    (``root`` names the whole value), or nothing when it conforms."""
+    problems = schema_problems(value, schema, "")
+    if problems:
+        field, reason = problems[0]
+        raise ConfigError(field or root, reason)
+
+
+_BOUNDS = (("minimum", ">=", lambda a, b: a < b), ("exclusiveMinimum", ">", lambda a, b: a <= b),
+           ("maximum", "<=", lambda a, b: a > b), ("exclusiveMaximum", "<", lambda a, b: a >= b))
+
+
+def schema_problems(value: Any, schema: Mapping[str, Any], field: str = "") -> list[tuple[str, str]]:
+    """``(dotted field, reason)`` of every place ``value`` breaks ``schema`` (see
+    :func:`schema_errors`); the root is the field ``""``."""
     if "anyOf" in schema:
-        alts = [schema_errors(value, s, field) for s in schema["anyOf"]]
+        alts = [schema_problems(value, s, field) for s in schema["anyOf"]]
         if all(alts):
             return min(alts, key=len)
     kind = schema.get("type")
     if kind is not None and not _JSON_TYPES[kind](value):
-        return [f"{where}: must be of type {kind}, got {type(value).__name__} {value!r}"]
+        return [(field, f"must be of type {kind}, got {type(value).__name__} {value!r}")]
     if "const" in schema and value != schema["const"]:
-        return [f"{where}: must be {schema['const']!r}, got {value!r}"]
+        return [(field, f"must be {schema['const']!r}, got {value!r}")]
     if "enum" in schema and value not in schema["enum"]:
-        return [f"{where}: must be one of {', '.join(map(str, schema['enum']))}, got {value!r}"]
-    errors: list[str] = []
+        return [(field, f"must be one of {', '.join(map(str, schema['enum']))}, got {value!r}")]
+    problems: list[tuple[str, str]] = []
     if _JSON_TYPES["number"](value):
-        for key, bad in (("minimum", lambda a, b: a < b), ("exclusiveMinimum", lambda a, b: a <= b),
-                         ("maximum", lambda a, b: a > b), ("exclusiveMaximum", lambda a, b: a >= b)):
-            if key in schema and bad(value, schema[key]):
-                errors.append(f"{where}: {value!r} breaks {key} {schema[key]!r}")
+        problems += [(field, f"must be {op} {schema[key]:g}, got {value:g}") for key, op, bad in _BOUNDS
+                     if key in schema and bad(value, schema[key])]
     if isinstance(value, str) and "pattern" in schema and not re.search(schema["pattern"], value):
-        errors.append(f"{where}: {value!r} does not match {schema['pattern']!r}")
+        problems.append((field, f"{value!r} does not match {schema['pattern']!r}"))
     if isinstance(value, list | tuple):
         if not schema.get("minItems", 0) <= len(value) <= schema.get("maxItems", len(value)):
-            errors.append(f"{where}: has {len(value)} items")
+            problems.append((field, f"has {len(value)} items"))
         for i, v in enumerate(value if "items" in schema else ()):
-            errors += schema_errors(v, schema["items"], f"{field}[{i}]")
+            problems += schema_problems(v, schema["items"], f"{field}[{i}]")
     if isinstance(value, Mapping):
         props = schema.get("properties", {})
-        errors += [f"{join(field, k)}: required key is missing" for k in schema.get("required", ())
-                   if k not in value]
+        problems += [(join(field, k), "required key is missing") for k in schema.get("required", ())
+                     if k not in value]
         for k, v in value.items():
             if k in props:
-                errors += schema_errors(v, props[k], join(field, str(k)))
+                problems += schema_problems(v, props[k], join(field, str(k)))
             elif schema.get("additionalProperties") is False:
-                errors.append(f"{join(field, str(k))}: unknown key (allowed: {', '.join(sorted(props))})")
-    return errors
+                problems.append((join(field, str(k)), f"unknown key (allowed: {', '.join(sorted(props))})"))
+    return problems

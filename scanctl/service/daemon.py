@@ -50,6 +50,7 @@ its scanner name (no other live ``scanctl/<s>/alive`` when it starts). What a jo
 from __future__ import annotations
 
 import collections
+import functools
 import json
 import logging
 import logging.handlers
@@ -70,9 +71,9 @@ from typing import Any
 from drivers.base import DriverError
 from plant_sim.cache import model_from
 from plant_sim.files import atomic_write
-from plant_sim.schema import ConfigError, ServiceError
+from plant_sim.schema import ConfigError, ServiceError, check_schema
 from scanctl.config.daemon import DaemonSettings, data_dir
-from scanctl.config.job import parse_job
+from scanctl.config.job import job_schema, parse_job
 from scanctl.config.scanner import ScannerConfig
 from scanctl.learning.store import TableStore
 from scanctl.planning.planner import precheck
@@ -92,6 +93,9 @@ __all__ = ["CANCEL_MARGIN_S", "CLEAN_STOP", "Daemon", "StoreError", "serve", "er
 MAX_PAYLOAD = 1 << 20  # a job is a few hundred bytes; anything near this is garbage
 CLEAN_STOP = "clean-stop.json"  # in the results folder: the daemon stopped cleanly (close() wrote it)
 CANCEL_MARGIN_S = 3.0  # a running job's cancel is answered within loop.ramp_s + this, or an error says why
+
+
+_job_schema = functools.cache(job_schema)  # built once, on the first job
 
 
 def error_body(exc: Exception, field: str | None = None) -> dict[str, Any]:
@@ -415,6 +419,10 @@ class Daemon:
     def submit(self, raw: bytes) -> dict[str, Any]:
         """Validate and queue a job; ``{"job_id", "state": "queued"}``, or :class:`ConfigError`.
 
+        The message is checked against the job's JSON Schema (``scanctl schema job``) before
+        anything else, the error naming the field and the reason; then by :func:`parse_job`
+        (the rules across fields), the planner's precheck and the job's cost.
+
         Parameters
         ----------
         raw : the job as JSON bytes.
@@ -426,7 +434,8 @@ class Daemon:
             data = json.loads(text)
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ConfigError("payload", f"not a JSON job: {exc}") from exc
-        job = parse_job(data)
+        check_schema(data, _job_schema(), "job")  # the published schema first, as any client checks
+        job = parse_job(data)  # then what joins several fields
         precheck(job, self.scanner, self.design)
         _check_learning_model(job)
         cost = estimate(job, rrd=self.settings.rrd)
