@@ -55,6 +55,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -63,41 +64,112 @@ from plant_sim.files import shipped_configs
 from plant_sim.hysteresis import Creep, Hysteresis, parse_creep, parse_hysteresis
 from plant_sim.schema import (
     ConfigError,
+    Parse,
     check_keys,
-    choice,
     integer,
     load_yaml,
     mapping,
     number,
+    one_of,
     optional,
     parse_section,
     positive,
     read_yaml,
     real,
+    schema_of,
+    section,
     setting,
+    typed,
     vector,
     whole,
 )
 
-__all__ = ["QUADRANTS", "Tube", "Holder", "Mesh", "TubeConfig", "MAX_MISALIGN_DEG", "MAX_ELEMENTS",
-           "MATERIAL_KEYS", "TUBE_LENGTH_M", "TUBE_DIAMETER_M", "TUBE_WALL_M", "plausible",
+__all__ = ["QUADRANTS", "Tube", "Holder", "Mesh", "TubeFile", "TubeConfig", "MAX_MISALIGN_DEG",
+           "MAX_ELEMENTS", "MATERIAL_KEYS", "TUBE_LENGTH_M", "TUBE_DIAMETER_M", "TUBE_WALL_M", "plausible",
            "default_materials_path", "load_materials", "parse_tube_config", "load_tube_config"]
 
 QUADRANTS = ("x+", "y+", "x-", "y-")  # counter-clockwise from +x: the order of quadrant_offsets_deg
 
 
+# What a piezo tube of a scanning probe microscope can be (catalogue tubes are 10-100 mm long,
+# 2-20 mm across, walls of 0.3-2 mm): a value outside these by a factor of 10 is a unit mistake.
+TUBE_LENGTH_M = (1e-3, 0.5)
+TUBE_DIAMETER_M = (0.2e-3, 0.2)
+TUBE_WALL_M = (20e-6, 20e-3)
+MAX_MISALIGN_DEG = 10.0  # a misaligned electrode pattern, not a differently designed tube
+
+
+def plausible(value: Any, field: str, lo: float, hi: float) -> float:
+    """A positive length within ``[lo, hi]`` m; outside, the error says configs are in SI units."""
+    x = positive(value, field)
+    if not lo <= x <= hi:
+        raise ConfigError(field, f"{x:g} m is not a plausible size for a tube scanner ({lo:g} to {hi:g} m): "
+                          f"configs are in SI units (m, not mm: 30 mm is 0.030)")
+    return x
+
+
+def _size(bounds: tuple[float, float]) -> Parse:
+    return typed(lambda v, f: plausible(v, f, *bounds), {"type": "number", "minimum": bounds[0],
+                                                          "maximum": bounds[1]})
+
+
+def _vector(n: int, lo: float | None = None, hi: float | None = None) -> Parse:
+    """Parser of a list of ``n`` numbers, each within ``[lo, hi]`` when given."""
+    def parse(value: Any, field: str) -> tuple[float, ...]:
+        v = vector(value, field, n)
+        if lo is not None:
+            for i, x in enumerate(v):
+                number(x, f"{field}[{i}]", lo=lo, hi=hi)
+        return v
+    items = real(lo, hi)
+    return typed(parse, {"type": "array", "items": schema_of(items), "minItems": n, "maxItems": n})
+
+
+def _material(value: Any, field: str) -> Any:
+    return value  # its name is checked against the materials file once that is read
+
+
+typed(_material, {"type": "string"})
+
+
 @dataclass(frozen=True)
 class Tube:
-    length: float
-    outer_diameter: float
-    wall: float
-    material: str
-    electrode_gap_deg: float = 5.0
-    eccentricity: tuple[float, float] = (0.0, 0.0)
-    poling: str = "inward"
-    electrode_rotation_deg: float = 0.0
-    quadrant_offsets_deg: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
-    drive_imbalance: tuple[float, float] = (0.0, 0.0)
+    """The ``tube`` section: geometry, material and electrode pattern (lengths in m, angles in deg)."""
+
+    length: float = setting(parse=_size(TUBE_LENGTH_M), doc="tube length, m")
+    outer_diameter: float = setting(parse=_size(TUBE_DIAMETER_M), doc="outer diameter, m")
+    wall: float = setting(parse=_size(TUBE_WALL_M), doc="wall thickness, m")
+    material: str = setting(parse=_material, doc="the material's name in materials.yaml")
+    electrode_gap_deg: float = setting(5.0, real(0.0, 30.0, lo_open=True),
+                                       "width of each gap between the quadrant electrodes, deg")
+    eccentricity: tuple[float, float] = setting((0.0, 0.0), _vector(2),
+                                                "[ex, ey] offset of the bore from the outer axis, m")
+    poling: str = setting("inward", one_of("inward", "outward"), "poling direction")
+    electrode_rotation_deg: float = setting(0.0, real(-MAX_MISALIGN_DEG, MAX_MISALIGN_DEG),
+                                            "rotation of the whole electrode pattern, deg")
+    quadrant_offsets_deg: tuple[float, float, float, float] = setting(
+        (0.0, 0.0, 0.0, 0.0), _vector(4, -MAX_MISALIGN_DEG, MAX_MISALIGN_DEG),
+        "[x+, y+, x-, y-] extra shift of each quadrant's centre, deg")
+    drive_imbalance: tuple[float, float] = setting((0.0, 0.0), _vector(2, -1.0, 1.0),
+                                                   "[dx, dy] gain mismatch of each axis' two amplifiers")
+
+    def check(self, field: str) -> None:
+        r_out = 0.5 * self.outer_diameter
+        if self.wall >= r_out:
+            raise ConfigError(f"{field}.wall", f"must be less than the outer radius {r_out:g} m, "
+                              f"got {self.wall:g}")
+        if math.hypot(*self.eccentricity) >= self.wall:
+            raise ConfigError(f"{field}.eccentricity", f"offset {math.hypot(*self.eccentricity):g} m must be "
+                              f"smaller than the wall {self.wall:g} m")
+        gap, offs = self.electrode_gap_deg, self.quadrant_offsets_deg
+        for q, (name, o) in enumerate(zip(QUADRANTS, offs, strict=True)):
+            nxt, g = QUADRANTS[(q + 1) % 4], gap + offs[(q + 1) % 4] - o
+            if g <= 0.0:
+                raise ConfigError(
+                    f"{field}.quadrant_offsets_deg",
+                    f"the gap between {name} and {nxt} would be {g:g} deg (electrode_gap_deg {gap:g} "
+                    f"+ {offs[(q + 1) % 4]:g} - {o:g}); it must stay > 0: quadrants may not touch or overlap",
+                )
 
     @property
     def r_out(self) -> float:
@@ -218,8 +290,6 @@ class TubeConfig:
         return replace(self, hysteresis=None, creep=None)
 
 
-MAX_MISALIGN_DEG = 10.0  # a misaligned electrode pattern, not a differently designed tube
-
 MATERIAL_KEYS = {
     "density", "c11", "c12", "c13", "c33", "c44", "c66",
     "e31", "e33", "e15", "eps11_rel", "eps33_rel",
@@ -251,96 +321,40 @@ def load_materials(path: Path) -> dict[str, dict[str, float]]:
     return out
 
 
-# What a piezo tube of a scanning probe microscope can be (catalogue tubes are 10-100 mm long,
-# 2-20 mm across, walls of 0.3-2 mm): a value outside these by a factor of 10 is a unit mistake.
-TUBE_LENGTH_M = (1e-3, 0.5)
-TUBE_DIAMETER_M = (0.2e-3, 0.2)
-TUBE_WALL_M = (20e-6, 20e-3)
+def _nonlinear(parse: Callable[[Any, str], Any]) -> Parse:
+    """Parser of the ``hysteresis`` or ``creep`` section: checked by ``parse``, kept as written
+    (JSON-able: the model cache stores it)."""
+    def keep(value: Any, field: str) -> dict[str, Any] | None:
+        parse(value, field)
+        return None if value is None else json.loads(json.dumps(dict(value)))
+    return keep
 
 
-def plausible(value: Any, field: str, lo: float, hi: float) -> float:
-    """A positive length within ``[lo, hi]`` m; outside, the error says configs are in SI units."""
-    x = positive(value, field)
-    if not lo <= x <= hi:
-        raise ConfigError(field, f"{x:g} m is not a plausible size for a tube scanner ({lo:g} to {hi:g} m): "
-                          f"configs are in SI units (m, not mm: 30 mm is 0.030)")
-    return x
+@dataclass(frozen=True)
+class TubeFile:
+    """A tube config file: the tube, its holder, the mesh, the modal options and nonlinearity."""
 
-
-def _tube(raw: Any, materials: dict[str, dict[str, float]]) -> Tube:
-    f = "tube"
-    raw = mapping(raw, f)
-    check_keys(
-        raw, f, {"length", "outer_diameter", "wall", "material"},
-        {"electrode_gap_deg", "eccentricity", "poling", "electrode_rotation_deg",
-         "quadrant_offsets_deg", "drive_imbalance"},
-    )
-    length = plausible(raw["length"], "tube.length", *TUBE_LENGTH_M)
-    od = plausible(raw["outer_diameter"], "tube.outer_diameter", *TUBE_DIAMETER_M)
-    wall = plausible(raw["wall"], "tube.wall", *TUBE_WALL_M)
-    if wall >= 0.5 * od:
-        raise ConfigError("tube.wall", f"must be less than the outer radius {0.5 * od:g} m, got {wall:g}")
-    mat = raw["material"]
-    if not isinstance(mat, str) or mat not in materials:
-        known = ", ".join(sorted(materials))
-        raise ConfigError("tube.material", f"unknown material {mat!r} (known: {known})")
-    gap = number(raw.get("electrode_gap_deg", 5.0), "tube.electrode_gap_deg", lo=0.0, hi=30.0, lo_open=True)
-    ecc = vector(raw.get("eccentricity", [0.0, 0.0]), "tube.eccentricity", 2)
-    if math.hypot(*ecc) >= wall:
-        raise ConfigError(
-            "tube.eccentricity",
-            f"offset {math.hypot(*ecc):g} m must be smaller than the wall {wall:g} m",
-        )
-    poling = choice(raw.get("poling", "inward"), "tube.poling", ("inward", "outward"))
-    rot = number(raw.get("electrode_rotation_deg", 0.0), "tube.electrode_rotation_deg",
-                 lo=-MAX_MISALIGN_DEG, hi=MAX_MISALIGN_DEG)
-    offs = vector(raw.get("quadrant_offsets_deg", [0.0] * 4), "tube.quadrant_offsets_deg", 4)
-    for q, o in enumerate(offs):
-        number(o, f"tube.quadrant_offsets_deg[{q}]", lo=-MAX_MISALIGN_DEG, hi=MAX_MISALIGN_DEG)
-    for q, (name, o) in enumerate(zip(QUADRANTS, offs, strict=True)):
-        nxt = QUADRANTS[(q + 1) % 4]
-        g = gap + offs[(q + 1) % 4] - o
-        if g <= 0.0:
-            raise ConfigError(
-                "tube.quadrant_offsets_deg",
-                f"the gap between {name} and {nxt} would be {g:g} deg (electrode_gap_deg {gap:g} "
-                f"+ {offs[(q + 1) % 4]:g} - {o:g}); it must stay > 0: quadrants may not touch or overlap",
-            )
-    imb = vector(raw.get("drive_imbalance", [0.0, 0.0]), "tube.drive_imbalance", 2)
-    for i, d in enumerate(imb):
-        number(d, f"tube.drive_imbalance[{i}]", lo=-1.0, hi=1.0)
-    return Tube(length, od, wall, mat, gap, ecc, poling, rot, offs, imb)
-
-
-def _holder(raw: Any, tube: Tube) -> Holder | None:
-    return None if raw is None else parse_section(Holder, raw, "holder")
-
-
-def _mesh(raw: Any) -> Mesh:
-    return parse_section(Mesh, raw, "mesh")
+    tube: Tube = setting(parse=section(Tube), doc="geometry, material and electrode pattern")
+    holder: Holder | None = setting(None, optional(section(Holder)), "sample holder (null: a bare tube)")
+    mesh: Mesh = setting(Mesh(), section(Mesh), "FE mesh")
+    modes: int = setting(12, whole(1, 100), "modes kept in the modal model")
+    damping: float = setting(0.005, real(0.0, 0.5), "modal damping ratio of every mode")
+    hysteresis: dict[str, Any] | None = setting(None, _nonlinear(parse_hysteresis),
+                                                "Prandtl-Ishlinskii hysteresis (null: linear)")
+    creep: dict[str, Any] | None = setting(None, _nonlinear(parse_creep), "creep (null: none)")
 
 
 def parse_tube_config(raw: Any, *, materials_path: Path | None = None, source: str = "") -> TubeConfig:
     """Validate a raw mapping (from YAML) into a :class:`TubeConfig`."""
-    raw = mapping(raw, "")
-    check_keys(raw, "", {"tube"}, {"holder", "mesh", "modes", "damping", "hysteresis", "creep"})
+    f = parse_section(TubeFile, raw, "")
     materials = load_materials(materials_path or default_materials_path())
-    tube = _tube(raw["tube"], materials)
-    nonlinear = {}
-    for key, parse in (("hysteresis", parse_hysteresis), ("creep", parse_creep)):
-        section = raw.get(key)
-        parse(section, key)  # checked now: a bad value fails at load, naming the field
-        nonlinear[key] = None if section is None else json.loads(json.dumps(dict(section)))
-    return TubeConfig(
-        tube=tube,
-        holder=_holder(raw.get("holder"), tube),
-        mesh=_mesh(raw.get("mesh")),
-        modes=integer(raw.get("modes", 12), "modes", lo=1, hi=100),
-        damping=number(raw.get("damping", 0.005), "damping", lo=0.0, hi=0.5),
-        material_data=dict(materials[tube.material]),
-        source=source,
-        **nonlinear,
-    )
+    mat = f.tube.material
+    if not isinstance(mat, str) or mat not in materials:
+        known = ", ".join(sorted(materials))
+        raise ConfigError("tube.material", f"unknown material {mat!r} (known: {known})")
+    return TubeConfig(tube=f.tube, holder=f.holder, mesh=f.mesh, modes=f.modes, damping=f.damping,
+                      material_data=dict(materials[mat]), source=source, hysteresis=f.hysteresis,
+                      creep=f.creep)
 
 
 def load_tube_config(path: str | Path) -> TubeConfig:
