@@ -25,21 +25,21 @@ fails at once with its dotted name and the reason.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from plant_sim.chain import DacSettings, SensorSettings, parse_dac, parse_sensor
+from plant_sim.chain import DacSettings, SensorSettings
 from plant_sim.files import shipped_configs
 from plant_sim.modal import ModalModel
 from plant_sim.schema import (
     ConfigError,
-    check_keys,
     mapping,
     optional,
     parse_section,
     positive,
     read_yaml,
+    section,
     section_schema,
     setting,
     typed,
@@ -47,17 +47,12 @@ from plant_sim.schema import (
 from plant_sim.sil.link import ZenohSettings, parse_backend
 from scanctl.config.controller import ControllerSettings, parse_controller
 from scanctl.config.daemon import DaemonSettings, parse_daemon
-from scanctl.config.limits import LimitSettings, parse_limits
-from scanctl.config.loop import LoopSettings, parse_loop
+from scanctl.config.limits import LimitSettings
+from scanctl.config.loop import LoopSettings
 
-__all__ = ["SECTIONS", "KEY_CHARS", "ScannerSection", "Amplifier", "ScannerConfig", "default_configs_dir",
-           "check_scanner_name", "parse_scanner", "load_scanner", "scanner_schema"]
+__all__ = ["SECTIONS", "KEY_CHARS", "ScannerSection", "Amplifier", "ScannerFile", "ScannerConfig",
+           "default_configs_dir", "check_scanner_name", "parse_scanner", "load_scanner", "scanner_schema"]
 
-# the optional sections, each declared once (here in scanctl.config, or in plant_sim)
-SECTION_TYPES: dict[str, type] = {"controller": ControllerSettings, "sensor": SensorSettings,
-                                  "dac": DacSettings, "loop": LoopSettings, "backend": ZenohSettings,
-                                  "daemon": DaemonSettings, "limits": LimitSettings}
-SECTIONS = tuple(SECTION_TYPES)
 KEY_CHARS = set("/*$#?")  # what a Zenoh key chunk may not hold
 
 
@@ -95,6 +90,38 @@ class Amplifier:
 
     limit_v: float = setting(parse=positive, doc="output range ±limit_v, V")
     slew_v_per_s: float = setting(parse=positive, doc="slew-rate limit, V/s")
+
+
+def _controller(raw: Any, field_: str) -> ControllerSettings:
+    return parse_controller(raw, field_)
+
+
+typed(_controller, {"anyOf": [{"const": "auto"}, section_schema(ControllerSettings)]})
+
+
+@dataclass(frozen=True)
+class ScannerFile:
+    """A scanner file as written: the instrument, its amplifier and the optional sections, each
+    declared once (here in scanctl.config, or in plant_sim). Paths are resolved by
+    :func:`parse_scanner`."""
+
+    scanner: ScannerSection = setting(parse=section(ScannerSection), doc="the instrument's name and models")
+    amplifier: Amplifier = setting(parse=section(Amplifier), doc="what the amplifier can give the tube")
+    controller: ControllerSettings = setting(ControllerSettings(), _controller,
+                                             "feedback: fixed gains, or auto (designed for each job)")
+    sensor: SensorSettings = setting(SensorSettings(), section(SensorSettings), "the displacement sensor")
+    dac: DacSettings = setting(DacSettings(), section(DacSettings), "the DAC and the amplifier's gain")
+    loop: LoopSettings = setting(LoopSettings(), section(LoopSettings), "the fixed-period loop")
+    backend: ZenohSettings = setting(ZenohSettings(), section(ZenohSettings),
+                                     "the backend scanctl run uses, and its Zenoh session")
+    daemon: DaemonSettings = setting(DaemonSettings(), section(DaemonSettings), "the job daemon")
+    limits: LimitSettings = setting(LimitSettings(), section(LimitSettings), "what one job may cost")
+
+
+# the optional sections
+SECTION_TYPES: dict[str, type] = {f.name: type(f.default) for f in fields(ScannerFile)
+                                  if f.name not in ("scanner", "amplifier")}
+SECTIONS = tuple(SECTION_TYPES)
 
 
 def default_configs_dir() -> Path:
@@ -157,25 +184,17 @@ def _model_path(raw: str, field_: str, base: Path) -> Path:
 
 def parse_scanner(raw: Any, path: str | Path) -> ScannerConfig:
     """Validate a raw mapping, every section; model paths are resolved relative to ``path``'s folder."""
-    raw = mapping(raw, "")
-    check_keys(raw, "", {"scanner", "amplifier"}, set(SECTIONS))
+    f = parse_section(ScannerFile, raw, "")
     base = Path(path).resolve().parent
-    sc = parse_section(ScannerSection, mapping(raw["scanner"], "scanner"), "scanner")
-    design = _model_path(sc.design_model, "scanner.design_model", base)
-    plant = None if sc.plant_model is None else _model_path(sc.plant_model, "scanner.plant_model", base)
-    amp = parse_section(Amplifier, mapping(raw["amplifier"], "amplifier"), "amplifier")
+    design = _model_path(f.scanner.design_model, "scanner.design_model", base)
+    plant = f.scanner.plant_model
+    plant = None if plant is None else _model_path(plant, "scanner.plant_model", base)
     sections = {key: {} if raw.get(key) is None else dict(mapping(raw[key], key)) for key in SECTIONS}
-    _, backend = parse_backend(raw.get("backend"), base)
+    _, backend = parse_backend(raw.get("backend"), base)  # its zenoh_config relative to the file
     return ScannerConfig(
-        sc.name, Path(path).resolve(), design, plant, amp.limit_v, amp.slew_v_per_s,
-        controller=parse_controller(raw.get("controller")),
-        sensor=parse_sensor(raw.get("sensor")),
-        dac=parse_dac(raw.get("dac")),
-        loop=parse_loop(raw.get("loop")),
-        backend=backend,
-        daemon=parse_daemon(raw.get("daemon"), base, sc.name),
-        limits=parse_limits(raw.get("limits")),
-        sections=sections,
+        f.scanner.name, Path(path).resolve(), design, plant, f.amplifier.limit_v, f.amplifier.slew_v_per_s,
+        controller=f.controller, sensor=f.sensor, dac=f.dac, loop=f.loop, backend=backend,
+        daemon=parse_daemon(raw.get("daemon"), base, f.scanner.name), limits=f.limits, sections=sections,
     )
 
 
@@ -199,11 +218,5 @@ def load_scanner(path: str | Path) -> ScannerConfig:
 def scanner_schema() -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a scanner file, from the same declarations the loader
     checks with. Model files, results folders and Zenoh files are checked to exist only on load."""
-    props: dict[str, Any] = {"scanner": section_schema(ScannerSection),
-                             "amplifier": section_schema(Amplifier)}
-    for key, cls in SECTION_TYPES.items():
-        props[key] = section_schema(cls)
-    props["controller"] = {"anyOf": [{"const": "auto"}, props["controller"]]}
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "scanctl scanner config",
-            "type": "object", "properties": props, "required": ["scanner", "amplifier"],
-            "additionalProperties": False}
+            **section_schema(ScannerFile, nullable=False)}
