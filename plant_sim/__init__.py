@@ -9,7 +9,12 @@ The bottom of the stack; it imports nothing from ``drivers`` or ``scanctl``.
 - :mod:`plant_sim.zoh`, :mod:`plant_sim.chain`: the exact ZOH discretisation and the simulated
   chain DAC → amplifier → tube → sensor → ADC that every simulated backend runs.
 - :mod:`plant_sim.sil`: the SIL plant process on Zenoh and its wire protocol.
-- :mod:`plant_sim.schema`: config validation (errors name the dotted field and the reason).
+- the foundations every package builds on (they import nothing else of the project):
+  :mod:`plant_sim.schema` the config machinery (declared sections, parsers, JSON Schema,
+  :func:`~plant_sim.schema.to_builtins`), :mod:`plant_sim.errors` the errors,
+  :mod:`plant_sim.files` file lookup (the shipped configs) and atomic writes,
+  :mod:`plant_sim.lazy` lazy package exports, :mod:`plant_sim.progress` the logging set-up of the
+  command lines.
 """
 
 from plant_sim.lazy import lazy_exports
@@ -17,7 +22,7 @@ from plant_sim.lazy import lazy_exports
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "ConfigError": "plant_sim.schema", "ServiceError": "plant_sim.schema",
+    "ConfigError": "plant_sim.errors", "ServiceError": "plant_sim.errors",
     "ModalModel": "plant_sim.modal", "load_model": "plant_sim.modal",
     "model_from": "plant_sim.cache", "build_cached": "plant_sim.cache",
     "TubeConfig": "plant_sim.fe.tube_config", "load_tube_config": "plant_sim.fe.tube_config",

@@ -1,4 +1,5 @@
-"""Atomic file writes: a crash mid-write never leaves a half file under the final name."""
+"""Files: atomic writes (a crash mid-write never leaves a half file under the final name), arrays
+read with errors that name the file, and where the shipped configs are."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ from pathlib import Path
 from typing import BinaryIO
 
 import numpy as np
+
+from plant_sim.errors import ConfigError
 
 __all__ = ["UMASK", "atomic_write", "save_npz", "read_npz", "shipped_configs"]
 
@@ -51,8 +54,6 @@ def save_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
 
 def read_npz(path: str | Path, what: str) -> dict[str, np.ndarray]:
     """All arrays of an ``.npz`` (no pickles); a missing or broken file names the file."""
-    from plant_sim.schema import ConfigError
-
     where = str(path)
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -77,7 +78,5 @@ def shipped_configs() -> Path:
     for folder in tried:
         if (folder / "materials.yaml").is_file():
             return folder
-    from .schema import ConfigError
-
     raise ConfigError("configs", "the shipped configs are missing (looked in "
                       + " and ".join(str(f) for f in tried) + ")")

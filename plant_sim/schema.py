@@ -1,7 +1,12 @@
-"""Small helpers to validate nested config mappings with errors that name the field.
+"""The config machinery of the whole project: declared sections, their parsers, their JSON Schema
+and their serialisation.
 
 Every config, job message and model file in the project is checked with these, so a bad
-value always fails with the dotted path of the key (``tube.wall``) and the reason.
+value always fails with the dotted path of the key (``tube.wall``) and the reason
+(:class:`~plant_sim.errors.ConfigError`, defined with the other errors in :mod:`plant_sim.errors`
+and importable from here as well). A section is a frozen dataclass whose fields are declared once
+with :func:`setting`; :func:`parse_section` reads it, :func:`section_schema` publishes it,
+:func:`to_builtins` writes it back.
 """
 
 from __future__ import annotations
@@ -16,38 +21,12 @@ from typing import Any
 
 import yaml
 
+from plant_sim.errors import ConfigError, NoReply, ServiceError
+
 __all__ = ["ConfigError", "ServiceError", "NoReply", "join", "mapping", "check_keys", "number", "positive",
            "integer", "vector", "choice", "load_yaml", "read_yaml", "setting", "parse_section", "real",
            "whole", "one_of", "flag", "optional", "section", "describe", "typed", "schema_of",
            "section_schema", "schema_errors", "schema_problems", "check_schema", "to_builtins"]
-
-
-class ConfigError(ValueError):
-    """A config or message value is missing, unknown or out of range.
-
-    Attributes
-    ----------
-    field : str
-        Dotted path of the offending key, e.g. ``"tube.wall"``.
-    reason : str
-        Why it was rejected, for a person.
-    """
-
-    def __init__(self, field: str, reason: str):
-        self.field = field
-        self.reason = reason
-        super().__init__(f"{field}: {reason}")
-
-    def __reduce__(self):  # survives pickling (errors from a planner process)
-        return (type(self), (self.field, self.reason))
-
-
-class ServiceError(RuntimeError):
-    """A service (a daemon, a plant) did not answer or refused: said in one line, exit code 3."""
-
-
-class NoReply(ServiceError):
-    """Nobody (allowed to) answered a query."""
 
 
 def join(prefix: str, key: str) -> str:

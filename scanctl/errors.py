@@ -9,7 +9,7 @@
 """
 
 from drivers.base import DriverError, DriverFault, DriverLimit, DriverTimeout
-from plant_sim.schema import ConfigError, NoReply, ServiceError
+from plant_sim.errors import ConfigError, NoReply, ServiceError
 
 __all__ = ["ConfigError", "ServiceError", "NoReply", "DriverError", "DriverFault", "DriverTimeout",
            "DriverLimit"]

@@ -265,10 +265,12 @@ def test_import_scanctl_stays_light():
 
 
 def test_catching_a_scanctl_error_loads_no_service():
-    """A script that only wants to catch scanctl's errors pays for neither Zenoh nor the job store;
-    the classes are the ones the service raises."""
+    """A script that only wants to catch scanctl's errors pays for neither Zenoh nor the job store
+    (nor numpy, nor YAML: the errors are a module of their own); the classes are the ones the
+    service raises."""
     code = ("import sys, scanctl.errors as e; "
-            "print([m for m in ('zenoh', 'sqlite3', 'rerun', 'scipy') if m in sys.modules]); "
+            "print([m for m in ('zenoh', 'sqlite3', 'rerun', 'scipy', 'numpy', 'yaml') "
+            "if m in sys.modules]); "
             "import scanctl.service.client as c; print(c.NoReply is e.NoReply)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert r.stdout.split() == ["[]", "True"], r.stdout
