@@ -57,14 +57,15 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field, replace
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 from plant_sim.schema import (
     ConfigError,
-    check_keys,
+    Parse,
     flag,
     mapping,
     one_of,
@@ -72,6 +73,7 @@ from plant_sim.schema import (
     parse_section,
     read_yaml,
     real,
+    section,
     section_schema,
     setting,
     to_builtins,
@@ -399,15 +401,46 @@ class Learning:
         return self.q_cutoff_hz if self.q_cutoff_hz is not None else 0.24 * rate_hz
 
 
+def _scan(raw: Any, field_: str) -> Scan:
+    """The ``scan`` section; a ``path`` without a ``pattern`` is the user's path."""
+    if isinstance(raw, dict) and raw.get("path") is not None and "pattern" not in raw:
+        raw = {**raw, "pattern": "path"}
+    return parse_section(Scan, raw, field_)
+
+
+def _scan_schema() -> dict[str, Any]:
+    scan = section_schema(Scan)
+    # the raster's own keys are required for the raster (pattern left out or raster) only
+    scan["anyOf"] = [{"properties": {"pattern": {"const": "raster"}}, "required": list(RASTER_ONLY)},
+                     {"properties": {"pattern": {"enum": [p for p in PATTERNS if p != "raster"]}},
+                      "required": ["pattern"]},
+                     {"required": ["path"]}]
+    return scan
+
+
+typed(_scan, _scan_schema())
+
+
+def _pattern_section(cls: type) -> Parse:
+    """Parser of a pattern's section (a mapping; whether it belongs is :func:`parse_job`'s)."""
+    return typed(lambda v, f: parse_section(cls, v, f), section_schema(cls, nullable=False))
+
+
 @dataclass(frozen=True)
 class Job:
-    scan: Scan
-    control: Control
-    planner: Planner = field(default_factory=Planner)
-    learning: Learning = field(default_factory=Learning)
-    spiral: Spiral | None = None
-    lissajous: Lissajous | None = None
-    cycloid: Cycloid | None = None
+    """A scan job (a file or a message): what to scan and how. The sections are declared here, once;
+    :func:`parse_job` adds the rules that join them."""
+
+    scan: Scan = setting(parse=_scan, doc="what to scan: the raster, a pattern or a user's path")
+    control: Control = setting(parse=section(Control), doc="how: the control mode and the rate")
+    planner: Planner = setting(parse=section(Planner), doc="the feedforward planner",
+                               default_factory=Planner)
+    learning: Learning = setting(parse=section(Learning), doc="learning across frames",
+                                 default_factory=Learning)
+    spiral: Spiral | None = setting(None, _pattern_section(Spiral), "the spiral (scan.pattern: spiral)")
+    lissajous: Lissajous | None = setting(None, _pattern_section(Lissajous),
+                                          "the Lissajous figure (scan.pattern: lissajous)")
+    cycloid: Cycloid | None = setting(None, _pattern_section(Cycloid), "the cycloid (scan.pattern: cycloid)")
 
     @property
     def pattern(self) -> Spiral | Lissajous | Cycloid | None:
@@ -459,27 +492,27 @@ def _file_digest(path: str) -> str:
         return path  # not readable here: the planner names the problem
 
 
-def _pattern_sections(raw: Any, scan: Scan, control: Control) -> dict[str, Any]:
-    """The pattern's section (and only that one), with its sampling and size checked."""
-    out = {}
-    for name, cls in PATTERN_SECTIONS.items():
+def _check_patterns(raw: Mapping[str, Any], job: Job) -> None:
+    """The pattern's section (and only that one) is there, its sampling and size within bounds."""
+    scan, control = job.scan, job.control
+    for name in PATTERN_SECTIONS:
         if name in raw and scan.pattern != name:
             raise ConfigError(name, f"this section belongs to scan.pattern: {name}, not {scan.pattern}")
-        if scan.pattern == name:
-            if name not in raw:
-                raise ConfigError(name, f"required section is missing (scan.pattern: {name})")
-            out[name] = parse_section(cls, raw[name], name)
-    for name, sec in out.items():
-        f_max = max(sec.tones_hz(scan))
-        if control.rate_hz < MIN_SAMPLES_PER_PERIOD * f_max:
-            raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives "
-                              f"{control.rate_hz / f_max:.3g} samples a period of the {name}'s "
-                              f"{f_max:g} Hz tone: at least {MIN_SAMPLES_PER_PERIOD} are needed")
-        n = sec.imaging_s(scan) * control.rate_hz
-        if n > MAX_SAMPLES:
-            raise ConfigError(name, f"the {sec.imaging_s(scan):.4g} s {name} at {control.rate_hz:g} Hz needs "
-                              f"{n:.3g} samples (limit {MAX_SAMPLES:.0e})")
-    return out
+        if scan.pattern == name and name not in raw:
+            raise ConfigError(name, f"required section is missing (scan.pattern: {name})")
+    sec = job.pattern
+    if sec is None:
+        return
+    name = scan.pattern
+    f_max = max(sec.tones_hz(scan))
+    if control.rate_hz < MIN_SAMPLES_PER_PERIOD * f_max:
+        raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives "
+                          f"{control.rate_hz / f_max:.3g} samples a period of the {name}'s "
+                          f"{f_max:g} Hz tone: at least {MIN_SAMPLES_PER_PERIOD} are needed")
+    n = sec.imaging_s(scan) * control.rate_hz
+    if n > MAX_SAMPLES:
+        raise ConfigError(name, f"the {sec.imaging_s(scan):.4g} s {name} at {control.rate_hz:g} Hz needs "
+                          f"{n:.3g} samples (limit {MAX_SAMPLES:.0e})")
 
 
 def parse_job(raw: Any) -> Job:
@@ -492,21 +525,14 @@ def parse_job(raw: Any) -> Job:
         zero or negative rates, ``lines < 2``, a transition not shorter than a line, an
         unknown control mode, or a job whose table would exceed ``MAX_SAMPLES``.
     """
-    raw = mapping(raw, "job")
-    check_keys(raw, "", {"scan", "control"}, {"planner", "learning", *PATTERN_SECTIONS})
-    raw_scan = raw["scan"]
-    if isinstance(raw_scan, dict) and raw_scan.get("path") is not None and "pattern" not in raw_scan:
-        raw_scan = {**raw_scan, "pattern": "path"}
-    scan = parse_section(Scan, raw_scan, "scan")
-    control = parse_section(Control, raw["control"], "control")
-    planner = parse_section(Planner, raw.get("planner"), "planner")
-    learning = parse_section(Learning, raw.get("learning"), "learning")
+    job = parse_section(Job, mapping(raw, "job"), "")
+    scan, control, learning = job.scan, job.control, job.learning
     if learning.q_cutoff_hz is not None and learning.q_cutoff_hz >= control.rate_hz / 2:
         raise ConfigError("learning.q_cutoff_hz", f"{learning.q_cutoff_hz:g} Hz is not below the Nyquist "
                           f"frequency of control.rate_hz ({control.rate_hz / 2:g} Hz)")
-    patterns = _pattern_sections(raw, scan, control)
+    _check_patterns(raw, job)
     if not scan.is_raster:
-        return Job(scan, control, planner, learning, **patterns)
+        return job
     samples_per_line = scan.line_s * control.rate_hz
     if samples_per_line < 4:
         raise ConfigError("control.rate_hz", f"{control.rate_hz:g} Hz gives {samples_per_line:.2g} "
@@ -514,7 +540,7 @@ def parse_job(raw: Any) -> Job:
     if scan.lines * samples_per_line > MAX_SAMPLES:
         raise ConfigError("scan.lines", f"{scan.lines} lines at {control.rate_hz:g} Hz need "
                           f"{scan.lines * samples_per_line:.3g} samples (limit {MAX_SAMPLES:.0e})")
-    return Job(scan, control, planner, learning)
+    return job
 
 
 def load_job(path: str | Path) -> Job:
@@ -534,15 +560,5 @@ def job_schema() -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of a job file or message, from the same declarations
     :func:`parse_job` checks with. What joins several fields (a transition shorter than a line, at
     least 4 samples a line, the table's size, Q below Nyquist) is checked by :func:`parse_job` only."""
-    scan = section_schema(Scan)
-    # the raster's own keys are required for the raster (pattern left out or raster) only
-    scan["anyOf"] = [{"properties": {"pattern": {"const": "raster"}}, "required": list(RASTER_ONLY)},
-                     {"properties": {"pattern": {"enum": [p for p in PATTERNS if p != "raster"]}},
-                      "required": ["pattern"]},
-                     {"required": ["path"]}]
-    props = {"scan": scan, "control": section_schema(Control),
-             "planner": section_schema(Planner), "learning": section_schema(Learning),
-             **{name: section_schema(cls, nullable=False) for name, cls in PATTERN_SECTIONS.items()}}
     return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": "scanctl scan job",
-            "type": "object", "properties": props, "required": ["scan", "control"],
-            "additionalProperties": False}
+            **section_schema(Job, nullable=False)}
