@@ -17,7 +17,7 @@ from test_job import BAD, BAD_SCANNER, CONFIGS, scanner_raw
 
 from plant_sim.schema import read_yaml, schema_errors
 from scanctl.config.job import job_schema
-from scanctl.config.scanner import scanner_schema
+from scanctl.config.scanner import parse_scanner, scanner_schema
 
 # what only the loaders can check: rules over several fields, files on disk, and finiteness (JSON
 # has no infinity; a YAML job's .inf is the parser's to refuse)
@@ -91,3 +91,12 @@ def test_scanctl_schema_prints_and_checks(tmp_path):
     assert out["errors"][str(bad)] == ["scan.speed: unknown key (allowed: approach_s, center, fast_axis_hz, "
                                        "frames, lines, path, pattern, range, range_mode, transition_s)"]
     assert out["errors"][str(CONFIGS / "jobs" / "paper-raster.yaml")] == []
+
+
+def test_what_the_schema_allows_the_loader_takes(tmp_path):
+    """``controller: auto``, the schema's short form of ``{gains: auto}``, loads as that."""
+    raw = scanner_raw(tmp_path)
+    raw["controller"] = "auto"
+    assert _agree(raw, scanner_schema())
+    sc = parse_scanner(raw, tmp_path / "scanner.yaml")
+    assert sc.controller.is_auto and sc.sections["controller"] == {"gains": "auto"}

@@ -34,7 +34,6 @@ from plant_sim.files import shipped_configs
 from plant_sim.modal import ModalModel
 from plant_sim.schema import (
     ConfigError,
-    mapping,
     optional,
     parse_section,
     positive,
@@ -189,7 +188,9 @@ def parse_scanner(raw: Any, path: str | Path) -> ScannerConfig:
     design = _model_path(f.scanner.design_model, "scanner.design_model", base)
     plant = f.scanner.plant_model
     plant = None if plant is None else _model_path(plant, "scanner.plant_model", base)
-    sections = {key: {} if raw.get(key) is None else dict(mapping(raw[key], key)) for key in SECTIONS}
+    # as written (checked above: a mapping, null, or the controller's short "auto")
+    sections = {key: {} if raw.get(key) is None else {"gains": "auto"} if raw[key] == "auto"
+                else dict(raw[key]) for key in SECTIONS}
     _, backend = parse_backend(raw.get("backend"), base)  # its zenoh_config relative to the file
     return ScannerConfig(
         f.scanner.name, Path(path).resolve(), design, plant, f.amplifier.limit_v, f.amplifier.slew_v_per_s,
