@@ -53,3 +53,19 @@ def test_the_daemon_refuses_bad_jobs_by_the_schema_first(daemon, client):  # noq
     assert by_parser < len(BAD) / 4  # the schema refuses most; the rules across fields are the parser's
     ok, listing = c.status()
     assert ok and listing["jobs"] == []  # nothing was queued
+
+
+@pytest.mark.parametrize("name", ["spiral", "lissajous", "cycloid", "rosette", "paper-raster"])
+def test_a_job_over_its_limits_is_refused_naming_a_field(name):
+    """Every shipped kind of job (patterns and a path have no lines) over a 1 MB memory limit is
+    refused with the field that makes it big, before it is planned."""
+    from test_job import CONFIGS
+
+    from scanctl.config.job import load_job
+    from scanctl.config.limits import LimitSettings
+    from scanctl.runtime.admission import check_cost, estimate
+
+    job = load_job(CONFIGS / "jobs" / f"{name}.yaml")
+    with pytest.raises(ConfigError, match="this job needs") as exc:
+        check_cost(job, estimate(job), LimitSettings(memory_bytes=1e6), None)
+    assert exc.value.field in ("control.rate_hz", "scan.lines", "scan.frames")
