@@ -37,6 +37,9 @@ The controller output computed from the sample at tick n is applied at tick n + 
 computational delay). :func:`controller_ss` is the same controller as a discrete state-space
 system, which the loop check and the gain design use, and which :class:`AxisController` runs as
 one fused matrix product per tick (the integrator apart, for anti-windup).
+
+The scanner file's ``controller`` section that sets all of these is declared in
+:mod:`scanctl.config.controller`.
 """
 
 from __future__ import annotations
