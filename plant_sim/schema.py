@@ -1,7 +1,12 @@
-"""Small helpers to validate nested config mappings with errors that name the field.
+"""The config machinery of the whole project: declared sections, their parsers, their JSON Schema
+and their serialisation.
 
 Every config, job message and model file in the project is checked with these, so a bad
-value always fails with the dotted path of the key (``tube.wall``) and the reason.
+value always fails with the dotted path of the key (``tube.wall``) and the reason
+(:class:`~plant_sim.errors.ConfigError`, defined with the other errors in :mod:`plant_sim.errors`
+and importable from here as well). A section is a frozen dataclass whose fields are declared once
+with :func:`setting`; :func:`parse_section` reads it, :func:`section_schema` publishes it,
+:func:`to_builtins` writes it back.
 """
 
 from __future__ import annotations
@@ -9,45 +14,19 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Callable, Mapping
-from dataclasses import MISSING, fields
+from dataclasses import MISSING, fields, is_dataclass
 from dataclasses import field as dc_field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from plant_sim.errors import ConfigError, NoReply, ServiceError
+
 __all__ = ["ConfigError", "ServiceError", "NoReply", "join", "mapping", "check_keys", "number", "positive",
            "integer", "vector", "choice", "load_yaml", "read_yaml", "setting", "parse_section", "real",
            "whole", "one_of", "flag", "optional", "section", "describe", "typed", "schema_of",
-           "section_schema", "schema_errors"]
-
-
-class ConfigError(ValueError):
-    """A config or message value is missing, unknown or out of range.
-
-    Attributes
-    ----------
-    field : str
-        Dotted path of the offending key, e.g. ``"tube.wall"``.
-    reason : str
-        Why it was rejected, for a person.
-    """
-
-    def __init__(self, field: str, reason: str):
-        self.field = field
-        self.reason = reason
-        super().__init__(f"{field}: {reason}")
-
-    def __reduce__(self):  # survives pickling (errors from a planner process)
-        return (type(self), (self.field, self.reason))
-
-
-class ServiceError(RuntimeError):
-    """A service (a daemon, a plant) did not answer or refused: said in one line, exit code 3."""
-
-
-class NoReply(ServiceError):
-    """Nobody (allowed to) answered a query."""
+           "section_schema", "schema_errors", "schema_problems", "check_schema", "to_builtins"]
 
 
 def join(prefix: str, key: str) -> str:
@@ -284,6 +263,29 @@ def section(cls: type) -> Parse:
     return typed(lambda v, f: parse_section(cls, v, f), section_schema(cls))
 
 
+def to_builtins(value: Any) -> Any:
+    """``value`` as JSON and YAML hold it: a dataclass becomes a dict of its fields (in their
+    order), a mapping a dict, a tuple, list or array a list, a :class:`~pathlib.Path` its string,
+    a numpy scalar its Python number; ``None``, booleans, numbers and strings stay as they are.
+
+    The one serialiser of the declared sections (what :func:`parse_section` reads, this writes):
+    a section's builtins parse back into the same section.
+    """
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: to_builtins(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, Mapping):
+        return {k: to_builtins(v) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return [to_builtins(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    if hasattr(value, "tolist"):  # a numpy array or scalar
+        return value.tolist()
+    raise TypeError(f"no JSON form for {type(value).__name__} {value!r}")
+
+
 def _builtin(value: Any) -> Any:
     """``value`` as JSON would hold it, or ``None`` when it has no JSON form (a nested section)."""
     if value is None or isinstance(value, bool | int | float | str):
@@ -344,38 +346,54 @@ def schema_errors(value: Any, schema: Mapping[str, Any], field: str = "") -> lis
     ``const``, bounds, ``pattern``, ``items``, ``minItems``/``maxItems``, ``properties``,
     ``required``, ``additionalProperties: false``, ``anyOf``), so a job can be checked against
     the published schema without a JSON Schema library."""
-    where = field or "<root>"
+    return [f"{f or '<root>'}: {reason}" for f, reason in schema_problems(value, schema, field)]
+
+
+def check_schema(value: Any, schema: Mapping[str, Any], root: str) -> None:
+    """A :class:`ConfigError` naming the first field where ``value`` breaks ``schema`` and why
+    (``root`` names the whole value), or nothing when it conforms."""
+    problems = schema_problems(value, schema, "")
+    if problems:
+        field, reason = problems[0]
+        raise ConfigError(field or root, reason)
+
+
+_BOUNDS = (("minimum", ">=", lambda a, b: a < b), ("exclusiveMinimum", ">", lambda a, b: a <= b),
+           ("maximum", "<=", lambda a, b: a > b), ("exclusiveMaximum", "<", lambda a, b: a >= b))
+
+
+def schema_problems(value: Any, schema: Mapping[str, Any], field: str = "") -> list[tuple[str, str]]:
+    """``(dotted field, reason)`` of every place ``value`` breaks ``schema`` (see
+    :func:`schema_errors`); the root is the field ``""``."""
     if "anyOf" in schema:
-        alts = [schema_errors(value, s, field) for s in schema["anyOf"]]
+        alts = [schema_problems(value, s, field) for s in schema["anyOf"]]
         if all(alts):
             return min(alts, key=len)
     kind = schema.get("type")
     if kind is not None and not _JSON_TYPES[kind](value):
-        return [f"{where}: must be of type {kind}, got {type(value).__name__} {value!r}"]
+        return [(field, f"must be of type {kind}, got {type(value).__name__} {value!r}")]
     if "const" in schema and value != schema["const"]:
-        return [f"{where}: must be {schema['const']!r}, got {value!r}"]
+        return [(field, f"must be {schema['const']!r}, got {value!r}")]
     if "enum" in schema and value not in schema["enum"]:
-        return [f"{where}: must be one of {', '.join(map(str, schema['enum']))}, got {value!r}"]
-    errors: list[str] = []
+        return [(field, f"must be one of {', '.join(map(str, schema['enum']))}, got {value!r}")]
+    problems: list[tuple[str, str]] = []
     if _JSON_TYPES["number"](value):
-        for key, bad in (("minimum", lambda a, b: a < b), ("exclusiveMinimum", lambda a, b: a <= b),
-                         ("maximum", lambda a, b: a > b), ("exclusiveMaximum", lambda a, b: a >= b)):
-            if key in schema and bad(value, schema[key]):
-                errors.append(f"{where}: {value!r} breaks {key} {schema[key]!r}")
+        problems += [(field, f"must be {op} {schema[key]:g}, got {value:g}") for key, op, bad in _BOUNDS
+                     if key in schema and bad(value, schema[key])]
     if isinstance(value, str) and "pattern" in schema and not re.search(schema["pattern"], value):
-        errors.append(f"{where}: {value!r} does not match {schema['pattern']!r}")
+        problems.append((field, f"{value!r} does not match {schema['pattern']!r}"))
     if isinstance(value, list | tuple):
         if not schema.get("minItems", 0) <= len(value) <= schema.get("maxItems", len(value)):
-            errors.append(f"{where}: has {len(value)} items")
+            problems.append((field, f"has {len(value)} items"))
         for i, v in enumerate(value if "items" in schema else ()):
-            errors += schema_errors(v, schema["items"], f"{field}[{i}]")
+            problems += schema_problems(v, schema["items"], f"{field}[{i}]")
     if isinstance(value, Mapping):
         props = schema.get("properties", {})
-        errors += [f"{join(field, k)}: required key is missing" for k in schema.get("required", ())
-                   if k not in value]
+        problems += [(join(field, k), "required key is missing") for k in schema.get("required", ())
+                     if k not in value]
         for k, v in value.items():
             if k in props:
-                errors += schema_errors(v, props[k], join(field, str(k)))
+                problems += schema_problems(v, props[k], join(field, str(k)))
             elif schema.get("additionalProperties") is False:
-                errors.append(f"{join(field, str(k))}: unknown key (allowed: {', '.join(sorted(props))})")
-    return errors
+                problems.append((join(field, str(k)), f"unknown key (allowed: {', '.join(sorted(props))})"))
+    return problems
