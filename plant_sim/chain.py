@@ -27,12 +27,13 @@ from typing import Any
 import numpy as np
 
 from .hysteresis import Creep, PlayStack
+from .jit import csr, csr_matvec, njit
 from .modal import ModalModel
 from .schema import parse_section, real, setting, whole
 from .zoh import discretize
 
-__all__ = ["SensorSettings", "DacSettings", "parse_sensor", "parse_dac", "quantiser", "ModalPlant",
-           "LockstepError", "PlantChain"]
+__all__ = ["SensorSettings", "DacSettings", "parse_sensor", "parse_dac", "quantiser", "plant_step",
+           "ModalPlant", "LockstepError", "PlantChain"]
 
 
 @dataclass(frozen=True)
@@ -68,15 +69,29 @@ def quantiser(bits: int, full_scale: float) -> float:
     return 0.0 if bits <= 0 else 2.0 * full_scale / 2**bits
 
 
+@njit
+def plant_step(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, xu: np.ndarray, out: np.ndarray,
+               ux: float, uy: float) -> tuple[float, float]:
+    """One period of :class:`ModalPlant` (compiled): ``out = M [s; u]``, the state part copied back
+    into ``xu``; returns the new output ``(w_x, w_y)``. ``M`` as :func:`plant_sim.jit.csr` gives it."""
+    n2 = xu.size - 2
+    xu[n2], xu[n2 + 1] = ux, uy
+    csr_matvec(indptr, indices, data, xu, out)
+    for i in range(n2):
+        xu[i] = out[i]
+    return out[n2], out[n2 + 1]
+
+
 class ModalPlant:
     """Exact ZOH update of a modal model, one period per :meth:`step`, allocation-free.
 
     State and input share one vector ``xu = [s; u]``; one product with
     ``M = [[A, B], [C A, C B]]`` gives the next state and the next output together, written
-    into the other of two buffers (so input and output never alias), which then becomes the
-    current one. A model with residual static compliance ``D`` carries the held input in its
-    state, ``s = [x; v; u_held]``, so ``w = C s`` includes ``D u_held`` and ``(A, B, C)``
-    stay the whole plant for the loop check.
+    into a second buffer (so input and output never alias) whose state part is copied back. The
+    product runs compiled over ``M``'s nonzero entries (:func:`plant_step`): the modes are
+    decoupled, so a state row has four or five of them. A model with residual static compliance
+    ``D`` carries the held input in its state, ``s = [x; v; u_held]``, so ``w = C s`` includes
+    ``D u_held`` and ``(A, B, C)`` stay the whole plant for the loop check.
 
     With ``creep``, its relaxations ``c`` (two per time constant) join the state,
     ``s = [x; v; (u_held;) c]``: the modes are driven by ``m = u + F c`` (``F`` the fractions)
@@ -109,29 +124,23 @@ class ModalPlant:
             C = np.hstack([C, np.zeros((2, 2 * J))])
         self.A, self.B, self.C = A, B, C
         self.M = np.block([[A, B], [C @ A, C @ B]])
+        self.csr = csr(self.M)
         self.n2 = A.shape[0]
-        self._buf = (np.zeros(self.n2 + 2), np.zeros(self.n2 + 2))
-        self._mv = tuple(memoryview(b) for b in self._buf)
+        self._buf = (np.zeros(self.n2 + 2), np.zeros(self.n2 + 2))  # [s; u] and the product's output
+        self._cur = 0
         self.reset()
 
     def reset(self) -> None:
         for b in self._buf:
             b[:] = 0.0
-        self._cur = 0
         self.wx = self.wy = 0.0
 
     @property
     def s(self) -> np.ndarray:
-        return self._buf[self._cur][: self.n2]
+        return self._buf[0][: self.n2]
 
     def step(self, ux: float, uy: float) -> None:
-        cur, nxt = self._cur, 1 - self._cur
-        mv = self._mv[cur]
-        mv[self.n2], mv[self.n2 + 1] = ux, uy
-        np.dot(self.M, self._buf[cur], out=self._buf[nxt])
-        out = self._mv[nxt]
-        self.wx, self.wy = out[self.n2], out[self.n2 + 1]
-        self._cur = nxt
+        self.wx, self.wy = plant_step(*self.csr, self._buf[0], self._buf[1], ux, uy)
 
 
 class LockstepError(RuntimeError):
@@ -184,19 +193,23 @@ class PlantChain:
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
         self._noise_list: list = []
+        self.noise = np.zeros((0, 2))  # the same draws as an array, for compiled loops
 
     def prepare(self, ticks: int) -> None:
         """Draw the sensor noise of ticks 0..ticks at once (continuing the generator)."""
         noise = (self._rng.standard_normal((ticks + 1, 2)) * self.sensor.noise_m
                  if self.sensor.noise_m > 0 else np.zeros((ticks + 1, 2)))
         self._noise_list = noise.tolist()
+        self.noise = np.ascontiguousarray(noise)
 
     def extend_noise(self, ticks: int) -> None:
         """Append noise for ``ticks`` more ticks (a free-running plant past the drawn ones)."""
         if self.sensor.noise_m > 0:
-            self._noise_list += (self._rng.standard_normal((ticks, 2)) * self.sensor.noise_m).tolist()
+            more = self._rng.standard_normal((ticks, 2)) * self.sensor.noise_m
         else:
-            self._noise_list += [[0.0, 0.0]] * ticks
+            more = np.zeros((ticks, 2))
+        self._noise_list += more.tolist()
+        self.noise = np.concatenate([self.noise, more])
 
     @property
     def noise_ticks(self) -> int:

@@ -47,6 +47,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import expm
 
+from plant_sim.jit import csr, csr_matvec, njit
 from plant_sim.schema import (
     ConfigError,
     flag,
@@ -63,7 +64,7 @@ from plant_sim.schema import (
 
 __all__ = ["PPF", "Velocity", "Notch", "Term", "AutoSettings", "ControllerSettings", "FIXED_KEYS",
            "parse_controller", "filter_discrete", "notch_discrete", "term_discrete", "controller_ss",
-           "AxisController"]
+           "law_update", "AxisController"]
 
 
 _GAIN = real(lo=0.0)
@@ -287,12 +288,37 @@ def controller_ss(s: ControllerSettings, Ts: float) -> tuple[np.ndarray, ...]:
     return A, B, C, D
 
 
+@njit
+def law_update(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, x: np.ndarray, y: np.ndarray,
+               cs: np.ndarray, ki_ts: float, antiwindup: bool, e: float, saturated_sign: float) -> float:
+    """One tick of :class:`AxisController`, compiled: the one implementation of the control law.
+
+    ``x`` holds the states but the integrator, then ``e``; ``y`` is scratch of the same size;
+    ``cs = [integ, pending]``. Returns the output computed last tick (the one-sample delay) and
+    leaves the next one in ``cs[1]``. With ``antiwindup``, the integrator holds while ``e`` would
+    drive it further into the saturation (``saturated_sign``: the sign the last output was clamped
+    at, 0 when it was not).
+    """
+    out = cs[1]
+    if not (antiwindup and saturated_sign * e > 0):
+        cs[0] += ki_ts * e
+    n = x.size - 1
+    x[n] = e
+    csr_matvec(indptr, indices, data, x, y)
+    for i in range(n):
+        x[i] = y[i]
+    cs[1] = y[n] + cs[0]
+    return out
+
+
 class AxisController:
     """The controller of one axis, with anti-windup and the one-sample delay; allocation-free.
 
     It runs :func:`controller_ss`: the integrator as a scalar (so anti-windup can hold it), every
-    other state through one fused product ``[x+; y] = [[A, B], [C, D]] [x; e]`` into the other of
-    two buffers (as :class:`plant_sim.chain.ModalPlant` does), whatever the number of terms.
+    other state through one fused product ``[x+; y] = [[A, B], [C, D]] [x; e]`` over that matrix's
+    nonzero entries (:func:`law_update`, compiled), whatever the number of terms. The compiled loop
+    (:mod:`scanctl.runtime.kernel`) calls :func:`law_update` on these same arrays; :meth:`update`
+    is that call from Python, for loops whose driver is Python.
 
     ``update(e, saturated)`` returns the feedback voltage to apply *now* (computed last tick)
     and computes the next one from ``e``.
@@ -305,26 +331,24 @@ class AxisController:
         r = slice(1, A.shape[0])  # all but the integrator (state 0, which feeds y with C[0] = 1)
         n = A.shape[0] - 1
         self.M = np.block([[A[r, r], B[r, None]], [C[None, r], np.array([[D - self.ki_ts]])]])
+        self.csr = csr(self.M)
         self.n = n
-        self._buf = (np.zeros(n + 1), np.zeros(n + 1))
-        self._mv = tuple(memoryview(b) for b in self._buf)
+        self.x, self._y = np.zeros(n + 1), np.zeros(n + 1)
+        self.cs = np.zeros(2)  # [integ, pending]
         self.reset()
 
     def reset(self) -> None:
-        self.integ = 0.0
-        for b in self._buf:
-            b[:] = 0.0
-        self._cur = 0
-        self.pending = 0.0
+        self.x[:] = 0.0
+        self._y[:] = 0.0
+        self.cs[:] = 0.0
+
+    @property
+    def integ(self) -> float:
+        return float(self.cs[0])
+
+    @property
+    def pending(self) -> float:
+        return float(self.cs[1])
 
     def update(self, e: float, saturated_sign: float) -> float:
-        out = self.pending
-        # anti-windup: do not integrate further into the saturation the last output hit
-        if not (self.antiwindup and saturated_sign * e > 0):
-            self.integ += self.ki_ts * e
-        cur, nxt = self._cur, 1 - self._cur
-        self._mv[cur][self.n] = e
-        np.dot(self.M, self._buf[cur], out=self._buf[nxt])
-        self._cur = nxt
-        self.pending = self._mv[nxt][self.n] + self.integ
-        return out
+        return law_update(*self.csr, self.x, self._y, self.cs, self.ki_ts, self.antiwindup, e, saturated_sign)

@@ -23,8 +23,10 @@ the method's constants: on the shipped SIL tube (1.6 % softer than its design mo
 −30 dB) the healthy loop's worst measure is 0.54 of its prediction; a loop 5.4 % away that is
 unstable reaches 23–55 of it. ``MARGIN = 3`` sits between with room either side.
 
-Everything is allocated when the supervisor is made; :meth:`Supervisor.tick` does float
-arithmetic on lists and attributes only.
+Everything is allocated when the supervisor is made; the per-tick check is compiled
+(:func:`check`, on the arrays :class:`Supervisor` holds): the compiled loop
+(:mod:`scanctl.runtime.kernel`) calls it between ticks, :meth:`Supervisor.tick` is the same call from
+Python. Only a rule that fires comes back to Python, for its message.
 """
 
 from __future__ import annotations
@@ -33,9 +35,10 @@ import math
 
 import numpy as np
 
+from plant_sim.jit import njit
 from scanctl.feedback.envelope import Envelope, highpass
 
-__all__ = ["MARGIN", "PEAK_TICKS_S", "CLAMP_WINDOW_S", "CLAMP_FRACTION", "Supervised", "Supervisor"]
+__all__ = ["MARGIN", "PEAK_TICKS_S", "CLAMP_WINDOW_S", "CLAMP_FRACTION", "Supervised", "check", "Supervisor"]
 
 MARGIN = 3.0  # x the predicted envelope (see the module docstring)
 PEAK_TICKS_S = 0.2e-3  # |u_fb| beyond its bound this long in a row
@@ -51,6 +54,61 @@ class Supervised(Exception):
         self.rule, self.axis, self.tick = rule, axis, tick
 
 
+# the state array: high-pass states, running mean squares, ticks beyond the peak, running clamps
+_STATE = ("sx1", "sx2", "sy1", "sy2", "mx", "my", "px", "py", "cx", "cy")
+# what check() returns: 0 nothing fired; else the rule and its axis
+OVER_RANGE, OSCILLATION, PEAK, CLAMPING = 1, 2, 4, 6  # + axis (0: x, 1: y) for the last three
+
+
+@njit
+def check(par: np.ndarray, st: np.ndarray, band2: np.ndarray, peak: np.ndarray, n: int, wx: float, wy: float,
+          bx: float, by: float, cx: bool, cy: bool) -> int:
+    """One tick of the supervisor (module docstring), compiled; returns the rule that fired (0: none).
+
+    ``par = [fs_x, fs_y, b0, b1, b2, a1, a2, aw, peak_ticks, ac, clamp_limit, feedback]``, ``st`` the
+    state (``_STATE``), ``band2`` and ``peak`` (T, 2) the squared band and the peak bounds per tick.
+    """
+    if wx >= par[0] or wx <= -par[0] or wy >= par[1] or wy <= -par[1]:
+        return OVER_RANGE
+    if par[11] == 0.0:
+        return 0
+    b0, b1, b2, a1, a2 = par[2], par[3], par[4], par[5], par[6]
+    # the band: u_fb through the high-pass (transposed direct form II), its running mean square
+    yx = b0 * bx + st[0]
+    st[0] = b1 * bx - a1 * yx + st[1]
+    st[1] = b2 * bx - a2 * yx
+    yy = b0 * by + st[2]
+    st[2] = b1 * by - a1 * yy + st[3]
+    st[3] = b2 * by - a2 * yy
+    aw = par[7]
+    st[4] = aw * st[4] + (1.0 - aw) * yx * yx
+    st[5] = aw * st[5] + (1.0 - aw) * yy * yy
+    T = band2.shape[0]
+    i = n if n < T else T - 1
+    if st[4] > band2[i, 0]:
+        return OSCILLATION
+    if st[5] > band2[i, 1]:
+        return OSCILLATION + 1
+    st[6] = st[6] + 1.0 if (bx > peak[i, 0] or -bx > peak[i, 0]) else 0.0
+    st[7] = st[7] + 1.0 if (by > peak[i, 1] or -by > peak[i, 1]) else 0.0
+    if st[6] >= par[8]:
+        return PEAK
+    if st[7] >= par[8]:
+        return PEAK + 1
+    ac = par[9]
+    st[8] = ac * st[8] + (1.0 if cx else 0.0)
+    st[9] = ac * st[9] + (1.0 if cy else 0.0)
+    if st[8] > par[10]:
+        return CLAMPING
+    if st[9] > par[10]:
+        return CLAMPING + 1
+    return 0
+
+
+def _state_property(k: int) -> property:
+    return property(lambda self: float(self.st[k]), lambda self, v: self.st.__setitem__(k, v))
+
+
 class Supervisor:
     """Per-tick checks of one run (see the module docstring).
 
@@ -63,8 +121,8 @@ class Supervisor:
     """
 
     __slots__ = ("Ts", "fs", "full_scale_m", "env", "limit_v", "feedback", "b0", "b1", "b2", "a1", "a2", "aw",
-                 "_band2", "_peak", "_n", "peak_ticks", "ac", "clamp_limit", "sx1", "sx2", "sy1", "sy2", "mx",
-                 "my", "px", "py", "cx", "cy", "fired", "_rec")
+                 "_band2", "_peak", "_n", "peak_ticks", "ac", "clamp_limit", "st", "par", "band2", "peak",
+                 "fired", "_rec", "__dict__")
 
     def __init__(self, Ts: float, full_scale_m: tuple[float, float] | None, envelope: Envelope | None = None,
                  limit_v: float = 0.0):
@@ -88,52 +146,38 @@ class Supervisor:
         self.peak_ticks = max(1, int(round(PEAK_TICKS_S / Ts)))
         self.ac = math.exp(-Ts / CLAMP_WINDOW_S)
         self.clamp_limit = CLAMP_FRACTION / (1.0 - self.ac)
+        fb = self.feedback
+        self.par = np.array([self.fs[0], self.fs[1], *((self.b0, self.b1, self.b2, self.a1, self.a2, self.aw)
+                             if fb else (0.0,) * 6), self.peak_ticks, self.ac, self.clamp_limit, float(fb)])
+        self.band2 = np.ascontiguousarray(self._band2 if fb else np.zeros((1, 2)), float).reshape(-1, 2)
+        self.peak = np.ascontiguousarray(self._peak if fb else np.zeros((1, 2)), float).reshape(-1, 2)
+        self.st = np.zeros(len(_STATE))
         self._rec = None
         self.reset()
 
+    sx1, sx2, sy1, sy2, mx, my, px, py, cx, cy = (_state_property(k) for k in range(len(_STATE)))
+
     def reset(self) -> None:
-        self.sx1 = self.sx2 = self.sy1 = self.sy2 = 0.0  # the high-passes' states
-        self.mx = self.my = 0.0  # running mean squares
-        self.px = self.py = 0  # ticks in a row beyond the peak bound
-        self.cx = self.cy = 0.0  # running clamped ticks
+        self.st[:] = 0.0
         self.fired: Supervised | None = None
 
     def tick(self, n: int, wx: float, wy: float, bx: float, by: float, cx: bool, cy: bool) -> None:
         """Check tick ``n``: the readings, the feedback command applied, whether each axis was clamped.
         Raises :class:`Supervised` when a rule fires."""
-        if wx >= self.fs[0] or wx <= -self.fs[0] or wy >= self.fs[1] or wy <= -self.fs[1]:
+        rule = check(self.par, self.st, self.band2, self.peak, n, wx, wy, bx, by, cx, cy)
+        if rule:
+            self.fire(rule, n, wx, wy, bx, by)
+
+    def fire(self, rule: int, n: int, wx: float, wy: float, bx: float, by: float) -> None:
+        """Raise the :class:`Supervised` of ``rule`` (what :func:`check` returned) at tick ``n``."""
+        if rule == OVER_RANGE:
             self._over_range(n, wx, wy)
-        if not self.feedback:
-            return
-        # the band: u_fb through the high-pass (transposed direct form II), its running mean square
-        yx = self.b0 * bx + self.sx1
-        self.sx1 = self.b1 * bx - self.a1 * yx + self.sx2
-        self.sx2 = self.b2 * bx - self.a2 * yx
-        yy = self.b0 * by + self.sy1
-        self.sy1 = self.b1 * by - self.a1 * yy + self.sy2
-        self.sy2 = self.b2 * by - self.a2 * yy
-        aw = self.aw
-        self.mx = aw * self.mx + (1.0 - aw) * yx * yx
-        self.my = aw * self.my + (1.0 - aw) * yy * yy
-        i = n if n < self._n else self._n - 1
-        b2 = self._band2[i]
-        if self.mx > b2[0]:
-            self._oscillation(n, 0)
-        if self.my > b2[1]:
-            self._oscillation(n, 1)
-        pk = self._peak[i]
-        self.px = self.px + 1 if (bx > pk[0] or -bx > pk[0]) else 0
-        self.py = self.py + 1 if (by > pk[1] or -by > pk[1]) else 0
-        if self.px >= self.peak_ticks:
-            self._peak_out(n, 0, bx)
-        if self.py >= self.peak_ticks:
-            self._peak_out(n, 1, by)
-        self.cx = self.ac * self.cx + (1.0 if cx else 0.0)
-        self.cy = self.ac * self.cy + (1.0 if cy else 0.0)
-        if self.cx > self.clamp_limit:
-            self._clamping(n, 0)
-        if self.cy > self.clamp_limit:
-            self._clamping(n, 1)
+        ax = (rule - OSCILLATION) % 2
+        if rule < PEAK:
+            self._oscillation(n, ax)
+        if rule < CLAMPING:
+            self._peak_out(n, ax, (bx, by)[ax])
+        self._clamping(n, ax)
 
     # ----- the messages (off the hot path: each ends the run) --------------------------------
 
