@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from drivers.base import Driver, DriverError, DriverLimit
-from plant_sim.schema import ConfigError, one_of, optional, parse_section, real, setting, whole
+from plant_sim.schema import ConfigError, flag, one_of, optional, parse_section, real, setting, whole
 from scanctl.feedback.laws import AxisController, ControllerSettings
 from scanctl.runtime.supervisor import Supervised, Supervisor
 
@@ -56,6 +56,10 @@ class LoopSettings:
                             "realtime: sleep until this long before a deadline, then spin, s")
     cpu: int | None = setting(None, optional(whole(lo=0)), "pin the loop thread to this CPU when permitted")
     fifo_priority: int | None = setting(None, optional(whole(1, 99)), "SCHED_FIFO priority when permitted")
+    max_sample_age_s: float | None = setting(None, optional(real(0.0, 1.0, lo_open=True)),
+                                             "realtime: fault when a measurement is older than this when "
+                                             "used, s; null: two periods")
+    mlock: bool = setting(True, flag, "realtime: lock the process's memory (mlockall) when permitted")
 
 
 def parse_loop(raw: Any, field_: str = "loop") -> LoopSettings:
@@ -120,7 +124,29 @@ def apply_sched(s: LoopSettings) -> tuple[dict, dict]:
             out["fifo_priority"] = s.fifo_priority
         except OSError as exc:
             out["fifo_error"] = str(exc)
+    if s.clock == "realtime" and s.mlock:
+        out.update(_mlockall(restore))
     return out, restore
+
+
+MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
+
+
+def _mlockall(restore: dict) -> dict:
+    """Lock the process's pages in RAM (``mlockall(MCL_CURRENT | MCL_FUTURE)``) so no tick waits for
+    a page fault; needs CAP_IPC_LOCK or a large enough ``ulimit -l``. Returns the metrics' part."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+        if libc.mlockall(MCL_CURRENT | MCL_FUTURE) != 0:
+            err = ctypes.get_errno()
+            return {"mlock": False, "mlock_error": os.strerror(err)}
+    except (OSError, AttributeError) as exc:
+        return {"mlock": False, "mlock_error": str(exc)}
+    restore["munlock"] = libc
+    return {"mlock": True}
 
 
 def restore_sched(restore: dict) -> None:
@@ -129,6 +155,8 @@ def restore_sched(restore: dict) -> None:
             os.sched_setaffinity(0, restore["affinity"])
         if "policy" in restore:
             os.sched_setscheduler(0, *restore["policy"])
+        if "munlock" in restore:
+            restore["munlock"].munlockall()
     except OSError:
         pass
 
@@ -164,8 +192,16 @@ class ControlLoop:
         self.axes = (bool(axes[0]), bool(axes[1]))
         self.state = State.CONFIGURED
         self.cancel_event = threading.Event()
+        self._flags = np.zeros(1, np.uint8)  # the cancel request, as the compiled ticks see it
         self.interrupted = False
         self.rec: Recording | None = None
+        self._compiled = None
+
+    @property
+    def max_sample_age_s(self) -> float:
+        """The oldest a measurement may be when the loop uses it (realtime), s."""
+        age = self.settings.max_sample_age_s
+        return 2.0 * self.Ts if age is None else float(age)
 
     def arm(self) -> None:
         if self.state is not State.CONFIGURED:
@@ -191,10 +227,23 @@ class ControlLoop:
                 f"{1 / self.Ts:g} Hz (a {self.Ts * 1e6:.0f} µs period) is faster than the backend serves "
                 f"in real time: its measured round trip is {served * 1e6:.0f} µs (90th percentile), so "
                 f"at most {1 / served:.0f} Hz; use a lower rate or the lockstep clock"))
+        self._warm()
         self.state = State.ARMED
+
+    def _warm(self) -> None:
+        """Load the compiled tick (compiled once per machine, then cached) before the clock starts, so
+        the first tick costs what the others do."""
+        from scanctl.runtime import kernel
+
+        if kernel.eligible(self):
+            self._compiled = kernel.Compiled(self, self._flags)
+            self._compiled.warm()
+            return
+        kernel.warm_parts(self)
 
     def cancel(self) -> None:
         self.cancel_event.set()
+        self._flags[0] = 1
 
     def run(self, progress: Callable[[int, int], None] | None = None) -> RunOutcome:
         if self.state is not State.ARMED:
@@ -224,11 +273,78 @@ class ControlLoop:
         """Stop as Ctrl-C does (reason ``interrupted``): at the next tick, ramped to zero."""
         self.interrupted = True
         self.cancel_event.set()
+        self._flags[0] = 1
 
     def _on_sigint(self, signum, frame) -> None:
         self.interrupt()
 
     def _cycle(self, progress) -> RunOutcome:
+        supervised = None
+        overruns = [0]
+        reason, error, driver_lost = "done", None, False
+        perf = time.perf_counter
+        t0 = self._t0 = perf()
+        try:
+            if self._compiled is not None:
+                reason = self._ticks_compiled(progress)
+            else:
+                reason = self._ticks_python(progress, overruns)
+        except KeyboardInterrupt:
+            reason = "interrupted"
+        except Supervised as exc:  # not the loop its design predicted: stopped, faulted, ramped
+            reason, error = "fault", str(exc)
+            supervised = {"rule": exc.rule, "axis": exc.axis, "tick": exc.tick, "message": str(exc)}
+        except (_Overrun, _Stale) as exc:  # the loop cannot keep its period: the loop check no longer holds
+            reason, error = "fault", str(exc)
+        except DriverLimit as exc:  # a non-finite command: the driver refused it, and is fine
+            reason, error = "fault", str(exc)
+        except DriverError as exc:  # the backend is lost or faulted
+            reason, error, driver_lost = "fault", str(exc), True
+        elapsed = perf() - t0
+        ticks = n = self.rec.n
+        self.ramp_ticks = self._ramp_down(n, driver_lost)
+        self.state = State.FAULTED if error else State.STOPPED
+        return RunOutcome(self.state, reason, ticks, elapsed, overruns[0], self.driver.clamps, error,
+                          supervisor=supervised)
+
+    def _stop_reason(self) -> str:
+        return "interrupted" if self.interrupted else "cancelled"
+
+    def _ticks_compiled(self, progress) -> str:
+        """The job's ticks in compiled chunks (:mod:`scanctl.runtime.kernel`), back in Python at each
+        progress mark and every ``CHUNK`` ticks (Ctrl-C's handler runs there)."""
+        from scanctl.runtime import kernel
+
+        k = self._compiled
+        N = self.u_ff.shape[0]
+        step_progress = max(1, N // 20)
+        k.start()
+        status, n = kernel.GO, 0
+        try:
+            while n < N:
+                stop = min(N, n + kernel.CHUNK, (n // step_progress + 1) * step_progress)
+                status = k.run(stop)
+                n = int(k.io[0])
+                if status != kernel.GO:
+                    break
+                if self.cancel_event.is_set():
+                    status = kernel.CANCELLED
+                    break
+                if progress is not None and n % step_progress == 0:
+                    k.sync()
+                    progress(n, N)
+        finally:
+            n = k.sync()
+        f = k.fio.tolist()
+        if status == kernel.SUPERVISED:
+            self.supervisor.fire(int(k.io[2]), n - 1, f[6], f[7], f[8], f[9])
+        if status == kernel.NOT_FINITE:
+            raise DriverLimit(f"non-finite command ({f[6]}, {f[7]}) at tick {n}")
+        return self._stop_reason() if status == kernel.CANCELLED else "done"
+
+    def _ticks_python(self, progress, overruns: list) -> str:
+        """The job's ticks one Python iteration each, for a driver that is Python: the same compiled
+        law (:meth:`AxisController.update`) and supervisor check, the driver's read and write."""
         drv, rec, Ts = self.driver, self.rec, self.Ts
         N = len(self._uff)
         uff, ref = self._uff, self._ref
@@ -236,90 +352,53 @@ class ControlLoop:
         fb = self.feedback
         fbx, fby = self.axes
         realtime = self.settings.clock == "realtime"
-        spin = self.settings.spin_s
-        policy_fault = self.settings.overrun_policy == "fault"
-        max_total, max_run = self.settings.max_overruns, self.settings.max_consecutive_overruns
         cancel = self.cancel_event
         sup = self.supervisor
-        supervised = None
+        pace = _Pacer(self.settings, Ts, self._t0, self.max_sample_age_s, overruns) if realtime else None
         # flat memoryviews: storing a Python float through them costs a third of ndarray[n, i]
         r_t, r_late = memoryview(rec.t), memoryview(rec.lateness)
         r_ref, r_w, r_ff, r_fb, r_u = (memoryview(a.reshape(-1))
                                        for a in (rec.w_ref, rec.w, rec.u_ff, rec.u_fb, rec.u))
         step_progress = max(1, N // 20)
         sat_x = sat_y = 0.0
-        overruns = run = 0
-        reason, error, driver_lost = "done", None, False
         n = 0
-        perf, sleep = time.perf_counter, time.sleep
-        t0 = self._t0 = perf()
-        try:
-            while n < N:
-                if realtime:
-                    deadline = t0 + n * Ts
-                    now = perf()
-                    if deadline - now > spin:
-                        sleep(deadline - now - spin)
-                    while perf() < deadline:
-                        pass
-                    late = perf() - deadline
-                    if late > Ts:
-                        overruns += 1
-                        run += 1
-                        if policy_fault and (overruns > max_total or run > max_run):
-                            raise _Overrun(overruns, run, late)
-                    else:
-                        run = 0
-                    r_late[n] = late
-                # read
-                wx, wy = drv.read(n)
-                # update
-                rx, ry = ref[n]
-                fx, fy = uff[n]
-                if fb:
-                    bx = cx.update(rx - wx, sat_x) if fbx else 0.0
-                    by = cy.update(ry - wy, sat_y) if fby else 0.0
-                else:
-                    bx = by = 0.0
-                ux, uy = fx + bx, fy + by
-                # write
-                sx, sy = drv.write(n, ux, uy)
-                sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
-                sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
-                # record
-                r_t[n] = n * Ts
-                k = 2 * n
-                r_ref[k], r_ref[k + 1] = rx, ry
-                r_w[k], r_w[k + 1] = wx, wy
-                r_ff[k], r_ff[k + 1] = fx, fy
-                r_fb[k], r_fb[k + 1] = bx, by
-                r_u[k], r_u[k + 1] = sx, sy
-                n += 1
-                rec.n = n
-                if sup is not None:  # raises Supervised: stopped, the tick recorded
-                    sup.tick(n - 1, wx, wy, bx, by, sx != ux, sy != uy)
-                if cancel.is_set():
-                    reason = "interrupted" if self.interrupted else "cancelled"
-                    break
-                if progress is not None and n % step_progress == 0:
-                    progress(n, N)
-        except KeyboardInterrupt:
-            reason = "interrupted"
-        except Supervised as exc:  # not the loop its design predicted: stopped, faulted, ramped
-            reason, error = "fault", str(exc)
-            supervised = {"rule": exc.rule, "axis": exc.axis, "tick": exc.tick, "message": str(exc)}
-        except _Overrun as exc:  # the loop cannot keep its period: the loop check no longer holds
-            reason, error = "fault", str(exc)
-        except DriverLimit as exc:  # a non-finite command: the driver refused it, and is fine
-            reason, error = "fault", str(exc)
-        except DriverError as exc:  # the backend is lost or faulted
-            reason, error, driver_lost = "fault", str(exc), True
-        elapsed = perf() - t0
-        ticks = n
-        self.ramp_ticks = self._ramp_down(n, driver_lost)
-        self.state = State.FAULTED if error else State.STOPPED
-        return RunOutcome(self.state, reason, ticks, elapsed, overruns, self.driver.clamps, error,
-                          supervisor=supervised)
+        while n < N:
+            if pace is not None:
+                r_late[n] = pace.wait(n)
+            # read
+            wx, wy = drv.read(n)
+            if pace is not None:
+                pace.check_age(n, drv.sample_time_s)
+            # update
+            rx, ry = ref[n]
+            fx, fy = uff[n]
+            if fb:
+                bx = cx.update(rx - wx, sat_x) if fbx else 0.0
+                by = cy.update(ry - wy, sat_y) if fby else 0.0
+            else:
+                bx = by = 0.0
+            ux, uy = fx + bx, fy + by
+            # write
+            sx, sy = drv.write(n, ux, uy)
+            sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
+            sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
+            # record
+            r_t[n] = n * Ts
+            k = 2 * n
+            r_ref[k], r_ref[k + 1] = rx, ry
+            r_w[k], r_w[k + 1] = wx, wy
+            r_ff[k], r_ff[k + 1] = fx, fy
+            r_fb[k], r_fb[k + 1] = bx, by
+            r_u[k], r_u[k + 1] = sx, sy
+            n += 1
+            rec.n = n
+            if sup is not None:  # raises Supervised: stopped, the tick recorded
+                sup.tick(n - 1, wx, wy, bx, by, sx != ux, sy != uy)
+            if cancel.is_set():
+                return self._stop_reason()
+            if progress is not None and n % step_progress == 0:
+                progress(n, N)
+        return "done"
 
     def _ramp_down(self, n: int, driver_lost: bool) -> int:
         """Ramp the last command linearly to zero over ``ramp_s``, one tick per period (paced by
@@ -368,3 +447,49 @@ class _Overrun(Exception):
         super().__init__(f"overrun policy: {total} ticks later than one period, {run} in a row "
                          f"(the last {late_s * 1e3:.3f} ms late): the loop cannot keep this rate, and the "
                          f"closed-loop check assumed it would")
+
+
+class _Stale(Exception):
+    """The measurement the driver returned is older than the loop allows."""
+
+
+class _Pacer:
+    """Realtime pacing of the Python tick: sleep, then spin to each deadline; the overrun policy;
+    the age of each measurement."""
+
+    def __init__(self, s: LoopSettings, Ts: float, t0: float, max_age_s: float, overruns: list):
+        self.Ts, self.t0, self.spin = Ts, t0, s.spin_s
+        self.fault = s.overrun_policy == "fault"
+        self.max_total, self.max_run = s.max_overruns, s.max_consecutive_overruns
+        self.max_age = max_age_s
+        self.overruns, self.run = overruns, 0
+
+    def wait(self, n: int) -> float:
+        """Wait for tick ``n``'s deadline; its lateness (s). Raises :class:`_Overrun` past the policy."""
+        perf = time.perf_counter
+        deadline = self.t0 + n * self.Ts
+        now = perf()
+        if deadline - now > self.spin:
+            time.sleep(deadline - now - self.spin)
+        while perf() < deadline:
+            pass
+        late = perf() - deadline
+        if late > self.Ts:
+            self.overruns[0] += 1
+            self.run += 1
+            if self.fault and (self.overruns[0] > self.max_total or self.run > self.max_run):
+                raise _Overrun(self.overruns[0], self.run, late)
+        else:
+            self.run = 0
+        return late
+
+    def check_age(self, n: int, sample_time_s: float | None) -> None:
+        """Raise :class:`_Stale` when the measurement of tick ``n`` was taken more than the allowed
+        age ago (a driver that does not stamp its samples, ``None``, is not checked)."""
+        if sample_time_s is None:
+            return
+        age = time.perf_counter() - sample_time_s
+        if age > self.max_age:
+            raise _Stale(f"stale measurement at tick {n}: taken {age * 1e6:.0f} µs before it was used, more "
+                         f"than loop.max_sample_age_s = {self.max_age * 1e6:.0f} µs: the loop would close on "
+                         f"where the tube was, not where it is")
