@@ -8,7 +8,14 @@
 (d) lockstep ticks/s of the real tube (tube-real.yaml: hysteresis + creep) against the linear test
     tube, the same runtime and tables (±140 V at 50 Hz, so every play operator moves, and 0.2 nm
     sensor noise, so the feedback reverses the input nearly every tick), alternated in one run
-    (``python bench/loop.py --hysteresis``: this part alone).
+    (``python bench/loop.py --hysteresis``: this part alone);
+(e) lockstep ticks/s of the compiled tick (scanctl/runtime/kernel.py) against the Python tick it
+    replaced (the frozen copy in tests/reference_loop.py: the old loop, controllers, plant product
+    and supervisor), and against the Python tick over a Python driver (the same compiled law called
+    per tick), for the paper raster in 2dof with recording and the supervisor, alternated in one
+    run; the raster has 160 lines (ten times the paper's 16, 0.49 s of ticks, so the fixed cost of a
+    run stays out of the rate); medians and bests of 3 (``python bench/loop.py --compiled``: this
+    part alone).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import os
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -160,6 +168,9 @@ def main() -> None:
     if sys.argv[1:] == ["--hysteresis"]:  # (d) alone
         print(json.dumps({"hysteresis": hysteresis_rates(model, n)}))
         return
+    if sys.argv[1:] == ["--compiled"]:  # (e) alone
+        print(json.dumps({"compiled": compiled_rates()}))
+        return
     # alternate and take medians, so both see the same (shared, noisy) machine
     bares, rts = [], []
     for _ in range(3):
@@ -206,7 +217,51 @@ def main() -> None:
                         "rrd_bytes": runs[key][-1][2]}
     out["telemetry"] = tel_out
     out["hysteresis"] = hysteresis_rates(model, n)
+    out["compiled"] = compiled_rates()
     print(json.dumps(out))
+
+
+def compiled_rates(repeats: int = 3) -> dict:
+    """(e): the paper raster, 2dof, the shipped fixed-gain scanner (scanner-oracle.yaml: no design
+    per job), recorded and supervised, through scanctl.runtime.run.execute."""
+    import scanctl.runtime.run as runmod
+    from scanctl.config.job import load_job
+    from scanctl.config.scanner import load_scanner
+
+    sys.path.insert(0, str(ROOT / "tests"))
+    from reference_loop import RefLoop, RefSupervisor
+
+    class PythonDriver(SimDriver):
+        """The in-process plant as any other driver: read and write from Python each tick."""
+
+    job = load_job(ROOT / "configs" / "jobs" / "paper-raster.yaml")
+    job = replace(job, scan=replace(job.scan, lines=160))
+    s = runmod.setup(job, load_scanner(ROOT / "configs" / "scanner-oracle.yaml"))
+    table, _ = runmod.plan_job(s)
+    py_driver = lambda st, Ts: PythonDriver(model_from(st.scanner.plant_model_path), Ts,  # noqa: E731
+                                            st.scanner.command_limit_v, st.sensor, st.dac)
+    rates: dict[str, list] = {"compiled": [], "python_tick_before": [], "python_driver_compiled_law": []}
+    outcome = {}
+    for _ in range(repeats):
+        m = runmod.execute(s, table)
+        rates["compiled"].append(m["ticks_per_s"])
+        outcome = {"ticks": m["ticks"], "rms_error_m": m["rms_error_m"]}
+        m1 = runmod.execute(s, table, driver_factory=py_driver)
+        rates["python_driver_compiled_law"].append(m1["ticks_per_s"])
+        loop, sup = runmod.ControlLoop, runmod.Supervisor
+        runmod.ControlLoop, runmod.Supervisor = RefLoop, RefSupervisor
+        try:
+            m0 = runmod.execute(s, table)
+        finally:
+            runmod.ControlLoop, runmod.Supervisor = loop, sup
+        rates["python_tick_before"].append(m0["ticks_per_s"])
+        outcome["rms_error_m_before"] = m0["rms_error_m"]
+    med = {k: float(np.median(v)) for k, v in rates.items()}
+    best = {k: float(np.max(v)) for k, v in rates.items()}
+    return {"job": "paper-raster 2dof, 160 lines", "scanner": "scanner-oracle.yaml", "repeats": repeats,
+            **outcome, **{f"{k}_ticks_per_s": v for k, v in med.items()},
+            **{f"{k}_best_ticks_per_s": v for k, v in best.items()},
+            "speedup_compiled_over_before": med["compiled"] / med["python_tick_before"]}
 
 
 def hysteresis_rates(linear, n: int) -> dict:

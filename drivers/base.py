@@ -84,6 +84,10 @@ class Driver:
     # the shortest period this backend has shown it can serve in real time (s), measured when it
     # opened; None: no limit measured (an in-process plant answers within the tick)
     min_period_s: float | None = None
+    # the time.perf_counter() time (CLOCK_MONOTONIC) at which the measurement the last read()
+    # returned was taken; None: this driver does not stamp its samples (the loop cannot check
+    # their age). In real time the loop faults on a measurement older than loop.max_sample_age_s.
+    sample_time_s: float | None = None
 
     def __init__(self, limit_v: float):
         self.limit_v = float(limit_v)
@@ -101,6 +105,11 @@ class Driver:
     def prepare(self, ticks: int) -> None:
         """Get ready for a job of ``ticks`` ticks, before :meth:`open` (e.g. draw its sensor noise
         at once, so nothing is allocated per tick). The default does nothing."""
+
+    def wall_clock(self, on: bool) -> None:
+        """The loop runs on the wall clock (``on``) or in lockstep; called before :meth:`open`. A
+        simulated plant follows the clock it is told; hardware and a plant process have their own
+        (the default does nothing)."""
 
     def open(self) -> None:
         """Connect to the backend; the outputs are at 0 V until the first :meth:`write`."""

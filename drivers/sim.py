@@ -7,6 +7,8 @@ the Zenoh backend give the same numbers.
 
 from __future__ import annotations
 
+import time
+
 from plant_sim.chain import DacSettings, LockstepError, PlantChain, SensorSettings
 from plant_sim.modal import ModalModel
 
@@ -16,7 +18,16 @@ __all__ = ["SimDriver"]
 
 
 class SimDriver(Driver):
-    """The in-process plant behind the driver interface (lockstep: one period per write)."""
+    """The in-process plant behind the driver interface.
+
+    Lockstep: one period per write. Real time (:meth:`wall_clock`, which the loop calls when its
+    clock is ``realtime``): the tube follows the wall clock, each command acting from when it
+    arrived for as long as it was held (exact ZOH over the real intervals,
+    :meth:`plant_sim.chain.PlantChain.apply_at`), and every measurement is stamped
+    (``sample_time_s``). A late loop then costs accuracy, as it would on hardware.
+    """
+
+    clock = staticmethod(time.perf_counter)  # the wall clock (a test may give its own)
 
     def __init__(self, plant: ModalModel, Ts: float, limit_v: float,
                  sensor: SensorSettings | None = None, dac: DacSettings | None = None):
@@ -35,18 +46,33 @@ class SimDriver(Driver):
         """Draw the sensor noise for a whole job at once (seeded, no per-tick allocation)."""
         self.chain.prepare(ticks)
 
+    realtime = False
+
+    def wall_clock(self, on: bool) -> None:
+        self.realtime = bool(on)
+
     def open(self) -> None:
         super().open()
         self.chain.reset()
+        if self.realtime:
+            self.chain.start_clock(self.clock())
 
     def read(self, tick: int) -> tuple[float, float]:
         try:
-            return self.chain.measure(tick)
+            if not self.realtime:
+                return self.chain.measure(tick)
+            t = self.clock()
+            w = self.chain.measure_at(tick, t)
+            self.sample_time_s = t
+            return w
         except LockstepError as exc:
             raise DriverFault(str(exc)) from None
 
     def _write(self, tick: int, ux: float, uy: float) -> None:
         try:
-            self.chain.apply(tick, ux, uy)
+            if self.realtime:
+                self.chain.apply_at(tick, self.clock(), ux, uy)
+            else:
+                self.chain.apply(tick, ux, uy)
         except LockstepError as exc:
             raise DriverFault(str(exc)) from None

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .exact_zoh import ExactModal
 from .hysteresis import Creep, PlayStack
 from .jit import csr, csr_matvec, njit
 from .modal import ModalModel
@@ -262,3 +263,48 @@ class PlantChain:
         else:
             self.plant.step(h[0].step(ux * g), h[1].step(uy * g))
         self.tick += 1
+
+    # ----- the wall clock: the tube between the real times commands arrive at ---------------------
+
+    def start_clock(self, t: float) -> None:
+        """Follow a clock from now (``t``, s) on: :meth:`measure_at` and :meth:`apply_at` move the tube
+        over the real intervals between them (exact ZOH over each, :mod:`plant_sim.exact_zoh`)
+        instead of one period per :meth:`apply`. The tube is at rest holding 0 V."""
+        self._exact = ExactModal.from_model(self.model)
+        self._t = float(t)
+        self._held = (0.0, 0.0)
+
+    def _catch_up(self, t: float) -> None:
+        """Move the tube to time ``t`` with the held tube voltage (a time before the last one: none)."""
+        dt = t - self._t
+        if dt > 0.0:
+            self._exact.advance(self.plant.s, dt, *self._held)
+            self._t = t
+        self.plant.wx, self.plant.wy = self._exact.output(self.plant.s)
+
+    def measure_at(self, tick: int, t: float) -> tuple[float, float]:
+        """ADC reading (m) of ``tick`` taken at time ``t`` (s): the tube as it is then."""
+        if tick != self.tick:
+            raise LockstepError(f"lockstep: read of tick {tick}, plant is at tick {self.tick}")
+        self._catch_up(t)
+        return self.sample()
+
+    def apply_at(self, tick: int, t: float, ux: float, uy: float) -> None:
+        """The command of ``tick`` arrives at time ``t`` (s): the tube moves to ``t`` with the one held
+        before, then holds ``(ux, uy)`` (DAC, amplifier, hysteresis) from ``t`` until the next."""
+        if tick != self.tick:
+            raise LockstepError(f"lockstep: write of tick {tick}, plant is at tick {self.tick}")
+        self._catch_up(t)
+        self._held = self.tube_input(ux, uy)
+        self.tick += 1
+
+    def tube_input(self, ux: float, uy: float) -> tuple[float, float]:
+        """The tube volts a command ``(ux, uy)`` (V) becomes: DAC, amplifier, hysteresis (which it moves)."""
+        lsb = self._dac_lsb
+        if lsb:
+            ux, uy = round(ux / lsb) * lsb, round(uy / lsb) * lsb
+        g = self._gain
+        h = self.hyst
+        if h is None:
+            return ux * g, uy * g
+        return h[0].step(ux * g), h[1].step(uy * g)

@@ -219,6 +219,7 @@ class ControlLoop:
         self._uff = self.u_ff.tolist()
         self._ref = self.w_ref.tolist()
         self.driver.prepare(N + self.n_ramp + 1)
+        self.driver.wall_clock(self.settings.clock == "realtime")
         self.driver.open()
         served = self.driver.min_period_s
         if self.settings.clock == "realtime" and served is not None and self.Ts < served:
