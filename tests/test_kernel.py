@@ -98,7 +98,7 @@ def test_learning_frames_equal_the_reference(oracle, test_model, monkeypatch):
     assert len(got) == len(ref) == 3
     for a, b in zip(got, ref, strict=True):
         same(a.rec.trimmed(), b.rec.trimmed(), quantised=True)
-    rms = [[f["rms_error_m"] for f in m["frames"]] for m in metrics]
+    rms = [[(f["rms_x_m"], f["rms_y_m"]) for f in m["frames"]] for m in metrics]
     assert rms[0] == rms[1]
 
 
