@@ -13,9 +13,10 @@
     replaced (the frozen copy in tests/reference_loop.py: the old loop, controllers, plant product
     and supervisor), and against the Python tick over a Python driver (the same compiled law called
     per tick), for the paper raster in 2dof with recording and the supervisor, alternated in one
-    run; the raster has 160 lines (ten times the paper's 16, 0.49 s of ticks, so the fixed cost of a
-    run stays out of the rate); medians and bests of 3 (``python bench/loop.py --compiled``: this
-    part alone).
+    run; the raster has 160 lines (ten times the paper's 16, 0.33 s of ticks, so the fixed cost of a
+    run stays out of the rate), rates from the wall clock and from the loop thread's CPU time
+    (thread_time: what a quiet machine would show on a loaded one); medians of 3
+    (``python bench/loop.py --compiled``: this part alone).
 """
 
 from __future__ import annotations
@@ -240,28 +241,47 @@ def compiled_rates(repeats: int = 3) -> dict:
     table, _ = runmod.plan_job(s)
     py_driver = lambda st, Ts: PythonDriver(model_from(st.scanner.plant_model_path), Ts,  # noqa: E731
                                             st.scanner.command_limit_v, st.sensor, st.dac)
-    rates: dict[str, list] = {"compiled": [], "python_tick_before": [], "python_driver_compiled_law": []}
+    names = ("compiled", "python_tick_before", "python_driver_compiled_law")
+    rates: dict[str, list] = {k: [] for k in names}
+    cpu: dict[str, list] = {k: [] for k in names}
     outcome = {}
+
+    def one(name: str, **kw) -> dict:
+        seen = []
+
+        def timed(lp):  # the loop thread's CPU time over the ticks (and the short ramp)
+            cycle = lp._cycle
+
+            def run(progress):
+                c0 = time.thread_time()
+                out = cycle(progress)
+                seen.append((out.ticks + lp.ramp_ticks) / (time.thread_time() - c0))
+                return out
+
+            lp._cycle = run
+
+        m = runmod.execute(s, table, on_loop=timed, **kw)
+        rates[name].append(m["ticks_per_s"])
+        cpu[name].append(seen[0])
+        return m
+
     for _ in range(repeats):
-        m = runmod.execute(s, table)
-        rates["compiled"].append(m["ticks_per_s"])
+        m = one("compiled")
         outcome = {"ticks": m["ticks"], "rms_error_m": m["rms_error_m"]}
-        m1 = runmod.execute(s, table, driver_factory=py_driver)
-        rates["python_driver_compiled_law"].append(m1["ticks_per_s"])
+        one("python_driver_compiled_law", driver_factory=py_driver)
         loop, sup = runmod.ControlLoop, runmod.Supervisor
         runmod.ControlLoop, runmod.Supervisor = RefLoop, RefSupervisor
         try:
-            m0 = runmod.execute(s, table)
+            outcome["rms_error_m_before"] = one("python_tick_before")["rms_error_m"]
         finally:
             runmod.ControlLoop, runmod.Supervisor = loop, sup
-        rates["python_tick_before"].append(m0["ticks_per_s"])
-        outcome["rms_error_m_before"] = m0["rms_error_m"]
     med = {k: float(np.median(v)) for k, v in rates.items()}
-    best = {k: float(np.max(v)) for k, v in rates.items()}
+    cmed = {k: float(np.median(v)) for k, v in cpu.items()}
     return {"job": "paper-raster 2dof, 160 lines", "scanner": "scanner-oracle.yaml", "repeats": repeats,
             **outcome, **{f"{k}_ticks_per_s": v for k, v in med.items()},
-            **{f"{k}_best_ticks_per_s": v for k, v in best.items()},
-            "speedup_compiled_over_before": med["compiled"] / med["python_tick_before"]}
+            **{f"{k}_ticks_per_cpu_s": v for k, v in cmed.items()},
+            "speedup_compiled_over_before": med["compiled"] / med["python_tick_before"],
+            "cpu_speedup_compiled_over_before": cmed["compiled"] / cmed["python_tick_before"]}
 
 
 def hysteresis_rates(linear, n: int) -> dict:

@@ -11,6 +11,12 @@ other driver: one control law, one plant step, one supervisor.
 
 It returns to Python at ``stop`` (every ``CHUNK`` ticks, so Ctrl-C's handler runs and progress is
 reported), at a cancel, at a supervisor stop and at a non-finite command, with what happened.
+
+In real time (:func:`run_ticks_rt`) the same tick waits for its deadline (CLOCK_MONOTONIC, the
+clock of ``time.perf_counter``, read through ``clock_gettime`` from compiled code; sleep until
+``loop.spin_s`` before it, then spin), records its lateness and keeps the overrun policy; the tube
+moves over the real intervals between the read and the command's arrival
+(:func:`plant_sim.exact_zoh.advance`), and chunks are ``CHUNK_S`` of ticks.
 """
 
 from __future__ import annotations
@@ -18,17 +24,20 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import types
 
 from plant_sim.chain import plant_step
+from plant_sim.exact_zoh import advance, output
 from plant_sim.jit import njit
 from scanctl.feedback.laws import law_update
 from scanctl.runtime.supervisor import check
 
-__all__ = ["CHUNK", "GO", "CANCELLED", "SUPERVISED", "NOT_FINITE", "run_ticks"]
+__all__ = ["CHUNK", "GO", "CANCELLED", "SUPERVISED", "NOT_FINITE", "OVERRUN", "run_ticks", "run_ticks_rt"]
 
 # ticks per call: returning to Python costs ~1 µs, a 4096-tick chunk ~1 ms of compiled work
 CHUNK = 4096
-GO, CANCELLED, SUPERVISED, NOT_FINITE = 0, 1, 2, 3
+CHUNK_S = 0.02  # in real time: back to Python every 20 ms of ticks (a return costs ~1-5 µs of one tick)
+GO, CANCELLED, SUPERVISED, NOT_FINITE, OVERRUN = 0, 1, 2, 3, 4
 
 
 @njit
@@ -149,9 +158,9 @@ def eligible(loop) -> bool:
     from scanctl.runtime.supervisor import Supervisor
 
     drv = loop.driver
-    if loop.settings.clock != "lockstep" or type(drv) is not SimDriver:
+    if type(drv) is not SimDriver or drv.realtime != (loop.settings.clock == "realtime"):
         return False
-    if set(vars(drv)) & {"read", "write", "_write"} or type(drv).write is not Driver.write:
+    if set(vars(drv)) & {"read", "write", "_write", "clock"} or type(drv).write is not Driver.write:
         return False
     chain = drv.chain
     if type(chain) is not PlantChain or set(vars(chain)) & {"apply", "advance", "measure", "sample"}:
@@ -185,12 +194,25 @@ class Compiled:
         self.io = np.zeros(3, np.int64)
         self.fio = np.zeros(10)
         self.flags = flags
+        self.realtime = drv.realtime
+        if self.realtime:  # the tube as exact_zoh moves it, on the plant's own state vector
+            e = chain._exact
+            self.tube = (p.s, e.omega, e.zeta, e.b, e.n_held, e.tau, e.frac, e.c, e.d)
+            self.rec = (*self.rec, r.lateness)
+            ls = loop.settings
+            self.clock = np.zeros(12)
+            self.clock[5:11] = (ls.spin_s, 0.0, 0.0, float(ls.overrun_policy == "fault"), ls.max_overruns,
+                                ls.max_consecutive_overruns)
 
     def start(self) -> None:
         """Take the driver's state (tick 0: the plant at rest after open)."""
         p = self.chain.plant
         self.io[:] = (0, self.drv.clamps, 0)
         self.fio[:] = (0.0, 0.0, p.wx, p.wy, *self.drv.last_command, 0.0, 0.0, 0.0, 0.0)
+        if self.realtime:
+            c = self.chain
+            self.clock[:5] = (getattr(self.loop, "_t0", 0.0), c._t, *c._held, c._t)
+            self.clock[6:8] = 0.0
 
     def warm(self) -> None:
         """Load (or, once per machine, compile) the machine code before the clock starts: a call that
@@ -200,6 +222,10 @@ class Compiled:
 
     def run(self, stop: int) -> int:
         lp = self.loop
+        if self.realtime:
+            return run_ticks_rt(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, self.tube,
+                                self.chain.noise, self.conv, self.sup, self.rec, self.io, self.fio,
+                                self.flags, self.clock)
         return run_ticks(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, self.plant,
                          self.chain.noise, self.conv, self.sup, self.rec, self.io, self.fio, self.flags)
 
@@ -211,8 +237,20 @@ class Compiled:
         self.drv.last_command = (f[4], f[5])
         self.chain.tick = n
         self.chain.plant.wx, self.chain.plant.wy = f[2], f[3]
+        if self.realtime:
+            c = self.clock.tolist()
+            self.chain._t, self.chain._held = c[1], (c[2], c[3])
+            self.chain.plant.wx, self.chain.plant.wy = self.chain._exact.output(self.chain.plant.s)
+            self.drv.sample_time_s = c[4]
         self.loop.rec.n = n
         return n
+
+    @property
+    def overruns(self) -> tuple[int, int, float]:
+        """Real time: (late ticks, late in a row, the last lateness past the policy)."""
+        if not self.realtime:
+            return 0, 0, 0.0
+        return int(self.clock[6]), int(self.clock[7]), float(self.clock[11])
 
 
 def warm_parts(loop) -> None:
@@ -226,3 +264,138 @@ def warm_parts(loop) -> None:
     p = getattr(getattr(loop.driver, "chain", None), "plant", None)
     if p is not None and hasattr(p, "csr"):
         plant_step(*p.csr, p._buf[0].copy(), p._buf[1].copy(), 0.0, 0.0)
+
+
+# ----- real time: the same tick paced by the wall clock, the tube between real arrival times -------
+
+_clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.voidptr))
+_nanosleep = types.ExternalFunction("nanosleep", types.int32(types.voidptr, types.voidptr))
+CLOCK_MONOTONIC = 1  # what time.perf_counter reads on Linux
+
+
+@njit
+def _now(ts: np.ndarray) -> float:
+    """``time.perf_counter()`` from compiled code: CLOCK_MONOTONIC, s (``ts``: an int64 scratch of 4)."""
+    _clock_gettime(CLOCK_MONOTONIC, ts.ctypes)
+    return ts[0] + ts[1] * 1e-9
+
+
+@njit
+def _sleep(ts: np.ndarray, s: float) -> None:
+    ts[2] = int(s)
+    ts[3] = int((s - ts[2]) * 1e9)
+    _nanosleep(ts[2:].ctypes, ts[2:].ctypes)
+
+
+@njit
+def _wait(ts, t0, n, Ts, spin, pace, late_rec):
+    """Sleep, then spin, to tick ``n``'s deadline; records its lateness; returns the overrun
+    status: 0 on time, 1 late (counted), 2 late past the policy (``pace`` as :func:`run_ticks_rt`)."""
+    deadline = t0 + n * Ts
+    now = _now(ts)
+    if deadline - now > spin:
+        _sleep(ts, deadline - now - spin)
+    while _now(ts) < deadline:
+        pass
+    late = _now(ts) - deadline
+    late_rec[n] = late
+    if late > Ts:
+        pace[0] += 1.0
+        pace[1] += 1.0
+        if pace[2] and (pace[0] > pace[3] or pace[1] > pace[4]):
+            pace[5] = late
+            return 2
+        return 1
+    pace[1] = 0.0
+    return 0
+
+
+@njit
+def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec, io, fio, flags, clock):
+    """:func:`run_ticks` in real time: each tick waits for its deadline ``t0 + n Ts``, the tube
+    moves over the real intervals between reads and command arrivals (:func:`plant_sim.exact_zoh.advance`,
+    the tube voltage held in ``clock[2:4]``), and the overrun policy holds.
+
+    ``tube = (s, omega, zeta, b, n_held, tau, frac, c, d)``; ``clock = [t0, t_tube, held_x, held_y,
+    t_sample, spin, ...]``; ``pace = clock[6:12] = [overruns, in_a_row, fault?, max_total, max_run,
+    late]`` (status ``OVERRUN`` past the policy); ``rec`` has the lateness last.
+    """
+    fb, fbx, fby = law
+    ipx, ixx, dx, xx, yx, csx, kix, awx = cxs
+    ipy, ixy, dy, xy, yy, csy, kiy, awy = cys
+    s, om, ze, bb, nh, tau, frac, cc, dd = tube
+    dac_lsb, adc_lsb, rng, gain, lim = conv[0], conv[1], conv[2], conv[3], conv[4]
+    sup_on, par, st, band2, peak = sup
+    r_t, r_ref, r_w, r_ff, r_fb, r_u, r_late = rec
+    ts = np.zeros(4, np.int64)
+    pace = clock[6:12]
+    T = noise.shape[0]
+    n = io[0]
+    clamps = io[1]
+    sat_x, sat_y = fio[0], fio[1]
+    status = GO
+    while n < stop:
+        if _wait(ts, clock[0], n, Ts, clock[5], pace, r_late) == 2:
+            status = OVERRUN
+            break
+        # read: the tube as it is now
+        t = _now(ts)
+        advance(s, t - clock[1], clock[2], clock[3], om, ze, bb, nh, tau, frac)
+        clock[1] = clock[4] = t
+        wx, wy = output(s, cc, dd, nh)
+        if n < T:
+            wx, wy = wx + noise[n, 0], wy + noise[n, 1]
+        if adc_lsb:
+            wx, wy = _adc(wx, adc_lsb, rng), _adc(wy, adc_lsb, rng)
+        # update
+        rx, ry = ref[n, 0], ref[n, 1]
+        fx, fy = uff[n, 0], uff[n, 1]
+        bx = by = 0.0
+        if fb:
+            if fbx:
+                bx = law_update(ipx, ixx, dx, xx, yx, csx, kix, awx, rx - wx, sat_x)
+            if fby:
+                by = law_update(ipy, ixy, dy, xy, yy, csy, kiy, awy, ry - wy, sat_y)
+        ux, uy = fx + bx, fy + by
+        if not (math.isfinite(ux) and math.isfinite(uy)):
+            fio[6], fio[7] = ux, uy
+            status = NOT_FINITE
+            break
+        sx, sy = ux, uy
+        if sx > lim or sx < -lim:
+            sx = lim if sx > 0 else -lim
+            clamps += 1
+        if sy > lim or sy < -lim:
+            sy = lim if sy > 0 else -lim
+            clamps += 1
+        # write: the command arrives now; the tube moves to now with the old one, then holds it
+        t = _now(ts)
+        advance(s, t - clock[1], clock[2], clock[3], om, ze, bb, nh, tau, frac)
+        clock[1] = t
+        px, py = sx, sy
+        if dac_lsb:
+            px, py = np.rint(px / dac_lsb) * dac_lsb, np.rint(py / dac_lsb) * dac_lsb
+        clock[2], clock[3] = px * gain, py * gain
+        fio[4], fio[5] = sx, sy
+        sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
+        sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
+        r_t[n] = n * Ts
+        r_ref[n, 0], r_ref[n, 1] = rx, ry
+        r_w[n, 0], r_w[n, 1] = wx, wy
+        r_ff[n, 0], r_ff[n, 1] = fx, fy
+        r_fb[n, 0], r_fb[n, 1] = bx, by
+        r_u[n, 0], r_u[n, 1] = sx, sy
+        n += 1
+        if sup_on:
+            rule = check(par, st, band2, peak, n - 1, wx, wy, bx, by, sx != ux, sy != uy)
+            if rule:
+                io[2] = rule
+                fio[6], fio[7], fio[8], fio[9] = wx, wy, bx, by
+                status = SUPERVISED
+                break
+        if flags[0]:
+            status = CANCELLED
+            break
+    io[0], io[1] = n, clamps
+    fio[0], fio[1] = sat_x, sat_y
+    return status

@@ -287,7 +287,7 @@ class ControlLoop:
         t0 = self._t0 = perf()
         try:
             if self._compiled is not None:
-                reason = self._ticks_compiled(progress)
+                reason = self._ticks_compiled(progress, overruns)
             else:
                 reason = self._ticks_python(progress, overruns)
         except KeyboardInterrupt:
@@ -311,19 +311,22 @@ class ControlLoop:
     def _stop_reason(self) -> str:
         return "interrupted" if self.interrupted else "cancelled"
 
-    def _ticks_compiled(self, progress) -> str:
+    def _ticks_compiled(self, progress, overruns: list) -> str:
         """The job's ticks in compiled chunks (:mod:`scanctl.runtime.kernel`), back in Python at each
-        progress mark and every ``CHUNK`` ticks (Ctrl-C's handler runs there)."""
+        progress mark and every ``CHUNK`` ticks (``CHUNK_S`` of them in real time; Ctrl-C's handler
+        runs there)."""
         from scanctl.runtime import kernel
 
         k = self._compiled
         N = self.u_ff.shape[0]
         step_progress = max(1, N // 20)
+        # in real time back every 20 ms of ticks, so Ctrl-C is seen as soon as in the Python tick
+        chunk = kernel.CHUNK if not k.realtime else max(1, int(kernel.CHUNK_S / self.Ts))
         k.start()
         status, n = kernel.GO, 0
         try:
             while n < N:
-                stop = min(N, n + kernel.CHUNK, (n // step_progress + 1) * step_progress)
+                stop = min(N, n + chunk, (n // step_progress + 1) * step_progress)
                 status = k.run(stop)
                 n = int(k.io[0])
                 if status != kernel.GO:
@@ -336,7 +339,10 @@ class ControlLoop:
                     progress(n, N)
         finally:
             n = k.sync()
+            overruns[0] = k.overruns[0]
         f = k.fio.tolist()
+        if status == kernel.OVERRUN:
+            raise _Overrun(*k.overruns)
         if status == kernel.SUPERVISED:
             self.supervisor.fire(int(k.io[2]), n - 1, f[6], f[7], f[8], f[9])
         if status == kernel.NOT_FINITE:
