@@ -27,14 +27,14 @@ from typing import Any
 import numpy as np
 
 from .exact_zoh import ExactModal
-from .hysteresis import Creep, PlayStack
+from .hysteresis import Creep
 from .jit import csr, csr_matvec, njit
 from .modal import ModalModel
 from .schema import parse_section, real, setting, whole
 from .zoh import discretize
 
 __all__ = ["SensorSettings", "DacSettings", "parse_sensor", "parse_dac", "quantiser", "plant_step",
-           "ModalPlant", "LockstepError", "PlantChain"]
+           "play_step", "Play", "ModalPlant", "LockstepError", "PlantChain"]
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,58 @@ def plant_step(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, xu: np
     for i in range(n2):
         xu[i] = out[i]
     return out[n2], out[n2 + 1]
+
+
+@njit
+def play_step(hs: np.ndarray, z: np.ndarray, r: np.ndarray, p: np.ndarray, u: float) -> float:
+    """One sample of :class:`plant_sim.hysteresis.PlayStack`, compiled, the same operations in the
+    same order: ``hs = [p0, d, k, P, S, C, u_prev]``, ``z`` the plays, ``r``, ``p`` the thresholds
+    and weights past the linear one."""
+    d = hs[1]
+    if (u - hs[6]) * d < 0.0:  # reversal: the tracking prefix freezes where the input turned
+        k = int(hs[2])
+        if k:
+            uo = hs[6]
+            for i in range(k):
+                z[i] = uo - d * r[i]
+            hs[5] += hs[3] * uo - d * hs[4]
+            hs[3] = hs[4] = 0.0
+            hs[2] = 0.0
+        d = -d
+        hs[1] = d
+    k = int(hs[2])
+    n = r.size
+    if k < n and d * u > d * z[k] + r[k]:  # operators the input now carries along
+        P, S, C = hs[3], hs[4], hs[5]
+        while k < n and d * u > d * z[k] + r[k]:
+            P += p[k]
+            S += p[k] * r[k]
+            C -= p[k] * z[k]
+            k += 1
+        hs[3], hs[4], hs[5], hs[2] = P, S, C, float(k)
+    hs[6] = u
+    return (hs[0] + hs[3]) * u - d * hs[4] + hs[5]
+
+
+class Play:
+    """:class:`plant_sim.hysteresis.PlayStack` on arrays, stepped by :func:`play_step` (what the
+    plant chain and the compiled loop run)."""
+
+    def __init__(self, thresholds_v: np.ndarray, weights: np.ndarray):
+        self.r = np.ascontiguousarray(thresholds_v[1:], float)
+        self.p = np.ascontiguousarray(weights[1:], float)
+        self.z = np.zeros(self.r.size)
+        self.hs = np.zeros(7)
+        self.hs[0] = float(weights[0])
+        self.reset()
+
+    def reset(self) -> None:
+        """The virgin state: every play at 0, input 0."""
+        self.z[:] = 0.0
+        self.hs[1:] = (1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def step(self, u: float) -> float:
+        return play_step(self.hs, self.z, self.r, self.p, u)
 
 
 class ModalPlant:
@@ -156,7 +208,8 @@ class PlantChain:
     seed and job length. Lockstep: :meth:`measure` of tick ``n`` is the output before ``u[n]``
     acts; :meth:`apply` of tick ``n`` holds ``u[n]`` for one period and moves to tick ``n + 1``.
 
-    A model with ``hysteresis`` puts one :class:`plant_sim.hysteresis.PlayStack` on each axis's
+    A model with ``hysteresis`` puts one :class:`Play` (a compiled
+    :class:`plant_sim.hysteresis.PlayStack`) on each axis's
     tube voltage (module docstring); one with ``creep`` folds it into the modal update. Both
     start virgin at :meth:`reset` (as a tube after depoling would: no remanent state).
 
@@ -186,7 +239,7 @@ class PlantChain:
         self.Ts = float(Ts)
         self.plant = ModalPlant(self.model, self.Ts, self.model.creep)
         h = self.model.hysteresis
-        self.hyst = None if h is None else tuple(PlayStack(h.thresholds_v[a], h.weights[a]) for a in range(2))
+        self.hyst = None if h is None else tuple(Play(h.thresholds_v[a], h.weights[a]) for a in range(2))
         self.tick = 0
 
     def reseed(self, seed: int) -> None:

@@ -3,8 +3,8 @@ compiled tick (scanctl.runtime.kernel) is compared against in tests/test_kernel.
 
 Verbatim (but for names) from the last Python implementation: ``ControlLoop._cycle``, the
 ``AxisController`` of scanctl/feedback/laws.py (numpy products), the ``ModalPlant`` step of
-plant_sim/chain.py and ``Supervisor.tick``. Nothing in the product uses it: the product has one
-control law, the compiled one.
+plant_sim/chain.py, ``Supervisor.tick`` and the Python play operators (``PlayStack``). Nothing in
+the product uses it: the product has one control law, the compiled one.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import time
 import numpy as np
 
 from drivers.base import DriverError, DriverLimit
+from plant_sim.hysteresis import PlayStack
 from scanctl.feedback.laws import ControllerSettings, controller_ss
 from scanctl.runtime.loop import ControlLoop, RunOutcome, State, _Overrun
 from scanctl.runtime.supervisor import Supervised, Supervisor
@@ -136,6 +137,9 @@ class RefLoop(ControlLoop):
         chain = getattr(self.driver, "chain", None)
         if chain is not None:
             chain.plant = RefModalPlant(chain.plant)
+            h = chain.model.hysteresis
+            if h is not None:  # the Python play operators
+                chain.hyst = tuple(PlayStack(h.thresholds_v[a], h.weights[a]) for a in range(2))
 
     def _cycle(self, progress) -> RunOutcome:
         drv, rec, Ts = self.driver, self.rec, self.Ts

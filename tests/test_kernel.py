@@ -225,3 +225,26 @@ def test_noise_and_adc_as_the_reference(test_model, ctrl):
     a.run(), b.run()
     assert a._compiled is not None
     same(a.rec.trimmed(), b.rec.trimmed(), quantised=True)
+
+
+def test_a_tube_with_hysteresis_and_creep_equals_the_reference(test_model, ctrl):
+    """The test tube behind a 12 %-wide PI operator of 16 plays and two creep relaxations (the
+    shipped real tube's kind), driven over most of the range so that plays move and reverse, with
+    feedback and noise (which reverses the input nearly every tick): the compiled play operators
+    against PlayStack, tick for tick."""
+    from plant_sim.hysteresis import Creep, Hysteresis, uniform_weights
+
+    r, p = uniform_weights(0.12, 16, 150.0)
+    h = Hysteresis(np.stack([r, r]), np.stack([p, p]))
+    cr = Creep(np.array([0.01, 0.1]), np.array([[0.01, 0.02], [0.015, 0.01]]))
+    real = test_model.with_nonlinearity(h, cr)
+    Ts, n = 2e-5, 4000
+    t = np.arange(n) * Ts
+    u = 120.0 * np.stack([np.sin(2 * np.pi * 50 * t), np.cos(2 * np.pi * 30 * t)], axis=1)
+    sensor = SensorSettings(noise_m=0.2e-9, adc_bits=20, adc_range_m=50e-6, seed=3)
+    a, b = _loops(real, Ts, u, u * 1.3e-7, True, ctrl, LoopSettings(), sensor=sensor)
+    for lp in (a, b):
+        lp.arm()
+    a.run(), b.run()
+    assert a._compiled is not None and a.driver.chain.hyst is not None
+    same(a.rec.trimmed(), b.rec.trimmed(), quantised=True)

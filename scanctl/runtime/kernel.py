@@ -26,7 +26,7 @@ import math
 import numpy as np
 from numba import types
 
-from plant_sim.chain import plant_step
+from plant_sim.chain import plant_step, play_step
 from plant_sim.exact_zoh import advance, output
 from plant_sim.jit import njit
 from scanctl.feedback.laws import law_update
@@ -49,7 +49,7 @@ def _adc(w: float, lsb: float, r: float) -> float:
 
 
 @njit
-def run_ticks(stop, Ts, uff, ref, law, cxs, cys, plant, noise, conv, sup, rec, io, fio, flags):
+def run_ticks(stop, Ts, uff, ref, law, cxs, cys, plant, noise, conv, sup, rec, io, fio, flags, hyst):
     """Run ticks ``io[0] .. stop - 1``; returns ``GO`` | ``CANCELLED`` | ``SUPERVISED`` | ``NOT_FINITE``.
 
     Parameters
@@ -65,6 +65,8 @@ def run_ticks(stop, Ts, uff, ref, law, cxs, cys, plant, noise, conv, sup, rec, i
         saturation signs, the plant's output, the last command sent; ``(a, b)`` the refused command
         at NOT_FINITE, the readings at SUPERVISED (with the feedback commands ``b_x, b_y``).
     flags : ``flags[0] != 0``: cancel before the next tick.
+    hyst : ``(on, hs_x, z_x, r_x, p_x, hs_y, z_y, r_y, p_y)``: the tube's play operators
+        (:func:`plant_sim.chain.play_step`) on each axis's tube voltage.
     """
     fb, fbx, fby = law
     ipx, ixx, dx, xx, yx, csx, kix, awx = cxs
@@ -110,7 +112,11 @@ def run_ticks(stop, Ts, uff, ref, law, cxs, cys, plant, noise, conv, sup, rec, i
         px, py = sx, sy
         if dac_lsb:
             px, py = np.rint(px / dac_lsb) * dac_lsb, np.rint(py / dac_lsb) * dac_lsb
-        pwx, pwy = plant_step(pip, pix, pd, xu, pout, px * gain, py * gain)
+        px, py = px * gain, py * gain
+        if hyst[0]:
+            px = play_step(hyst[1], hyst[2], hyst[3], hyst[4], px)
+            py = play_step(hyst[5], hyst[6], hyst[7], hyst[8], py)
+        pwx, pwy = plant_step(pip, pix, pd, xu, pout, px, py)
         fio[4], fio[5] = sx, sy
         sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
         sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
@@ -149,11 +155,12 @@ def _law(c) -> tuple:
 
 def eligible(loop) -> bool:
     """Whether :func:`run_ticks` can run ``loop``'s ticks: lockstep, against the in-process plant as
-    shipped (no subclass, nothing patched on the instance) with a linear tube, with the controllers
+    shipped (no subclass, nothing patched on the instance; a tube with hysteresis in lockstep only),
+    with the controllers
     and the supervisor of the product. Anything else runs the Python tick (the same compiled law)."""
     from drivers.base import Driver
     from drivers.sim import SimDriver
-    from plant_sim.chain import ModalPlant, PlantChain
+    from plant_sim.chain import ModalPlant, PlantChain, Play
     from scanctl.feedback.laws import AxisController
     from scanctl.runtime.supervisor import Supervisor
 
@@ -165,7 +172,9 @@ def eligible(loop) -> bool:
     chain = drv.chain
     if type(chain) is not PlantChain or set(vars(chain)) & {"apply", "advance", "measure", "sample"}:
         return False
-    if chain.hyst is not None or type(chain.plant) is not ModalPlant:
+    if type(chain.plant) is not ModalPlant:
+        return False
+    if chain.hyst is not None and (drv.realtime or any(type(h) is not Play for h in chain.hyst)):
         return False
     if loop.feedback and not (type(loop.cx) is AxisController and type(loop.cy) is AxisController):
         return False
@@ -185,6 +194,9 @@ class Compiled:
         self.cxs = _law(loop.cx) if fb else _no_law()
         self.cys = _law(loop.cy) if fb else _no_law()
         self.plant = (*p.csr, p._buf[0], p._buf[1])
+        h = chain.hyst
+        self.hyst = ((True, h[0].hs, h[0].z, h[0].r, h[0].p, h[1].hs, h[1].z, h[1].r, h[1].p) if h is not None
+                     else (False, np.zeros(7), *(np.zeros(0),) * 3, np.zeros(7), *(np.zeros(0),) * 3))
         self.conv = np.array([chain._dac_lsb, chain._adc_lsb, chain._range, chain._gain, drv.limit_v], float)
         sup = loop.supervisor
         self.sup = ((True, sup.par, sup.st, sup.band2, sup.peak) if sup is not None else
@@ -227,7 +239,8 @@ class Compiled:
                                 self.chain.noise, self.conv, self.sup, self.rec, self.io, self.fio,
                                 self.flags, self.clock)
         return run_ticks(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, self.plant,
-                         self.chain.noise, self.conv, self.sup, self.rec, self.io, self.fio, self.flags)
+                         self.chain.noise, self.conv, self.sup, self.rec, self.io, self.fio, self.flags,
+                         self.hyst)
 
     def sync(self) -> int:
         """Give the driver and the plant chain the state the ticks left; returns the tick reached."""
