@@ -96,3 +96,39 @@ def test_realtime_locks_memory_and_says_so():
         restore_sched(restore)
     sched, restore = apply_sched(LoopSettings(clock="lockstep"))
     assert "mlock" not in sched
+
+
+def test_the_compiled_tick_runs_in_real_time(test_model):
+    """In real time against the in-process plant the compiled tick paces itself (lateness recorded
+    for every tick) and follows the wall clock; with policy continue it runs to the end on any load."""
+    Ts, n = 1e-3, 60
+    u = np.zeros((n, 2))
+    u[:, 0] = 5.0
+    lp = ControlLoop(SimDriver(test_model, Ts, 10.0), Ts, u, u * 0, False, ControllerSettings(),
+                     LoopSettings(clock="realtime", overrun_policy="continue", ramp_s=2 * Ts))
+    lp.arm()
+    out = lp.run()
+    assert lp._compiled is not None and lp._compiled.realtime
+    assert out.reason == "done" and out.ticks == n and lp.ramp_ticks == 2
+    assert np.all(lp.rec.lateness[:n] > 0)  # every tick waited for its deadline and measured how late
+    # a 5 V step held from tick 0: the tube rings about its static answer (its lightly damped first
+    # mode, ~850 Hz, still +-25 % of the step at 30-60 ms: measured), and the ring seen at 1 kHz
+    # (aliased to ~150 Hz) averages out over the last 30 samples (4.5 of its periods) to a few %,
+    # whatever the scheduler did to the ticks' times
+    static = test_model.static_gain()[0, 0] * 5.0
+    assert abs(np.mean(lp.rec.w[n - 30:n, 0]) - static) < 0.3 * abs(static)
+
+
+def test_the_compiled_tick_keeps_the_overrun_policy(test_model):
+    """A period of 0.1 µs no tick can keep: the policy (no late tick allowed) faults at the first,
+    ramped, and counts it."""
+    Ts, n = 1e-7, 100
+    u = np.zeros((n, 2))
+    lp = ControlLoop(SimDriver(test_model, Ts, 10.0), Ts, u, u, False, ControllerSettings(),
+                     LoopSettings(clock="realtime", max_overruns=0, max_consecutive_overruns=0,
+                                  ramp_s=3 * Ts))
+    lp.arm()
+    out = lp.run()
+    assert lp._compiled is not None
+    assert out.reason == "fault" and "overrun policy" in out.error and out.overruns == 1 and out.ticks == 0
+    assert lp.ramp_ticks == 3
