@@ -150,9 +150,10 @@ def test_driver_fault_faults_the_loop_and_commands_zero():
     assert drivers[0].sent[-1] == (0.0, 0.0)  # the last thing tried is zero volts
 
 
-def test_realtime_clock_gives_the_lockstep_trajectory():
-    # the in-process plant advances one period per write in either clock, so pacing must not
-    # change a single sample; only lateness is recorded on top
+def test_realtime_clock_moves_the_plant_with_the_wall_clock():
+    # in real time the in-process plant follows the wall clock (each command held from when it
+    # arrived: tests/test_kernel_realtime.py checks that against the exact answer), so the
+    # readings are no longer the lockstep ones; lateness is recorded for every tick
     sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
     # 50 kHz in real time on a shared 2-core machine: late ticks are expected and beside the
     # point here, so they must not fault the run
@@ -164,7 +165,7 @@ def test_realtime_clock_gives_the_lockstep_trajectory():
                 on_loop=lambda loop, c=clock: loops.__setitem__(c, loop))
     a, b = loops["lockstep"].rec, loops["realtime"].rec
     assert a.n == b.n
-    np.testing.assert_array_equal(a.w[: a.n], b.w[: b.n])
+    assert not np.array_equal(a.w[: a.n], b.w[: b.n])
     assert np.all(b.lateness[: b.n - loops["realtime"].n_ramp] >= 0)
     assert np.all(a.lateness == 0)
 

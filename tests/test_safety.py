@@ -43,13 +43,17 @@ class Spy(SimDriver):
         self.applied: list[tuple[float, float, float]] = []  # (perf time, ux, uy) at the plant
         self.late_s = late_s or (lambda tick: 0.0)
         self.die_at, self.nan_at = die_at, nan_at
-        apply = self.chain.apply
+        apply, apply_at = self.chain.apply, self.chain.apply_at
 
         def spy(tick, ux, uy):
             self.applied.append((time.perf_counter(), ux, uy))
             apply(tick, ux, uy)
 
-        self.chain.apply = spy
+        def spy_at(tick, t, ux, uy):  # in real time the plant takes each command at its arrival
+            self.applied.append((time.perf_counter(), ux, uy))
+            apply_at(tick, t, ux, uy)
+
+        self.chain.apply, self.chain.apply_at = spy, spy_at
 
     def read(self, tick):
         d = self.late_s(tick)

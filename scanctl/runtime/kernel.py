@@ -267,16 +267,26 @@ class Compiled:
 
 
 def warm_parts(loop) -> None:
-    """Load the compiled parts the Python tick calls (law, supervisor check, plant step) on scratch
-    copies of their state, so the first tick of a Python-driven loop pays no load either."""
+    """Load the compiled parts the Python tick calls (law, supervisor check, plant step, play
+    operators, the wall-clock tube) on scratch copies of their state, so the first tick of a
+    Python-driven loop pays no load either."""
     for c in (loop.cx, loop.cy) if loop.feedback else ():
         law_update(*c.csr, c.x.copy(), c._y.copy(), c.cs.copy(), float(c.ki_ts), bool(c.antiwindup), 0.0, 0.0)
     sup = loop.supervisor
     if sup is not None:
         check(sup.par, sup.st.copy(), sup.band2, sup.peak, 0, 0.0, 0.0, 0.0, 0.0, False, False)
-    p = getattr(getattr(loop.driver, "chain", None), "plant", None)
+    chain = getattr(loop.driver, "chain", None)
+    p = getattr(chain, "plant", None)
     if p is not None and hasattr(p, "csr"):
         plant_step(*p.csr, p._buf[0].copy(), p._buf[1].copy(), 0.0, 0.0)
+    for h in getattr(chain, "hyst", None) or ():
+        if hasattr(h, "hs"):
+            play_step(h.hs.copy(), h.z.copy(), h.r, h.p, 0.0)
+    ex = getattr(chain, "_exact", None)  # the in-process tube on the wall clock
+    if ex is not None:
+        s = p.s.copy()
+        ex.advance(s, 0.0, 0.0, 0.0)
+        ex.output(s)
 
 
 # ----- real time: the same tick paced by the wall clock, the tube between real arrival times -------
