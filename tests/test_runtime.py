@@ -153,7 +153,9 @@ def test_driver_fault_faults_the_loop_and_commands_zero():
 def test_realtime_clock_moves_the_plant_with_the_wall_clock():
     # in real time the in-process plant follows the wall clock (each command held from when it
     # arrived: tests/test_kernel_realtime.py checks that against the exact answer), so the
-    # readings are no longer the lockstep ones; lateness is recorded for every tick
+    # readings are no longer the lockstep ones; lateness is recorded for every tick. Feedforward:
+    # on a loaded machine a closed loop with milliseconds of lateness may go unstable and be
+    # stopped by the supervisor (as it would on hardware); an open loop runs to its end
     sc = load_scanner(CONFIGS / "scanner-nominal.yaml")
     # 50 kHz in real time on a shared 2-core machine: late ticks are expected and beside the
     # point here, so they must not fault the run
@@ -161,7 +163,7 @@ def test_realtime_clock_moves_the_plant_with_the_wall_clock():
     short = replace(JOB, scan=replace(JOB.scan, lines=2))
     loops = {}
     for clock in ("lockstep", "realtime"):
-        run_job(setup(with_mode(short, "2dof"), sc, clock=clock),
+        run_job(setup(with_mode(short, "feedforward"), sc, clock=clock),
                 on_loop=lambda loop, c=clock: loops.__setitem__(c, loop))
     a, b = loops["lockstep"].rec, loops["realtime"].rec
     assert a.n == b.n
