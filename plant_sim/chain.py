@@ -26,13 +26,15 @@ from typing import Any
 
 import numpy as np
 
-from .hysteresis import Creep, PlayStack
+from .exact_zoh import ExactModal
+from .hysteresis import Creep
+from .jit import csr, csr_matvec, njit
 from .modal import ModalModel
 from .schema import parse_section, real, setting, whole
 from .zoh import discretize
 
-__all__ = ["SensorSettings", "DacSettings", "parse_sensor", "parse_dac", "quantiser", "ModalPlant",
-           "LockstepError", "PlantChain"]
+__all__ = ["SensorSettings", "DacSettings", "parse_sensor", "parse_dac", "quantiser", "plant_step",
+           "play_step", "Play", "ModalPlant", "LockstepError", "PlantChain"]
 
 
 @dataclass(frozen=True)
@@ -68,15 +70,81 @@ def quantiser(bits: int, full_scale: float) -> float:
     return 0.0 if bits <= 0 else 2.0 * full_scale / 2**bits
 
 
+@njit
+def plant_step(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, xu: np.ndarray, out: np.ndarray,
+               ux: float, uy: float) -> tuple[float, float]:
+    """One period of :class:`ModalPlant` (compiled): ``out = M [s; u]``, the state part copied back
+    into ``xu``; returns the new output ``(w_x, w_y)``. ``M`` as :func:`plant_sim.jit.csr` gives it."""
+    n2 = xu.size - 2
+    xu[n2], xu[n2 + 1] = ux, uy
+    csr_matvec(indptr, indices, data, xu, out)
+    for i in range(n2):
+        xu[i] = out[i]
+    return out[n2], out[n2 + 1]
+
+
+@njit
+def play_step(hs: np.ndarray, z: np.ndarray, r: np.ndarray, p: np.ndarray, u: float) -> float:
+    """One sample of :class:`plant_sim.hysteresis.PlayStack`, compiled, the same operations in the
+    same order: ``hs = [p0, d, k, P, S, C, u_prev]``, ``z`` the plays, ``r``, ``p`` the thresholds
+    and weights past the linear one."""
+    d = hs[1]
+    if (u - hs[6]) * d < 0.0:  # reversal: the tracking prefix freezes where the input turned
+        k = int(hs[2])
+        if k:
+            uo = hs[6]
+            for i in range(k):
+                z[i] = uo - d * r[i]
+            hs[5] += hs[3] * uo - d * hs[4]
+            hs[3] = hs[4] = 0.0
+            hs[2] = 0.0
+        d = -d
+        hs[1] = d
+    k = int(hs[2])
+    n = r.size
+    if k < n and d * u > d * z[k] + r[k]:  # operators the input now carries along
+        P, S, C = hs[3], hs[4], hs[5]
+        while k < n and d * u > d * z[k] + r[k]:
+            P += p[k]
+            S += p[k] * r[k]
+            C -= p[k] * z[k]
+            k += 1
+        hs[3], hs[4], hs[5], hs[2] = P, S, C, float(k)
+    hs[6] = u
+    return (hs[0] + hs[3]) * u - d * hs[4] + hs[5]
+
+
+class Play:
+    """:class:`plant_sim.hysteresis.PlayStack` on arrays, stepped by :func:`play_step` (what the
+    plant chain and the compiled loop run)."""
+
+    def __init__(self, thresholds_v: np.ndarray, weights: np.ndarray):
+        self.r = np.ascontiguousarray(thresholds_v[1:], float)
+        self.p = np.ascontiguousarray(weights[1:], float)
+        self.z = np.zeros(self.r.size)
+        self.hs = np.zeros(7)
+        self.hs[0] = float(weights[0])
+        self.reset()
+
+    def reset(self) -> None:
+        """The virgin state: every play at 0, input 0."""
+        self.z[:] = 0.0
+        self.hs[1:] = (1.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def step(self, u: float) -> float:
+        return play_step(self.hs, self.z, self.r, self.p, u)
+
+
 class ModalPlant:
     """Exact ZOH update of a modal model, one period per :meth:`step`, allocation-free.
 
     State and input share one vector ``xu = [s; u]``; one product with
     ``M = [[A, B], [C A, C B]]`` gives the next state and the next output together, written
-    into the other of two buffers (so input and output never alias), which then becomes the
-    current one. A model with residual static compliance ``D`` carries the held input in its
-    state, ``s = [x; v; u_held]``, so ``w = C s`` includes ``D u_held`` and ``(A, B, C)``
-    stay the whole plant for the loop check.
+    into a second buffer (so input and output never alias) whose state part is copied back. The
+    product runs compiled over ``M``'s nonzero entries (:func:`plant_step`): the modes are
+    decoupled, so a state row has four or five of them. A model with residual static compliance
+    ``D`` carries the held input in its state, ``s = [x; v; u_held]``, so ``w = C s`` includes
+    ``D u_held`` and ``(A, B, C)`` stay the whole plant for the loop check.
 
     With ``creep``, its relaxations ``c`` (two per time constant) join the state,
     ``s = [x; v; (u_held;) c]``: the modes are driven by ``m = u + F c`` (``F`` the fractions)
@@ -109,29 +177,23 @@ class ModalPlant:
             C = np.hstack([C, np.zeros((2, 2 * J))])
         self.A, self.B, self.C = A, B, C
         self.M = np.block([[A, B], [C @ A, C @ B]])
+        self.csr = csr(self.M)
         self.n2 = A.shape[0]
-        self._buf = (np.zeros(self.n2 + 2), np.zeros(self.n2 + 2))
-        self._mv = tuple(memoryview(b) for b in self._buf)
+        self._buf = (np.zeros(self.n2 + 2), np.zeros(self.n2 + 2))  # [s; u] and the product's output
+        self._cur = 0
         self.reset()
 
     def reset(self) -> None:
         for b in self._buf:
             b[:] = 0.0
-        self._cur = 0
         self.wx = self.wy = 0.0
 
     @property
     def s(self) -> np.ndarray:
-        return self._buf[self._cur][: self.n2]
+        return self._buf[0][: self.n2]
 
     def step(self, ux: float, uy: float) -> None:
-        cur, nxt = self._cur, 1 - self._cur
-        mv = self._mv[cur]
-        mv[self.n2], mv[self.n2 + 1] = ux, uy
-        np.dot(self.M, self._buf[cur], out=self._buf[nxt])
-        out = self._mv[nxt]
-        self.wx, self.wy = out[self.n2], out[self.n2 + 1]
-        self._cur = nxt
+        self.wx, self.wy = plant_step(*self.csr, self._buf[0], self._buf[1], ux, uy)
 
 
 class LockstepError(RuntimeError):
@@ -146,7 +208,8 @@ class PlantChain:
     seed and job length. Lockstep: :meth:`measure` of tick ``n`` is the output before ``u[n]``
     acts; :meth:`apply` of tick ``n`` holds ``u[n]`` for one period and moves to tick ``n + 1``.
 
-    A model with ``hysteresis`` puts one :class:`plant_sim.hysteresis.PlayStack` on each axis's
+    A model with ``hysteresis`` puts one :class:`Play` (a compiled
+    :class:`plant_sim.hysteresis.PlayStack`) on each axis's
     tube voltage (module docstring); one with ``creep`` folds it into the modal update. Both
     start virgin at :meth:`reset` (as a tube after depoling would: no remanent state).
 
@@ -176,7 +239,7 @@ class PlantChain:
         self.Ts = float(Ts)
         self.plant = ModalPlant(self.model, self.Ts, self.model.creep)
         h = self.model.hysteresis
-        self.hyst = None if h is None else tuple(PlayStack(h.thresholds_v[a], h.weights[a]) for a in range(2))
+        self.hyst = None if h is None else tuple(Play(h.thresholds_v[a], h.weights[a]) for a in range(2))
         self.tick = 0
 
     def reseed(self, seed: int) -> None:
@@ -184,19 +247,23 @@ class PlantChain:
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
         self._noise_list: list = []
+        self.noise = np.zeros((0, 2))  # the same draws as an array, for compiled loops
 
     def prepare(self, ticks: int) -> None:
         """Draw the sensor noise of ticks 0..ticks at once (continuing the generator)."""
         noise = (self._rng.standard_normal((ticks + 1, 2)) * self.sensor.noise_m
                  if self.sensor.noise_m > 0 else np.zeros((ticks + 1, 2)))
         self._noise_list = noise.tolist()
+        self.noise = np.ascontiguousarray(noise)
 
     def extend_noise(self, ticks: int) -> None:
         """Append noise for ``ticks`` more ticks (a free-running plant past the drawn ones)."""
         if self.sensor.noise_m > 0:
-            self._noise_list += (self._rng.standard_normal((ticks, 2)) * self.sensor.noise_m).tolist()
+            more = self._rng.standard_normal((ticks, 2)) * self.sensor.noise_m
         else:
-            self._noise_list += [[0.0, 0.0]] * ticks
+            more = np.zeros((ticks, 2))
+        self._noise_list += more.tolist()
+        self.noise = np.concatenate([self.noise, more])
 
     @property
     def noise_ticks(self) -> int:
@@ -249,3 +316,48 @@ class PlantChain:
         else:
             self.plant.step(h[0].step(ux * g), h[1].step(uy * g))
         self.tick += 1
+
+    # ----- the wall clock: the tube between the real times commands arrive at ---------------------
+
+    def start_clock(self, t: float) -> None:
+        """Follow a clock from now (``t``, s) on: :meth:`measure_at` and :meth:`apply_at` move the tube
+        over the real intervals between them (exact ZOH over each, :mod:`plant_sim.exact_zoh`)
+        instead of one period per :meth:`apply`. The tube is at rest holding 0 V."""
+        self._exact = ExactModal.from_model(self.model)
+        self._t = float(t)
+        self._held = (0.0, 0.0)
+
+    def _catch_up(self, t: float) -> None:
+        """Move the tube to time ``t`` with the held tube voltage (a time before the last one: none)."""
+        dt = t - self._t
+        if dt > 0.0:
+            self._exact.advance(self.plant.s, dt, *self._held)
+            self._t = t
+        self.plant.wx, self.plant.wy = self._exact.output(self.plant.s)
+
+    def measure_at(self, tick: int, t: float) -> tuple[float, float]:
+        """ADC reading (m) of ``tick`` taken at time ``t`` (s): the tube as it is then."""
+        if tick != self.tick:
+            raise LockstepError(f"lockstep: read of tick {tick}, plant is at tick {self.tick}")
+        self._catch_up(t)
+        return self.sample()
+
+    def apply_at(self, tick: int, t: float, ux: float, uy: float) -> None:
+        """The command of ``tick`` arrives at time ``t`` (s): the tube moves to ``t`` with the one held
+        before, then holds ``(ux, uy)`` (DAC, amplifier, hysteresis) from ``t`` until the next."""
+        if tick != self.tick:
+            raise LockstepError(f"lockstep: write of tick {tick}, plant is at tick {self.tick}")
+        self._catch_up(t)
+        self._held = self.tube_input(ux, uy)
+        self.tick += 1
+
+    def tube_input(self, ux: float, uy: float) -> tuple[float, float]:
+        """The tube volts a command ``(ux, uy)`` (V) becomes: DAC, amplifier, hysteresis (which it moves)."""
+        lsb = self._dac_lsb
+        if lsb:
+            ux, uy = round(ux / lsb) * lsb, round(uy / lsb) * lsb
+        g = self._gain
+        h = self.hyst
+        if h is None:
+            return ux * g, uy * g
+        return h[0].step(ux * g), h[1].step(uy * g)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from plant_sim.schema import one_of, optional, parse_section, real, setting, whole
+from plant_sim.schema import flag, one_of, optional, parse_section, real, setting, whole
 
 __all__ = ["LoopSettings", "parse_loop"]
 
@@ -27,6 +27,10 @@ class LoopSettings:
                             "realtime: sleep until this long before a deadline, then spin, s")
     cpu: int | None = setting(None, optional(whole(lo=0)), "pin the loop thread to this CPU when permitted")
     fifo_priority: int | None = setting(None, optional(whole(1, 99)), "SCHED_FIFO priority when permitted")
+    max_sample_age_s: float | None = setting(None, optional(real(0.0, 1.0, lo_open=True)),
+                                             "realtime: fault when a measurement is older than this when "
+                                             "used, s; null: two periods")
+    mlock: bool = setting(True, flag, "realtime: lock the process's memory (mlockall) when permitted")
 
 
 def parse_loop(raw: Any, field_: str = "loop") -> LoopSettings:
