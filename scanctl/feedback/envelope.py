@@ -116,7 +116,8 @@ def predict_envelope(model: ModalModel, s: ControllerSettings, Ts: float, u_ff: 
     coupling : the x-y coupling allowed for.
     slack_s : each tick's bound is the largest prediction within this time of it.
     """
-    from scanctl.feedback.design import _response_fast, _Siso, scaled_model
+    from scanctl.feedback.auto.family import AxisModel, scaled_model
+    from scanctl.feedback.auto.predict import response_fast
 
     band_hz = band_corner_hz(model, s, Ts) if band_hz is None else float(band_hz)
     N = u_ff.shape[0]
@@ -124,7 +125,7 @@ def predict_envelope(model: ModalModel, s: ControllerSettings, Ts: float, u_ff: 
     fr = np.fft.rfftfreq(nfft, Ts)
     fr[0] = 1e-3 * fr[1]  # the integrator's pole: S = 0 there, K S finite
     zi = np.exp(-2j * np.pi * fr * Ts)
-    K = _response_fast(s, Ts, fr)
+    K = response_fast(s, Ts, fr)
     K = np.where(np.abs(K) < 1e299, K, 1e12)  # on a resonator's pole: K S -> 1 / G
     b, a = highpass(band_hz, Ts)
     U = [np.fft.rfft(u_ff[:, ax], nfft) for ax in range(2)]
@@ -136,7 +137,7 @@ def predict_envelope(model: ModalModel, s: ControllerSettings, Ts: float, u_ff: 
     for d, g, in_set in _corners(freq_rel, gain_rel):
         m = scaled_model(model, d, g)
         for ax in range(2):
-            L = _Siso.of(m, Ts, ax).loop_frf(None, zi)  # G z^-1
+            L = AxisModel.of(m, Ts, ax).loop_frf(None, zi)  # G z^-1
             KS = zi * K / (1.0 + L * K)
             E0 = R[ax] - L / zi * U[ax]
             ufb = np.fft.irfft(KS * E0, nfft)[:N] + coupling * np.abs(np.fft.irfft(KS * C[ax], nfft)[:N])
