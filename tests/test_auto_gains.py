@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import scanctl.feedback.design as design_module
+import scanctl.feedback.auto.gains as gains_module
 from plant_sim.schema import ConfigError
 from scanctl.config.job import load_job, parse_job
 from scanctl.config.scanner import load_scanner
@@ -187,7 +187,7 @@ def rate_designs(model_cache):
         controller_for(*args)  # designed and stored (or stored already, by a run of the same job)
         t0 = time.perf_counter()
         with pytest.MonkeyPatch.context() as mp:  # the cache answers: nothing is designed again
-            mp.setattr(design_module, "design_controller", _no_design)
+            mp.setattr(gains_module, "auto_gains", _no_design)
             s2, d2 = controller_for(*args)
         out[rate] = (d.settings, d, cold, s2, d2, time.perf_counter() - t0, loop_model)
     return out
@@ -243,7 +243,7 @@ def test_a_design_unstable_on_part_of_its_family_is_refused(model_cache, monkeyp
     table = plan(with_mode(replace(JOB, scan=replace(JOB.scan, lines=8)), "2dof", rate), SIL, design)
     corners = [(d, g) for d in (-auto.stability_range, auto.stability_range)
                for g in (-auto.gain_uncertainty, auto.gain_uncertainty)]
-    last_stage = design_module._prune
+    last_stage = gains_module.prune
     spoiled = {}
 
     def spoil(P, theta, *a, **k):
@@ -258,7 +258,7 @@ def test_a_design_unstable_on_part_of_its_family_is_refused(model_cache, monkeyp
         spoiled["settings"] = P.basis.settings(theta * hi)
         return theta * hi
 
-    monkeypatch.setattr(design_module, "_prune", spoil)
+    monkeypatch.setattr(gains_module, "prune", spoil)
     with pytest.raises(ConfigError) as err:
         design_controller(loop_model, Ts, table, "2dof", auto)
     assert err.value.field == "controller.gains" and "family" in err.value.reason
