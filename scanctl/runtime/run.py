@@ -84,7 +84,7 @@ def setup(job: Job, scanner: ScannerConfig, clock: str | None = None, design: Mo
     design : the design model, when the caller has it already.
     """
     loop = scanner.loop if clock is None else replace(scanner.loop, clock=clock)
-    design = model_from(scanner.design_model_path) if design is None else design
+    design = scanner.design_model() if design is None else design
     return RunSetup(job, scanner, design, scanner.controller, loop, scanner.sensor, scanner.dac)
 
 

@@ -68,7 +68,6 @@ from pathlib import Path
 from typing import Any
 
 from drivers.base import DriverError
-from plant_sim.cache import model_from
 from plant_sim.files import atomic_write
 from plant_sim.schema import ConfigError, ServiceError
 from scanctl.config.job import parse_job
@@ -247,7 +246,7 @@ class Daemon:
         self._recover()
         # everything a job needs that does not depend on the job, validated once at start
         self.clock = clock or scanner.loop.clock
-        self.design = model_from(scanner.design_model_path)
+        self.design = scanner.design_model()
         self.worker = PlannerProcess(scanner)
         self.threads: list[threading.Thread] = []
 

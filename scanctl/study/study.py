@@ -59,7 +59,7 @@ class StudyContext:
             "test": _named(load_scanner, settings.path(settings.scanner), "study.scanner"),
             "nominal": _named(load_scanner, settings.path(settings.nominal_scanner), "study.nominal_scanner"),
         }
-        self.designs = {k: model_from(s.design_model_path) for k, s in self.scanners.items()}
+        self.designs = {k: s.design_model() for k, s in self.scanners.items()}
         self.plants = {k: model_from(s.plant_model_path) for k, s in self.scanners.items()}
 
     def run(self, c) -> CaseRun:
