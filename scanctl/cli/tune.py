@@ -1,12 +1,12 @@
 """``scanctl tune``: design gains for a scanner from its design model, to see and to store.
 
-Without ``--job``, :func:`scanctl.feedback.tuning.design_gains` shapes ``|S|`` over generic bands.
-With ``--job``, the controller that job would run with ``gains: auto``
-(:func:`scanctl.feedback.design.controller_for`: PI + resonators + shaping terms by sequential
-LPs, a second or so, cached), or with ``--method search`` the PI + velocity + notch gains of
-:func:`scanctl.feedback.robust_tuning.design_for_job` (differential evolution, minutes). Both are
-robust to a frequency error of ``±--uncertainty`` and never look at the plant model; the printed
-YAML is a ``controller`` section of fixed gains.
+With ``--job``, the controller that job runs with ``gains: auto`` — the one gain design every run
+uses (:func:`scanctl.feedback.auto.job_controller`: PI + resonators + shaping terms by sequential
+LPs, a second or so, cached). ``--method search`` opts in to the PI + velocity + notch gains of
+:func:`scanctl.feedback.robust_tuning.search_gains` instead (differential evolution, minutes).
+Both are robust to a frequency error of ``±--uncertainty`` and never look at the plant model.
+Without ``--job`` there is no job to design for: :func:`scanctl.feedback.tuning.generic_gains`
+shapes ``|S|`` over generic bands. The printed YAML is a ``controller`` section of fixed gains.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from pathlib import Path
 
 from plant_sim.schema import ConfigError
 from scanctl.config.scanner import default_configs_dir, load_scanner
-from scanctl.feedback.tuning import design_gains
+from scanctl.feedback.tuning import design_gains  # generic_gains, by the name tests patch here
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +60,7 @@ def cmd_tune_auto(args: argparse.Namespace, sc, model, job, table) -> int:
     flags say otherwise)."""
     from dataclasses import replace
 
-    from scanctl.feedback.design import controller_for
+    from scanctl.feedback.auto import job_controller
     from scanctl.feedback.laws import ControllerSettings
     from scanctl.planning.planner import model_hash
 
@@ -79,8 +79,8 @@ def cmd_tune_auto(args: argparse.Namespace, sc, model, job, table) -> int:
     loop_model = model.with_input_gain(sc.amp_gain)  # the loop commands the DAC, before the amplifier
     mode = "feedback" if job.control.mode == "feedback" else "2dof"
     request = ControllerSettings(gains="auto", auto=auto, antiwindup=sc.controller.antiwindup)
-    s, d = controller_for(request, loop_model, Ts, table, mode, model_hash(model), sc.amp_gain,
-                          cache=not args.no_cache)
+    s, d = job_controller(request, loop_model, Ts, table, mode, model_hash(model), sc.amp_gain,
+                           cache=not args.no_cache)
     G0 = float(loop_model.static_gain()[0, 0])
     fam = d.predicted["family"]
     if args.json:
@@ -108,11 +108,9 @@ def cmd_tune_auto(args: argparse.Namespace, sc, model, job, table) -> int:
     return 0
 
 
-def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
-    from scanctl.config.job import load_job
-    from scanctl.feedback.robust_tuning import design_for_job
-    from scanctl.planning.planner import plan
-
+def _check_job_flags(args: argparse.Namespace) -> float:
+    """The ``--job`` flags checked (a ``ConfigError`` naming the flag); returns the uncertainty the
+    search uses when none is given (0.02)."""
     unc = 0.02 if args.uncertainty is None else args.uncertainty
     for name, v, lo, hi in (("--uncertainty", unc, 0.0, 0.2),
                             ("--stability-range", args.stability_range, unc, 0.5)):
@@ -125,6 +123,15 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
     for name, v in (("--maxiter", args.maxiter), ("--workers", args.workers)):
         if v < 1:
             raise ConfigError(name, f"must be at least 1, got {v}")
+    return unc
+
+
+def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
+    from scanctl.config.job import load_job
+    from scanctl.feedback.robust_tuning import search_gains
+    from scanctl.planning.planner import plan
+
+    unc = _check_job_flags(args)
     job = load_job(args.job)
     Ts = 1.0 / job.control.rate_hz
     table = plan(job, sc, model)
@@ -140,12 +147,12 @@ def cmd_tune_job(args: argparse.Namespace, sc, model) -> int:
                  time.perf_counter() - t0)
 
     loop_model = model.with_input_gain(sc.amp_gain)  # the loop commands the DAC, before the amplifier
-    d = design_for_job(loop_model, Ts, table.u_ff, table.w_ref, table.w_des, table.active,
-                       args.damping, not args.no_notch, args.uncertainty, args.stability_range,
-                       args.gain_uncertainty,
-                       args.ms_max if args.ms_max is not None else 2.5, args.maxiter,
-                       seed=args.seed, workers=args.workers, progress=progress,
-                       start=None if args.fresh or sc.controller.is_auto else sc.controller)
+    d = search_gains(loop_model, Ts, table.u_ff, table.w_ref, table.w_des, table.active,
+                     args.damping, not args.no_notch, args.uncertainty, args.stability_range,
+                     args.gain_uncertainty,
+                     args.ms_max if args.ms_max is not None else 2.5, args.maxiter,
+                     seed=args.seed, workers=args.workers, progress=progress,
+                     start=None if args.fresh or sc.controller.is_auto else sc.controller)
     G0 = float(loop_model.static_gain()[0, 0])
     s = d.settings
     worst = d.ratios.max(axis=0)
@@ -200,14 +207,14 @@ def _generic_design(sc, loop_model, model, args):
     from types import SimpleNamespace
 
     from plant_sim.files import atomic_write
-    from scanctl.feedback.design import design_dir
+    from scanctl.feedback.auto import gains_dir
     from scanctl.feedback.laws import parse_controller
     from scanctl.planning.planner import model_hash
 
     ms_max = args.ms_max if args.ms_max is not None else 2.0
     blob = json.dumps({"model": model_hash(model), "rate_hz": args.rate, "damping": args.damping,
                        "ms_max": ms_max, "amp_gain": sc.amp_gain, "version": GENERIC_VERSION}, sort_keys=True)
-    path = design_dir() / f"generic-{hashlib.sha256(blob.encode()).hexdigest()[:16]}.json"
+    path = gains_dir() / f"generic-{hashlib.sha256(blob.encode()).hexdigest()[:16]}.json"
     if not args.no_cache and path.is_file():
         try:
             c = json.loads(path.read_text())
@@ -277,8 +284,9 @@ def add_tune_command(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--job", default=None,
                    help="design for this job's planned tables, robust to --uncertainty")
     p.add_argument("--method", choices=("auto", "search"), default="auto",
-                   help="with --job: auto: the gains: auto design (seconds, cached); search: PI + velocity "
-                        "+ notch by differential evolution (minutes)")
+                   help="with --job: auto (the default): the gains: auto design every run uses (seconds, "
+                        "cached); search: opt in to PI + velocity + notch by differential evolution "
+                        "(minutes)")
     p.add_argument("--uncertainty", type=float, default=None,
                    help="with --job: relative mode-frequency error designed for (default: the scanner's "
                         "controller.auto, else 0.02)")

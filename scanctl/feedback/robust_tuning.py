@@ -1,4 +1,9 @@
-"""Gains designed for a job, robust to a model error the design model cannot know.
+"""PI + velocity + notch gains for a job by differential evolution: an opt-in alternative.
+
+Opt-in only: ``scanctl tune --job JOB --method search`` (minutes). Every run with ``gains: auto``,
+and ``scanctl tune --job JOB`` by default, use the design of :mod:`scanctl.feedback.auto` (seconds,
+cached); this search is kept for fixed-gain configs and as the benchmark's reference
+(``bench/tune.py``).
 
 :mod:`scanctl.feedback.tuning` shapes ``|S|`` over generic bands. This module designs for the job the
 loop will play: the feedforward table planned on the design model is run, in simulation, through
@@ -42,7 +47,7 @@ from scanctl.feedback.tuning import axis_response, controller_response, params_f
 from scanctl.runtime.results import active_rms
 
 __all__ = ["BOUNDS", "NOTCH_BOUNDS", "STABLE_BELOW", "INFEASIBLE", "scaled_model", "LinearPlant",
-           "closed_loop_run", "JobObjective", "JobDesign", "design_for_job"]
+           "closed_loop_run", "JobObjective", "SearchedGains", "search_gains", "JobDesign", "design_for_job"]
 
 # search box of settings_from's parameters, per damping law; the notch adds its three
 BOUNDS = {
@@ -144,7 +149,9 @@ class JobObjective:
 
 
 @dataclass
-class JobDesign:
+class SearchedGains:
+    """The search's best gains and what it measured of them."""
+
     settings: ControllerSettings
     cost: float
     ratios: np.ndarray  # (4 family members, 2 axes)
@@ -154,13 +161,13 @@ class JobDesign:
     seeded: bool  # the start gains were in the first generation
 
 
-def design_for_job(design: ModalModel, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
-                   w_des: np.ndarray, active: np.ndarray, damping: str = "velocity",
-                   notch: bool = True, uncertainty: float = 0.02, stability_range: float = 0.05,
-                   gain_uncertainty: float = 0.005,
-                   ms_max: float = 2.5, maxiter: int = 60, popsize: int = 12, seed: int = 2,
-                   workers: int = 1, progress: Callable[[int, float], None] | None = None,
-                   start: ControllerSettings | None = None) -> JobDesign:
+def search_gains(design: ModalModel, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
+                 w_des: np.ndarray, active: np.ndarray, damping: str = "velocity",
+                 notch: bool = True, uncertainty: float = 0.02, stability_range: float = 0.05,
+                 gain_uncertainty: float = 0.005,
+                 ms_max: float = 2.5, maxiter: int = 60, popsize: int = 12, seed: int = 2,
+                 workers: int = 1, progress: Callable[[int, float], None] | None = None,
+                 start: ControllerSettings | None = None) -> SearchedGains:
     """Robust gains for one planned job (tables from the planner on ``design``); see the module
     docstring for the family, the cost and the constraints. ``start`` (e.g. the scanner's
     present gains) joins the first generation when it lies inside the search box."""
@@ -186,4 +193,9 @@ def design_for_job(design: ModalModel, Ts: float, u_ff: np.ndarray, w_ref: np.nd
     if r.fun >= INFEASIBLE:
         raise ConfigError("rate", f"no design at {1 / Ts:g} Hz met |S| <= {ms_max:g} and stability "
                           f"over ±{100 * stability_range:g} %; raise --ms-max or the budget")
-    return JobDesign(s, float(r.fun), obj.ratios(s), obj.s_max(s), gen[0], int(r.nfev), x0 is not None)
+    return SearchedGains(s, float(r.fun), obj.ratios(s), obj.s_max(s), gen[0], int(r.nfev), x0 is not None)
+
+
+# the names of before (scripts and tests use them)
+JobDesign = SearchedGains
+design_for_job = search_gains

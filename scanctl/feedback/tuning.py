@@ -1,4 +1,9 @@
-"""Controller gains from the design model alone (no knowledge of the real plant).
+"""Generic gains for a scanner at a rate, without a job (``scanctl tune`` without ``--job``), and the
+frequency responses the other designs share (:func:`axis_response`, :func:`controller_response`).
+
+Every job with ``gains: auto`` runs the design of :mod:`scanctl.feedback.auto` instead; this one
+answers "which fixed PI + damping gains suit this scanner at this rate", from the design model
+alone (no knowledge of the real plant).
 
 The discrete loop per axis is ``L(z) = G(z) z^-1 K(z)``: ``G`` the design model's own-axis
 response under ZOH (all its modes), ``z^-1`` the computational delay, ``K`` the PI plus the
@@ -22,8 +27,8 @@ from plant_sim.zoh import discretize
 from scanctl.feedback.laws import PPF, ControllerSettings, Notch, Velocity, controller_ss
 from scanctl.feedback.stability import check_loop
 
-__all__ = ["axis_response", "controller_response", "sensitivity", "params_from", "design_grid",
-           "Design", "settings_from", "design_gains"]
+__all__ = ["axis_response", "controller_response", "sensitivity", "params_from", "generic_grid",
+           "GenericGains", "settings_from", "generic_gains", "design_grid", "Design", "design_gains"]
 
 
 def axis_response(model: ModalModel, Ts: float, f_hz: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -70,7 +75,7 @@ def params_from(s: ControllerSettings, G0: float, f1: float) -> np.ndarray:
     return np.array(p + [n.freq_hz / f1, n.zeta_zero, n.zeta_pole - n.zeta_zero - 1e-3])
 
 
-def design_grid(model: ModalModel, Ts: float) -> np.ndarray:
+def generic_grid(model: ModalModel, Ts: float) -> np.ndarray:
     """Log grid to Nyquist plus dense points around every mode (their peaks are ~1 % wide)."""
     nyq = 0.5 / Ts
     f = [np.geomspace(2.0, 0.999 * nyq, 800)]
@@ -80,7 +85,9 @@ def design_grid(model: ModalModel, Ts: float) -> np.ndarray:
 
 
 @dataclass
-class Design:
+class GenericGains:
+    """The generic design's gains and its |S| figures on the design model."""
+
     settings: ControllerSettings
     s_max: float  # max |S| over the grid
     s_band: float  # geometric mean |S| over the resonance band
@@ -110,10 +117,10 @@ def settings_from(p: np.ndarray, damping: str, G0: float, f1: float, nyq: float 
     return ControllerSettings(kp=kp, ki=ki, damping="none")
 
 
-def design_gains(model: ModalModel, Ts: float, damping: str = "velocity", ms_max: float = 2.0,
+def generic_gains(model: ModalModel, Ts: float, damping: str = "velocity", ms_max: float = 2.0,
                  band: tuple[float, float] = (0.8, 1.25), low_hz: tuple[float, float] = (2.0, 100.0),
                  no_gain_below: float = 1.6, no_gain_max: float = 1.1,
-                 starts: list[list[float]] | None = None) -> Design:
+                 starts: list[list[float]] | None = None) -> GenericGains:
     """Minimise ``mean log|S|`` over the resonance band and the low band, subject to
     ``|S|_inf <= ms_max`` and ``|S| <= no_gain_max`` below ``no_gain_below * f1`` (where a raster's
     energy is, so the loop may not amplify errors there; it pays the Bode integral above)."""
@@ -122,7 +129,7 @@ def design_gains(model: ModalModel, Ts: float, damping: str = "velocity", ms_max
         raise ValueError("the design model has no x-excited mode to design for")
     f1 = float(model.f_hz[x[0]])
     G0 = float(model.static_gain()[0, 0])
-    f = design_grid(model, Ts)
+    f = generic_grid(model, Ts)
     in_band = (f >= band[0] * f1) & (f <= band[1] * f1)
     in_low = (f >= low_hz[0]) & (f <= low_hz[1])
     below = f <= no_gain_below * f1
@@ -162,5 +169,11 @@ def design_gains(model: ModalModel, Ts: float, damping: str = "velocity", ms_max
 
         raise ConfigError("rate", f"no stable {damping} design found at {1 / Ts:g} Hz from the "
                           f"starting points tried; try --damping none or another rate")
-    return Design(s, float(a.max()), float(np.exp(np.log(a[in_band]).mean())),
+    return GenericGains(s, float(a.max()), float(np.exp(np.log(a[in_band]).mean())),
                   float(np.exp(np.log(a[in_low]).mean())), chk.spectral_radius)
+
+
+# the names of before (scripts and tests use them)
+design_grid = generic_grid
+Design = GenericGains
+design_gains = generic_gains
