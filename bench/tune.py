@@ -6,7 +6,7 @@
    fraction on the design model's family (``family``: every mode ±2 %, static gain ±0.5 %;
    ``coupling``: what an x–y coupling carries over) and its max |S|.
 2. Against today's ``scanctl tune --job configs/jobs/paper-raster.yaml --method search`` (the
-   differential evolution of :mod:`scanctl.feedback.robust_tuning`, 60 generations): measured in
+   opt-in differential evolution of :mod:`scanctl.feedback.robust_tuning`, 60 generations): measured in
    this run for ``--generations`` generations (default 3) and extrapolated to 60, next to its
    recorded figure (≈ 4 min); ``--full`` runs all 60 (minutes).
 
@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from scanctl.config.job import load_job  # noqa: E402
 from scanctl.config.scanner import load_scanner  # noqa: E402
-from scanctl.feedback.design import controller_for, design_controller  # noqa: E402
+from scanctl.feedback.auto import auto_gains, job_controller  # noqa: E402
 from scanctl.planning.planner import model_hash, plan  # noqa: E402
 
 RATES = (10e3, 20e3, 50e3, 100e3, 200e3)
@@ -54,16 +54,16 @@ def main() -> None:
         times, d = [], None
         for _ in range(3):
             t0 = time.perf_counter()
-            d, _ = design_controller(loop_model, 1 / rate, table, "2dof", sc.controller.auto)
+            d, _ = auto_gains(loop_model, 1 / rate, table, "2dof", sc.controller.auto)
             times.append(time.perf_counter() - t0)
         with tempfile.TemporaryDirectory() as tmp:
             old = os.environ.get("SCANCTL_CACHE")
             os.environ["SCANCTL_CACHE"] = tmp
             try:
                 a = (sc.controller, loop_model, 1 / rate, table, "2dof", model_hash(design), sc.amp_gain)
-                controller_for(*a)
+                job_controller(*a)
                 t0 = time.perf_counter()
-                _, dc = controller_for(*a)
+                _, dc = job_controller(*a)
                 cached = time.perf_counter() - t0
             finally:
                 if old is None:
@@ -80,13 +80,13 @@ def main() -> None:
     out["target_cold_s"] = 2.0
     out["meets_target"] = out["cold_s_max"] <= 2.0
 
-    from scanctl.feedback.robust_tuning import design_for_job
+    from scanctl.feedback.robust_tuning import search_gains
 
     gens = 60 if args.full else args.generations
     table = plan(job, sc, design)
     t0 = time.perf_counter()
-    r = design_for_job(loop_model, 1 / job.control.rate_hz, table.u_ff, table.w_ref, table.w_des,
-                       table.active, maxiter=gens, seed=2)
+    r = search_gains(loop_model, 1 / job.control.rate_hz, table.u_ff, table.w_ref, table.w_des,
+                     table.active, maxiter=gens, seed=2)
     dt = time.perf_counter() - t0
     out["search"] = {
         "generations_run": r.generations, "seconds": dt, "s_per_generation": dt / max(r.generations, 1),
