@@ -28,7 +28,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from scanctl.feedback.auto.method import KI_CORNER, KI_MIN_G0, PS_MAX, ROW_FACTOR, STAB_BOUND, W_TAU
+from scanctl.feedback.auto.method import (
+    KI_CORNER,
+    KI_MIN_G0,
+    LP_MAX_ITER,
+    PS_MAX,
+    ROW_FACTOR,
+    STAB_BOUND,
+    W_TAU,
+)
 from scanctl.feedback.auto.problem import Problem
 
 log = logging.getLogger(__name__)
@@ -181,7 +189,7 @@ def _solve(R: _Rows, P: Problem, theta: np.ndarray, free: np.ndarray, fr: np.nda
         _DUMP.append((cost, A_ub, b_ub, bounds))
     t0 = time.perf_counter()
     r = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs-ds",
-                options={"time_limit": 2.0, "presolve": False})
+                options={"maxiter": LP_MAX_ITER, "presolve": False})
     log.debug("design LP: %d x %d, %d iterations, %.0f ms", A_ub.shape[0], A_ub.shape[1], r.nit,
               1e3 * (time.perf_counter() - t0))
     if r.status != 0 or r.x is None:

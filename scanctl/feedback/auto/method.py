@@ -10,7 +10,7 @@ from __future__ import annotations
 
 __all__ = ["GAINS_VERSION", "STAB_BOUND", "PS_MAX", "SIGMA_MIN_HZ", "SIGMA_FLOOR_HZ", "BASE_FLOOR_HZ",
            "KI_START_G0", "KI_MIN_G0", "KI_CORNER", "W_TAU", "BASE_ITERS", "JOB_ITERS", "PRUNE_BELOW",
-           "CUT_ROUNDS", "MAX_ACTIVE", "ROW_FACTOR", "PAD_S"]
+           "CUT_ROUNDS", "MAX_ACTIVE", "ROW_FACTOR", "PAD_S", "LP_MAX_ITER"]
 
 GAINS_VERSION = "auto-2"  # bump when the method changes what a key designs
 
@@ -30,3 +30,7 @@ CUT_ROUNDS = 3  # LP re-solves with cutting planes per iteration; then the step 
 MAX_ACTIVE = 60  # frequencies in the cost: the largest weights (99.8 % of it at most), + 15 per group
 ROW_FACTOR = 3.0  # a |1 + L| row enters the LP where |1 + L| is within this factor of its bound
 PAD_S = 1.3  # zero padding past a job: 4 decay times of the slowest pole allowed (0.5 Hz)
+# simplex iterations an LP may take (measured on the shipped scanners and jobs: 240-380): a bound
+# that does not depend on the machine, where a wall-clock limit made the design depend on its load
+# (on a loaded machine the same job was designed with 0 to 8 resonators)
+LP_MAX_ITER = 20000
