@@ -111,3 +111,33 @@ def test_a_job_at_a_known_rate_starts_from_the_cached_base(nominal_model, model_
     assert not d.cached and len(list(gains_dir().glob("*.json"))) == 3
     fresh, _ = auto_gains(lm, Ts, tables[1], "2dof", sc.controller.auto, sc.controller.antiwindup)
     assert fresh.settings == s
+
+
+def test_an_lp_is_bounded_by_iterations_not_by_the_clock(nominal_model, monkeypatch):
+    """A wall-clock limit makes a design depend on the machine's load (measured: the same job got
+    0 to 8 resonators on a loaded machine, and the cache keeps whatever it got). Every LP of the
+    design runs under a simplex-iteration bound, and none under a time limit."""
+    import scipy.optimize
+
+    from scanctl.feedback.auto.method import KI_START_G0, LP_MAX_ITER
+    from scanctl.feedback.auto.problem import base_weights, build_problem
+    from scanctl.feedback.laws import AutoSettings
+    from scanctl.feedback.uncertainty import resolve_auto
+
+    seen = []
+    real = scipy.optimize.linprog
+
+    def spy(*a, **k):
+        seen.append(dict(k.get("options") or {}))
+        return real(*a, **k)
+
+    monkeypatch.setattr(scipy.optimize, "linprog", spy)
+    from scanctl.feedback.auto.lp import lp_step
+
+    Ts = 2e-5
+    P = build_problem(nominal_model, Ts, resolve_auto(AutoSettings(), nominal_model), np.zeros(0), 1.0, 1.0)
+    th0 = np.zeros(P.basis.n)
+    th0[1] = KI_START_G0 / (2 * np.pi * P.basis.f1)
+    step = lp_step(P, th0, np.ones(P.basis.n, bool), base_weights(P), None)
+    assert step is not None and seen
+    assert all("time_limit" not in o and o["maxiter"] == LP_MAX_ITER for o in seen)
