@@ -69,7 +69,6 @@ from pathlib import Path
 from typing import Any
 
 from drivers.base import DriverError
-from plant_sim.cache import model_from
 from plant_sim.files import atomic_write
 from plant_sim.schema import ConfigError, ServiceError, check_schema
 from scanctl.config.daemon import DaemonSettings, data_dir
@@ -251,7 +250,7 @@ class Daemon:
         self._recover()
         # everything a job needs that does not depend on the job, validated once at start
         self.clock = clock or scanner.loop.clock
-        self.design = model_from(scanner.design_model_path)
+        self.design = scanner.design_model()
         self.worker = PlannerProcess(scanner)
         self.threads: list[threading.Thread] = []
 
