@@ -3,25 +3,31 @@
 ::
 
     backend:
-      kind: zenoh             # zenoh | sim: what ``scanctl run`` uses without --backend
+      kind: zenoh             # an installed driver (`scanctl drivers`): what ``scanctl run`` uses
+                              # without --backend; zenoh and sim ship with the project
       endpoint: null          # null: start a plant process on a free loopback port (embedded)
       zenoh_config: null      # Zenoh json5 file (TLS, user/password, ACL); relative to this file
       name: tube0             # the plant: keys scanctl/plant/<name>/...
       reply_timeout_s: 0.5    # lockstep: no measurement this long after a command -> DriverTimeout
       connect_timeout_s: 10   # how long to wait for the plant's liveliness token and reset reply
       lease_ms: 1000          # transport/link/tx/lease of the session; null keeps the file's
+      mycard: {...}           # a plug-in driver's own settings, under its kind's name
+
+The zenoh keys stay at the top of the section; any other mapping in it is the section of the
+driver kind of that name (``sections``), checked against that driver's settings when a run
+builds its driver (:mod:`scanctl.runtime.backends`).
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
 from plant_sim.schema import (
     ConfigError,
-    one_of,
+    mapping,
     optional,
     parse_section,
     path_name,
@@ -33,7 +39,8 @@ from plant_sim.schema import (
 
 from .wire import NAME_PATTERN, plant_keys
 
-BACKEND_KINDS = ("zenoh", "sim")
+BACKEND_KINDS = ("zenoh", "sim")  # the shipped kinds; plug-ins add theirs (drivers.registry)
+_KIND = re.compile(r"[a-z][a-z0-9_]*")
 _ENDPOINT = re.compile(r"[a-z][a-z0-9]*/\S+")
 
 __all__ = ["BACKEND_KINDS", "ZenohSettings", "parse_endpoint", "parse_backend", "zenoh_config_path"]
@@ -55,6 +62,15 @@ def _plant_name(value: Any, field: str) -> str:
     except ConfigError as exc:
         raise ConfigError(field, exc.reason) from None
     return value
+
+
+def _kind(value: Any, field: str) -> str:
+    if not isinstance(value, str) or not _KIND.fullmatch(value):
+        raise ConfigError(field, f"must be a driver kind's name (lower case, e.g. zenoh), got {value!r}")
+    return value
+
+
+typed(_kind, {"type": "string", "pattern": "^" + _KIND.pattern + "$"})
 
 
 typed(_plant_name, {"type": "string", "pattern": "^" + NAME_PATTERN + "$"})
@@ -80,8 +96,9 @@ class ZenohSettings:
     connect_timeout_s: float = setting(10.0, real(0.1, 600.0), "wait this long for the plant to answer")
     lease_ms: int | None = setting(1000, optional(whole(100, 3_600_000)),
                                    "transport/link/tx/lease of the session; null keeps the file's")
-    kind: str | None = setting(None, optional(one_of(*BACKEND_KINDS)),
-                               "zenoh | sim: the backend `scanctl run` uses without --backend")
+    kind: str | None = setting(None, optional(_kind),
+                               "an installed driver kind (zenoh, sim, plug-ins): what `scanctl run` uses")
+    sections: dict | None = setting(None, None, "the backend.<kind> sections of plug-in drivers, by kind")
 
 
 def parse_backend(raw: Any, base: Path | None = None, field: str = "backend"
@@ -91,7 +108,16 @@ def parse_backend(raw: Any, base: Path | None = None, field: str = "backend"
     ``kind`` (``zenoh`` | ``sim`` | ``None``) is the backend ``scanctl run`` uses when none is
     given; ``zenoh_config`` is relative to ``base`` (the scanner file's folder).
     """
+    raw = {} if raw is None else dict(mapping(raw, field))
+    if "sections" in raw:  # filled from the driver sections below, never written as a key
+        raise ConfigError(f"{field}.sections", "unknown key (a driver's settings go under backend.<kind>)")
+    declared = {f.name for f in fields(ZenohSettings)}
+    sections = {k: raw.pop(k) for k in list(raw) if k not in declared and isinstance(raw[k], dict)}
+    for k in sections:
+        _kind(k, f"{field}.{k}")
     s = parse_section(ZenohSettings, raw, field)
+    if sections:
+        s = replace(s, sections=sections)
     if s.zenoh_config is not None:
         s = replace(s, zenoh_config=zenoh_config_path(s.zenoh_config, f"{field}.zenoh_config", base))
     return s.kind, s

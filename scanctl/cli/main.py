@@ -6,6 +6,7 @@ import argparse
 
 from plant_sim.commands import add_model_commands, run_cli
 from scanctl.cli.commission import add_commission_command
+from scanctl.cli.drivers import add_drivers_commands
 from scanctl.cli.identify import add_identify_command
 from scanctl.cli.lab import add_lab_command
 from scanctl.cli.plan import add_plan_command
@@ -32,6 +33,7 @@ def parser() -> argparse.ArgumentParser:
     add_lab_command(sub)
     add_study_command(sub)
     add_schema_command(sub)
+    add_drivers_commands(sub)
     return p
 
 
