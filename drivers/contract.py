@@ -328,7 +328,7 @@ def rule_watchdog(cs: CheckSetup) -> None:
         # the bounds: the watchdog's own time plus what a loaded machine's scheduler may add
         held, _ = _poll(readback, lambda v: tuple(v) == cmd, 2.0, 1e-3)
         _fail(tuple(held) == cmd, f"the backend holds {held} V after a command of {cmd} V")
-        held, waited = _poll(readback, lambda v: tuple(v) == (0.0, 0.0), 20 * wd + 2.0, wd / 10)
+        held, waited = _poll(readback, lambda v: tuple(v) == (0.0, 0.0), 10 * wd + 1.0, wd / 10)
         _fail(tuple(held) == (0.0, 0.0), f"commands stopped {waited:.2f} s ago (watchdog_s {wd:g} s) and "
                                          f"the outputs still hold {held} V")
 
