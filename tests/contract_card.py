@@ -84,7 +84,9 @@ class CardDriver(Driver):
 
     def _write(self, tick: int, ux: float, uy: float) -> None:
         if self.unplugged:
-            raise OSError("card: device unplugged") if self.breaks == "errors" else DriverFault("card: unplugged")
+            if self.breaks == "errors":
+                raise OSError("card: device unplugged")
+            raise DriverFault("card: unplugged")
         self.held, self.t_write, self.tick = (ux, uy), time.monotonic(), tick + 1
         self.w = (GAIN_M_PER_V * ux, GAIN_M_PER_V * uy)
 
