@@ -497,7 +497,9 @@ def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: tuple[bool, tu
             if clipped:
                 log.warning("frame %d: the inverse of the hysteresis/creep reached past the amplifier's "
                             "range or slew: %d samples limited", k + 1, clipped)
-        loop = ControlLoop(driver, Ts, u_k, r_k, feedback, controller, s.loop, sup, axes)
+        # a driver whose device runs the loop itself brings its own (scanctl.runtime.device.DeviceLoop)
+        loop_class = getattr(driver, "loop_class", ControlLoop)
+        loop = loop_class(driver, Ts, u_k, r_k, feedback, controller, s.loop, sup, axes)
         loop.arm()
         if ctrl_c.requested:  # Ctrl-C while the frame was being set up: it stops at once, ramped
             loop.interrupt()

@@ -1,0 +1,236 @@
+"""The loop on the device: a driver kind (``device``) for controllers that run the fixed-period
+loop themselves (FPGA / RT targets), and the emulated device's firmware.
+
+The host does not tick. :class:`DeviceLoop` (the same interface as
+:class:`scanctl.runtime.loop.ControlLoop`: ``arm``/``run``/``cancel``/``interrupt``, ``rec``)
+compiles the run into a *program* (:mod:`plant_sim.sil.device`: the feedforward table, the
+reference, each axis's discrete controller as state-space coefficients from
+:func:`scanctl.feedback.laws.controller_ss`, the range, the ramp), uploads it, starts it, copies
+the recording into ``rec`` while the device runs (so the telemetry that reads ``rec`` shows it
+live) and takes the outcome from the device.
+
+The emulated device (:func:`firmware`) runs the project's own loop — ``ControlLoop`` over the
+in-process plant, whatever tick the loop compiles — at its own clock next to the plant. It
+refuses a program whose coefficients are not those its ``controller_source`` gives (it runs
+the project's tick, not arbitrary coefficients), so in lockstep its results equal the host
+loop's to the bit.
+
+Not on the device (yet): the supervisor (the envelope check of every tick) — a job on the device
+is held to the clamp, the ramp and the device's own faults only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import threading
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from drivers.base import Driver, DriverFault
+from drivers.registry import DriverContext, DriverKind
+from drivers.sim import SimDriver
+from plant_sim.schema import ConfigError, one_of, setting
+from plant_sim.sil.device import PROGRAM_VERSION, Device, Program, encode
+from scanctl.feedback.laws import ControllerSettings, controller_ss, parse_controller
+from scanctl.runtime.loop import ControlLoop, LoopSettings, Recording, RunOutcome, State
+
+__all__ = ["compile_program", "firmware", "DeviceLoop", "DeviceDriver", "DeviceSettings", "DEVICE"]
+
+
+def compile_program(Ts: float, u_ff: np.ndarray, w_ref: np.ndarray, feedback: bool,
+                    controller: ControllerSettings, settings: LoopSettings, axes: tuple[bool, bool],
+                    limit_v: float, seed: int) -> dict:
+    """The raw program of one run (see :mod:`plant_sim.sil.device` for the format)."""
+    n_ramp = max(1, int(round(settings.ramp_s / Ts)))
+    ctrl = {}
+    if feedback:
+        A, B, C, D = controller_ss(controller, Ts)
+        ss = {"A": A, "B": B, "C": C, "D": float(D), "antiwindup": controller.antiwindup}
+        ctrl = {"x": ss, "y": ss}
+    return {"version": PROGRAM_VERSION, "Ts": float(Ts), "u_ff": np.ascontiguousarray(u_ff, float),
+            "w_ref": np.ascontiguousarray(w_ref, float), "feedback": bool(feedback), "axes": list(axes),
+            "controller": ctrl, "controller_source": _source_of(controller),
+            "limit_v": float(limit_v), "n_ramp": n_ramp, "seed": int(seed)}
+
+
+def _source_of(c: ControllerSettings) -> dict:
+    """The controller settings as a mapping :func:`parse_controller` reads back to the same."""
+    raw = dataclasses.asdict(c)
+    if not c.is_auto:
+        raw.pop("auto")
+    return raw
+
+
+def _source(p: Program) -> ControllerSettings:
+    """The controller settings of the program's source, checked to give its coefficients exactly."""
+    c = parse_controller(p.controller_source, "program.controller_source")
+    if p.feedback:
+        A, B, C, D = controller_ss(c, p.Ts)
+        for axis, ss in p.controller.items():
+            same = (np.array_equal(ss["A"], A) and np.array_equal(ss["B"], B) and np.array_equal(ss["C"], C)
+                    and ss["D"] == D and ss["antiwindup"] == c.antiwindup)
+            if not same:
+                raise ConfigError(f"program.controller.{axis}", "the coefficients are not those of "
+                                  "controller_source: this device runs the project's own tick")
+    return c
+
+
+def firmware(plant, sensor, dac):
+    """The emulated device's loop over the in-process plant ``plant`` (a modal model) with the
+    device's sensor and DAC: ``firmware(program, cancel, publish) -> result``."""
+    def run(p: Program, cancel: threading.Event, publish) -> dict:
+        c = _source(p)
+        drv = SimDriver(plant, p.Ts, p.limit_v, replace(sensor, seed=p.seed), dac)
+        loop = ControlLoop(drv, p.Ts, p.u_ff, p.w_ref, p.feedback, c,
+                           LoopSettings(clock="lockstep", ramp_s=p.n_ramp * p.Ts), axes=p.axes)
+        loop.arm()
+        stop = threading.Event()
+
+        def watch() -> None:  # the host's cancel reaches the loop between ticks
+            while not stop.wait(1e-3):
+                if cancel.is_set():
+                    loop.interrupt() if getattr(cancel, "interrupt", False) else loop.cancel()
+                    return
+
+        threading.Thread(target=watch, daemon=True).start()
+        try:
+            out = loop.run(lambda n, N: publish({"n": n, "rec": loop.rec}))
+        finally:
+            stop.set()
+        publish({"n": loop.rec.n, "rec": loop.rec})
+        o = {"state": out.state.value, "reason": out.reason, "ticks": out.ticks, "elapsed_s": out.elapsed_s,
+             "overruns": out.overruns, "clamps": out.clamps, "error": out.error}
+        return {"outcome": o, **loop.rec.trimmed(), "n_ramp": loop.n_ramp}
+    return run
+
+
+class DeviceLoop:
+    """A run on a device that ticks by itself: ControlLoop's interface, the loop elsewhere.
+
+    Parameters are :class:`ControlLoop`'s; ``supervisor`` is not run on the device (see the
+    module's docstring).
+    """
+
+    def __init__(self, driver: DeviceDriver, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
+                 feedback: bool, controller: ControllerSettings, settings: LoopSettings,
+                 supervisor=None, axes: tuple[bool, bool] = (True, True)):
+        self.driver, self.Ts, self.settings = driver, float(Ts), settings
+        self.program = compile_program(Ts, u_ff, w_ref, feedback, controller, settings, axes,
+                                       driver.limit_v, driver.seed)
+        self.state = State.CONFIGURED
+        self.rec: Recording | None = None
+        self.interrupted = False
+        self.cancel_event = threading.Event()
+
+    def arm(self) -> None:
+        if self.state is not State.CONFIGURED:
+            raise RuntimeError(f"arm() in state {self.state.value}")
+        N = self.program["u_ff"].shape[0]
+        self.n_ramp = self.program["n_ramp"]
+        self.rec = Recording.allocate(N + self.n_ramp + 1)
+        self.driver.open()
+        self.driver.device.upload(encode(self.program))  # validated there: a bad one names its field
+        self.state = State.ARMED
+
+    def cancel(self) -> None:
+        self.cancel_event.set()
+        self.driver.device.cancel()
+
+    def interrupt(self) -> None:
+        self.interrupted = True
+        self.driver.device.cancel_event.interrupt = True  # type: ignore[attr-defined]
+        self.cancel()
+
+    def _copy(self, live: dict) -> None:
+        src, n = live.get("rec"), int(live.get("n", 0))
+        if src is None or n <= self.rec.n:
+            return
+        a = self.rec.n
+        for k in ("t", "w_ref", "w", "u_ff", "u_fb", "u", "lateness"):
+            getattr(self.rec, k)[a:n] = getattr(src, k)[a:n]
+        self.rec.n = n
+
+    def run(self, progress=None) -> RunOutcome:
+        if self.state is not State.ARMED:
+            raise RuntimeError(f"run() in state {self.state.value}")
+        dev, N = self.driver.device, self.program["u_ff"].shape[0]
+        old = None
+        if threading.current_thread() is threading.main_thread():
+            old = signal.signal(signal.SIGINT, lambda *a: self.interrupt())
+        self.state = State.RUNNING
+        try:
+            dev.cancel_event.interrupt = False  # type: ignore[attr-defined]
+            dev.start()
+            while dev.status()["state"] == "running":
+                dev.wait(0.02)
+                self._copy(dev.live)
+                if progress is not None:
+                    progress(min(self.rec.n, N), N)
+        finally:
+            if old is not None:
+                signal.signal(signal.SIGINT, old)
+        st = dev.status()
+        if st["state"] != "done":
+            self.driver.close()
+            raise DriverFault(f"device: {st['error'] or st['state']}")
+        r = dev.recording()
+        self._copy({"rec": Recording(*(r[k] for k in ("t", "w_ref", "w", "u_ff", "u_fb", "u", "lateness"))),
+                    "n": len(r["t"])})
+        o = r["outcome"]
+        self.driver.last_command = tuple(float(v) for v in r["u"][-1]) if len(r["u"]) else (0.0, 0.0)
+        self.driver.clamps = o["clamps"]
+        self.driver.close()
+        self.state = State(o["state"])
+        return RunOutcome(self.state, o["reason"], o["ticks"], o["elapsed_s"], o["overruns"], o["clamps"],
+                          o["error"])
+
+
+@dataclass(frozen=True)
+class DeviceSettings:
+    """The ``backend.device`` section."""
+
+    target: str = setting("sil", one_of("sil"), "sil: the device emulated next to the scanner's plant model")
+
+
+class DeviceDriver(Driver):
+    """The device: a program runs on it (:class:`DeviceLoop`); ``read``/``write`` are its direct
+    mode (the host ticks, as a device's manual mode does), where ``driver check`` holds it to the
+    contract."""
+
+    loop_class = DeviceLoop
+
+    def __init__(self, ctx: DriverContext):
+        super().__init__(ctx.limit_v)
+        s = ctx.setup
+        from plant_sim.cache import model_from
+
+        if s.scanner.plant_model_path is None:
+            raise ConfigError("scanner.plant_model", "the emulated device needs a plant model")
+        plant = model_from(s.scanner.plant_model_path)
+        self.seed = ctx.seed
+        self.device = Device(firmware(plant, s.sensor, s.dac), accept=_source)
+        self.direct = SimDriver(plant, ctx.Ts, ctx.limit_v, s.sensor, s.dac)
+        self.info = self.direct.info
+
+    def prepare(self, ticks: int) -> None:
+        self.direct.prepare(ticks)
+
+    def open(self) -> None:
+        self.direct.open()
+        super().open()
+
+    def close(self) -> None:
+        self.direct.close()
+        super().close()
+
+    def read(self, tick: int) -> tuple[float, float]:
+        return self.direct.read(tick)
+
+    def _write(self, tick: int, ux: float, uy: float) -> None:
+        self.direct._write(tick, ux, uy)
+
+
+DEVICE = DriverKind(DeviceDriver, "a controller that runs the loop itself (emulated next to the plant model)",
+                    DeviceSettings)

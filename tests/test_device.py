@@ -1,0 +1,88 @@
+"""The loop on the device: a program compiled on the host, run by the (emulated) device, equal to
+the host loop in lockstep to the bit; a bad program refused at upload naming its field."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from plant_sim.schema import ConfigError
+from plant_sim.sil.device import Device, encode, validate
+from scanctl.config.job import load_job
+from scanctl.config.scanner import load_scanner
+from scanctl.feedback.laws import parse_controller
+from scanctl.runtime.backends import driver_factory
+from scanctl.runtime.device import _source, compile_program
+from scanctl.runtime.loop import LoopSettings
+from scanctl.runtime.run import run_job, setup
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+# the scanner's 50 kHz fixed gains (configs/scanner-sil.yaml's comment): PI, velocity, notch
+GAINS = {"kp": 84242.7, "ki": 2.02533e+10, "damping": "velocity",
+         "velocity": {"gain": 1484.1, "cutoff_hz": 3022.37, "zeta": 0.0468044},
+         "notch": {"freq_hz": 10156.3, "zeta_zero": 0.016365, "zeta_pole": 1.3049}}
+
+
+def short_setup(mode: str = "2dof", lines: int = 2):
+    job = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
+    job = replace(job, scan=replace(job.scan, lines=lines), control=replace(job.control, mode=mode))
+    s = setup(job, load_scanner(CONFIGS / "scanner-sil.yaml"))
+    return replace(s, controller=parse_controller(GAINS))
+
+
+@pytest.mark.parametrize("mode", ["2dof", "feedforward"])
+def test_the_device_loop_equals_the_host_loop_to_the_bit(tmp_path, test_model, nominal_model, mode):
+    s = short_setup(mode)
+    host = run_job(s, driver_factory("sim"), results_dir=tmp_path / "host")
+    dev = run_job(s, driver_factory("device"), results_dir=tmp_path / "device")
+    a, b = np.load(tmp_path / "host" / "run.npz"), np.load(tmp_path / "device" / "run.npz")
+    for k in ("t", "w_ref", "w", "u_ff", "u_fb", "u", "w_des"):
+        assert np.array_equal(a[k], b[k], equal_nan=True), k
+    assert host["state"] == dev["state"] == "stopped" and host["reason"] == dev["reason"] == "done"
+    assert host["rms_error_m"] == dev["rms_error_m"] and dev["final_command_v"] == [0.0, 0.0]
+    assert json.loads((tmp_path / "device" / "metrics.json").read_text())["ticks"] == host["ticks"]
+
+
+def program(**over) -> dict:
+    u = np.zeros((20, 2))
+    p = compile_program(2e-5, u, u.copy(), True, parse_controller(GAINS), LoopSettings(), (True, True), 150.0, 1)
+    p.update(over)
+    return p
+
+
+def test_a_program_round_trips_and_a_bad_one_names_its_field():
+    p = validate(__import__("plant_sim.sil.device", fromlist=["decode"]).decode(encode(program())))
+    assert p.ticks == 20 and p.n_ramp == 100 and p.controller["x"]["A"].shape == (5, 5)
+    bad_A = program()
+    bad_A["controller"]["x"] = dict(bad_A["controller"]["x"], A=np.zeros((2, 3)))
+    tweaked = program()
+    tweaked["controller"]["y"] = dict(tweaked["controller"]["y"], D=tweaked["controller"]["y"]["D"] * (1 + 1e-15))
+    cases = [(program(version=2), "program.version"),
+             (program(u_ff=np.full((20, 2), np.nan)), "program.u_ff"),
+             (program(u_ff=np.full((20, 2), 200.0)), "program.u_ff"),
+             (program(w_ref=np.zeros((19, 2))), "program.w_ref"),
+             (program(Ts=0.0), "program.Ts"),
+             (program(n_ramp=0), "program.n_ramp"),
+             (program(axes=[True]), "program.axes"),
+             (bad_A, "program.controller.x"),
+             (tweaked, "program.controller.y")]  # valid, but not the coefficients this device runs
+    dev = Device(lambda *a: {}, accept=_source)
+    for raw, field in cases:
+        with pytest.raises(ConfigError) as e:
+            dev.upload(encode(raw))
+        assert e.value.field == field, (field, e.value)
+    with pytest.raises(ConfigError) as e:
+        dev.upload(b"not a program")
+    assert e.value.field == "program"
+
+
+def test_the_devices_direct_mode_keeps_the_contract(tmp_path, capsys, test_model, nominal_model):
+    from scanctl.cli.main import main
+
+    assert main(["driver", "check", "device", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert not out["failed"]
