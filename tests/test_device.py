@@ -49,7 +49,8 @@ def test_the_device_loop_equals_the_host_loop_to_the_bit(tmp_path, test_model, n
 
 def program(**over) -> dict:
     u = np.zeros((20, 2))
-    p = compile_program(2e-5, u, u.copy(), True, parse_controller(GAINS), LoopSettings(), (True, True), 150.0, 1)
+    p = compile_program(2e-5, u, u.copy(), True, parse_controller(GAINS), LoopSettings(), (True, True),
+                        150.0, 1)
     p.update(over)
     return p
 
@@ -60,7 +61,8 @@ def test_a_program_round_trips_and_a_bad_one_names_its_field():
     bad_A = program()
     bad_A["controller"]["x"] = dict(bad_A["controller"]["x"], A=np.zeros((2, 3)))
     tweaked = program()
-    tweaked["controller"]["y"] = dict(tweaked["controller"]["y"], D=tweaked["controller"]["y"]["D"] * (1 + 1e-15))
+    y = tweaked["controller"]["y"]
+    tweaked["controller"]["y"] = dict(y, D=y["D"] * (1 + 1e-15))
     cases = [(program(version=2), "program.version"),
              (program(u_ff=np.full((20, 2), np.nan)), "program.u_ff"),
              (program(u_ff=np.full((20, 2), 200.0)), "program.u_ff"),
