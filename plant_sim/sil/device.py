@@ -20,6 +20,7 @@ Program, version 1 (SI units; arrays float64, C order)::
     limit_v          the command range ±limit_v (V) the device clamps at
     n_ramp           ticks of the linear ramp to 0 V at every stop (>= 1)
     seed             sensor noise seed of the emulated plant
+    clock            lockstep | realtime: the device's clock (default lockstep)
 
 :class:`Device` is the device's side (upload, start, status, recording, cancel), with the loop
 itself given as ``firmware``. A bad program is refused at upload with a :class:`ConfigError`
@@ -43,6 +44,8 @@ from plant_sim.schema import ConfigError, ServiceError
 __all__ = ["PROGRAM_VERSION", "Program", "validate", "encode", "decode", "Device", "DeviceError"]
 
 PROGRAM_VERSION = 1
+REC_KEYS = ("t", "w_ref", "w", "u_ff", "u_fb", "u", "lateness")  # the recording's channels
+CLOCKS = ("lockstep", "realtime")
 _AXES = ("x", "y")
 
 
@@ -65,6 +68,7 @@ class Program:
     limit_v: float
     n_ramp: int
     seed: int
+    clock: str = "lockstep"
 
     @property
     def ticks(self) -> int:
@@ -138,8 +142,11 @@ def validate(raw: Mapping[str, Any]) -> Program:
     seed = raw.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ConfigError("program.seed", f"must be a whole number >= 0, got {seed!r}")
+    clock = raw.get("clock", "lockstep")
+    if clock not in CLOCKS:
+        raise ConfigError("program.clock", f"must be one of {', '.join(CLOCKS)}, got {clock!r}")
     return Program(PROGRAM_VERSION, Ts, u_ff, w_ref, fb, (axes[0], axes[1]), controller, dict(src), limit,
-                   n_ramp, seed)
+                   n_ramp, seed, clock)
 
 
 def encode(raw: Mapping[str, Any]) -> bytes:
@@ -208,7 +215,7 @@ class Device:
             if self.thread is not None and self.thread.is_alive():
                 raise DeviceError("already running")
             self.cancel_event.clear()
-            self.result = None
+            self.result, self.error, self.live = None, None, {"n": 0}
             self.thread = threading.Thread(target=self._run, args=(self.program,), daemon=True,
                                            name="device-loop")
             self.thread.start()
@@ -240,6 +247,21 @@ class Device:
         if self.thread is not None:
             self.thread.join(timeout)
 
+    def chunk(self, start: int) -> tuple[int, dict[str, np.ndarray]]:
+        """The live recording from tick ``start`` to what the loop has recorded now."""
+        live = self.live
+        rec, n = live.get("rec"), int(live.get("n", 0))
+        if rec is None or n <= start:
+            return max(n, start), {}
+        return n, {k: np.array(getattr(rec, k)[start:n]) for k in REC_KEYS}
+
     def cancel(self) -> dict:
+        self.cancel_event.interrupt = False  # type: ignore[attr-defined]
+        self.cancel_event.set()
+        return self.status()
+
+    def interrupt(self) -> dict:
+        """Stop as Ctrl-C does (reason ``interrupted``), ramped."""
+        self.cancel_event.interrupt = True  # type: ignore[attr-defined]
         self.cancel_event.set()
         return self.status()

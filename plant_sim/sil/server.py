@@ -36,6 +36,7 @@ from plant_sim.chain import DacSettings, PlantChain, SensorSettings
 from plant_sim.modal import ModalModel
 from plant_sim.progress import log_to_stderr
 from plant_sim.schema import ConfigError
+from plant_sim.sil.device_serve import declare_device
 from plant_sim.sil.session import open_session, session_config
 from plant_sim.sil.wire import (
     CLOCKS,
@@ -312,6 +313,7 @@ class PlantServer:
         if self.core.realtime:
             self._thread = threading.Thread(target=self._realtime, name=f"plant-{o.name}", daemon=True)
             self._thread.start()
+        self._entities += declare_device(s, o.name, self.core.model, o)  # the emulated device, if any
         self._entities.append(s.liveliness().declare_token(k.alive))  # last: everything else is up
 
     def _realtime(self) -> None:

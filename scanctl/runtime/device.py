@@ -22,18 +22,23 @@ is held to the clamp, the ramp and the device's own faults only.
 from __future__ import annotations
 
 import dataclasses
+import json
 import signal
 import threading
+import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from drivers.base import Driver, DriverFault
+from drivers.base import Driver, DriverFault, DriverTimeout
 from drivers.registry import DriverContext, DriverKind
 from drivers.sim import SimDriver
 from plant_sim.schema import ConfigError, one_of, setting
-from plant_sim.sil.device import PROGRAM_VERSION, Device, Program, encode
+from plant_sim.sil.device import PROGRAM_VERSION, REC_KEYS, Device, Program, encode
+from plant_sim.sil.device_serve import device_key, unpack
+from plant_sim.sil.session import open_session, session_config
 from scanctl.feedback.laws import ControllerSettings, controller_ss, parse_controller
+from scanctl.runtime.backends import _zenoh_lose, _zenoh_output_v, zenoh_driver
 from scanctl.runtime.loop import ControlLoop, LoopSettings, Recording, RunOutcome, State
 
 __all__ = ["compile_program", "firmware", "DeviceLoop", "DeviceDriver", "DeviceSettings", "DEVICE"]
@@ -84,7 +89,7 @@ def firmware(plant, sensor, dac):
         c = _source(p)
         drv = SimDriver(plant, p.Ts, p.limit_v, replace(sensor, seed=p.seed), dac)
         loop = ControlLoop(drv, p.Ts, p.u_ff, p.w_ref, p.feedback, c,
-                           LoopSettings(clock="lockstep", ramp_s=p.n_ramp * p.Ts), axes=p.axes)
+                           LoopSettings(clock=p.clock, ramp_s=p.n_ramp * p.Ts), axes=p.axes)
         loop.arm()
         stop = threading.Event()
 
@@ -96,7 +101,7 @@ def firmware(plant, sensor, dac):
 
         threading.Thread(target=watch, daemon=True).start()
         try:
-            out = loop.run(lambda n, N: publish({"n": n, "rec": loop.rec}))
+            out = loop.run(lambda n, N: publish({"n": loop.rec.n, "rec": loop.rec}))
         finally:
             stop.set()
         publish({"n": loop.rec.n, "rec": loop.rec})
@@ -104,6 +109,56 @@ def firmware(plant, sensor, dac):
              "overruns": out.overruns, "clamps": out.clamps, "error": out.error}
         return {"outcome": o, **loop.rec.trimmed(), "n_ramp": loop.n_ramp}
     return run
+
+
+def sil_firmware(plant, sensor, dac):
+    """``(firmware, accept)`` of the emulated device (entry point ``scanctl.device_firmware: sil``,
+    what the SIL plant process runs for its device)."""
+    return firmware(plant, sensor, dac), _source
+
+
+class RemoteDevice:
+    """The emulated device in a plant process, over Zenoh (:mod:`plant_sim.sil.device_serve`):
+    the interface of :class:`plant_sim.sil.device.Device`."""
+
+    def __init__(self, session, name: str, timeout_s: float):
+        self.session, self.key, self.timeout_s = session, device_key(name), timeout_s
+
+    def _query(self, op: str, body: bytes = b"") -> bytes:
+        for reply in self.session.get(self.key, payload=op.encode() + b"\n" + body, timeout=self.timeout_s):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            err = json.loads(reply.err.payload.to_bytes())
+            if err.get("field"):
+                raise ConfigError(err["field"], err["error"])
+            raise DriverFault(f"device refused {op}: {err['error']}")
+        raise DriverTimeout(f"no device answered {op} on {self.key} within {self.timeout_s:g} s")
+
+    def upload(self, data: bytes) -> dict:
+        return json.loads(self._query("upload", data))
+
+    def start(self) -> dict:
+        return json.loads(self._query("start"))
+
+    def status(self) -> dict:
+        return json.loads(self._query("status"))
+
+    def cancel(self) -> dict:
+        return json.loads(self._query("cancel"))
+
+    def interrupt(self) -> dict:
+        return json.loads(self._query("interrupt"))
+
+    def chunk(self, start: int) -> tuple[int, dict]:
+        arrays, header = unpack(self._query("chunk", json.dumps({"from": start}).encode()))
+        return header["n"], arrays
+
+    def recording(self) -> dict:
+        arrays, header = unpack(self._query("recording"))
+        return {**arrays, **header}
+
+    def wait(self, timeout: float) -> None:
+        time.sleep(timeout)
 
 
 class DeviceLoop:
@@ -119,6 +174,7 @@ class DeviceLoop:
         self.driver, self.Ts, self.settings = driver, float(Ts), settings
         self.program = compile_program(Ts, u_ff, w_ref, feedback, controller, settings, axes,
                                        driver.limit_v, driver.seed)
+        self.program["clock"] = settings.clock
         self.state = State.CONFIGURED
         self.rec: Recording | None = None
         self.interrupted = False
@@ -140,16 +196,16 @@ class DeviceLoop:
 
     def interrupt(self) -> None:
         self.interrupted = True
-        self.driver.device.cancel_event.interrupt = True  # type: ignore[attr-defined]
-        self.cancel()
+        self.cancel_event.set()
+        self.driver.device.interrupt()
 
-    def _copy(self, live: dict) -> None:
-        src, n = live.get("rec"), int(live.get("n", 0))
-        if src is None or n <= self.rec.n:
-            return
+    def _copy(self, n: int, arrays: dict) -> None:
+        """Append the device's recording from ``rec.n`` to tick ``n``."""
         a = self.rec.n
-        for k in ("t", "w_ref", "w", "u_ff", "u_fb", "u", "lateness"):
-            getattr(self.rec, k)[a:n] = getattr(src, k)[a:n]
+        if not arrays or n <= a:
+            return
+        for k in REC_KEYS:
+            getattr(self.rec, k)[a:n] = arrays[k][: n - a]
         self.rec.n = n
 
     def run(self, progress=None) -> RunOutcome:
@@ -157,27 +213,27 @@ class DeviceLoop:
             raise RuntimeError(f"run() in state {self.state.value}")
         dev, N = self.driver.device, self.program["u_ff"].shape[0]
         old = None
-        if threading.current_thread() is threading.main_thread():
+        if threading.current_thread() is threading.main_thread():  # Ctrl-C: the device's interrupt
             old = signal.signal(signal.SIGINT, lambda *a: self.interrupt())
         self.state = State.RUNNING
         try:
-            dev.cancel_event.interrupt = False  # type: ignore[attr-defined]
             dev.start()
-            while dev.status()["state"] == "running":
+            while dev.status()["state"] == "running":  # the recording streams in while the device runs
                 dev.wait(0.02)
-                self._copy(dev.live)
+                self._copy(*dev.chunk(self.rec.n))
                 if progress is not None:
                     progress(min(self.rec.n, N), N)
+            st = dev.status()
+            if st["state"] != "done":
+                raise DriverFault(f"device: {st['error'] or st['state']}")
+            r = dev.recording()
+        except BaseException:
+            self.driver.close()
+            raise
         finally:
             if old is not None:
                 signal.signal(signal.SIGINT, old)
-        st = dev.status()
-        if st["state"] != "done":
-            self.driver.close()
-            raise DriverFault(f"device: {st['error'] or st['state']}")
-        r = dev.recording()
-        self._copy({"rec": Recording(*(r[k] for k in ("t", "w_ref", "w", "u_ff", "u_fb", "u", "lateness"))),
-                    "n": len(r["t"])})
+        self._copy(len(r["t"]), {k: r[k][self.rec.n:] for k in REC_KEYS})
         o = r["outcome"]
         self.driver.last_command = tuple(float(v) for v in r["u"][-1]) if len(r["u"]) else (0.0, 0.0)
         self.driver.clamps = o["clamps"]
@@ -191,7 +247,9 @@ class DeviceLoop:
 class DeviceSettings:
     """The ``backend.device`` section."""
 
-    target: str = setting("sil", one_of("sil"), "sil: the device emulated next to the scanner's plant model")
+    target: str = setting("sil", one_of("sil", "zenoh"),
+                          "sil: the device emulated in this process; zenoh: in the plant process "
+                          "(the zenoh keys of backend: embedded, or at backend.endpoint)")
 
 
 class DeviceDriver(Driver):
@@ -204,33 +262,65 @@ class DeviceDriver(Driver):
     def __init__(self, ctx: DriverContext):
         super().__init__(ctx.limit_v)
         s = ctx.setup
-        from plant_sim.cache import model_from
-
-        if s.scanner.plant_model_path is None:
-            raise ConfigError("scanner.plant_model", "the emulated device needs a plant model")
-        plant = model_from(s.scanner.plant_model_path)
         self.seed = ctx.seed
-        self.device = Device(firmware(plant, s.sensor, s.dac), accept=_source)
-        self.direct = SimDriver(plant, ctx.Ts, ctx.limit_v, s.sensor, s.dac)
+        self.target = (ctx.settings or DeviceSettings()).target
+        self.session = None
+        self.lost = False
+        if self.target == "zenoh":
+            self.direct = zenoh_driver(s, ctx.Ts)
+            self.device = None
+        else:
+            from plant_sim.cache import model_from
+
+            if s.scanner.plant_model_path is None:
+                raise ConfigError("scanner.plant_model", "the emulated device needs a plant model")
+            plant = model_from(s.scanner.plant_model_path)
+            self.device = Device(firmware(plant, s.sensor, s.dac), accept=_source)
+            self.direct = SimDriver(plant, ctx.Ts, ctx.limit_v, s.sensor, s.dac)
         self.info = self.direct.info
+        self.min_period_s = None
 
     def prepare(self, ticks: int) -> None:
         self.direct.prepare(ticks)
 
     def open(self) -> None:
         self.direct.open()
+        self.min_period_s = self.direct.min_period_s
+        if self.target == "zenoh":
+            d = self.direct
+            cfg = session_config(connect=[d.endpoint], config_file=d.settings.zenoh_config,
+                                 lease_ms=d.settings.lease_ms)
+            self.session = open_session(cfg, d.endpoint)
+            self.device = RemoteDevice(self.session, d.settings.name, d.settings.connect_timeout_s)
         super().open()
 
     def close(self) -> None:
+        if self.session is not None:
+            self.session.close()
+            self.session = None
         self.direct.close()
         super().close()
 
     def read(self, tick: int) -> tuple[float, float]:
+        if self.lost:
+            raise DriverFault("device: the link to the device is lost")
         return self.direct.read(tick)
 
     def _write(self, tick: int, ux: float, uy: float) -> None:
+        if self.lost:
+            raise DriverFault("device: the link to the device is lost")
         self.direct._write(tick, ux, uy)
 
 
+def _lose(drv: DeviceDriver) -> None:
+    """driver check's hook: the device goes away (the plant process killed; in process: the link)."""
+    if drv.target == "zenoh":
+        _zenoh_lose(drv.direct)
+    else:
+        drv.lost = True
+
+
 DEVICE = DriverKind(DeviceDriver, "a controller that runs the loop itself (emulated next to the plant model)",
-                    DeviceSettings)
+                    DeviceSettings, output_v=lambda d: _zenoh_output_v(d.direct),
+                    watchdog_s=lambda d: d.direct.control("status").get("watchdog_s") if d.target == "zenoh"
+                    else None, lose=_lose)
