@@ -88,3 +88,38 @@ def test_the_devices_direct_mode_keeps_the_contract(tmp_path, capsys, test_model
     assert main(["driver", "check", "device", "--json"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert not out["failed"]
+
+
+def test_the_device_in_the_plant_process_equals_the_host_loop_over_plain_zenoh(tmp_path, test_model,
+                                                                               nominal_model):
+    """The embedded plant process (a real process on loopback) runs the program next to its plant:
+    only the program goes up and the recording comes down, and the result is the host loop's to
+    the bit; a bad program is refused by the process naming the field."""
+    s = short_setup("2dof")
+    s = replace(s, scanner=replace(s.scanner, backend=replace(s.scanner.backend, kind="device",
+                                                              sections={"device": {"target": "zenoh"}})))
+    host = run_job(s, driver_factory("sim"), results_dir=tmp_path / "host")
+    seen = []
+    from scanctl.runtime import run as run_mod
+
+    dev = run_mod.execute(s, *run_mod.plan_job(s), driver_factory("device"), results_dir=tmp_path / "device",
+                          progress=lambda n, N: seen.append((n, N)))
+    a, b = np.load(tmp_path / "host" / "run.npz"), np.load(tmp_path / "device" / "run.npz")
+    for k in ("t", "w", "u_fb", "u"):
+        assert np.array_equal(a[k], b[k]), k
+    assert dev["reason"] == "done" and dev["rms_error_m"] == host["rms_error_m"]
+    assert seen and seen[-1][0] == seen[-1][1] == host["ticks"]  # the recording streamed in whole
+
+    from drivers.registry import kind
+    from scanctl.runtime.backends import driver_context, kind_settings
+    from scanctl.runtime.device import DeviceDriver
+
+    k = kind("device")
+    drv = DeviceDriver(driver_context(s, 2e-5, kind_settings("device", k, s)))
+    drv.open()
+    try:
+        with pytest.raises(ConfigError) as e:
+            drv.device.upload(encode(program(n_ramp=0)))
+        assert e.value.field == "program.n_ramp"
+    finally:
+        drv.close()
