@@ -123,3 +123,53 @@ def test_the_device_in_the_plant_process_equals_the_host_loop_over_plain_zenoh(t
         assert e.value.field == "program.n_ramp"
     finally:
         drv.close()
+
+
+def test_the_recording_streams_into_the_runs_record_while_the_device_runs():
+    """What the live views read (``loop.rec`` up to ``rec.n``: the daemon's state telemetry behind
+    ``scanctl watch``, the Rerun stream) fills while the device runs, chunk by chunk, with the
+    device's values; here a device whose loop records a tick per millisecond."""
+    import threading
+    import time
+
+    from drivers.base import Driver
+    from scanctl.runtime.device import DeviceLoop
+    from scanctl.runtime.loop import Recording
+
+    N, n_ramp = 60, 1
+
+    def slow_firmware(p, cancel, publish):
+        rec = Recording.allocate(N + n_ramp + 1)
+        for n in range(N + n_ramp):
+            rec.t[n], rec.w[n], rec.u[n] = n * p.Ts, (n * 1e-9, -n * 1e-9), (0.0, 0.0)
+            rec.n = n + 1
+            publish({"n": rec.n, "rec": rec})
+            time.sleep(1e-3)
+        out = {"state": "stopped", "reason": "done", "ticks": N, "elapsed_s": 0.06, "overruns": 0,
+               "clamps": 0, "error": None}
+        return {"outcome": out, **rec.trimmed(), "n_ramp": n_ramp}
+
+    class Stub(Driver):
+        seed = 0
+        device = Device(slow_firmware)
+
+    drv = Stub(150.0)
+    u = np.zeros((N, 2))
+    loop = DeviceLoop(drv, 2e-5, u, u, False, parse_controller({}), LoopSettings(ramp_s=2e-5))
+    loop.arm()
+    seen = []
+    done = threading.Event()
+
+    def watch():  # a live view: what it can read while the run is on
+        while not done.is_set():
+            seen.append(loop.rec.n)
+            time.sleep(2e-3)
+
+    t = threading.Thread(target=watch)
+    t.start()
+    out = loop.run()
+    done.set()
+    t.join()
+    assert out.reason == "done" and loop.rec.n == N + n_ramp
+    assert any(0 < n < N for n in seen), seen  # part of it, before the end
+    assert np.array_equal(loop.rec.w[:N, 0], np.arange(N) * 1e-9)
