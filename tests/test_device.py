@@ -173,3 +173,17 @@ def test_the_recording_streams_into_the_runs_record_while_the_device_runs():
     assert out.reason == "done" and loop.rec.n == N + n_ramp
     assert any(0 < n < N for n in seen), seen  # part of it, before the end
     assert np.array_equal(loop.rec.w[:N, 0], np.arange(N) * 1e-9)
+
+
+def test_the_supervisor_stops_the_device_from_the_streamed_recording(tmp_path, test_model, nominal_model):
+    """A sensor whose full scale (4 µm) the 20 µm raster leaves: the host loop's supervisor stops
+    it at the first reading past the scale; on the device the same rule fires on the same tick of
+    the streamed recording, and the device is cancelled and ramps."""
+    s = short_setup("feedforward")
+    s = replace(s, sensor=replace(s.sensor, adc_range_m=4e-6))
+    host = run_job(s, driver_factory("sim"), results_dir=tmp_path / "host")
+    dev = run_job(s, driver_factory("device"), results_dir=tmp_path / "device")
+    assert host["exit_code"] == dev["exit_code"] == 5
+    assert dev["supervisor"]["rule"] == host["supervisor"]["rule"] == "over-range"
+    assert dev["supervisor"]["tick"] == host["supervisor"]["tick"]
+    assert dev["final_command_v"] == [0.0, 0.0] and dev["state"] == "faulted"

@@ -15,8 +15,9 @@ refuses a program whose coefficients are not those its ``controller_source`` giv
 the project's tick, not arbitrary coefficients), so in lockstep its results equal the host
 loop's to the bit.
 
-Not on the device (yet): the supervisor (the envelope check of every tick) — a job on the device
-is held to the clamp, the ramp and the device's own faults only.
+The supervisor (the envelope check of every tick) runs on the host over the streamed recording:
+when it fires the device is cancelled and ramps, within one poll (about 20 ms) of the tick it
+fired on rather than at that tick.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from plant_sim.sil.session import open_session, session_config
 from scanctl.feedback.laws import ControllerSettings, controller_ss, parse_controller
 from scanctl.runtime.backends import _zenoh_lose, _zenoh_output_v, zenoh_driver
 from scanctl.runtime.loop import ControlLoop, LoopSettings, Recording, RunOutcome, State
+from scanctl.runtime.supervisor import Supervised
 
 __all__ = ["compile_program", "firmware", "DeviceLoop", "DeviceDriver", "DeviceSettings", "DEVICE"]
 
@@ -164,8 +166,9 @@ class RemoteDevice:
 class DeviceLoop:
     """A run on a device that ticks by itself: ControlLoop's interface, the loop elsewhere.
 
-    Parameters are :class:`ControlLoop`'s; ``supervisor`` is not run on the device (see the
-    module's docstring).
+    Parameters are :class:`ControlLoop`'s. The ``supervisor`` runs on the host over the
+    recording as it streams in: when it fires, the device is cancelled (it ramps) and the run
+    ends faulted with the supervisor's stop — within one poll of the tick it fired on, not at it.
     """
 
     def __init__(self, driver: DeviceDriver, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
@@ -175,6 +178,7 @@ class DeviceLoop:
         self.program = compile_program(Ts, u_ff, w_ref, feedback, controller, settings, axes,
                                        driver.limit_v, driver.seed)
         self.program["clock"] = settings.clock
+        self.supervisor, self.supervised = supervisor, None
         self.state = State.CONFIGURED
         self.rec: Recording | None = None
         self.interrupted = False
@@ -186,6 +190,9 @@ class DeviceLoop:
         N = self.program["u_ff"].shape[0]
         self.n_ramp = self.program["n_ramp"]
         self.rec = Recording.allocate(N + self.n_ramp + 1)
+        if self.supervisor is not None:
+            self.supervisor.reset()
+            self.supervisor.bind(self.rec.u_fb)
         self.driver.open()
         self.driver.device.upload(encode(self.program))  # validated there: a bad one names its field
         self.state = State.ARMED
@@ -207,6 +214,20 @@ class DeviceLoop:
         for k in REC_KEYS:
             getattr(self.rec, k)[a:n] = arrays[k][: n - a]
         self.rec.n = n
+        self._supervise(a, min(n, self.program["u_ff"].shape[0]))
+
+    def _supervise(self, a: int, b: int) -> None:
+        """The supervisor over ticks ``a..b`` of the job (the ramp is not checked, as on the host)."""
+        sup, r = self.supervisor, self.rec
+        if sup is None or self.supervised is not None:
+            return
+        try:
+            for n in range(a, b):
+                (wx, wy), (fx, fy), (bx, by), (sx, sy) = r.w[n], r.u_ff[n], r.u_fb[n], r.u[n]
+                sup.tick(n, float(wx), float(wy), float(bx), float(by), sx != fx + bx, sy != fy + by)
+        except Supervised as exc:
+            self.supervised = {"rule": exc.rule, "axis": exc.axis, "tick": exc.tick, "message": str(exc)}
+            self.driver.device.cancel()
 
     def run(self, progress=None) -> RunOutcome:
         if self.state is not State.ARMED:
@@ -238,6 +259,10 @@ class DeviceLoop:
         self.driver.last_command = tuple(float(v) for v in r["u"][-1]) if len(r["u"]) else (0.0, 0.0)
         self.driver.clamps = o["clamps"]
         self.driver.close()
+        if self.supervised is not None:  # stopped by the host's supervisor: faulted, ramped by the device
+            self.state = State.FAULTED
+            return RunOutcome(self.state, "fault", o["ticks"], o["elapsed_s"], o["overruns"], o["clamps"],
+                              self.supervised["message"], supervisor=self.supervised)
         self.state = State(o["state"])
         return RunOutcome(self.state, o["reason"], o["ticks"], o["elapsed_s"], o["overruns"], o["clamps"],
                           o["error"])
