@@ -27,16 +27,16 @@ GAINS = {"kp": 84242.7, "ki": 2.02533e+10, "damping": "velocity",
          "notch": {"freq_hz": 10156.3, "zeta_zero": 0.016365, "zeta_pole": 1.3049}}
 
 
-def short_setup(mode: str = "2dof", lines: int = 2):
+def short_setup(mode: str = "2dof", lines: int = 2, fixed: bool = True):
     job = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
     job = replace(job, scan=replace(job.scan, lines=lines), control=replace(job.control, mode=mode))
     s = setup(job, load_scanner(CONFIGS / "scanner-sil.yaml"))
-    return replace(s, controller=parse_controller(GAINS))
+    return replace(s, controller=parse_controller(GAINS)) if fixed else s
 
 
 @pytest.mark.parametrize("mode", ["2dof", "feedforward"])
 def test_the_device_loop_equals_the_host_loop_to_the_bit(tmp_path, test_model, nominal_model, mode):
-    s = short_setup(mode)
+    s = short_setup(mode, fixed=mode == "2dof")  # feedforward: the scanner's own (gains: auto) section
     host = run_job(s, driver_factory("sim"), results_dir=tmp_path / "host")
     dev = run_job(s, driver_factory("device"), results_dir=tmp_path / "device")
     a, b = np.load(tmp_path / "host" / "run.npz"), np.load(tmp_path / "device" / "run.npz")

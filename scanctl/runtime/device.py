@@ -16,7 +16,7 @@ the project's tick, not arbitrary coefficients), so in lockstep its results equa
 loop's to the bit.
 
 The supervisor (the envelope check of every tick) runs on the host over the streamed recording:
-when it fires the device is cancelled and ramps, within one poll (about 20 ms) of the tick it
+when it fires the device is cancelled and ramps, within one poll (5 ms) of the tick it
 fired on rather than at that tick.
 """
 
@@ -43,6 +43,8 @@ from scanctl.runtime.backends import _zenoh_lose, _zenoh_output_v, zenoh_driver
 from scanctl.runtime.loop import ControlLoop, LoopSettings, Recording, RunOutcome, State
 from scanctl.runtime.supervisor import Supervised
 
+POLL_S = 5e-3  # how often the host reads the device's recording (the live views, the supervisor)
+
 __all__ = ["compile_program", "firmware", "DeviceLoop", "DeviceDriver", "DeviceSettings", "DEVICE"]
 
 
@@ -58,15 +60,18 @@ def compile_program(Ts: float, u_ff: np.ndarray, w_ref: np.ndarray, feedback: bo
         ctrl = {"x": ss, "y": ss}
     return {"version": PROGRAM_VERSION, "Ts": float(Ts), "u_ff": np.ascontiguousarray(u_ff, float),
             "w_ref": np.ascontiguousarray(w_ref, float), "feedback": bool(feedback), "axes": list(axes),
-            "controller": ctrl, "controller_source": _source_of(controller),
+            "controller": ctrl, "controller_source": _source_of(controller, feedback),
             "limit_v": float(limit_v), "n_ramp": n_ramp, "seed": int(seed)}
 
 
-def _source_of(c: ControllerSettings) -> dict:
-    """The controller settings as a mapping :func:`parse_controller` reads back to the same."""
+def _source_of(c: ControllerSettings, feedback: bool) -> dict:
+    """The controller settings as a mapping :func:`parse_controller` reads back to the same gains
+    (the gains the loop runs: fixed; ``{}`` without feedback, where the loop runs no controller)."""
+    if not feedback:
+        return {}
     raw = dataclasses.asdict(c)
-    if not c.is_auto:
-        raw.pop("auto")
+    raw.pop("auto")
+    raw["gains"] = "fixed"
     return raw
 
 
@@ -240,7 +245,7 @@ class DeviceLoop:
         try:
             dev.start()
             while dev.status()["state"] == "running":  # the recording streams in while the device runs
-                dev.wait(0.02)
+                dev.wait(POLL_S)
                 self._copy(*dev.chunk(self.rec.n))
                 if progress is not None:
                     progress(min(self.rec.n, N), N)
