@@ -9,7 +9,7 @@ or an ``.npz`` for ``chunk`` and ``recording``; a refusal is an error reply, JSO
 
 The device's loop (its *firmware*) is found through the entry point group
 ``scanctl.device_firmware`` (the controller's own tick, which this package does not import);
-without one installed, the plant process has no device.
+loaded at the first query; without one installed, the device refuses every query.
 """
 
 from __future__ import annotations
@@ -60,20 +60,29 @@ def _handle(dev: Device, op: str, body: bytes) -> bytes:
     raise ConfigError("op", f"unknown device operation {op!r}")
 
 
-def declare_device(session, name: str, model, opts) -> list:
-    """Declare the device's queryable on ``session`` (``[]`` when no firmware is installed)."""
+def _load_device(model, opts) -> Device | None:
     found = [ep for ep in entry_points(group="scanctl.device_firmware") if ep.name == "sil"]
     if not found:
-        return []
+        return None
     firmware, accept = found[0].load()(model, opts.sensor, opts.dac)
-    dev = Device(firmware, accept)
+    return Device(firmware, accept)
+
+
+def declare_device(session, name: str, model, opts) -> list:
+    """Declare the device's queryable on ``session``. Its firmware loads at the first query (a
+    plant process that never serves a device does not pay for importing the controller)."""
     key = device_key(name)
+    dev: list[Device | None] = []
 
     def on_query(query) -> None:
         raw = query.payload.to_bytes() if query.payload is not None else b""
         op, _, body = raw.partition(b"\n")
         try:
-            query.reply(key, _handle(dev, op.decode("utf-8", "replace"), body))
+            if not dev:
+                dev.append(_load_device(model, opts))
+            if dev[0] is None:
+                raise ServiceError("this plant process has no device firmware installed")
+            query.reply(key, _handle(dev[0], op.decode("utf-8", "replace"), body))
         except (ConfigError, ServiceError) as exc:
             query.reply_err(json.dumps({"error": getattr(exc, "reason", str(exc)),
                                         "field": getattr(exc, "field", None)}))
