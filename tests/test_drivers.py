@@ -65,7 +65,8 @@ def test_shipped_kinds_and_a_plugin_are_listed_with_their_package(card, capsys):
 def test_an_unknown_kind_names_backend_kind_and_lists_the_installed(card, capsys):
     with pytest.raises(ConfigError) as e:
         driver_factory(None, "nocard")
-    assert e.value.field == "backend.kind" and "card, sim, zenoh" in e.value.reason
+    assert e.value.field == "backend.kind"
+    assert all(k in e.value.reason for k in ("card", "device", "sim", "zenoh"))
     with pytest.raises(ConfigError) as e:
         driver_factory("nocard")
     assert e.value.field == "--backend"
