@@ -315,6 +315,9 @@ def section_schema(cls: type, *, nullable: bool = True) -> dict[str, Any]:
     obj: dict[str, Any] = {"type": "object", "properties": props, "additionalProperties": False}
     if cls.__doc__:
         obj["description"] = cls.__doc__.strip().splitlines()[0]
+    adjust = getattr(cls, "schema_adjust", None)  # a section whose file form differs from its fields
+    if adjust is not None:
+        obj = adjust(obj)
     if required:
         obj["required"] = required
         return obj
@@ -396,4 +399,6 @@ def schema_problems(value: Any, schema: Mapping[str, Any], field: str = "") -> l
                 problems += schema_problems(v, props[k], join(field, str(k)))
             elif schema.get("additionalProperties") is False:
                 problems.append((join(field, str(k)), f"unknown key (allowed: {', '.join(sorted(props))})"))
+            elif isinstance(schema.get("additionalProperties"), dict):
+                problems += schema_problems(v, schema["additionalProperties"], join(field, str(k)))
     return problems

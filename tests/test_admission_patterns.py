@@ -11,7 +11,8 @@ import yaml
 
 from plant_sim.schema import ConfigError
 from scanctl.config.job import load_job
-from scanctl.runtime.admission import LimitSettings, check_cost, estimate
+from scanctl.config.limits import LimitSettings
+from scanctl.runtime.admission import check_cost, estimate
 
 JOBS = Path(__file__).resolve().parents[1] / "configs" / "jobs"
 PATTERNS = ("spiral.yaml", "lissajous.yaml", "cycloid.yaml", "rosette.yaml")

@@ -43,7 +43,7 @@ from plant_sim.schema import (
     setting,
     typed,
 )
-from plant_sim.sil.link import ZenohSettings, parse_backend
+from plant_sim.sil.link import ZenohSettings, backend_fields, parse_backend
 from scanctl.config.controller import ControllerSettings, parse_controller
 from scanctl.config.daemon import DaemonSettings, parse_daemon
 from scanctl.config.limits import LimitSettings
@@ -111,7 +111,7 @@ class ScannerFile:
     sensor: SensorSettings = setting(SensorSettings(), section(SensorSettings), "the displacement sensor")
     dac: DacSettings = setting(DacSettings(), section(DacSettings), "the DAC and the amplifier's gain")
     loop: LoopSettings = setting(LoopSettings(), section(LoopSettings), "the fixed-period loop")
-    backend: ZenohSettings = setting(ZenohSettings(), section(ZenohSettings),
+    backend: ZenohSettings = setting(ZenohSettings(), backend_fields,
                                      "the backend scanctl run uses, and its Zenoh session")
     daemon: DaemonSettings = setting(DaemonSettings(), section(DaemonSettings), "the job daemon")
     limits: LimitSettings = setting(LimitSettings(), section(LimitSettings), "what one job may cost")
