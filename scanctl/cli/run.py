@@ -17,7 +17,7 @@ from scanctl.config.job import MODES, load_job
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.runtime.admission import check_cost, estimate
 from scanctl.runtime.backends import BACKENDS, DEFAULT_BACKEND, driver_factory
-from scanctl.runtime.run import run_job, setup
+from scanctl.runtime.run import Run, RunHooks, setup
 
 __all__ = ["add_run_command", "cmd_run", "print_run", "default_results_dir", "start_table"]
 
@@ -88,7 +88,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     factory = driver_factory(args.backend, scanner.backend_kind, endpoint=args.plant_endpoint,
                              zenoh_config=args.zenoh_config, name=args.plant_name)
     try:
-        m = run_job(s, factory, results_dir=out, telemetry=telemetry, start_table=start)
+        m = Run(s, factory, out, RunHooks(telemetry=telemetry), start).run()
     except DriverError as exc:  # the backend could not be opened: nothing ran, nothing to ramp
         if args.json:
             print(json.dumps({"state": "faulted", "reason": "fault", "error": str(exc)}))

@@ -1,10 +1,11 @@
 """One identification experiment through the driver: excite, measure, estimate, fit.
 
-The excitation is played by the same :class:`scanctl.runtime.loop.ControlLoop` that plays every
-job (feedback off, lockstep or realtime as the scanner says), so it goes through the real path
-to the tube: DAC, amplifier, the tube, the sensor and its ADC, and ends with the ramp to 0 V.
-What is identified is that chain, from commanded volts to measured metres; the model is stored
-per *tube* volt (divided by ``dac.amp_gain``), as the FE design models are.
+The excitation is played by the same loop that plays every job
+(:func:`scanctl.runtime.run.play_table`: a :class:`scanctl.runtime.loop.ControlLoop`, feedback
+off, lockstep or realtime as the scanner says), so it goes through the real path to the tube:
+DAC, amplifier, the tube, the sensor and its ADC, and ends with the ramp to 0 V. What is
+identified is that chain, from commanded volts to measured metres; the model is stored per
+*tube* volt (divided by ``dac.amp_gain``), as the FE design models are.
 """
 
 from __future__ import annotations
@@ -20,14 +21,13 @@ from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from plant_sim.zoh import simulate
 from scanctl.config.scanner import ScannerConfig
-from scanctl.feedback.laws import ControllerSettings
 from scanctl.identify.excitation import Multisine, multisine, schedule
 from scanctl.identify.fit import ModalFit, fit_modal_model
 from scanctl.identify.frf import Frf, estimate_frf
 from scanctl.identify.validate import Verdict, stamp, validate
 from scanctl.planning.hysteresis_inverse import inverse
-from scanctl.runtime.loop import ControlLoop
-from scanctl.runtime.run import RunSetup
+from scanctl.runtime.hooks import RunHooks
+from scanctl.runtime.run import play_table
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +118,7 @@ def aliased_modes(design: ModalModel, rate_hz: float, min_participation: float =
 
 
 def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz: float = 50_000.0,
-             clock: str = "lockstep", **experiment: Any) -> Identified:
+             clock: str = "lockstep", hooks: RunHooks | None = None, **experiment: Any) -> Identified:
     """Excite the scanner's tube through its driver and fit a modal model to what it measured.
 
     Parameters
@@ -128,6 +128,7 @@ def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz
     driver_factory : ``(RunSetup, Ts) -> Driver``, as for a job (:mod:`scanctl.runtime.backends`).
     rate_hz : the sampling rate of the experiment.
     clock : ``lockstep`` or ``realtime``.
+    hooks : the run's hooks (progress, the loop, cancel: :mod:`scanctl.runtime.hooks`), ``None``: none.
     **experiment : options of :func:`design_experiment`.
     """
     t_wall = time.perf_counter()
@@ -142,18 +143,11 @@ def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz
     log.info("identify: %d-sample multisine periods, %d bins to %.0f Hz, %.3g V per bin, %d + %d "
              "periods per axis: %.2f s of plant time", ex.ms.n, ex.ms.bins.size,
              ex.ms.bins[-1] / (ex.ms.n * ex.Ts), ex.amplitude_v, ex.settle_periods, ex.periods, N * ex.Ts)
-    loop_settings = replace(scanner.loop, clock=clock)
-    s = RunSetup(None, scanner, design, ControllerSettings(), loop_settings, scanner.sensor,  # no job
-                 scanner.dac)
-    driver = driver_factory(s, ex.Ts)
     played = inverse(ex.table, design, rate_hz, scanner.amp_gain)  # a known hysteresis: through its inverse
-    loop = ControlLoop(driver, ex.Ts, played, np.zeros_like(ex.table), False, ControllerSettings(),
-                       loop_settings)
-    loop.arm()
-    out = loop.run()
+    out, rec = play_table(scanner, design, driver_factory, played, ex.Ts, clock, hooks)  # no job
     if out.reason != "done":
         raise ConfigError("backend", f"the identification run stopped: {out.reason}: {out.error}")
-    w = loop.rec.w[:N].copy()
+    w = rec["w"][:N].copy()
     frf = estimate_frf(ex.table, w, ex.ms, ex.settle_periods, ex.periods, ex.Ts)
     frf = frf.scaled(scanner.amp_gain)  # per tube volt
     f_max = frf.f_hz[-1]

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -38,9 +38,7 @@ from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from plant_sim.zoh import discretize
 from scanctl.config.scanner import ScannerConfig
-from scanctl.feedback.laws import ControllerSettings
-from scanctl.runtime.loop import ControlLoop
-from scanctl.runtime.run import RunSetup
+from scanctl.runtime.run import play_table
 
 log = logging.getLogger(__name__)
 
@@ -178,15 +176,10 @@ def fit_axis(design: ModalModel, ex: TriangleExperiment, w: np.ndarray, axis: in
 def _play(scanner: ScannerConfig, design: ModalModel, driver_factory, table: np.ndarray, Ts: float,
           clock: str) -> np.ndarray:
     """Play ``table`` (N, 2) open loop through a fresh driver; the measured ``w`` (N, 2)."""
-    loop_settings = replace(scanner.loop, clock=clock)
-    s = RunSetup(None, scanner, design, ControllerSettings(), loop_settings, scanner.sensor, scanner.dac)
-    loop = ControlLoop(driver_factory(s, Ts), Ts, table, np.zeros_like(table), False, ControllerSettings(),
-                       loop_settings)
-    loop.arm()
-    out = loop.run()
+    out, rec = play_table(scanner, design, driver_factory, table, Ts, clock)
     if out.reason != "done":
         raise ConfigError("backend", f"the hysteresis run stopped: {out.reason}: {out.error}")
-    return loop.rec.w[: table.shape[0]].copy()
+    return rec["w"][: table.shape[0]].copy()
 
 
 def identify_hysteresis(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz: float = 5000.0,

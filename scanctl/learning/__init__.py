@@ -2,8 +2,8 @@
 
 An AFM scans the same frame again and again; what stays of the tracking error after feedforward
 and feedback is nearly the same every frame. Between frames the runtime
-(:func:`scanctl.runtime.run.execute`) hands the measured error to a :class:`FrameLearner`, which
-updates the tables the loop plays next.
+(the frames of a :class:`scanctl.runtime.run.Run`, :func:`scanctl.runtime.frames.play_frames`)
+hands the measured error to a :class:`FrameLearner`, which updates the tables the loop plays next.
 """
 
 from scanctl.learning.frames import FrameLearner

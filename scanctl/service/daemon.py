@@ -77,7 +77,7 @@ from scanctl.learning.store import TableStore
 from scanctl.planning.planner import precheck
 from scanctl.planning.table import load_table
 from scanctl.runtime.admission import check_cost, estimate
-from scanctl.runtime.run import LEARNED_TABLE, RunSetup, execute, setup
+from scanctl.runtime.run import LEARNED_TABLE, Run, RunCancelled, RunHooks, RunSetup, setup
 from scanctl.service.attribution import declare_attributed
 from scanctl.service.claim import check_name_free, lock_results
 from scanctl.service.session import listen_endpoints, open_session
@@ -127,10 +127,6 @@ def _check_learning_model(job) -> None:
     if job.learning.mode != "none" and src != "design" and not Path(src).is_file():
         raise ConfigError("learning.model", f"no model file {src} (as the daemon sees it: an absolute "
                           f"path, or relative to {Path.cwd()})")
-
-
-class _Cancelled(Exception):
-    """The job was cancelled before its loop ran its first tick."""
 
 
 Reply = Callable[[bool, dict[str, Any]], None]
@@ -189,6 +185,47 @@ class _LazyTelemetry:
         if t is None:
             raise AttributeError(name)
         return getattr(t, name)
+
+
+class _JobHooks:
+    """The hooks of the daemon's running job: its cancel, the loop a cancel goes to, progress in the
+    store, an event per frame, the live state stream."""
+
+    def __init__(self, d: Daemon, jid: str, frames: int):
+        self.d, self.jid, self.frames = d, jid, frames
+        self.stop_state = threading.Event()  # set when the job has ended: the state stream stops
+        self.last = 0.0
+
+    def hooks(self, telemetry) -> RunHooks:
+        return RunHooks(progress=self.progress, on_loop=self.on_loop, on_frame=self.on_frame,
+                        telemetry=telemetry, cancel=self.cancel)
+
+    def cancel(self) -> bool:
+        return self.d._cancel_requested(self.jid) or self.d.stopping.is_set()
+
+    def on_loop(self, loop) -> None:
+        d = self.d
+        with d.lock:  # a stop before the loop exists: it never starts (stop() saw no loop)
+            cancel = bool(d.jobs[self.jid].get("cancel")) or d.stopping.is_set()
+            if not cancel:
+                d.loop = loop  # from here a cancel goes to the loop
+                # the loop starts right after this (the first frame's: later frames keep it)
+                d.jobs[self.jid].setdefault("first_tick_at", time.time())
+        if cancel:  # armed, never written: the run closes the driver, the outputs are still at 0 V
+            raise RunCancelled
+        if d.settings.state_hz > 0:
+            threading.Thread(target=d._stream_state, args=(self.jid, loop, self.stop_state),
+                             name="state", daemon=True).start()
+
+    def progress(self, n: int, N: int) -> None:
+        now = time.perf_counter()
+        if now - self.last >= 0.2:
+            self.last = now
+            self.d._set(self.jid, progress=round(n / N, 4))
+
+    def on_frame(self, row: dict[str, Any]) -> None:  # an event per frame of a job of frames
+        if self.frames > 1:
+            self.d._publish_event({"job_id": self.jid, "state": "running", "frame": row})
 
 
 class Daemon:
@@ -590,7 +627,7 @@ class Daemon:
                 jid, s, table, plan_s = self.ready.popleft()
                 self.running_id = jid
             try:
-                self._run_one(jid, s, table, plan_s)
+                self._run_job(jid, s, table, plan_s)
             finally:
                 with self.lock:
                     self.running_id = None
@@ -601,54 +638,23 @@ class Daemon:
         with self.lock:
             return bool(self.jobs[jid].get("cancel"))
 
-    def _run_one(self, jid: str, s: RunSetup, table, plan_s: float) -> None:
-        final = self.results / jid
+    def _run_job(self, jid: str, s: RunSetup, table, plan_s: float) -> None:
+        """Run a planned job (a :class:`~scanctl.runtime.run.Run`) into ``.<job>.partial``, then
+        record what it gave; a job cancelled before its first tick leaves nothing behind."""
         partial = self.results / f".{jid}.partial"
         shutil.rmtree(partial, ignore_errors=True)
         self._set(jid, state="running", started_at=time.time())
         telemetry = _LazyTelemetry(partial / "run.rrd", s.design) if self.settings.rrd else None
-        stop_state = threading.Event()
-        last = [0.0]
-
-        def factory(setup_: RunSetup, Ts: float):
-            if self._cancel_requested(jid) or self.stopping.is_set():
-                raise _Cancelled
-            return self.driver_factory(setup_, Ts)
-
-        def on_loop(loop) -> None:
-            with self.lock:  # a stop before the loop exists: it never starts (stop() saw no loop)
-                cancel = bool(self.jobs[jid].get("cancel")) or self.stopping.is_set()
-                if not cancel:
-                    self.loop = loop  # from here a cancel goes to the loop
-                    # the loop starts right after this (the first frame's: later frames keep it)
-                    self.jobs[jid].setdefault("first_tick_at", time.time())
-            if cancel:  # armed, never written: the outputs are still at 0 V
-                loop.driver.close()
-                raise _Cancelled
-            if self.settings.state_hz > 0:
-                threading.Thread(target=self._stream_state, args=(jid, loop, stop_state),
-                                 name="state", daemon=True).start()
-
-        def progress(n: int, N: int) -> None:
-            now = time.perf_counter()
-            if now - last[0] >= 0.2:
-                last[0] = now
-                self._set(jid, progress=round(n / N, 4))
-
-        def on_frame(row: dict[str, Any]) -> None:  # an event per frame of a job of frames
-            if s.job.scan.frames > 1:
-                self._publish_event({"job_id": jid, "state": "running", "frame": row})
-
+        job = _JobHooks(self, jid, s.job.scan.frames)
         # a learning job starts from the table the last identical job learned (learning.reset: anew)
         tables = TableStore(self.results / "learned")
         learn = s.job.learning.mode != "none"
         fresh = not learn or s.job.learning.reset
         start = None if fresh else tables.load(self.scanner.name, table, s.job.hash())
+        run = Run(s, self.driver_factory, partial, job.hooks(telemetry), start, "daemon.results_dir")
         try:
-            m = execute(s, table, plan_s, factory, results_dir=partial, telemetry=telemetry,
-                        on_loop=on_loop, progress=progress, start_table=start, on_frame=on_frame,
-                        results_field="daemon.results_dir")
-        except _Cancelled:
+            m = run.run(table, plan_s)
+        except RunCancelled:
             shutil.rmtree(partial, ignore_errors=True)
             if self.stopping.is_set() and not self._cancel_requested(jid):
                 self._set(jid, state="queued")  # the daemon stopped before its first tick: it runs after
@@ -656,12 +662,19 @@ class Daemon:
                 self._set(jid, state="cancelled", finished_at=time.time())
             return
         except Exception as exc:  # noqa: BLE001 - the daemon outlives any one job
-            stop_state.set()
             shutil.rmtree(partial, ignore_errors=True)
             body = error_body(exc, "backend" if isinstance(exc, DriverError) else "runtime")
             self._set(jid, state="failed", finished_at=time.time(), **body)
             return
-        stop_state.set()
+        finally:
+            job.stop_state.set()
+        self._record_run(jid, s, m, partial, tables if learn else None)
+
+    def _record_run(self, jid: str, s: RunSetup, m: dict[str, Any], partial: Path,
+                    tables: TableStore | None) -> None:
+        """The job's results folder appears (``partial`` renamed), its learned table is stored
+        (``tables``: a learning job's store) and its end recorded."""
+        final = self.results / jid
         rescued = (m.get("results") or {}).get("rescued_to")
         try:
             partial.rename(final)  # the whole result directory appears at once
@@ -670,7 +683,7 @@ class Daemon:
             final = partial
         if rescued and not any(final.iterdir()):
             final = Path(rescued)  # nothing could be written here: the rescue folder has it all
-        if learn and m["state"] == "stopped" and (final / LEARNED_TABLE).exists():
+        if tables is not None and m["state"] == "stopped" and (final / LEARNED_TABLE).exists():
             tables.save(self.scanner.name, load_table(final / LEARNED_TABLE), s.job.hash())
         m["result_path"] = str(final)
         field = None

@@ -1,10 +1,10 @@
 """The study's cases: a registry of what runs, and how one case runs.
 
 Every case runs through :func:`scanctl.runtime.run.setup`, :func:`~scanctl.runtime.run.plan_job`
-and :func:`~scanctl.runtime.run.execute`, the code path of ``scanctl run``, with its results
+and a :class:`~scanctl.runtime.run.Run`, the code path of ``scanctl run``, with its results
 folder; a case whose job and scanner ``scanctl run`` can name gives the same numbers as
 ``scanctl run --mode MODE --json`` (a test compares them). A baseline that changes the command
-(an input-shaped triangle) replaces the table's uncompensated command before ``execute``.
+(an input-shaped triangle) replaces the table's uncompensated command before the run.
 
 To add a case, :func:`register` a :class:`Case` (or append to :data:`CASES`); everything
 downstream (table, images, distortion, figures, ordering) loops over the registry.
@@ -21,7 +21,7 @@ import numpy as np
 
 from scanctl.config.job import Job
 from scanctl.config.scanner import ScannerConfig
-from scanctl.runtime.run import RunSetup, execute, plan_job, setup
+from scanctl.runtime.run import Run, RunSetup, plan_job, setup
 from scanctl.study.shaping import shape, shaper
 
 __all__ = ["Case", "CaseRun", "CASES", "DISTORTION_ORDER", "register", "case", "first_mode", "run_case"]
@@ -240,7 +240,7 @@ def run_case(
                 },
             },
         )
-    m = execute(s, table, plan_s, driver_factory, results_dir=out)
+    m = Run(s, driver_factory, out).run(table, plan_s)
     with np.load(out / "run.npz") as z:
         arrays = {k: z[k] for k in z.files if k != "meta"}
     return CaseRun(c, m, arrays, table, job_c, s)

@@ -57,12 +57,12 @@ def _run(raw: dict, scanner) -> tuple[Any, np.ndarray, dict]:
     import tempfile
 
     from scanctl.config.job import parse_job
-    from scanctl.runtime.run import execute, plan_job, setup, sim_driver
+    from scanctl.runtime.run import Run, plan_job, setup, sim_driver
 
     s = setup(parse_job(raw), scanner)
     tab, plan_s = plan_job(s)
     with tempfile.TemporaryDirectory() as d:
-        m = execute(s, tab, plan_s, sim_driver, results_dir=Path(d))
+        m = Run(s, sim_driver, Path(d)).run(tab, plan_s)
         w = np.load(Path(d) / "run.npz")["w"]
     return tab, w, m
 

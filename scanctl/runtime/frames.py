@@ -1,0 +1,206 @@
+"""A run's second step: the frames, each one whole run of the loop against a fresh driver.
+
+Every frame: a fresh driver (the plant reset to rest at tick 0; a real scanner's driver waits
+for rest), the frame's tables played, the stop ramp from the table's last value (the raster ends
+at rest: 0 V, so the ramp holds 0 V), the driver closed — so every frame starts from the same
+state and learning sees a repeatable system. Frame ``k`` (from 0) measures with sensor noise
+seed ``sensor.seed + k``: the noise of one frame is not the next one's, as on a real sensor (one
+seed for all would be noise the law could learn). A frame that does not end ``done`` (cancel,
+fault) ends the job. Every frame runs under its supervisor
+(:func:`scanctl.runtime.prepare.watchdog`).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from plant_sim.schema import ConfigError
+from scanctl.learning.safety import limit_table
+from scanctl.planning.hysteresis_inverse import inverse
+from scanctl.runtime.hooks import RunCancelled, RunHooks, say_progress
+from scanctl.runtime.loop import ControlLoop, RunOutcome, State
+from scanctl.runtime.prepare import Prepared
+from scanctl.runtime.results import tracking_metrics
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Played", "play_frames", "play_loop", "frame_row", "check_driver"]
+
+
+@dataclass
+class Played:
+    """What the frames left: the last frame's outcome and recording, one row per frame played."""
+
+    outcome: RunOutcome
+    rec: dict[str, np.ndarray]
+    rows: list[dict[str, Any]]
+
+
+def check_driver(driver, s) -> None:
+    """Refuse a driver whose channels disagree with the scanner (range, amplifier gain, units)."""
+    bad = driver.info.mismatch(s.scanner.command_limit_v, s.dac.amp_gain)
+    if bad is not None:
+        raise ConfigError(*bad)
+
+
+def play_frames(s, p: Prepared, driver_factory, hooks: RunHooks) -> Played:
+    """Play the job's ``scan.frames`` frames (:mod:`the module <scanctl.runtime.frames>`).
+
+    Parameters
+    ----------
+    s : the run's :class:`scanctl.runtime.run.RunSetup`.
+    p : what :func:`scanctl.runtime.prepare.prepare` built.
+    driver_factory : ``(setup, Ts) -> Driver``, a fresh driver each frame.
+    hooks : the caller's callbacks (:mod:`scanctl.runtime.hooks`).
+    """
+    frames = s.job.scan.frames
+    rows: list[dict[str, Any]] = []
+    base = hooks.progress or say_progress()
+    offset_s = 0.0
+    with FrameInterrupt(frames) as ctrl_c:
+        for k in range(frames):
+            if hooks.cancelled():
+                raise RunCancelled
+            s_k = s if k == 0 else replace(s, sensor=replace(s.sensor, seed=s.sensor.seed + k))
+            loop = _open_frame(s, s_k, p, k, driver_factory)
+            if ctrl_c.requested:  # Ctrl-C while the frame was being set up: it stops at once, ramped
+                loop.interrupt()
+            outcome, rec = play_loop(loop, hooks, _job_progress(base, k, frames), p.table,
+                                     None if k == 0 else offset_s)  # later frames follow on the time line
+            offset_s += len(rec["t"]) * p.Ts
+            done = outcome.state is State.STOPPED and outcome.reason == "done"
+            row = _frame_row(s, p, k, s_k.sensor.seed, outcome, rec, done)
+            rows.append(row)
+            if hooks.on_frame:
+                hooks.on_frame(row)
+            if not done:
+                break
+    return Played(outcome, rec, rows)
+
+
+def _open_frame(s, s_k, p: Prepared, k: int, driver_factory) -> ControlLoop:
+    """Frame ``k``'s driver (checked against the scanner), tables and supervisor, as an armed loop."""
+    driver = driver_factory(s_k, p.Ts)
+    check_driver(driver, s)
+    u_k, r_k = p.learner.tables()
+    sup = p.watch(driver, u_k, r_k)  # the linear tables: what the design model predicts for
+    if p.inverted:  # the inverse may reach past what the (clipped) linear table did: limited again
+        u_k, clipped = limit_table(inverse(u_k, s.design, s.job.control.rate_hz, s.dac.amp_gain),
+                                   p.learner.limit_v, p.learner.max_step_v)
+        if clipped:
+            log.warning("frame %d: the inverse of the hysteresis/creep reached past the amplifier's "
+                        "range or slew: %d samples limited", k + 1, clipped)
+    loop = ControlLoop(driver, p.Ts, u_k, r_k, p.feedback, p.controller, s.loop, sup, p.axes)
+    loop.arm()
+    return loop
+
+
+def play_loop(loop: ControlLoop, hooks: RunHooks, progress: Callable[[int, int], None] | None = None,
+              table=None, offset_s: float | None = None) -> tuple[RunOutcome, dict[str, np.ndarray]]:
+    """Run one armed loop with the hooks: ``on_loop``, the telemetry, progress and cancel.
+
+    A hook ``on_loop`` that raises closes the driver (nothing was written: the outputs are at 0 V).
+    ``cancel()`` is asked at every progress step and cancels the loop (ramped). Returns the
+    outcome and the trimmed recording.
+
+    Parameters
+    ----------
+    loop : the armed loop.
+    hooks : the caller's callbacks.
+    progress : ``(n, N)`` of this loop (default: ``hooks.progress``).
+    table : the planned table (for the telemetry).
+    offset_s : where this loop starts on the telemetry's time line (``None``: at 0).
+    """
+    if hooks.on_loop:
+        try:
+            hooks.on_loop(loop)
+        except BaseException:
+            loop.driver.close()  # armed, never written: the outputs are still at 0 V
+            raise
+    tel = hooks.telemetry
+    if tel is not None:
+        if offset_s is None:
+            tel.start(loop, table)
+        else:
+            tel.start(loop, table, offset_s=offset_s)
+    say = progress or hooks.progress
+
+    def step(n: int, N: int) -> None:
+        if say is not None:
+            say(n, N)
+        if hooks.cancelled():
+            loop.cancel()
+
+    try:
+        outcome = loop.run(step if (say is not None or hooks.cancel is not None) else None)
+    finally:
+        if tel is not None:
+            tel.stop()
+    return outcome, loop.rec.trimmed()
+
+
+def _job_progress(base: Callable[[int, int], None], k: int, frames: int) -> Callable[[int, int], None]:
+    """Frame ``k``'s progress as the job's, over all frames."""
+    if frames == 1:
+        return base
+    return lambda n, N: base(k * N + n, frames * N)
+
+
+def _frame_row(s, p: Prepared, k: int, seed: int, outcome: RunOutcome, rec: dict[str, np.ndarray],
+               done: bool) -> dict[str, Any]:
+    """Frame ``k``'s row; the learner observes a frame that ended ``done``."""
+    frames = s.job.scan.frames
+    table, learner = p.table, p.learner
+    tm = tracking_metrics(rec["w"][:outcome.ticks], table.w_des, table.active)
+    row = frame_row(k + 1, tm, outcome, seed)
+    if done and tm["rms_error_m"]["x"] is not None:
+        rms = (tm["rms_error_m"]["x"], tm["rms_error_m"]["y"])
+        row.update(learner.observe(k + 1, rec["w"][:table.t.size], rms, last=k == frames - 1,
+                                   clamped=outcome.clamps))
+    if frames > 1 and not done:
+        log.info("frame %d/%d: %s %s", k + 1, frames, outcome.state.value, outcome.reason)
+    elif frames > 1:
+        log.info("frame %d/%d: RMS x %.3f nm, y %.3f nm; max x %.3f nm, y %.3f nm%s", k + 1, frames,
+                 *(1e9 * (row[key] or 0.0) for key in ("rms_x_m", "rms_y_m", "max_x_m", "max_y_m")),
+                 f" ({row['learning']})" if "learning" in row else "")
+    if learner.stop_reason and row.get("learning") == "stopped":
+        log.warning("learning: %s", learner.stop_reason)
+    return row
+
+
+def frame_row(frame: int, tm: dict[str, Any], out: RunOutcome, seed: int) -> dict[str, Any]:
+    """One frame's row of ``metrics["frames"]``."""
+    return {"frame": frame, "rms_x_m": tm["rms_error_m"]["x"], "rms_y_m": tm["rms_error_m"]["y"],
+            "max_x_m": tm["max_error_m"]["x"], "max_y_m": tm["max_error_m"]["y"], "state": out.state.value,
+            "reason": out.reason, "ticks": out.ticks, "clamps": out.clamps, "saturated": out.clamps > 0,
+            "seed": seed, "error": out.error, "supervisor": out.supervisor}
+
+
+class FrameInterrupt:
+    """Ctrl-C over a job of frames: between two frames (opening the next driver, learning) it is
+    a request the next frame honours at once (stopped ``interrupted``, ramped, the frames so far
+    kept); inside a frame the loop's own handler takes it, as for one frame."""
+
+    def __init__(self, frames: int):
+        self.requested = False
+        self._old = None
+        self._on = frames > 1 and threading.current_thread() is threading.main_thread()
+
+    def __enter__(self) -> FrameInterrupt:
+        if self._on:
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def _handler(self, signum, frame) -> None:
+        self.requested = True
+
+    def __exit__(self, *exc) -> None:
+        if self._on:
+            signal.signal(signal.SIGINT, self._old)
