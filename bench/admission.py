@@ -70,7 +70,7 @@ def one(lines: int, kind: str, scanner: str | None = None) -> dict:
     from scanctl.config.job import parse_job
     from scanctl.config.scanner import load_scanner
     from scanctl.runtime.admission import estimate
-    from scanctl.runtime.run import execute, plan_job, setup, sim_driver
+    from scanctl.runtime.run import Run, RunHooks, plan_job, setup, sim_driver
 
     sc = load_scanner(scanner or ROOT / "configs" / "scanner-sil.yaml")
     job = parse_job(job_dict(lines, kind))
@@ -88,7 +88,7 @@ def one(lines: int, kind: str, scanner: str | None = None) -> dict:
                 from scanctl.runtime.telemetry import RerunTelemetry
 
                 telemetry = RerunTelemetry(Path(td) / "run.rrd", design=s.design)
-            execute(s, table, 0.0, results_dir=Path(td), telemetry=telemetry)
+            Run(s, sim_driver, Path(td), RunHooks(telemetry=telemetry)).run(table, 0.0)
             disk = sum(f.stat().st_size for f in Path(td).iterdir())
     run_peak = _peak() - base
     c = estimate(job, rrd=kind == "rrd")

@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from scanctl.config.job import load_job, parse_job  # noqa: E402
 from scanctl.config.scanner import load_scanner  # noqa: E402
-from scanctl.runtime.run import execute, frame_learner, mode_tables, plan_job, setup  # noqa: E402
+from scanctl.runtime.run import Run, frame_learner, mode_tables, plan_job, setup  # noqa: E402
 
 
 def median_s(fn, repeat: int) -> float:
@@ -47,7 +47,7 @@ def case(scanner, lines: int, target_s: float) -> dict:
     s = setup(parse_job(d), scanner)
     table, _ = plan_job(s)
     t0 = time.perf_counter()
-    m = execute(s, table)  # one frame, in process: the baseline (and the controller that runs)
+    m = Run(s).run(table)  # one frame, in process: the baseline (and the controller that runs)
     frame_s = time.perf_counter() - t0
     from scanctl.feedback.design import controller_for
     from scanctl.planning.planner import model_hash

@@ -17,7 +17,7 @@ from pathlib import Path
 from plant_sim.schema import ConfigError
 from scanctl.config.job import load_job, parse_job
 from scanctl.config.scanner import load_scanner
-from scanctl.runtime.run import execute, plan_job, setup, sim_driver
+from scanctl.runtime.run import Run, plan_job, setup, sim_driver
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -64,7 +64,7 @@ def run_one(name: str, spec, sc) -> dict:
         s = setup(replace(base, control=replace(base.control, mode=mode)), sc)
         tab, plan_s = plan_job(s)
         t0 = time.perf_counter()
-        m = execute(s, tab, plan_s, sim_driver)
+        m = Run(s, sim_driver).run(tab, plan_s)
         out[mode] = {"rms_m": m["rms_error_m"], "max_m": m["max_error_m"],
                      "rms_percent_of_range": {k: 100 * v / rng for k, v in m["rms_error_m"].items()},
                      "saturated": m["saturated"], "run_s": time.perf_counter() - t0}

@@ -35,7 +35,7 @@ from scanctl.feedback.laws import (
 )
 from scanctl.feedback.stability import check_loop
 from scanctl.planning.planner import model_hash, plan
-from scanctl.runtime.run import execute, plan_job, run_job, setup
+from scanctl.runtime.run import Run, plan_job, run_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SIL = load_scanner(CONFIGS / "scanner-sil.yaml")
@@ -83,9 +83,9 @@ def family(model_cache):
     for spec in FAMILY:
         s_fb = setup(family_job(*spec, "2dof"), SIL, design=design)
         table, plan_s = plan_job(s_fb)
-        ff = execute(setup(family_job(*spec, "feedforward"), SIL, design=design), table, plan_s)
+        ff = Run(setup(family_job(*spec, "feedforward"), SIL, design=design)).run(table, plan_s)
         t0 = time.perf_counter()
-        fb = execute(s_fb, table, plan_s)
+        fb = Run(s_fb).run(table, plan_s)
         rows.append((spec, ff, fb, time.perf_counter() - t0))
     print("\n  rate   range  fast  lines trans |  feedforward x / y  |   2dof x / y (nm)   | "
           "ratio x / y  | design")

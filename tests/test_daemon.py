@@ -370,7 +370,7 @@ def test_cancel_of_a_finished_job_is_an_error_that_says_so(daemon, client):
 
 
 def test_a_failed_job_names_its_field_in_every_failure_line(daemon, client, tmp_path):
-    # ki 100x the tuned one: the discrete loop is unstable (spectral radius 1.24), which execute()
+    # ki 100x the tuned one: the discrete loop is unstable (spectral radius 1.24), which the Run
     # refuses per job, after the job was accepted and planned
     sc = scanner_file(tmp_path)
     raw = yaml.safe_load(sc.read_text())

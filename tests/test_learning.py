@@ -24,7 +24,7 @@ from scanctl.config.scanner import load_scanner
 from scanctl.learning import FrameLearner, build_law, limit_table
 from scanctl.learning.store import TableStore
 from scanctl.planning.table import load_table
-from scanctl.runtime.run import LEARNED_TABLE, execute, plan_job, run_job, setup, sim_driver
+from scanctl.runtime.run import LEARNED_TABLE, Run, RunHooks, plan_job, run_job, setup, sim_driver
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 RASTER = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
@@ -219,10 +219,10 @@ def test_a_run_starts_from_its_learned_table(sil, ilc_2dof, tmp_path):
     """The learned table of one run (saved in its results folder) is the next run's start."""
     s = setup(job_of(3, lines=None), sil)
     table, _ = plan_job(s)
-    m1 = execute(s, table, results_dir=tmp_path / "a")
+    m1 = Run(s, results_dir=tmp_path / "a").run(table)
     learned = load_table(tmp_path / "a" / LEARNED_TABLE)
     assert learned.meta["learning"]["best_frame"] == m1["learning"]["best_frame"]
-    m2 = execute(setup(job_of(1), sil), table, start_table=learned)
+    m2 = Run(setup(job_of(1), sil), start_table=learned).run(table)
     best = m1["frames"][m1["learning"]["best_frame"] - 1]
     # frame 1 of the second run plays the first run's best table (other noise: within 10 %)
     assert m2["frames"][0]["rms_x_m"] <= 1.1 * best["rms_x_m"] < m1["frames"][0]["rms_x_m"] / 3
@@ -266,7 +266,7 @@ def test_ctrl_c_between_frames_stops_the_job_ramped_and_keeps_what_it_learned(si
 
     s = setup(job_of(4, lines=2), sil)
     table, _ = plan_job(s)
-    m = execute(s, table, driver_factory=factory, results_dir=tmp_path / "r")
+    m = Run(s, factory, tmp_path / "r").run(table)
     assert [r["reason"] for r in m["frames"]] == ["done", "interrupted"] and len(calls) == 2
     assert m["reason"] == "interrupted" and m["ticks"] <= 1  # stopped before a command was written
     assert (tmp_path / "r" / LEARNED_TABLE).is_file() and (tmp_path / "r" / "metrics.json").is_file()
@@ -289,8 +289,8 @@ def test_the_stored_table_is_the_one_the_best_frame_played(sil, tmp_path):
         if row["frame"] == 2:  # between frames 2 and 3, while frame 3's tables are learned
             os.kill(os.getpid(), signal.SIGINT)
 
-    m = execute(s, table, results_dir=tmp_path / "r", on_loop=lambda lp: played.append(lp.u_ff.copy()),
-                on_frame=on_frame)
+    hooks = RunHooks(on_loop=lambda lp: played.append(lp.u_ff.copy()), on_frame=on_frame)
+    m = Run(s, results_dir=tmp_path / "r", hooks=hooks).run(table)
     assert [r["reason"] for r in m["frames"]] == ["done", "done", "interrupted"]
     best = m["learning"]["best_frame"]
     scores = [np.hypot(r["rms_x_m"], r["rms_y_m"]) for r in m["frames"][:2]]
@@ -331,13 +331,14 @@ def test_what_the_inverse_adds_is_limited_again(sil, tmp_path, monkeypatch):
     """The learned table is clipped to the amplifier, then played through the hysteresis inverse,
     which may reach further (its slope up to 1/p_0 on a fresh branch): what is played is limited
     again. A stand-in inverse that triples the table shows it."""
-    import scanctl.runtime.run as run
+    import scanctl.runtime.frames as frames
+    import scanctl.runtime.prepare as prepare
 
-    monkeypatch.setattr(run, "compensates", lambda model: True)
-    monkeypatch.setattr(run, "inverse", lambda u, model, rate_hz, amp_gain: 3.0 * u)
+    monkeypatch.setattr(prepare, "compensates", lambda model: True)
+    monkeypatch.setattr(frames, "inverse", lambda u, model, rate_hz, amp_gain: 3.0 * u)
     s = setup(job_of(1, lines=2), sil)
     table, _ = plan_job(s)
-    m = execute(s, table, results_dir=tmp_path / "r")
+    m = Run(s, results_dir=tmp_path / "r").run(table)
     assert m["hysteresis_inverse"]
     with np.load(tmp_path / "r" / "run.npz") as z:
         u_ff = z["u_ff"]
@@ -392,7 +393,7 @@ def test_learning_in_a_mode_without_a_feedforward_table_is_refused(sil):
     s = setup(replace(job_of(2), control=replace(job_of(2).control, mode="feedback")), sil)
     table, _ = plan_job(s)
     with pytest.raises(ConfigError) as e:
-        execute(s, table)
+        Run(s).run(table)
     assert e.value.field == "learning.mode"
 
 
@@ -469,7 +470,7 @@ def test_daemon_runs_frames_like_in_process_and_starts_the_next_job_from_the_sto
         ok, body2 = c.submit(job.to_dict())
         rec2 = wait_for(c, body2["job_id"], timeout=300)
         s = setup(job, sil)
-        again = execute(s, plan_job(s)[0], start_table=start)
+        again = Run(s, start_table=start).run(plan_job(s)[0])
         assert rec2["metrics"]["frames"] == again["frames"]
         assert rec2["metrics"]["frames"][0]["rms_x_m"] < local["frames"][0]["rms_x_m"] / 3
         # learning.reset: true starts over from the planned table
@@ -567,7 +568,7 @@ def test_a_learning_job_with_a_saturating_frame_exits_non_zero_naming_it(sil, ca
             d.limit_v = 0.9 * float(np.abs(table.u_ff).max())
         return d
 
-    m = execute(s, table, plan_s, factory)
+    m = Run(s, factory).run(table, plan_s)
     rows = m["frames"]
     assert rows[1]["saturated"] and not rows[-1]["saturated"] and m["clamps"] == 0
     assert m["saturated"] and m["saturated_frames"] == [2] and m["outcome"] == "saturated"

@@ -23,7 +23,7 @@ from scanctl.config.scanner import load_scanner
 from scanctl.planning.patterns import pattern_path, sample_pattern
 from scanctl.planning.planner import plan
 from scanctl.planning.smoothstep import make_step
-from scanctl.runtime.run import execute, plan_job, run_job, setup, sim_driver
+from scanctl.runtime.run import Run, plan_job, run_job, setup, sim_driver
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 JOBS = CONFIGS / "jobs"
@@ -56,7 +56,7 @@ def runs(sil, tmp_path_factory):
             d = tmp_path_factory.mktemp(f"{p}-{mode}")
             s = setup(parse_job(raw_job(p, mode)), sil)
             tab, _ = plan_job(s)
-            m = execute(s, tab, 0.0, sim_driver, results_dir=d)
+            m = Run(s, sim_driver, d).run(tab, 0.0)
             out[p, mode] = m
             out[p, mode, "run"] = (tab, np.load(d / "run.npz")["w"])
     return out

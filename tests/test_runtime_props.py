@@ -24,7 +24,7 @@ from scanctl.config.job import parse_job
 from scanctl.config.scanner import load_scanner
 from scanctl.feedback.design import controller_for
 from scanctl.planning.planner import model_hash
-from scanctl.runtime.run import execute, plan_job, setup
+from scanctl.runtime.run import Run, plan_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SCANNER = load_scanner(CONFIGS / "scanner-sil.yaml")
@@ -82,7 +82,7 @@ def test_outputs_never_exceed_the_range_and_most_examples_clamp(stable_controlle
             return drivers[-1]
 
         try:
-            m = execute(setup(job, sc), table, driver_factory=factory)
+            m = Run(setup(job, sc), factory).run(table)
         except ConfigError as exc:  # refused before any voltage: the scaled loop is unstable
             assert exc.field == "controller" and not drivers, exc
             seen.append({"refused": exc.field})

@@ -217,7 +217,7 @@ def test_results_that_cannot_be_written_fault_the_run_and_keep_what_was(tmp_path
     ``metrics.json`` is kept there, the two others go to the rescue folder, readable, and the
     run is faulted with the reason, what was kept and where the rest went."""
     import plant_sim.files
-    import scanctl.runtime.run as run_mod
+    import scanctl.runtime.record as record_mod
     from scanctl.config.job import parse_job
     from scanctl.config.scanner import load_scanner
     from scanctl.runtime.run import run_job, setup
@@ -231,7 +231,7 @@ def test_results_that_cannot_be_written_fault_the_run_and_keep_what_was(tmp_path
         return real(path, arrays)
 
     monkeypatch.setattr(plant_sim.files, "save_npz", save_npz)
-    monkeypatch.setattr(run_mod, "save_npz", save_npz)
+    monkeypatch.setattr(record_mod, "save_npz", save_npz)
     import scanctl.planning.table as table_mod
     monkeypatch.setattr(table_mod, "save_npz", save_npz)
     monkeypatch.setenv("SCANCTL_RESCUE", str(tmp_path / "rescue"))

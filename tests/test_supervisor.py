@@ -30,7 +30,7 @@ from scanctl.feedback.envelope import Envelope, highpass, predict_envelope, runn
 from scanctl.feedback.stability import check_loop
 from scanctl.planning.planner import model_hash
 from scanctl.runtime import supervisor as sv
-from scanctl.runtime.run import execute, mode_tables, plan_job, run_job, setup
+from scanctl.runtime.run import Run, mode_tables, plan_job, run_job, setup
 
 JOB = load_job(CONFIGS / "jobs" / "paper-raster.yaml")
 daemon, client = test_daemon.daemon, test_daemon.client  # the daemon's fixtures, for the outcome it records
@@ -99,7 +99,7 @@ def family(plants, nominal_model, tmp_path_factory):
             s = setup(raster_job(*spec), sc, design=nominal_model)
             table, _ = plan_job(s)
             d = tmp_path_factory.mktemp("run")
-            fb = execute(s, table, results_dir=d)
+            fb = Run(s, results_dir=d).run(table)
             Ts = 1 / spec[0]
             loop_model = nominal_model.with_input_gain(sc.amp_gain)
             ctrl, _ = controller_for(sc.controller, loop_model, Ts, table, "2dof", model_hash(nominal_model),
@@ -320,7 +320,7 @@ def fe_family(plants, nominal_model, tmp_path_factory):
             ff = run_job(setup(raster_job(*spec, mode="feedforward"), fe, design=nominal_model))
             s = setup(raster_job(*spec), fe, design=nominal_model)
             table, _ = plan_job(s)
-            fb = execute(s, table)
+            fb = Run(s).run(table)
             Ts = 1 / spec[0]
             lm = nominal_model.with_input_gain(fe.amp_gain)
             ctrl, _ = controller_for(fe.controller, lm, Ts, table, "2dof", model_hash(nominal_model),
@@ -391,7 +391,7 @@ def test_an_axis_predicted_worse_with_feedback_runs_without_it(monkeypatch):
     from types import SimpleNamespace
 
     from plant_sim.schema import ConfigError
-    from scanctl.runtime import run
+    from scanctl.runtime import prepare as run
 
     design = SimpleNamespace(predicted={"family": {"x": 1.62, "y": 0.4}, "coupling": {"x": 0.3, "y": 0.5}})
     monkeypatch.setattr(run, "model_hash", lambda m: "h")
