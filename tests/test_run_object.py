@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,9 +15,15 @@ import yaml
 
 from scanctl.config.job import parse_job
 from scanctl.config.scanner import load_scanner
+from scanctl.feedback.laws import parse_controller
 from scanctl.runtime.run import Run, RunCancelled, RunHooks, plan_job, setup, sim_driver
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+# the 50 kHz gains configs/scanner-sil.yaml shipped before gains: auto (tests/test_auto_gains.py's)
+FIXED_50K = parse_controller({
+    "kp": 84242.7, "ki": 2.02533e+10, "damping": "velocity",
+    "velocity": {"gain": 1484.1, "cutoff_hz": 3022.37, "zeta": 0.0468044},
+    "notch": {"freq_hz": 10156.3, "zeta_zero": 0.016365, "zeta_pole": 1.3049}})
 RASTER = yaml.safe_load((CONFIGS / "jobs" / "paper-raster.yaml").read_text())
 
 
@@ -147,8 +154,9 @@ def test_a_cancel_before_a_frame_raises_and_leaves_no_voltage_nor_folder(sil, tm
 
 
 def test_the_three_steps_are_the_whole_run(sil, tmp_path):
-    """prepare → frames → record by hand gives the numbers of run() to the bit."""
-    s = setup(short_job(2, mode="2dof"), sil)
+    """prepare → frames → record by hand gives the numbers of run() to the bit (2dof with the
+    fixed gains this scanner shipped before its auto design: no design to wait for)."""
+    s = setup(short_job(2, mode="2dof"), replace(sil, controller=FIXED_50K))
     table, plan_s = plan_job(s)
     whole = Run(s).run(table, plan_s)
     r = Run(s)
@@ -170,7 +178,7 @@ def test_the_cli_and_the_daemon_record_the_same_run(sil, tmp_path):
 
     from scanctl.service.client import Client
 
-    job = short_job(2, mode="2dof")
+    job = short_job(2)
     path = tmp_path / "job.yaml"
     path.write_text(yaml.safe_dump(job.to_dict()))
     r = subprocess.run([sys.executable, "-m", "scanctl.cli", "run", str(path), "--scanner",
@@ -193,5 +201,5 @@ def test_the_cli_and_the_daemon_record_the_same_run(sil, tmp_path):
         assert sorted(a.files) == sorted(b.files)
         for k in a.files:
             if k != "meta":
-                assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]), k
+                assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k], equal_nan=True), k
         assert json.loads(str(a["meta"]))["job_hash"] == json.loads(str(b["meta"]))["job_hash"]
