@@ -203,3 +203,19 @@ def test_the_cli_and_the_daemon_record_the_same_run(sil, tmp_path):
             if k != "meta":
                 assert a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k], equal_nan=True), k
         assert json.loads(str(a["meta"]))["job_hash"] == json.loads(str(b["meta"]))["job_hash"]
+
+
+@pytest.mark.parametrize("name", ["spiral", "lissajous", "cycloid", "rosette"])
+def test_a_pattern_job_is_admitted_like_a_raster(name):
+    """``scanctl run`` and the daemon check a job's cost before planning: a pattern (no lines, no
+    fast axis) is admitted, and one too big for the limit is refused naming its rate."""
+    from plant_sim.schema import ConfigError
+    from scanctl.config.job import load_job
+    from scanctl.runtime.admission import LimitSettings, check_cost, estimate
+
+    job = load_job(CONFIGS / "jobs" / f"{name}.yaml")
+    cost = estimate(job)
+    check_cost(job, cost, LimitSettings(), None)  # the machine's limits: a 0.1 s frame is small
+    with pytest.raises(ConfigError) as exc:
+        check_cost(job, cost, LimitSettings(memory_bytes=cost.run_bytes / 2), None)
+    assert exc.value.field == "control.rate_hz"

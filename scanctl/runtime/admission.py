@@ -172,7 +172,10 @@ def human_bytes(n: float) -> str:
 
 
 def _size_field(job: Job) -> str:
-    """The field that makes a job big: a line of many samples is the rate's, many lines the lines'."""
+    """The field that makes a job big: a line of many samples is the rate's, many lines the lines'
+    (a pattern has no lines: its samples are the rate's, or the frames')."""
+    if not job.scan.is_raster:
+        return "scan.frames" if job.scan.frames > 1 else "control.rate_hz"
     if job.scan.frames > 1 and job.scan.frames * job.scan.lines > job.scan.line_s * job.control.rate_hz:
         return "scan.frames"
     return "control.rate_hz" if job.scan.line_s * job.control.rate_hz > job.scan.lines else "scan.lines"
