@@ -201,7 +201,9 @@ class _JobHooks:
                         telemetry=telemetry, cancel=self.cancel)
 
     def cancel(self) -> bool:
-        return self.d._cancel_requested(self.jid) or self.d.stopping.is_set()
+        # asked from the loop's thread at each progress step: a read of the flag, not the lock
+        # (a store commit holding it must not stall a tick); on_loop decides under the lock
+        return bool(self.d.jobs[self.jid].get("cancel")) or self.d.stopping.is_set()
 
     def on_loop(self, loop) -> None:
         d = self.d
