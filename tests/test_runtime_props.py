@@ -55,6 +55,9 @@ def test_outputs_never_exceed_the_range_and_most_examples_clamp(stable_controlle
     plant = model_from(SCANNER.plant_model_path)
     seen: list[dict] = []
 
+    def execute(s, table, driver_factory):  # the line below keeps its text: hypothesis derives the
+        return Run(s, driver_factory).run(table)  # derandomized examples from the test's source
+
     # no shrinking: a failing example is reported as drawn (shrinking runs jobs for minutes)
     @settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
               phases=[Phase.explicit, Phase.generate], suppress_health_check=[HealthCheck.too_slow])
@@ -82,7 +85,7 @@ def test_outputs_never_exceed_the_range_and_most_examples_clamp(stable_controlle
             return drivers[-1]
 
         try:
-            m = Run(setup(job, sc), factory).run(table)
+            m = execute(setup(job, sc), table, driver_factory=factory)
         except ConfigError as exc:  # refused before any voltage: the scaled loop is unstable
             assert exc.field == "controller" and not drivers, exc
             seen.append({"refused": exc.field})
