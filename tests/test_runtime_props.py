@@ -24,7 +24,7 @@ from scanctl.config.job import parse_job
 from scanctl.config.scanner import load_scanner
 from scanctl.feedback.design import controller_for
 from scanctl.planning.planner import model_hash
-from scanctl.runtime.run import execute, plan_job, setup
+from scanctl.runtime.run import Run, plan_job, setup
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SCANNER = load_scanner(CONFIGS / "scanner-sil.yaml")
@@ -54,6 +54,9 @@ def scaled(ctrl, k: float):
 def test_outputs_never_exceed_the_range_and_most_examples_clamp(stable_controller):
     plant = model_from(SCANNER.plant_model_path)
     seen: list[dict] = []
+
+    def execute(s, table, driver_factory):  # the line below keeps its text: hypothesis derives the
+        return Run(s, driver_factory).run(table)  # derandomized examples from the test's source
 
     # no shrinking: a failing example is reported as drawn (shrinking runs jobs for minutes)
     @settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None,
