@@ -9,7 +9,20 @@ plant's token disappears (:class:`DriverFault`), and a watchdog thread when a re
 than ``reply_timeout_s`` (:class:`DriverTimeout`). Every wait is bounded; nothing hangs.
 
 Realtime: ``write`` publishes, ``read`` takes the latest measurement of the free-running plant
-from a ring buffer, without waiting.
+from a ring buffer, without waiting, and sets :attr:`sample_time_s` to the time it was sampled:
+``t0 + tick Ts`` on the plant's clock (``t0`` from the reset reply), which is this process's
+``perf_counter`` when the plant runs on this machine (same boot id: one CLOCK_MONOTONIC). For a
+plant on another machine the offset between the two clocks is estimated at open from status
+queries (the one with the shortest round trip; error at most half of it) and added.
+
+Shared memory (``backend.link``): on ``auto`` (the default) or ``shm`` the driver makes a segment
+and names it in the reset; a plant that maps it (the same machine, user and /dev/shm) answers
+with the segment's nonce, and from then on the per tick goes through it (:mod:`drivers.shm_link`)
+— the same tick checks, the same numbers — while liveliness, reset and status stay on Zenoh.
+``auto`` falls back to Zenoh when the plant cannot map it; ``shm`` is then a fault.
+
+At close, a realtime driver asks the plant for its own timing (lateness, overruns) and keeps it
+in :attr:`plant_timing` for the run's metrics.
 
 A killed plant's token disappears within milliseconds (its link closes); a frozen one's after
 the plant's lease (``transport/link/tx/lease``, 1000 ms for the plants here). Wire format and
@@ -28,9 +41,12 @@ import weakref
 import numpy as np
 
 from drivers.base import Channel, ChannelInfo, Driver, DriverFault, DriverTimeout
+from drivers.shm_link import ShmLink
 from plant_sim.schema import ConfigError, choice
 from plant_sim.sil.link import ZenohSettings
 from plant_sim.sil.session import open_session, session_config
+from plant_sim.sil.shm import shm_available
+from plant_sim.sil.timing import boot_id
 from plant_sim.sil.wire import (
     CLOCKS,
     COMMAND,
@@ -115,6 +131,12 @@ class ZenohDriver(Driver):
         self._watchdog: threading.Thread | None = None
         self._latest_t = 0.0  # realtime: monotonic time of the latest measurement
         self._rt_error: str | None = None
+        self.sample_time_s: float | None = None  # realtime: perf_counter time of the last read's sample
+        self.link = "zenoh"  # the per-tick exchange in use: zenoh | shm
+        self.shm: ShmLink | None = None
+        self.plant_timing: dict | None = None  # realtime: the plant's own lateness and overruns
+        self._t0 = 0.0  # realtime: the plant's tick-0 time, on our clock
+        self.clock_offset_s = 0.0  # our perf_counter minus the plant's (0 on one machine)
 
     @property
     def where(self) -> str:
@@ -155,7 +177,8 @@ class ZenohDriver(Driver):
             self._wait_alive()
             self._reset()
             if self.clock == "realtime":
-                self.round_trip_s = self._measure_round_trip(session, qos)
+                self.round_trip_s = (self.shm.ping() if self.shm is not None
+                                     else self._measure_round_trip(session, qos))
                 # a realtime tick reads what the plant measured after the last command: its data
                 # are a round trip old, and the loop check assumes at most a period
                 self.min_period_s = float(np.percentile(self.round_trip_s, 90))
@@ -239,16 +262,95 @@ class ZenohDriver(Driver):
         fields = {"Ts": self.Ts, "seed": self.seed, "clock": self.clock}
         if self._ticks is not None:
             fields["ticks"] = self._ticks
-        rep = self.control("reset", **fields)
-        self.epoch = int(rep["epoch"])
-        self.plant_status = rep["status"]
+        want = getattr(self.settings, "link", "auto")
+        if self.shm is not None:
+            self.shm.close()
+            self.shm = None
+        if want != "zenoh" and shm_available():
+            self.shm = ShmLink(self.where, self.settings.reply_timeout_s, self._why_lost)
+            fields["shm"] = self.shm.name
+        try:
+            rep = self.control("reset", **fields)
+            self.epoch = int(rep["epoch"])
+            self.plant_status = rep["status"]
+            self._take_link(rep, want)
+        except BaseException:
+            if self.shm is not None:
+                self.shm.close()
+                self.shm = None
+            raise
         wx, wy = rep["w"]
         self._have_tick, self._have = 0, (float(wx), float(wy))
         self._latest_t = time.monotonic()
+        if self.clock == "realtime":
+            self._sync_clock(rep)
         lim = float(self.plant_status.get("limit_v", math.inf))
         if lim < self.limit_v:
             raise DriverFault(f"{self.where} refuses voltages beyond ±{lim:g} V, the scanner's range is "
                               f"±{self.limit_v:g} V (the wrong plant, or started with another --limit-v)")
+
+    def _take_link(self, rep: dict, want: str) -> None:
+        """Per tick over shm if the plant mapped our segment (its nonce proves it), else Zenoh."""
+        link = self.shm
+        if link is not None and rep.get("link") == "shm" and rep.get("nonce") == link.nonce:
+            link.started(self.epoch, None)
+            self.link = "shm"
+            self.read = self._read_shm_lockstep if self.clock == "lockstep" else self._read_shm_latest
+            self._write = link.write
+            return
+        why = rep.get("shm_error") or ("shared memory is not available here" if link is None else
+                                       "the plant did not take the shared-memory segment")
+        if link is not None:
+            link.close()
+            self.shm = None
+        if want == "shm":
+            raise DriverFault(f"{self.where}: backend.link is shm, but {why} (another machine, user or "
+                              f"/dev/shm?); use link auto or zenoh")
+        self.link = "zenoh"
+        self.__dict__.pop("read", None)
+        self.__dict__.pop("_write", None)
+
+    def _sync_clock(self, rep: dict) -> None:
+        """The plant's tick-0 time on our clock (same machine: the same clock, else estimated)."""
+        if self.plant_status.get("boot_id") is None or self.plant_status.get("boot_id") != boot_id():
+            best = math.inf
+            for _ in range(5):
+                t1 = time.perf_counter()
+                st = self.control("status")
+                t2 = time.perf_counter()
+                if t2 - t1 < best:
+                    best = t2 - t1
+                    self.clock_offset_s = (t1 + t2) / 2 - float(st["clock_s"])
+        else:
+            self.clock_offset_s = 0.0
+        self._t0 = float(rep["t0"]) + self.clock_offset_s
+        self.sample_time_s = self._t0
+        if self.shm is not None:
+            self.shm.started(self.epoch, self._t0)
+
+    def _why_lost(self) -> str | None:
+        if self._lost is not None:
+            return self._lost
+        if self.launcher is not None and self.launcher.poll() is not None:
+            return f"{self.where} exited (code {self.launcher.poll()}): {self.launcher.tail()}"
+        return None
+
+    def _read_shm_lockstep(self, tick: int) -> tuple[float, float]:
+        if self._lost is not None:
+            raise DriverFault(self._lost)
+        if tick == self._have_tick:
+            return self._have
+        wx, wy = self.shm.read_lockstep(tick)
+        self._have_tick, self._have = tick, (wx, wy)
+        return wx, wy
+
+    def _read_shm_latest(self, tick: int) -> tuple[float, float]:
+        if self._lost is not None:
+            raise DriverFault(self._lost)
+        link = self.shm
+        self._have = link.read_latest(tick, self._have)
+        self.sample_time_s = link.sample_time_s
+        return self._have
 
     def control(self, op: str, **fields) -> dict:
         """One control query (``reset`` or ``status``) → the plant's JSON reply."""
@@ -267,6 +369,14 @@ class ZenohDriver(Driver):
     def close(self) -> None:
         """Undeclare, close the session, end an embedded plant. Never raises, safe to repeat."""
         self._stop.set()
+        if self.clock == "realtime" and self._session is not None and self._lost is None and self.plant_status:
+            try:
+                self.plant_timing = self.control("status").get("timing")
+            except Exception:  # noqa: BLE001 - closing anyway; the metrics say null
+                self.plant_timing = None
+        if self.shm is not None:
+            self.shm.close()  # the plant's shm thread ends; its own watchdog holds on Zenoh
+            self.shm = None
         if self._watchdog is not None:
             self._watchdog.join(timeout=1.0)
             self._watchdog = None
@@ -353,6 +463,7 @@ class ZenohDriver(Driver):
                 else:
                     self._have = (r.wx, r.wy)
                     self._latest_t = time.monotonic()
+                    self.sample_time_s = self._t0 + r.tick * self.Ts
             sample = try_recv()
         if self._rt_error is not None:
             raise DriverFault(self._rt_error)

@@ -10,6 +10,8 @@
       reply_timeout_s: 0.5    # lockstep: no measurement this long after a command -> DriverTimeout
       connect_timeout_s: 10   # how long to wait for the plant's liveliness token and reset reply
       lease_ms: 1000          # transport/link/tx/lease of the session; null keeps the file's
+      link: auto              # per-tick exchange: shm (shared memory, same machine), zenoh, or
+                              # auto: shm when the plant can map the driver's segment, else zenoh
 """
 
 from __future__ import annotations
@@ -34,9 +36,10 @@ from plant_sim.schema import (
 from .wire import NAME_PATTERN, plant_keys
 
 BACKEND_KINDS = ("zenoh", "sim")
+LINKS = ("auto", "shm", "zenoh")
 _ENDPOINT = re.compile(r"[a-z][a-z0-9]*/\S+")
 
-__all__ = ["BACKEND_KINDS", "ZenohSettings", "parse_endpoint", "parse_backend", "zenoh_config_path"]
+__all__ = ["BACKEND_KINDS", "LINKS", "ZenohSettings", "parse_endpoint", "parse_backend", "zenoh_config_path"]
 
 
 def parse_endpoint(value: Any, field: str) -> str:
@@ -82,6 +85,9 @@ class ZenohSettings:
                                    "transport/link/tx/lease of the session; null keeps the file's")
     kind: str | None = setting(None, optional(one_of(*BACKEND_KINDS)),
                                "zenoh | sim: the backend `scanctl run` uses without --backend")
+    link: str = setting("auto", one_of(*LINKS),
+                        "per-tick exchange with the plant process: shm (shared memory, same machine), "
+                        "zenoh, or auto (shm when the plant maps the driver's segment)")
 
 
 def parse_backend(raw: Any, base: Path | None = None, field: str = "backend"

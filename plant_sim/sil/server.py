@@ -8,10 +8,18 @@ amplifier, exact ZOH, seeded sensor noise, ADC), behind the wire format of
   answers with the measurement of the next tick. A duplicated, stale or skipped tick, a command
   of another epoch, a malformed, non-finite or out-of-range one is refused with an error reply
   and changes nothing.
-- **realtime**: the plant free-runs on the wall clock at its period, holding the last accepted
-  command as a DAC would, and publishes one measurement per period. A watchdog drives the
-  outputs to zero when commands stop for ``watchdog_s`` and says so (stderr, an error reply,
-  the status).
+- **realtime**: the plant free-runs on the wall clock. Each accepted command is held from the
+  moment it arrived until the next one arrives, as a DAC latches it, and the tube integrates
+  the exact ZOH over those real intervals (:class:`plant_sim.sil.hold.HonestHold`); the sensor
+  is sampled at the period boundaries ``t0 + k Ts`` and the newest sample is published, stamped
+  with its tick (its time is ``t0 + tick Ts``, ``t0`` in the reset reply, ``perf_counter`` /
+  CLOCK_MONOTONIC). How late each sample went out, and how many boundaries passed unpublished
+  (overruns), is in the status (``timing``). A watchdog drives the outputs to zero when commands
+  stop for ``watchdog_s`` and says so (stderr, an error reply, the status).
+
+Either clock runs its per-tick exchange over Zenoh, or, when the driver names a shared-memory
+segment in its reset (a driver on the same machine), over that segment (:mod:`plant_sim.sil.shm`):
+the same checks, the same arithmetic, the same watchdog.
 
 :class:`PlantCore` is the protocol without Zenoh (one lock, bytes in, bytes out);
 :class:`PlantServer` wires it to a session: command subscriber, measurement publisher, control
@@ -23,6 +31,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import secrets
 import signal
@@ -36,7 +45,11 @@ from plant_sim.chain import DacSettings, PlantChain, SensorSettings
 from plant_sim.modal import ModalModel
 from plant_sim.progress import log_to_stderr
 from plant_sim.schema import ConfigError
+from plant_sim.sil.hold import HonestHold
 from plant_sim.sil.session import open_session, session_config
+from plant_sim.sil.shm import H, attach_segment
+from plant_sim.sil.shm_serve import serve_shm
+from plant_sim.sil.timing import TimingStats, boot_id
 from plant_sim.sil.wire import (
     CLOCKS,
     NO_TICK,
@@ -50,12 +63,12 @@ from plant_sim.sil.wire import (
     plant_keys,
 )
 
-__all__ = ["NOISE_CHUNK", "MAX_CATCH_UP", "ServeOptions", "PlantCore", "PlantServer", "serve"]
+__all__ = ["NOISE_CHUNK", "ServeOptions", "PlantCore", "PlantServer", "serve"]
 
 log = logging.getLogger(__name__)
+BOOT_ID = boot_id()
 
 NOISE_CHUNK = 1 << 16  # realtime: ticks of sensor noise drawn at a time
-MAX_CATCH_UP = 10_000  # realtime: at most this many periods integrated per wake-up
 
 
 @dataclass(frozen=True)
@@ -98,6 +111,9 @@ class PlantCore:
         self.last_error: str | None = None
         self._last_said = 0.0
         self._quiet_errors = 0
+        self.line: HonestHold | None = None
+        self.segment = None  # the shared-memory segment of the per-tick exchange, if any
+        self.link = "zenoh"
         self._clear_motion()
 
     def _clear_motion(self) -> None:
@@ -108,11 +124,20 @@ class PlantCore:
         self.watchdog_tripped = False
         self.overruns = 0
         self.t0 = time.perf_counter()
+        self.published = 0  # realtime: the newest tick whose sample went out (tick 0: the reset's)
+        self.timing = TimingStats(self.chain.Ts, self.chain.noise_ticks)
+        if self.realtime:
+            if self.line is None or self.line.chain.Ts != self.chain.Ts or self.line.chain is not self.chain:
+                self.line = HonestHold(self.chain, self.t0)
+            else:
+                self.line.restart(self.t0)
 
     # -- control --------------------------------------------------------------------------------
 
-    def reset(self, Ts: float | None = None, seed: int | None = None, ticks: int | None = None) -> dict:
-        """Tube at rest, tick 0, a new epoch; optionally a new period, seed and noise length."""
+    def reset(self, Ts: float | None = None, seed: int | None = None, ticks: int | None = None,
+              shm: str | None = None) -> dict:
+        """Tube at rest, tick 0, a new epoch; optionally a new period, seed and noise length, and
+        the shared-memory segment ``shm`` for the per-tick exchange (else Zenoh)."""
         ch = self.chain
         if Ts is not None and Ts != ch.Ts:
             ch.set_period(Ts)
@@ -122,9 +147,25 @@ class PlantCore:
         ch.reset()
         self.epoch = self._next_epoch
         self._next_epoch = (self._next_epoch + 1) & 0xFFFFFFFF
+        out: dict[str, Any] = {}
+        self._drop_segment()
+        if shm is not None:
+            try:
+                self.segment = attach_segment(shm)
+                self.link = "shm"
+                out["nonce"] = self.segment.q[H.NONCE]
+            except (OSError, ValueError) as exc:  # another machine, user or namespace: Zenoh it is
+                out["shm_error"] = f"cannot map shm segment {shm!r}: {exc}"
         self._clear_motion()
         wx, wy = ch.sample()
-        return {"epoch": self.epoch, "tick": 0, "w": [wx, wy], "status": self.status()}
+        out.update({"epoch": self.epoch, "tick": 0, "w": [wx, wy], "t0": self.t0, "link": self.link,
+                    "status": self.status()})
+        return out
+
+    def _drop_segment(self) -> None:
+        seg, self.segment, self.link = self.segment, None, "zenoh"
+        if seg is not None:
+            seg.close()
 
     def status(self) -> dict[str, Any]:
         ch = self.chain
@@ -136,6 +177,8 @@ class PlantCore:
             "noise_ticks": ch.noise_ticks, "commands": self.commands, "errors": self.errors,
             "last_error": self.last_error, "held_v": list(self.held), "watchdog_s": self.opts.watchdog_s,
             "watchdog_tripped": self.watchdog_tripped, "overruns": self.overruns,
+            "link": self.link, "boot_id": BOOT_ID, "clock_s": time.perf_counter(), "t0": self.t0,
+            "timing": self.timing.summary() if self.realtime else None,
         }
 
     def control(self, payload: bytes | None) -> tuple[bool, bytes]:
@@ -150,9 +193,10 @@ class PlantCore:
             return False, ctl_error(exc)
         with self.lock:
             if req["op"] == "reset":
-                out = self.reset(req.get("Ts"), req.get("seed"), req.get("ticks"))
+                out = self.reset(req.get("Ts"), req.get("seed"), req.get("ticks"), req.get("shm"))
                 log.info(f"reset: epoch {out['epoch']}, Ts {self.chain.Ts:g} s, seed {self.chain.seed}, "
-                         f"{self.chain.noise_ticks} noise ticks")
+                         f"{self.chain.noise_ticks} noise ticks, per tick over {self.link}"
+                         + (f" ({out['shm_error']})" if "shm_error" in out else ""))
             else:
                 out = self.status()
         return True, json.dumps(out).encode()
@@ -165,19 +209,35 @@ class PlantCore:
             epoch, tick, ux, uy = decode_command(buf)
         except WireError as exc:
             return self._refuse(exc.code, exc.reason, exc.epoch, exc.tick)
+        code, text, t, wx, wy = self.accept(epoch, tick, ux, uy)
+        if code:
+            return encode_error(code, text, epoch, t)
+        return None if self.realtime else encode_measurement(epoch, t, wx, wy)
+
+    def accept(self, epoch: int, tick: int, ux: float, uy: float) -> tuple[int, str, int, float, float]:
+        """Check and apply one command (either link) → ``(code, reason, tick, wx, wy)``.
+
+        ``code`` 0: applied (lockstep: ``wx, wy`` is the measurement of ``tick``, the next one;
+        realtime: latched, nothing to answer); else refused with ``reason``, nothing changed.
+        """
+        now = time.perf_counter()  # realtime: the arrival, before the lock is taken
+        nan = math.nan
+        if not (math.isfinite(ux) and math.isfinite(uy)):
+            why = f"non-finite command ({ux}, {uy}) V at tick {tick}"
+            return self._refuse_t(Status.NON_FINITE, why, tick)
         lim = self.limit_v
         if not (-lim <= ux <= lim and -lim <= uy <= lim):
             why = f"command ({ux:g}, {uy:g}) V at tick {tick} is beyond the plant's range ±{lim:g} V"
-            return self._refuse(Status.OUT_OF_RANGE, why + ": not applied", epoch, tick)
+            return self._refuse_t(Status.OUT_OF_RANGE, why + ": not applied", tick)
         with self.lock:
             if self.epoch is None:
-                return self._refuse(Status.NOT_RESET, "plant not reset: send a ctl reset first", epoch, tick)
+                return self._refuse_t(Status.NOT_RESET, "plant not reset: send a ctl reset first", tick)
             if epoch != self.epoch:
                 why = (f"command of epoch {epoch}, the plant is at epoch {self.epoch} "
                        "(reset by another client?)")
-                return self._refuse(Status.WRONG_EPOCH, why, epoch, tick)
+                return self._refuse_t(Status.WRONG_EPOCH, why, tick)
             if self.realtime:
-                return self._hold(epoch, tick, ux, uy)
+                return self._hold(tick, ux, uy, now)
             k = self.chain.tick
             if tick != k:
                 if tick == k - 1:
@@ -186,17 +246,21 @@ class PlantCore:
                     code, why = Status.STALE_TICK, f"tick {tick} is stale"
                 else:
                     code, why = Status.SKIPPED_TICK, f"tick {tick} would skip ticks {k}..{tick - 1}"
-                return self._refuse(code, f"{why}; the plant is at tick {k}: not applied", epoch, tick)
+                return self._refuse_t(code, f"{why}; the plant is at tick {k}: not applied", tick)
             self.chain.advance(ux, uy)
             self.commands += 1
             wx, wy = self.chain.sample()
-            return encode_measurement(epoch, k + 1, wx, wy)
+            return 0, "", k + 1, wx, wy
+        return 0, "", tick, nan, nan  # pragma: no cover - unreachable
 
-    def _hold(self, epoch: int, tick: int, ux: float, uy: float) -> bytes | None:
+    def _hold(self, tick: int, ux: float, uy: float, now: float) -> tuple[int, str, int, float, float]:
+        """Realtime: integrate to the arrival ``now`` with the command held so far, then latch this one."""
         if tick <= self.last_cmd_tick:
             code = Status.DUPLICATE_TICK if tick == self.last_cmd_tick else Status.STALE_TICK
-            return self._refuse(code, f"tick {tick} is not after the last command's tick "
-                                      f"{self.last_cmd_tick}: not applied", epoch, tick)
+            return self._refuse_t(code, f"tick {tick} is not after the last command's tick "
+                                        f"{self.last_cmd_tick}: not applied", tick)
+        self._integrate(self.line.position(now))
+        self.line.hold(ux, uy)
         self.held = (ux, uy)
         self.last_cmd_tick = tick
         self.last_cmd_time = time.monotonic()
@@ -204,7 +268,11 @@ class PlantCore:
         if self.watchdog_tripped:
             self.watchdog_tripped = False
             log.info(f"commands resumed at tick {tick}")
-        return None
+        return 0, "", tick, math.nan, math.nan
+
+    def _refuse_t(self, code: Status, reason: str, tick: int) -> tuple[int, str, int, float, float]:
+        self._refused(f"refused {code.name}: {reason}")
+        return int(code), reason, tick, math.nan, math.nan
 
     def _refuse(self, code: Status, reason: str, epoch: int, tick: int) -> bytes:
         self._refused(f"refused {code.name}: {reason}")
@@ -223,39 +291,53 @@ class PlantCore:
 
     # -- realtime integration ---------------------------------------------------------------------
 
+    def _integrate(self, pos: int) -> None:
+        """Realtime: the honest time line to sub-step ``pos`` (noise drawn ahead as needed)."""
+        ch, line = self.chain, self.line
+        if pos // line.K + 1 >= ch.noise_ticks:
+            ch.extend_noise(max(pos // line.K + 2 - ch.noise_ticks, NOISE_CHUNK))
+        line.run_to(pos)
+
+    def poll(self, now: float) -> tuple[bytes | None, tuple[int, float, float, float] | None]:
+        """Realtime, under the lock: watchdog, then integrate to ``now``.
+
+        Returns ``(watchdog message or None, (tick, wx, wy, sample time) of a new boundary's
+        sample or None)``; a returned sample counts as published (its lateness is taken now).
+        """
+        if self.epoch is None:
+            return None, None
+        ch, line = self.chain, self.line
+        msg = None
+        if (self.last_cmd_tick != NO_TICK and not self.watchdog_tripped
+                and time.monotonic() - self.last_cmd_time > self.opts.watchdog_s):
+            self._integrate(line.position(now))
+            self.watchdog_tripped = True
+            was, self.held = self.held, (0.0, 0.0)
+            line.hold(0.0, 0.0)
+            text = (f"watchdog: no command for {self.opts.watchdog_s:g} s, outputs driven to zero "
+                    f"(were {was[0]:g}, {was[1]:g} V) at tick {ch.tick}")
+            log.info(text)
+            self.last_error = text
+            msg = encode_error(Status.WATCHDOG, text, self.epoch, ch.tick)
+        self._integrate(line.position(now))
+        k = ch.tick
+        if k <= self.published:
+            return msg, None
+        skipped = k - self.published - 1
+        self.published = k
+        t_k = line.boundary_time(k)
+        self.timing.published(time.perf_counter() - t_k, skipped)
+        self.overruns = self.timing.overruns
+        wx, wy = line.sample()
+        return msg, (k, wx, wy, t_k)
+
     def run_until_now(self) -> list[bytes]:
-        """Realtime: integrate up to the wall clock with the held command; messages to publish."""
-        out: list[bytes] = []
+        """Realtime over Zenoh: integrate up to the wall clock; the messages to publish."""
         with self.lock:
-            if self.epoch is None:
-                return out
-            ch = self.chain
-            now = time.monotonic()
-            if (self.last_cmd_tick != NO_TICK and not self.watchdog_tripped
-                    and now - self.last_cmd_time > self.opts.watchdog_s):
-                self.watchdog_tripped = True
-                was, self.held = self.held, (0.0, 0.0)
-                msg = (f"watchdog: no command for {self.opts.watchdog_s:g} s, outputs driven to zero "
-                       f"(were {was[0]:g}, {was[1]:g} V) at tick {ch.tick}")
-                log.info(msg)
-                self.last_error = msg
-                out.append(encode_error(Status.WATCHDOG, msg, self.epoch, ch.tick))
-            target = int((time.perf_counter() - self.t0) / ch.Ts)
-            steps = target - ch.tick
-            if steps <= 0:
-                return out
-            if steps > 1:
-                self.overruns += steps - 1
-            if steps > MAX_CATCH_UP:  # hopelessly behind: move the origin, do not spiral
-                self.t0 += (steps - MAX_CATCH_UP) * ch.Ts
-                steps = MAX_CATCH_UP
-            if ch.tick + steps >= ch.noise_ticks:
-                ch.extend_noise(max(steps, NOISE_CHUNK))
-            ux, uy = self.held
-            for _ in range(steps):
-                ch.advance(ux, uy)
-            wx, wy = ch.sample()
-            out.append(encode_measurement(self.epoch, ch.tick, wx, wy))
+            msg, got = self.poll(time.perf_counter())
+        out = [] if msg is None else [msg]
+        if got is not None:
+            out.append(encode_measurement(self.epoch, got[0], got[1], got[2]))
         return out
 
     def next_deadline(self) -> float:
@@ -276,6 +358,30 @@ class PlantServer:
         self._entities: list = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._shm_stop = threading.Event()
+        self._shm_thread: threading.Thread | None = None
+
+    def _start_shm(self, seg) -> None:
+        self._shm_stop = stop = threading.Event()
+        core = self.core
+
+        def run() -> None:
+            try:
+                serve_shm(core, seg, stop)
+            finally:
+                with core.lock:
+                    if core.segment is seg:  # the driver closed: back to Zenoh (and its watchdog)
+                        core._drop_segment()
+                        log.info("shm link closed by the driver")
+
+        self._shm_thread = threading.Thread(target=run, name=f"plant-{self.opts.name}-shm", daemon=True)
+        self._shm_thread.start()
+
+    def _stop_shm(self) -> None:
+        t, self._shm_thread = self._shm_thread, None
+        if t is not None:
+            self._shm_stop.set()
+            t.join(timeout=2.0)
 
     def start(self) -> None:
         import zenoh
@@ -300,9 +406,14 @@ class PlantServer:
 
         def on_ctl(query) -> None:
             payload = query.payload
-            ok, body = self.core.control(payload.to_bytes() if payload is not None else None)
+            raw = payload.to_bytes() if payload is not None else None
+            if raw and b'"reset"' in raw:
+                self._stop_shm()  # the old exchange ends before the plant is reset
+            ok, body = self.core.control(raw)
             if ok:
                 query.reply(k.ctl, body)
+                if self.core.segment is not None and self._shm_thread is None:
+                    self._start_shm(self.core.segment)
             else:
                 query.reply_err(body)
 
@@ -318,6 +429,9 @@ class PlantServer:
         core, put, stop = self.core, self._meas_put, self._stop
         perf, sleep = time.perf_counter, time.sleep
         while not stop.is_set():
+            if core.segment is not None:  # the shm thread keeps the time line
+                sleep(0.01)
+                continue
             for msg in core.run_until_now():
                 put(msg)
             if core.epoch is None:
@@ -331,6 +445,9 @@ class PlantServer:
 
     def close(self) -> None:
         self._stop.set()
+        self._stop_shm()
+        if self.core.segment is not None:
+            self.core._drop_segment()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
         for e in reversed(self._entities):  # the token first: drivers learn at once

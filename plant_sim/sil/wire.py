@@ -9,9 +9,10 @@ plant's name, e.g. ``tube0``; one key chunk of letters, digits, ``_`` and ``-``)
     plant → driver: one measurement or error reply per command (lockstep), or one measurement
     per integration period (realtime).
 ``scanctl/plant/<name>/ctl``
-    queryable, JSON request → JSON reply: ``{"op": "reset", "Ts", "seed", "ticks", "clock"}``
+    queryable, JSON request → JSON reply: ``{"op": "reset", "Ts", "seed", "ticks", "clock", "shm"}``
     (all but ``op`` optional) and ``{"op": "status"}``; a refused request gets an error reply
-    ``{"error", "field"}``.
+    ``{"error", "field"}``. ``shm`` names a shared-memory segment the driver made for the per-tick
+    exchange (:mod:`plant_sim.sil.shm`); the reply says whether the plant took it (``link``).
 ``scanctl/plant/<name>/alive``
     liveliness token while the plant serves.
 ``scanctl/plant/<name>/ping`` → ``.../pong``
@@ -218,7 +219,7 @@ def decode_ctl(buf: bytes | None) -> dict[str, Any]:
         raise ConfigError("ctl", f"not a JSON request: {exc}") from exc
     raw = mapping(raw, "ctl")
     op = choice(raw.get("op"), "ctl.op", CTL_OPS)
-    allowed = {"op"} if op == "status" else {"op", "Ts", "seed", "ticks", "clock"}
+    allowed = {"op"} if op == "status" else {"op", "Ts", "seed", "ticks", "clock", "shm"}
     for key in raw:
         if key not in allowed:
             raise ConfigError(f"ctl.{key}",
@@ -232,6 +233,10 @@ def decode_ctl(buf: bytes | None) -> dict[str, Any]:
         out["ticks"] = integer(raw["ticks"], "ctl.ticks", lo=0, hi=100_000_000)
     if "clock" in raw:
         out["clock"] = choice(raw["clock"], "ctl.clock", CLOCKS)
+    if "shm" in raw:
+        if not isinstance(raw["shm"], str) or not re.fullmatch(r"scanctl-[A-Za-z0-9_-]{1,64}", raw["shm"]):
+            raise ConfigError("ctl.shm", f"must be a scanctl shm segment name, got {raw['shm']!r}")
+        out["shm"] = raw["shm"]
     return out
 
 

@@ -1,0 +1,154 @@
+"""The shared-memory link of the SIL plant: one mailbox per direction in a POSIX shm segment.
+
+The plant process is started and found over Zenoh as ever (liveliness token, control queryable,
+key expressions of :mod:`plant_sim.sil.wire`); only the per-tick exchange moves here when the
+plant runs on the driver's machine. The driver creates the segment (``/dev/shm``, mode 0600: the
+plant must run as the same user) and names it in its reset request; the plant maps it, checks the
+driver's nonce, and **unlinks the name at once**, so nothing is left behind whichever process
+dies. Layout (little endian, 8-byte words; each mailbox on its own 64-byte cache line)::
+
+    line 0  header   magic | version | nonce | plant pid | driver closed | ping | pong | watchdog trips
+    line 1  command  seq | epoch | tick | ux (f64) | uy (f64) | - | - | -
+    line 2  measure  seq | epoch | tick | wx (f64) | wy (f64) | code | t_sample (f64) | -
+    line 3+ text     the reason of an error reply (code != 0), UTF-8, NUL padded
+
+Each mailbox is a **seqlock** with one writer: the writer makes ``seq`` odd, writes the fields,
+makes it even again; a reader takes ``seq``, the fields, ``seq`` again, and keeps the fields only
+if both were the same even number (else it reads again). A reader therefore never sees half a
+message, and a writer never waits. This relies on stores and loads staying in program order as
+seen by the other core: true on x86-64 (total store order), where CPython's element stores
+through a ``memoryview`` are plain stores, one C call each (no compiler may merge or reorder
+them across calls). On weakly ordered CPUs (ARM) the link is not safe without fences.
+
+A Python loop spinning on ``seq`` re-reads memory every pass (each ``memoryview`` item access is
+a load); a compiled spin would need a volatile load (LLVM may hoist a plain one out of the loop).
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import secrets
+from dataclasses import dataclass
+
+__all__ = ["SHM_DIR", "SHM_MAGIC", "SHM_VERSION", "SEGMENT_BYTES", "TEXT_BYTES", "H", "C", "M",
+           "Segment", "create_segment", "attach_segment", "shm_available"]
+
+SHM_DIR = "/dev/shm"
+SHM_MAGIC = 0x53434E5353484D31  # b"1MHSSNCS": a scanctl shm link segment
+SHM_VERSION = 1
+LINE = 8  # words per cache line
+TEXT_BYTES = 256
+SEGMENT_BYTES = 3 * LINE * 8 + TEXT_BYTES
+
+
+class H:
+    """Word indices of the header line."""
+
+    MAGIC, VERSION, NONCE, PLANT_PID, CLOSED, PING, PONG, WATCHDOG = range(8)
+
+
+class C:
+    """Word indices of the command mailbox (line 1)."""
+
+    SEQ, EPOCH, TICK, UX, UY = (LINE + i for i in range(5))
+
+
+class M:
+    """Word indices of the measurement mailbox (line 2)."""
+
+    SEQ, EPOCH, TICK, WX, WY, CODE, T_SAMPLE = (2 * LINE + i for i in range(7))
+
+
+TEXT_OFFSET = 3 * LINE * 8
+
+
+@dataclass
+class Segment:
+    """A mapped segment: ``q`` (int64 words) and ``d`` (float64 words) view the same memory."""
+
+    name: str
+    mm: mmap.mmap
+    q: memoryview
+    d: memoryview
+    owner: bool  # created it (the driver): unlinks it if the plant never did
+
+    @property
+    def path(self) -> str:
+        return os.path.join(SHM_DIR, self.name)
+
+    def write_text(self, text: str) -> None:
+        raw = text.encode("utf-8")[: TEXT_BYTES - 1]
+        self.mm[TEXT_OFFSET:TEXT_OFFSET + TEXT_BYTES] = raw.ljust(TEXT_BYTES, b"\0")
+
+    def read_text(self) -> str:
+        raw = bytes(self.mm[TEXT_OFFSET:TEXT_OFFSET + TEXT_BYTES])
+        return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
+
+    def unlink(self) -> None:
+        """Remove the name (the mappings stay valid). Safe to repeat, and after the plant did it."""
+        try:
+            os.unlink(self.path)
+        except FileNotFoundError:
+            pass
+
+    def close(self) -> None:
+        """Unmap (after :meth:`unlink` by the owner). Safe to repeat."""
+        if self.mm.closed:
+            return
+        if self.owner:
+            self.unlink()
+        for v in (self.q, self.d):
+            v.release()
+        self.mm.close()
+
+
+def shm_available() -> bool:
+    """Whether POSIX shared memory is there to map (Linux ``/dev/shm``)."""
+    return os.path.isdir(SHM_DIR) and os.access(SHM_DIR, os.W_OK)
+
+
+def _map(name: str, fd: int, owner: bool) -> Segment:
+    try:
+        mm = mmap.mmap(fd, SEGMENT_BYTES)
+    finally:
+        os.close(fd)
+    mv = memoryview(mm)
+    seg = Segment(name, mm, mv.cast("q"), mv.cast("d"), owner)
+    mv.release()
+    return seg
+
+
+def create_segment() -> Segment:
+    """The driver's side: a fresh segment (zeroed, mode 0600) with a random nonce in its header."""
+    name = f"scanctl-{os.getpid()}-{secrets.token_hex(6)}"
+    fd = os.open(os.path.join(SHM_DIR, name), os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o600)
+    try:
+        os.ftruncate(fd, SEGMENT_BYTES)
+    except OSError:
+        os.close(fd)
+        os.unlink(os.path.join(SHM_DIR, name))
+        raise
+    seg = _map(name, fd, owner=True)
+    q = seg.q
+    q[H.VERSION] = SHM_VERSION
+    q[H.NONCE] = secrets.randbits(62)
+    q[H.MAGIC] = SHM_MAGIC
+    return seg
+
+
+def attach_segment(name: str) -> Segment:
+    """The plant's side: map the driver's segment and unlink its name (nothing can leak)."""
+    if "/" in name or not name.startswith("scanctl-"):
+        raise ValueError(f"not a scanctl shm segment name: {name!r}")
+    fd = os.open(os.path.join(SHM_DIR, name), os.O_RDWR)
+    if os.fstat(fd).st_size < SEGMENT_BYTES:
+        os.close(fd)
+        raise ValueError(f"shm segment {name!r} is smaller than {SEGMENT_BYTES} bytes")
+    seg = _map(name, fd, owner=False)
+    seg.unlink()
+    if seg.q[H.MAGIC] != SHM_MAGIC or seg.q[H.VERSION] != SHM_VERSION:
+        seg.close()
+        raise ValueError(f"shm segment {name!r} is not a version-{SHM_VERSION} scanctl link")
+    seg.q[H.PLANT_PID] = os.getpid()
+    return seg
