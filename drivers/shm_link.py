@@ -12,19 +12,17 @@ freezes is a :class:`DriverFault` / :class:`DriverTimeout` as on Zenoh, never a 
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 
 import numpy as np
 
 from drivers.base import DriverFault, DriverTimeout
-from plant_sim.sil.shm import C, H, M, Segment, create_segment
+from plant_sim.sil.shm import MIN_SPIN, SPIN_PASSES, WAIT_S, C, H, M, Segment, create_segment
 from plant_sim.sil.wire import Status, status_name
 
 __all__ = ["CHECK_EVERY", "ShmLink"]
 
-SPIN_FLAT = 200  # spin passes flat out before each pass also yields the CPU (sched_yield)
 CHECK_EVERY = 4096  # spin passes between two checks of the plant and the clock (≈ 0.2-0.5 ms)
 
 
@@ -44,6 +42,8 @@ class ShmLink:
         self.lost = lost
         self.seg: Segment = create_segment()
         self.q, self.d = self.seg.q, self.seg.d
+        self._ring = self.seg.cmd_bell.ring
+        self.budget = SPIN_PASSES  # spin passes before blocking, adapted (below)
         self.epoch = 0
         self._cseq = 0
         self._mseq = 0
@@ -78,13 +78,15 @@ class ShmLink:
         d[C.UY] = uy
         q[C.SEQ] = s + 2
         self._cseq = s + 2
+        if q[C.WAITS]:
+            self._ring()
 
     def read_lockstep(self, tick: int) -> tuple[float, float]:
         """Spin until the plant answered the command of ``tick - 1``: the measurement of ``tick``."""
         q, d = self.q, self.d
         last = self._mseq
         spins = 0
-        yield_cpu = os.sched_yield
+        wait = self.seg.meas_bell.wait
         t_wait = None
         while True:
             s1 = q[M.SEQ]
@@ -92,6 +94,8 @@ class ShmLink:
                 t, code, wx, wy = q[M.TICK], q[M.CODE], d[M.WX], d[M.WY]
                 if q[M.SEQ] == s1:
                     self._mseq = last = s1
+                    if spins <= self.budget and self.budget < SPIN_PASSES:
+                        self.budget <<= 1  # answered within the spin: spin longer next time
                     if code:
                         raise DriverFault(f"{self.where} refused the command of tick {t} "
                                           f"({status_name(code)}): {self.seg.read_text()}")
@@ -101,8 +105,13 @@ class ShmLink:
                         raise DriverFault(f"{self.where} answered tick {t}, the loop is at tick {tick}")
                 continue
             spins += 1
-            if spins > SPIN_FLAT:
-                yield_cpu()  # a plant waiting for this core gets it now, not after a time slice
+            if spins > self.budget:  # block until the plant rings (it spins on while it can)
+                self.budget = max(self.budget >> 1, MIN_SPIN)
+                q[M.WAITS] = 1
+                if q[M.SEQ] == last:
+                    wait(WAIT_S)
+                q[M.WAITS] = 0
+                spins = CHECK_EVERY - 1  # and check the plant at once
             if spins % CHECK_EVERY == 0:
                 why = self.lost()
                 if why is not None:
@@ -154,6 +163,8 @@ class ShmLink:
             p = q[H.PING] + 1
             t0 = perf()
             q[H.PING] = p
+            if q[C.WAITS]:
+                self._ring()
             spins = 0
             while q[H.PONG] != p:
                 spins += 1

@@ -369,7 +369,8 @@ class ZenohDriver(Driver):
     def close(self) -> None:
         """Undeclare, close the session, end an embedded plant. Never raises, safe to repeat."""
         self._stop.set()
-        if self.clock == "realtime" and self._session is not None and self._lost is None and self.plant_status:
+        if self.clock == "realtime" and self._session is not None and self._lost is None \
+                and self.plant_status:
             try:
                 self.plant_timing = self.control("status").get("timing")
             except Exception:  # noqa: BLE001 - closing anyway; the metrics say null

@@ -214,13 +214,16 @@ class PlantCore:
             return encode_error(code, text, epoch, t)
         return None if self.realtime else encode_measurement(epoch, t, wx, wy)
 
-    def accept(self, epoch: int, tick: int, ux: float, uy: float) -> tuple[int, str, int, float, float]:
+    def accept(self, epoch: int, tick: int, ux: float, uy: float, now: float | None = None
+               ) -> tuple[int, str, int, float, float]:
         """Check and apply one command (either link) → ``(code, reason, tick, wx, wy)``.
 
         ``code`` 0: applied (lockstep: ``wx, wy`` is the measurement of ``tick``, the next one;
-        realtime: latched, nothing to answer); else refused with ``reason``, nothing changed.
+        realtime: latched from ``now``, its arrival — ``perf_counter()`` when not given — and
+        nothing to answer); else refused with ``reason``, nothing changed.
         """
-        now = time.perf_counter()  # realtime: the arrival, before the lock is taken
+        if now is None:
+            now = time.perf_counter()  # realtime: the arrival, before the lock is taken
         nan = math.nan
         if not (math.isfinite(ux) and math.isfinite(uy)):
             why = f"non-finite command ({ux}, {uy}) V at tick {tick}"

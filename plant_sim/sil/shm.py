@@ -8,8 +8,8 @@ driver's nonce, and **unlinks the name at once**, so nothing is left behind whic
 dies. Layout (little endian, 8-byte words; each mailbox on its own 64-byte cache line)::
 
     line 0  header   magic | version | nonce | plant pid | driver closed | ping | pong | watchdog trips
-    line 1  command  seq | epoch | tick | ux (f64) | uy (f64) | - | - | -
-    line 2  measure  seq | epoch | tick | wx (f64) | wy (f64) | code | t_sample (f64) | -
+    line 1  command  seq | epoch | tick | ux (f64) | uy (f64) | plant waits | - | -
+    line 2  measure  seq | epoch | tick | wx (f64) | wy (f64) | code | t_sample (f64) | driver waits
     line 3+ text     the reason of an error reply (code != 0), UTF-8, NUL padded
 
 Each mailbox is a **seqlock** with one writer: the writer makes ``seq`` odd, writes the fields,
@@ -20,6 +20,16 @@ seen by the other core: true on x86-64 (total store order), where CPython's elem
 through a ``memoryview`` are plain stores, one C call each (no compiler may merge or reorder
 them across calls). On weakly ordered CPUs (ARM) the link is not safe without fences.
 
+A reader spins on ``seq`` for a while (an adaptive budget of passes: halved each time it had to
+block, doubled each time the answer came within it, between :data:`MIN_SPIN` and
+:data:`SPIN_PASSES` — the adaptive mutex's rule), then, so that two processes sharing
+one loaded core do not each spin away a whole time slice before the other runs, sets its
+"waits" word, looks once more, and blocks on its **doorbell** (a FIFO next to the segment, also
+unlinked once both ends have it); a writer that finds the word set rings it after the write.
+A wake-up lost to the store-load reordering x86 allows (the writer's read of "waits" passing
+its write of ``seq``) costs at most the wait's timeout (1 ms), never the exchange. On an
+isolated core the reader never gets that far: the answer comes within the spin.
+
 A Python loop spinning on ``seq`` re-reads memory every pass (each ``memoryview`` item access is
 a load); a compiled spin would need a volatile load (LLVM may hoist a plain one out of the loop).
 """
@@ -29,10 +39,12 @@ from __future__ import annotations
 import mmap
 import os
 import secrets
+import select
 from dataclasses import dataclass
 
-__all__ = ["SHM_DIR", "SHM_MAGIC", "SHM_VERSION", "SEGMENT_BYTES", "TEXT_BYTES", "H", "C", "M",
-           "Segment", "create_segment", "attach_segment", "shm_available"]
+__all__ = ["SHM_DIR", "SHM_MAGIC", "SHM_VERSION", "SEGMENT_BYTES", "TEXT_BYTES", "SPIN_PASSES", "MIN_SPIN",
+           "WAIT_S",
+           "H", "C", "M", "Doorbell", "Segment", "create_segment", "attach_segment", "shm_available"]
 
 SHM_DIR = "/dev/shm"
 SHM_MAGIC = 0x53434E5353484D31  # b"1MHSSNCS": a scanctl shm link segment
@@ -51,16 +63,49 @@ class H:
 class C:
     """Word indices of the command mailbox (line 1)."""
 
-    SEQ, EPOCH, TICK, UX, UY = (LINE + i for i in range(5))
+    SEQ, EPOCH, TICK, UX, UY, WAITS = (LINE + i for i in range(6))
 
 
 class M:
     """Word indices of the measurement mailbox (line 2)."""
 
-    SEQ, EPOCH, TICK, WX, WY, CODE, T_SAMPLE = (2 * LINE + i for i in range(7))
+    SEQ, EPOCH, TICK, WX, WY, CODE, T_SAMPLE, WAITS = (2 * LINE + i for i in range(8))
+
+
+SPIN_PASSES = 2000  # a reader spins at most this many passes (≈ 0.1-0.2 ms of Python), then blocks
+MIN_SPIN = 16  # ... and at least this many: the budget halves after a block, doubles after a catch
+WAIT_S = 1e-3  # a blocked reader looks again after this long, rung or not
 
 
 TEXT_OFFSET = 3 * LINE * 8
+
+
+class Doorbell:
+    """A FIFO one end rings and the other waits on (both open it read-write, non-blocking)."""
+
+    def __init__(self, path: str, create: bool):
+        if create:
+            os.mkfifo(path, 0o600)
+        self.fd = os.open(path, os.O_RDWR | os.O_NONBLOCK)
+
+    def ring(self) -> None:
+        try:
+            os.write(self.fd, b"\0")
+        except (BlockingIOError, OSError):  # full (nobody drains it) or closed: nothing to wake
+            pass
+
+    def wait(self, timeout_s: float = WAIT_S) -> None:
+        """Block until rung or ``timeout_s``; swallow the rings."""
+        select.select((self.fd,), (), (), timeout_s)
+        try:
+            os.read(self.fd, 4096)
+        except (BlockingIOError, OSError):
+            pass
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.close(self.fd)
+            self.fd = -1
 
 
 @dataclass
@@ -72,6 +117,8 @@ class Segment:
     q: memoryview
     d: memoryview
     owner: bool  # created it (the driver): unlinks it if the plant never did
+    cmd_bell: Doorbell | None = None  # rung by the driver, waited on by the plant
+    meas_bell: Doorbell | None = None  # rung by the plant, waited on by the driver
 
     @property
     def path(self) -> str:
@@ -86,11 +133,16 @@ class Segment:
         return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
 
     def unlink(self) -> None:
-        """Remove the name (the mappings stay valid). Safe to repeat, and after the plant did it."""
-        try:
-            os.unlink(self.path)
-        except FileNotFoundError:
-            pass
+        """Remove the names (the mappings stay valid). Safe to repeat, and after the plant did it."""
+        for p in (self.path, self.path + ".c", self.path + ".m"):
+            try:
+                os.unlink(p)
+            except FileNotFoundError:
+                pass
+
+    def open_bells(self, create: bool) -> None:
+        self.cmd_bell = Doorbell(self.path + ".c", create)
+        self.meas_bell = Doorbell(self.path + ".m", create)
 
     def close(self) -> None:
         """Unmap (after :meth:`unlink` by the owner). Safe to repeat."""
@@ -98,6 +150,9 @@ class Segment:
             return
         if self.owner:
             self.unlink()
+        for b in (self.cmd_bell, self.meas_bell):
+            if b is not None:
+                b.close()
         for v in (self.q, self.d):
             v.release()
         self.mm.close()
@@ -130,6 +185,11 @@ def create_segment() -> Segment:
         os.unlink(os.path.join(SHM_DIR, name))
         raise
     seg = _map(name, fd, owner=True)
+    try:
+        seg.open_bells(create=True)
+    except OSError:
+        seg.close()
+        raise
     q = seg.q
     q[H.VERSION] = SHM_VERSION
     q[H.NONCE] = secrets.randbits(62)
@@ -146,9 +206,14 @@ def attach_segment(name: str) -> Segment:
         os.close(fd)
         raise ValueError(f"shm segment {name!r} is smaller than {SEGMENT_BYTES} bytes")
     seg = _map(name, fd, owner=False)
-    seg.unlink()
-    if seg.q[H.MAGIC] != SHM_MAGIC or seg.q[H.VERSION] != SHM_VERSION:
+    try:
+        if seg.q[H.MAGIC] != SHM_MAGIC or seg.q[H.VERSION] != SHM_VERSION:
+            raise ValueError(f"shm segment {name!r} is not a version-{SHM_VERSION} scanctl link")
+        seg.open_bells(create=False)
+    except BaseException:
         seg.close()
-        raise ValueError(f"shm segment {name!r} is not a version-{SHM_VERSION} scanctl link")
+        raise
+    finally:
+        seg.unlink()
     seg.q[H.PLANT_PID] = os.getpid()
     return seg

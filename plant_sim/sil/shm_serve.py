@@ -8,25 +8,20 @@ arrival), each period boundary's sample is published with its sample time ``t0 +
 the watchdog drives the outputs to zero when commands stop (also when the driver's process is
 gone: a dead driver sends nothing). The thread answers the header's ``ping`` with ``pong``.
 
-Spinning costs a core; when no command came for a while the thread backs off (``sleep(0)``,
-then short sleeps), so an idle plant does not burn one. The first command after an idle spell
-waits for that back-off (≤ 1 ms), which lockstep does not mind and a realtime job never meets
-(it commands every period).
+Lockstep: after :data:`plant_sim.sil.shm.SPIN_PASSES` idle passes the thread blocks on the command
+doorbell (the driver rings it), so an idle plant, or one sharing a loaded core with its driver,
+does not spin away the CPU the driver needs. Realtime: the thread spins without blocking — it
+keeps the time line, and a command is latched when it is seen (an isolated core is its place).
 """
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 
-from plant_sim.sil.shm import C, H, M, Segment
+from plant_sim.sil.shm import MIN_SPIN, SPIN_PASSES, WAIT_S, C, H, M, Segment
 
-__all__ = ["SPIN_BEFORE_YIELD", "SPIN_BEFORE_SLEEP", "publish", "serve_shm"]
-
-SPIN_FLAT = 200  # idle passes spinning flat out before each pass also yields the CPU
-SPIN_BEFORE_YIELD = 20_000  # idle passes spinning flat out (≈ 1-2 ms of Python)
-SPIN_BEFORE_SLEEP = 200_000  # then sleep(0) passes; then 1 ms sleeps
+__all__ = ["publish", "serve_shm"]
 
 
 def publish(seg: Segment, epoch: int, tick: int, wx: float, wy: float, code: int, t_sample: float,
@@ -51,9 +46,11 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
     q, d = seg.q, seg.d
     realtime = core.realtime
     accept, lock, poll = core.accept, core.lock, core.poll
-    perf, sleep, yield_cpu = time.perf_counter, time.sleep, os.sched_yield
+    perf = time.perf_counter
+    ring = seg.meas_bell.ring
     last = q[C.SEQ]
     idle = 0
+    budget = SPIN_PASSES  # spin passes before blocking, adapted as the driver's
     next_boundary = core.next_deadline() if realtime else 0.0
     while True:
         s1 = q[C.SEQ]
@@ -61,10 +58,14 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
             epoch, tick, ux, uy = q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY]
             if q[C.SEQ] != s1:
                 continue  # overwritten while read: read again
+            if idle <= budget and budget < SPIN_PASSES:
+                budget <<= 1  # it came within the spin: spin longer next time
             last, idle = s1, 0
             code, text, t, wx, wy = accept(epoch & 0xFFFFFFFF, tick, ux, uy)
             if code or not realtime:
                 publish(seg, epoch, t, wx, wy, code, 0.0 if code else perf(), text)
+                if q[M.WAITS]:
+                    ring()
             continue
         if realtime and perf() >= next_boundary:
             with lock:
@@ -80,12 +81,18 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
         if p != q[H.PONG]:
             q[H.PONG] = p
         idle += 1
-        if idle > SPIN_FLAT:
-            yield_cpu()  # a waiting peer on this core gets it now, not after a time slice
-        if idle & 1023 == 0:
-            if stop.is_set() or q[H.CLOSED]:
-                return
-            if idle > SPIN_BEFORE_SLEEP and not realtime:
-                sleep(1e-3)
-            elif idle > SPIN_BEFORE_YIELD:
-                sleep(0)
+        if idle & 1023 == 0 and (stop.is_set() or q[H.CLOSED]):
+            return
+        if idle > budget and not realtime:  # lockstep: block until the driver rings
+            budget = max(budget >> 1, MIN_SPIN)
+            _doze(seg, last)
+            idle = 1023  # and look at stop and closed at once
+
+
+def _doze(seg: Segment, last: int) -> None:
+    """Lockstep, idle: say so, look once more, wait on the command doorbell (≤ WAIT_S)."""
+    q = seg.q
+    q[C.WAITS] = 1
+    if q[C.SEQ] == last and q[H.PING] == q[H.PONG]:
+        seg.cmd_bell.wait(WAIT_S)
+    q[C.WAITS] = 0
