@@ -10,13 +10,10 @@ superpose (the modes are linear), so a command sequence is a sum of such steps.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
 from plant_sim.modal import ModalModel
-from plant_sim.sil.hold import SUBSTEPS
 from plant_sim.sil.server import PlantCore, ServeOptions
 
 TS = 2e-5  # 50 kHz
@@ -44,13 +41,22 @@ def step_response(model: ModalModel, s: float) -> np.ndarray:
 
 
 def exact(model: ModalModel, steps: list[tuple[float, tuple[float, float]]], t: float) -> np.ndarray:
-    """Output at ``t`` for a held input changing to ``u`` at each ``(t_a, u)`` (from 0 V at rest)."""
+    """Output at ``t`` for a held input changing to ``u`` at each ``(t_a, u)`` (from 0 V at rest);
+    times since tick 0."""
     out = np.zeros(2)
     prev = np.zeros(2)
     for t_a, u in steps:
         out += step_response(model, t - t_a) @ (np.asarray(u) - prev)
         prev = np.asarray(u, float)
     return out
+
+
+def since_t0(core: PlantCore, at: float) -> tuple[float, float]:
+    """``(perf_counter time, time since t0 as the plant sees it)`` of ``at`` periods after tick 0:
+    the absolute time is rounded to perf_counter's ulp (~2e-12 s after hours of uptime), the plant
+    works from the difference, and so does the exact answer."""
+    t = core.t0 + at * TS
+    return t, t - core.t0
 
 
 @pytest.fixture
@@ -73,15 +79,15 @@ def test_a_command_arriving_mid_period_acts_from_its_arrival(core):
     """10 V on x arriving half way through tick 2's period: exact to rounding at ticks 3..8;
     the plant of old (the command counted from the start of its period) is far off."""
     model = core.model
-    t_a = core.t0 + 2.5 * TS  # 64 of 128 sub-steps: on the grid, no rounding of the arrival
+    t_a, r_a = since_t0(core, 2.5)
     code, *_ = core.accept(core.epoch, 2, 10.0, 0.0, now=t_a)
     assert code == 0
     worst = 0.0
     for k in range(3, 9):
         got = sample_at(core, k)
-        want = exact(model, [(2.5 * TS, (10.0, 0.0))], k * TS)
+        want = exact(model, [(r_a, (10.0, 0.0))], k * TS)
         early = exact(model, [(2.0 * TS, (10.0, 0.0))], k * TS)  # what a period-early plant gives
-        # rounding only: the exact ZOH of j sub-steps is G(h)^j, products of ~1 in norm
+        # rounding only: closed-form exact ZOH per interval (plant_sim.exact_zoh), ~1e-15 relative each
         assert np.abs(got - want).max() <= 1e-9 * np.abs(want).max()
         worst = max(worst, np.abs(early - want).max() / np.abs(want).max())
     assert worst > 0.05  # the test tells the two apart by far more than its tolerance
@@ -93,8 +99,8 @@ def test_superseded_commands_each_act_for_as_long_as_they_were_held(core):
     model = core.model
     seq = [(1.25, 1, (5.0, -3.0)), (3.25, 3, (-8.0, 2.0)), (3.75, 4, (2.0, 6.0))]
     for at, tick, u in seq:
-        assert core.accept(core.epoch, tick, *u, now=core.t0 + at * TS)[0] == 0
-    steps = [(at * TS, u) for at, _, u in seq]
+        assert core.accept(core.epoch, tick, *u, now=since_t0(core, at)[0])[0] == 0
+    steps = [(since_t0(core, at)[1], u) for at, _, u in seq]
     for k in (4, 5, 7, 10):
         want = exact(model, steps, k * TS)
         assert np.abs(sample_at(core, k) - want).max() <= 1e-9 * np.abs(want).max()
@@ -102,19 +108,15 @@ def test_superseded_commands_each_act_for_as_long_as_they_were_held(core):
     assert np.abs(only_last - exact(model, steps, 4 * TS)).max() > 0.05 * np.abs(only_last).max()
 
 
-def test_an_arrival_off_the_grid_is_placed_within_half_a_substep(core):
-    """An arbitrary arrival time: the answer lies between those of the two neighbouring
-    sub-steps (the output moves monotonically over so short a shift at these frequencies)."""
+def test_an_arrival_at_any_time_acts_from_exactly_then(core):
+    """Arrivals at arbitrary fractions of a period (not on any grid): exact to rounding."""
     model = core.model
-    at = 1.0 + 0.3 / SUBSTEPS + 37.0 / SUBSTEPS  # between two sub-steps
-    core.accept(core.epoch, 1, 7.0, 0.0, now=core.t0 + at * TS)
-    got = sample_at(core, 3)
-    h = TS / SUBSTEPS
-    lo = exact(model, [(math.floor(at * SUBSTEPS) * h, (7.0, 0.0))], 3 * TS)
-    hi = exact(model, [(math.ceil(at * SUBSTEPS) * h, (7.0, 0.0))], 3 * TS)
-    near = exact(model, [(round(at * SUBSTEPS) * h, (7.0, 0.0))], 3 * TS)
-    assert np.abs(got - near).max() <= 1e-9 * np.abs(near).max()
-    assert np.all(np.minimum(lo, hi) - 1e-18 <= got) and np.all(got <= np.maximum(lo, hi) + 1e-18)
+    steps = [(1.0 + 0.3137, 1, (7.0, -2.0)), (2.0 + 0.0011, 2, (-4.0, 3.5)), (2.0 + 0.9973, 3, (1.5, 0.0))]
+    for at, tick, u in steps:
+        core.accept(core.epoch, tick, *u, now=since_t0(core, at)[0])
+    for k in (3, 4, 9):
+        want = exact(model, [(since_t0(core, at)[1], u) for at, _, u in steps], k * TS)
+        assert np.abs(sample_at(core, k) - want).max() <= 1e-9 * np.abs(want).max()
 
 
 def test_the_plant_reports_its_own_lateness_and_overruns(core):

@@ -262,7 +262,7 @@ class PlantCore:
             code = Status.DUPLICATE_TICK if tick == self.last_cmd_tick else Status.STALE_TICK
             return self._refuse_t(code, f"tick {tick} is not after the last command's tick "
                                         f"{self.last_cmd_tick}: not applied", tick)
-        self._integrate(self.line.position(now))
+        self._integrate(now)
         self.line.hold(ux, uy)
         self.held = (ux, uy)
         self.last_cmd_tick = tick
@@ -294,12 +294,13 @@ class PlantCore:
 
     # -- realtime integration ---------------------------------------------------------------------
 
-    def _integrate(self, pos: int) -> None:
-        """Realtime: the honest time line to sub-step ``pos`` (noise drawn ahead as needed)."""
+    def _integrate(self, t: float) -> None:
+        """Realtime: the honest time line to ``perf_counter`` time ``t`` (noise drawn ahead as needed)."""
         ch, line = self.chain, self.line
-        if pos // line.K + 1 >= ch.noise_ticks:
-            ch.extend_noise(max(pos // line.K + 2 - ch.noise_ticks, NOISE_CHUNK))
-        line.run_to(pos)
+        k = int((t - line.t0) / ch.Ts) + 2
+        if k >= ch.noise_ticks:
+            ch.extend_noise(max(k - ch.noise_ticks, NOISE_CHUNK))
+        line.run_to(t)
 
     def poll(self, now: float) -> tuple[bytes | None, tuple[int, float, float, float] | None]:
         """Realtime, under the lock: watchdog, then integrate to ``now``.
@@ -313,7 +314,7 @@ class PlantCore:
         msg = None
         if (self.last_cmd_tick != NO_TICK and not self.watchdog_tripped
                 and time.monotonic() - self.last_cmd_time > self.opts.watchdog_s):
-            self._integrate(line.position(now))
+            self._integrate(now)
             self.watchdog_tripped = True
             was, self.held = self.held, (0.0, 0.0)
             line.hold(0.0, 0.0)
@@ -322,7 +323,7 @@ class PlantCore:
             log.info(text)
             self.last_error = text
             msg = encode_error(Status.WATCHDOG, text, self.epoch, ch.tick)
-        self._integrate(line.position(now))
+        self._integrate(now)
         k = ch.tick
         if k <= self.published:
             return msg, None
