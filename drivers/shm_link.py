@@ -94,7 +94,7 @@ class ShmLink:
                 t, code, wx, wy = q[M.TICK], q[M.CODE], d[M.WX], d[M.WY]
                 if q[M.SEQ] == s1:
                     self._mseq = last = s1
-                    if spins <= self.budget and self.budget < SPIN_PASSES:
+                    if t_wait is None and self.budget < SPIN_PASSES:
                         self.budget <<= 1  # answered within the spin: spin longer next time
                     if code:
                         raise DriverFault(f"{self.where} refused the command of tick {t} "
@@ -105,14 +105,15 @@ class ShmLink:
                         raise DriverFault(f"{self.where} answered tick {t}, the loop is at tick {tick}")
                 continue
             spins += 1
-            if spins > self.budget:  # block until the plant rings (it spins on while it can)
+            blocked = spins > self.budget
+            if blocked:  # block until the plant rings (it spins on while it can)
                 self.budget = max(self.budget >> 1, MIN_SPIN)
                 q[M.WAITS] = 1
                 if q[M.SEQ] == last:
                     wait(WAIT_S)
                 q[M.WAITS] = 0
-                spins = CHECK_EVERY - 1  # and check the plant at once
-            if spins % CHECK_EVERY == 0:
+                spins = 0
+            if blocked or spins % CHECK_EVERY == 0:
                 why = self.lost()
                 if why is not None:
                     raise DriverFault(why)

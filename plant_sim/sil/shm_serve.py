@@ -50,6 +50,7 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
     ring = seg.meas_bell.ring
     last = q[C.SEQ]
     idle = 0
+    dozed = False
     budget = SPIN_PASSES  # spin passes before blocking, adapted as the driver's
     next_boundary = core.next_deadline() if realtime else 0.0
     while True:
@@ -58,9 +59,9 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
             epoch, tick, ux, uy = q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY]
             if q[C.SEQ] != s1:
                 continue  # overwritten while read: read again
-            if idle <= budget and budget < SPIN_PASSES:
+            if not dozed and budget < SPIN_PASSES:
                 budget <<= 1  # it came within the spin: spin longer next time
-            last, idle = s1, 0
+            last, idle, dozed = s1, 0, False
             code, text, t, wx, wy = accept(epoch & 0xFFFFFFFF, tick, ux, uy)
             if code or not realtime:
                 publish(seg, epoch, t, wx, wy, code, 0.0 if code else perf(), text)
@@ -85,6 +86,7 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
             return
         if idle > budget and not realtime:  # lockstep: block until the driver rings
             budget = max(budget >> 1, MIN_SPIN)
+            dozed = True
             _doze(seg, last)
             idle = 1023  # and look at stop and closed at once
 

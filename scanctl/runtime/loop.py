@@ -97,6 +97,7 @@ class RunOutcome:
     error: str | None = None
     sched: dict = field(default_factory=dict)
     supervisor: dict | None = None  # the supervisor's stop: rule, axis, tick, message; None: it did not fire
+    plant_timing: dict | None = None  # a plant process's own lateness/overruns (realtime), from the driver
 
 
 def apply_sched(s: LoopSettings) -> tuple[dict, dict]:

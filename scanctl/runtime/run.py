@@ -513,6 +513,7 @@ def _frames(s: RunSetup, table, Ts: float, frames: int, feedback: tuple[bool, tu
         finally:
             if telemetry is not None:
                 telemetry.stop()
+        outcome.plant_timing = getattr(driver, "plant_timing", None)  # closed: the plant said it
         rec = loop.rec.trimmed()
         offset_s += len(rec["t"]) * Ts
         done = outcome.state is State.STOPPED and outcome.reason == "done"
@@ -626,6 +627,7 @@ def summarise(s: RunSetup, table, rec: dict[str, np.ndarray], out: RunOutcome, p
         "overruns": out.overruns,
         "clamps": out.clamps,
         "lateness_us": {"p50": pct(50), "p99": pct(99), "max": float(late.max()) if realtime and n else 0.0},
+        "plant_timing": out.plant_timing,  # a realtime plant process's own lateness and overruns
         "u_ff_rms_v": rms_xy(rec["u_ff"][:n]),
         "u_fb_rms_v": rms_xy(rec["u_fb"][:n]),
         "u_peak_v": {"x": float(np.abs(rec["u"][:, 0]).max(initial=0)) * s.dac.amp_gain,  # at the tube
