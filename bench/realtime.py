@@ -170,7 +170,8 @@ def summary_line(r: dict) -> str:
     lu, e, el = r["lateness_us"], r["rms_error_nm"], r["rms_error_lockstep_nm"]
     f = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
     return (f"  {r['rate_hz']:>8g} Hz {r['backend']:>5}: {r['reason']:<10} "
-            f"late {r['late_ticks']}/{r['ticks']} p50/p99/max {lu['p50']:.1f}/{lu['p99']:.1f}/{lu['max']:.0f} us; "
+            f"late {r['late_ticks']}/{r['ticks']} "
+            f"p50/p99/max {lu['p50']:.1f}/{lu['p99']:.1f}/{lu['max']:.0f} us; "
             f"RMS x/y {f(e['x'])}/{f(e['y'])} nm "
             f"(lockstep {f(el['x'])}/{f(el['y'])}); vs lockstep {f(r['rms_vs_lockstep_nm']['x'])}/"
             f"{f(r['rms_vs_lockstep_nm']['y'])} nm")

@@ -115,6 +115,10 @@ class PlantCore:
         self.segment = None  # the shared-memory segment of the per-tick exchange, if any
         self.link = "zenoh"
         self._clear_motion()
+        if self.realtime:  # the compiled exact ZOH loaded (or compiled) now, not at the first wake
+            self.line.run_to(self.line.t0 + 1.5 * self.chain.Ts)
+            self.chain.tick = 0
+            self.line.restart(self.t0)
 
     def _clear_motion(self) -> None:
         """No command held, no tick seen, watchdog and overrun count cleared (start, reset)."""
