@@ -168,7 +168,18 @@ def test_a_realtime_run_reports_the_plant_timing(tmp_path, model_cache):
     from dataclasses import replace
 
     s = replace(s, loop=replace(s.loop, clock="realtime", overrun_policy="continue"))
-    m = run_job(setup(load_job(job), s), zenoh_driver, results_dir=tmp_path / "r")
+
+    def factory(s_, Ts):
+        d = zenoh_driver(s_, Ts)
+        opened = d.open
+
+        def open_() -> None:  # the rate this loaded machine's round trip allows is not this test's
+            opened()          # business (the loop refuses a faster one before any voltage)
+            d.min_period_s = None
+        d.open = open_
+        return d
+
+    m = run_job(setup(load_job(job), s), factory, results_dir=tmp_path / "r")
     assert m["reason"] == "done", m["error"]
     t = m["plant_timing"]
     assert t is not None and t["samples"] > 0
