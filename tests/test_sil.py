@@ -260,7 +260,7 @@ def test_zenoh_equals_sim_with_the_feedback_on(tmp_path, model_cache):
 def test_lost_plant_faults_the_job_and_the_last_command_is_zero(tmp_path, model_cache, sig, reply_timeout_s,
                                                                  bound_s, says):
     job = write_job(tmp_path, 96)  # ~10 500 ticks: several seconds at lockstep SIL speed
-    sc = write_scanner(tmp_path, reply_timeout_s=reply_timeout_s)
+    sc = write_scanner(tmp_path, reply_timeout_s=reply_timeout_s, link="zenoh")  # the spy hears Zenoh
     spy_port = closed_port()  # nobody listens there yet: the spy session below does
     zcfg = tmp_path / "zenoh.json5"  # the driver connects to the spy as well as to the plant
     zcfg.write_text(json.dumps({"connect": {"endpoints": [f"tcp/127.0.0.1:{spy_port}"]}}))
