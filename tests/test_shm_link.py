@@ -185,3 +185,55 @@ def test_a_realtime_run_reports_the_plant_timing(tmp_path, model_cache):
     assert t is not None and t["samples"] > 0
     assert set(t) >= {"samples", "late", "overruns", "lateness_us"}
     assert set(t["lateness_us"]) == {"p50", "p99", "max"}
+
+
+def test_the_loop_faults_on_a_stale_sample_when_the_plant_freezes(tmp_path, model_cache):
+    """A realtime job over shm against a standing plant; the plant is frozen (SIGSTOP) once the
+    loop runs: the driver's stamp stops moving and the loop's age check faults the job with
+    "stale measurement" (long before the driver's 5 s reply timeout), ramped to zero."""
+    import threading
+
+    import yaml
+
+    job = write_job(tmp_path, 200)  # ~0.5 s at 2 kHz: the freeze lands in the middle
+    raw = yaml.safe_load(Path(job).read_text())
+    raw["control"]["rate_hz"] = 2000.0
+    Path(job).write_text(yaml.safe_dump(raw))
+    sc = write_scanner(tmp_path, reply_timeout_s=5.0, link="shm")
+    from dataclasses import replace
+
+    with plant(sc, "tube0", "--clock", "realtime", "--rate-hz", "2000", "--watchdog-s", "5") as (pl, ep):
+        s = load_scanner(sc)
+        # an age bound well above the scheduler stalls of a loaded machine (1-12 ms), well below the
+        # 1 s freeze: only the freeze can trip it
+        loop = replace(s.loop, clock="realtime", overrun_policy="continue", max_sample_age_s=0.25)
+        s = replace(s, loop=loop,
+                    backend=replace(s.backend, endpoint=ep))
+        frozen = threading.Event()
+
+        def freeze(_loop) -> None:
+            def later() -> None:
+                time.sleep(0.05)
+                os.kill(pl.pid, signal.SIGSTOP)
+                frozen.set()
+                time.sleep(1.0)  # the loop has long faulted: let the plant answer the close
+                os.kill(pl.pid, signal.SIGCONT)
+            threading.Thread(target=later, daemon=True).start()
+
+        def factory(s_, Ts):
+            d = zenoh_driver(s_, Ts)
+            opened = d.open
+
+            def open_() -> None:  # (as above: the round trip this loaded machine allows is not at issue)
+                opened()
+                d.min_period_s = None
+            d.open = open_
+            return d
+
+        try:
+            m = run_job(setup(load_job(job), s), factory, results_dir=tmp_path / "r", on_loop=freeze)
+        finally:
+            os.kill(pl.pid, signal.SIGCONT)
+    assert frozen.is_set()
+    assert m["state"] == "faulted" and "stale measurement" in m["error"], m["error"]
+    assert m["ticks"] < m["ticks_planned"]
