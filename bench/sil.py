@@ -87,7 +87,7 @@ def driver_round(d: ZenohDriver, n0: int, n: int) -> np.ndarray:
 
 def lockstep(model: Path) -> dict:
     total = WARMUP + ROUNDS * PER_ROUND
-    d = ZenohDriver(ZenohSettings(name="bench0", reply_timeout_s=5.0), TS, 150.0, seed=7,
+    d = ZenohDriver(ZenohSettings(name="bench0", reply_timeout_s=5.0, link="zenoh"), TS, 150.0, seed=7,
                     launcher=start_plant(model, "bench0"))
     d.prepare(total + 1)
     d.open()
@@ -163,8 +163,8 @@ def loop_run(model: Path, clock: str, rate_hz: float, n: int, spin_s: float = 20
     plant = start_plant(model, name, clock, rate_hz)
     endpoint = plant.start()
     try:
-        d = ZenohDriver(ZenohSettings(name=name, endpoint=endpoint, reply_timeout_s=1.0), Ts, 150.0, seed=7,
-                        clock=clock)
+        zs = ZenohSettings(name=name, endpoint=endpoint, reply_timeout_s=1.0, link="zenoh")
+        d = ZenohDriver(zs, Ts, 150.0, seed=7, clock=clock)
         settings = LoopSettings(clock=clock, ramp_s=0.0, spin_s=spin_s, overrun_policy="continue")
         loop = ControlLoop(d, Ts, u, r, clock == "lockstep", c, settings)
         try:
