@@ -53,6 +53,7 @@ backend:
   reply_timeout_s: 0.5     # lockstep: no measurement this long after a command -> fault
   connect_timeout_s: 10.0  # wait this long for the plant's liveliness token
   lease_ms: 1000           # Zenoh lease: a frozen peer is dropped after about this long
+  link: auto               # per tick: shm on this machine (auto), else zenoh; shm | zenoh force one
 daemon:
   listen: tcp/127.0.0.1:7447   # where clients reach the daemon (scanctl submit --connect)
   # results_dir: absent: one folder per job + jobs.db (the job store) in the user's data folder,
