@@ -54,7 +54,7 @@ def test_lockstep_through_the_plant_process_equals_in_process_to_the_bit(tmp_pat
     assert segments() == before
 
 
-def test_auto_is_shm_on_this_machine_and_explicit_zenoh_stays_zenoh(tmp_path):
+def test_the_link_setting_defaults_to_auto_and_names_the_field_when_wrong():
     assert parse_backend({})[1].link == "auto"
     with pytest.raises(Exception, match="backend.link"):
         parse_backend({"link": "udp"})
