@@ -76,7 +76,7 @@ def standing_driver(endpoint: str, clock: str, Ts: float, link: str = "shm", rep
 def test_a_dead_or_frozen_plant_ends_a_shm_wait(tmp_path, model_cache, sig, reply_timeout_s, says, error):
     sc = write_scanner(tmp_path)
     with plant(sc, "tube0") as (pl, endpoint):
-        d = standing_driver(endpoint, "lockstep", 2e-5, reply_timeout_s=reply_timeout_s)
+        d = standing_driver(endpoint, "lockstep", 2e-5, reply_timeout_s=5.0)
         try:
             d.open()
             assert d.link == "shm"
@@ -84,6 +84,9 @@ def test_a_dead_or_frozen_plant_ends_a_shm_wait(tmp_path, model_cache, sig, repl
                 d.read(n)
                 d.write(n, 1.0, -1.0)
             d.read(200)
+            # the timeout under test from here on (a loaded machine may stall the start for longer);
+            # 0.3 s is below the 1 s lease, so a frozen plant is the timeout's to catch
+            d.shm.timeout_s = reply_timeout_s
             os.kill(pl.pid, sig)
             d.write(200, 1.0, -1.0)
             with pytest.raises(error, match=says):
@@ -167,7 +170,8 @@ def test_a_realtime_run_reports_the_plant_timing(tmp_path, model_cache):
     s = load_scanner(sc)
     from dataclasses import replace
 
-    s = replace(s, loop=replace(s.loop, clock="realtime", overrun_policy="continue"))
+    # an age bound above a loaded machine's scheduler stalls: this test is about the metrics
+    s = replace(s, loop=replace(s.loop, clock="realtime", overrun_policy="continue", max_sample_age_s=0.25))
 
     def factory(s_, Ts):
         d = zenoh_driver(s_, Ts)
