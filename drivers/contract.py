@@ -351,12 +351,23 @@ def rule_min_period(cs: CheckSetup) -> None:
         raise RuleSkipped("min_period_s is None: the backend declares no real-time limit (it answers within "
                           "the tick)")
     Ts = mp / 4  # the loop at a quarter of the period the driver (open at the check's rate) declares
+    made: list[Driver] = []
+
+    def make(clock: str) -> Driver:
+        made.append(cs.make(clock))
+        return made[-1]
+
     try:
-        cs.run_loop(cs.make, _table(cs, 50), Ts, "realtime", None)
+        cs.run_loop(make, _table(cs, 50), Ts, "realtime", None)
     except Exception as exc:
         _fail(getattr(exc, "field", None) == "control.rate_hz",
               f"a real-time loop at a quarter of min_period_s ({Ts * 1e6:.3g} µs) must be refused naming "
               f"control.rate_hz, got {type(exc).__name__}: {exc}")
+        return
+    # a measured period is measured again at every open: a run is right when that open measured one
+    # short enough for it
+    again = made[-1].min_period_s if made else None
+    if again is not None and again <= Ts:
         return
     raise RuleFailed(f"a real-time loop at {Ts * 1e6:.3g} µs ran against a driver that declared "
                      f"{mp * 1e6:.3g} µs as its shortest period")

@@ -162,6 +162,6 @@ def test_a_plant_process_over_zenoh_keeps_the_contract(tmp_path, capsys, test_mo
     assert code == 0, out
     code, out2 = run(capsys, "driver", "check", "zenoh", "--scanner", str(embedded),
                      "--rule", "watchdog", "--rule", "min_period", "--rule", "errors")
-    assert code == 0, out2
+    assert code == 0, [r for r in out2["rules"] if r["status"] == "fail"]
     status = {r["rule"]: r["status"] for r in out["rules"] + out2["rules"]}
     assert all(status[r] == "pass" for r in ("watchdog", "min_period", "errors", "stop_interrupt")), status

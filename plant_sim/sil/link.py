@@ -11,6 +11,8 @@
       reply_timeout_s: 0.5    # lockstep: no measurement this long after a command -> DriverTimeout
       connect_timeout_s: 10   # how long to wait for the plant's liveliness token and reset reply
       lease_ms: 1000          # transport/link/tx/lease of the session; null keeps the file's
+      link: auto              # per-tick exchange: shm (shared memory, same machine), zenoh, or
+                              # auto: shm when the plant can map the driver's segment, else zenoh
       mycard: {...}           # a plug-in driver's own settings, under its kind's name
 
 The zenoh keys stay at the top of the section; any other mapping in it is the section of the
@@ -28,6 +30,7 @@ from typing import Any
 from plant_sim.schema import (
     ConfigError,
     mapping,
+    one_of,
     optional,
     parse_section,
     path_name,
@@ -41,10 +44,11 @@ from plant_sim.schema import (
 from .wire import NAME_PATTERN, plant_keys
 
 BACKEND_KINDS = ("zenoh", "sim")  # the shipped kinds; plug-ins add theirs (drivers.registry)
+LINKS = ("auto", "shm", "zenoh")
 _KIND = re.compile(r"[a-z][a-z0-9_]*")
 _ENDPOINT = re.compile(r"[a-z][a-z0-9]*/\S+")
 
-__all__ = ["BACKEND_KINDS", "ZenohSettings", "parse_endpoint", "parse_backend", "backend_fields",
+__all__ = ["BACKEND_KINDS", "LINKS", "ZenohSettings", "parse_endpoint", "parse_backend", "backend_fields",
            "zenoh_config_path"]
 
 
@@ -100,6 +104,9 @@ class ZenohSettings:
                                    "transport/link/tx/lease of the session; null keeps the file's")
     kind: str | None = setting(None, optional(_kind),
                                "an installed driver kind (zenoh, sim, plug-ins): what `scanctl run` uses")
+    link: str = setting("auto", one_of(*LINKS),
+                        "per-tick exchange with the plant process: shm (shared memory, same machine), "
+                        "zenoh, or auto (shm when the plant maps the driver's segment)")
     sections: dict | None = setting(None, None, "the backend.<kind> sections of plug-in drivers, by kind")
 
     @staticmethod

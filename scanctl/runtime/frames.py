@@ -145,6 +145,8 @@ def play_loop(loop: ControlLoop, hooks: RunHooks, progress: Callable[[int, int],
     finally:
         if tel is not None:
             tel.stop()
+    # a realtime plant process's own lateness and overruns (the driver asked it at close)
+    outcome.plant_timing = getattr(getattr(loop, "driver", None), "plant_timing", None)
     return outcome, loop.rec.trimmed()
 
 

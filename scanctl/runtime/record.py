@@ -117,6 +117,7 @@ def summarise(s, table, rec: dict[str, np.ndarray], out: RunOutcome, plan_s: flo
         "overruns": out.overruns,
         "clamps": out.clamps,
         "lateness_us": {"p50": pct(50), "p99": pct(99), "max": float(late.max()) if realtime and n else 0.0},
+        "plant_timing": out.plant_timing,  # a realtime plant process's own lateness and overruns
         "u_ff_rms_v": rms_xy(rec["u_ff"][:n]),
         "u_fb_rms_v": rms_xy(rec["u_fb"][:n]),
         "u_peak_v": {"x": float(np.abs(rec["u"][:, 0]).max(initial=0)) * s.dac.amp_gain,  # at the tube

@@ -1,0 +1,100 @@
+"""The plant's end of the shared-memory link: one thread spinning on the command mailbox.
+
+Lockstep: every new command (its seqlock ``seq`` changed, and is even) goes through the same
+:meth:`PlantCore.accept` as a Zenoh one — checks, the chain's period step — and its measurement
+(or error) goes into the measurement mailbox. Realtime: the thread keeps the honest time line
+itself: a new command is latched at the time it is seen (:meth:`PlantCore.accept` stamps its
+arrival), each period boundary's sample is published with its sample time ``t0 + k Ts``, and
+the watchdog drives the outputs to zero when commands stop (also when the driver's process is
+gone: a dead driver sends nothing). The thread answers the header's ``ping`` with ``pong``.
+
+Lockstep: after :data:`plant_sim.sil.shm.SPIN_PASSES` idle passes the thread blocks on the command
+doorbell (the driver rings it), so an idle plant, or one sharing a loaded core with its driver,
+does not spin away the CPU the driver needs. Realtime: the thread spins without blocking — it
+keeps the time line, and a command is latched when it is seen (an isolated core is its place).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+from plant_sim.sil.shm import MIN_SPIN, SPIN_PASSES, WAIT_S, C, H, M, Segment
+
+__all__ = ["publish", "serve_shm"]
+
+
+def publish(seg: Segment, epoch: int, tick: int, wx: float, wy: float, code: int, t_sample: float,
+            text: str = "") -> None:
+    """Write the measurement mailbox (seqlock: odd while writing)."""
+    q, d = seg.q, seg.d
+    s = q[M.SEQ]
+    q[M.SEQ] = s + 1
+    if code:
+        seg.write_text(text)
+    q[M.EPOCH] = epoch
+    q[M.TICK] = tick
+    d[M.WX] = wx
+    d[M.WY] = wy
+    q[M.CODE] = code
+    d[M.T_SAMPLE] = t_sample
+    q[M.SEQ] = s + 2
+
+
+def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
+    """Serve ``core``'s per-tick exchange over ``seg`` until ``stop`` is set or the driver closes."""
+    q, d = seg.q, seg.d
+    realtime = core.realtime
+    accept, lock, poll = core.accept, core.lock, core.poll
+    perf = time.perf_counter
+    ring = seg.meas_bell.ring
+    last = q[C.SEQ]
+    idle = 0
+    dozed = False
+    budget = SPIN_PASSES  # spin passes before blocking, adapted as the driver's
+    next_boundary = core.next_deadline() if realtime else 0.0
+    while True:
+        s1 = q[C.SEQ]
+        if s1 != last and not s1 & 1:
+            epoch, tick, ux, uy = q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY]
+            if q[C.SEQ] != s1:
+                continue  # overwritten while read: read again
+            if not dozed and budget < SPIN_PASSES:
+                budget <<= 1  # it came within the spin: spin longer next time
+            last, idle, dozed = s1, 0, False
+            code, text, t, wx, wy = accept(epoch & 0xFFFFFFFF, tick, ux, uy)
+            if code or not realtime:
+                publish(seg, epoch, t, wx, wy, code, 0.0 if code else perf(), text)
+                if q[M.WAITS]:
+                    ring()
+            continue
+        if realtime and perf() >= next_boundary:
+            with lock:
+                msg, got = poll(perf())
+            if got is not None:
+                publish(seg, core.epoch, got[0], got[1], got[2], 0, got[3])
+            if msg is not None:  # sticky, unlike a mailbox a newer sample overwrites
+                seg.write_text(core.last_error or "watchdog")
+                q[H.WATCHDOG] += 1
+            next_boundary = core.next_deadline()
+            continue
+        p = q[H.PING]
+        if p != q[H.PONG]:
+            q[H.PONG] = p
+        idle += 1
+        if idle & 1023 == 0 and (stop.is_set() or q[H.CLOSED]):
+            return
+        if idle > budget and not realtime:  # lockstep: block until the driver rings
+            budget = max(budget >> 1, MIN_SPIN)
+            dozed = True
+            _doze(seg, last)
+            idle = 1023  # and look at stop and closed at once
+
+
+def _doze(seg: Segment, last: int) -> None:
+    """Lockstep, idle: say so, look once more, wait on the command doorbell (≤ WAIT_S)."""
+    q = seg.q
+    q[C.WAITS] = 1
+    if q[C.SEQ] == last and q[H.PING] == q[H.PONG]:
+        seg.cmd_bell.wait(WAIT_S)
+    q[C.WAITS] = 0
