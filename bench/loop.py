@@ -225,10 +225,13 @@ def main() -> None:
 
 def compiled_rates(repeats: int = 3) -> dict:
     """(e): the paper raster, 2dof, the shipped fixed-gain scanner (scanner-oracle.yaml: no design
-    per job), recorded and supervised, through scanctl.runtime.run.execute."""
+    per job), recorded and supervised, through a job's Run (scanctl.runtime.run.Run)."""
+    import scanctl.runtime.frames as frames
+    import scanctl.runtime.prepare as prepare
     import scanctl.runtime.run as runmod
     from scanctl.config.job import load_job
     from scanctl.config.scanner import load_scanner
+    from scanctl.runtime.hooks import RunHooks
 
     sys.path.insert(0, str(ROOT / "tests"))
     from reference_loop import RefLoop, RefSupervisor
@@ -261,7 +264,7 @@ def compiled_rates(repeats: int = 3) -> dict:
 
             lp._cycle = run
 
-        m = runmod.execute(s, table, on_loop=timed, **kw)
+        m = runmod.Run(s, hooks=RunHooks(on_loop=timed), **kw).run(table)
         rates[name].append(m["ticks_per_s"])
         cpu[name].append(seen[0])
         return m
@@ -270,12 +273,12 @@ def compiled_rates(repeats: int = 3) -> dict:
         m = one("compiled")
         outcome = {"ticks": m["ticks"], "rms_error_m": m["rms_error_m"]}
         one("python_driver_compiled_law", driver_factory=py_driver)
-        loop, sup = runmod.ControlLoop, runmod.Supervisor
-        runmod.ControlLoop, runmod.Supervisor = RefLoop, RefSupervisor
+        loop, sup = frames.ControlLoop, prepare.Supervisor
+        frames.ControlLoop, prepare.Supervisor = RefLoop, RefSupervisor
         try:
             outcome["rms_error_m_before"] = one("python_tick_before")["rms_error_m"]
         finally:
-            runmod.ControlLoop, runmod.Supervisor = loop, sup
+            frames.ControlLoop, prepare.Supervisor = loop, sup
     med = {k: float(np.median(v)) for k, v in rates.items()}
     cmed = {k: float(np.median(v)) for k, v in cpu.items()}
     return {"job": "paper-raster 2dof, 160 lines", "scanner": "scanner-oracle.yaml", "repeats": repeats,

@@ -100,15 +100,18 @@ def test_the_device_in_the_plant_process_equals_the_host_loop_over_plain_zenoh(t
                                                               sections={"device": {"target": "zenoh"}})))
     host = run_job(s, driver_factory("sim"), results_dir=tmp_path / "host")
     seen = []
-    from scanctl.runtime import run as run_mod
+    from scanctl.runtime.hooks import RunHooks
+    from scanctl.runtime.run import Run
 
-    dev = run_mod.execute(s, *run_mod.plan_job(s), driver_factory("device"), results_dir=tmp_path / "device",
-                          progress=lambda n, N: seen.append((n, N)))
+    dev = Run(s, driver_factory("device"), tmp_path / "device",
+              RunHooks(progress=lambda n, N: seen.append((n, N)))).run()
     a, b = np.load(tmp_path / "host" / "run.npz"), np.load(tmp_path / "device" / "run.npz")
     for k in ("t", "w", "u_fb", "u"):
         assert np.array_equal(a[k], b[k]), k
     assert dev["reason"] == "done" and dev["rms_error_m"] == host["rms_error_m"]
-    assert seen and seen[-1][0] == seen[-1][1] == host["ticks"]  # the recording streamed in whole
+    # progress streamed from the device up to its last 5 % step (the Run reports every 5 %)
+    N = host["ticks"]
+    assert seen and seen[-1][1] == N and N - N // 20 <= seen[-1][0] <= N
 
     from drivers.registry import kind
     from scanctl.runtime.backends import driver_context, kind_settings

@@ -51,14 +51,16 @@ def same(a: dict, b: dict, quantised: bool = False) -> None:
 def both(monkeypatch, run) -> tuple[list, list]:
     """``run()`` with the product's loop, then with the frozen reference (loop, controllers, plant
     product, supervisor); the loops each made."""
-    import scanctl.runtime.run as runmod
+    import scanctl.runtime.frames as frames
+    import scanctl.runtime.prepare as prepare
 
     got, ref = [], []
     run(got.append)
-    monkeypatch.setattr(runmod, "ControlLoop", RefLoop)
-    monkeypatch.setattr(runmod, "Supervisor", RefSupervisor)
+    monkeypatch.setattr(frames, "ControlLoop", RefLoop)  # where a job's loop is built
+    monkeypatch.setattr(prepare, "Supervisor", RefSupervisor)  # where its supervisor is
     run(ref.append)
     monkeypatch.undo()
+    assert ref and all(isinstance(loop, RefLoop) for loop in ref)  # the reference really ran
     return got, ref
 
 

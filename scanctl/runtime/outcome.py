@@ -46,7 +46,7 @@ def job_outcome(m: dict[str, Any], rows: list[dict[str, Any]], last) -> dict[str
 
     Parameters
     ----------
-    m : the summary of the last frame (:func:`scanctl.runtime.run.summarise`).
+    m : the summary of the last frame (:func:`scanctl.runtime.record.summarise`).
     rows : every frame's row.
     last : the last frame's :class:`scanctl.runtime.loop.RunOutcome`.
     """
