@@ -287,8 +287,13 @@ def test_two_clients_at_once_run_one_after_the_other(daemon, client):
 
 
 def long_job(lines=1500):
+    """The paper raster of ``lines`` lines (1500: 3 s of scan in real time, ~0.3 s to plan), in
+    feedforward: these jobs test the service, and in real time on a loaded 2-core machine the
+    in-process plant follows the wall clock, so a closed loop with late ticks is (rightly) stopped
+    by its supervisor long before a test can cancel it."""
     j = json.loads(json.dumps(JOB))
-    j["scan"]["lines"] = lines  # 1500 lines: 3 s of scan in real time, ~0.3 s to plan
+    j["scan"]["lines"] = lines
+    j["control"]["mode"] = "feedforward"
     return j
 
 
@@ -398,9 +403,9 @@ def test_a_full_queue_is_an_error_reply_and_no_plan_starts_during_a_realtime_job
     ok, a = c.submit(long_job())
     assert ok, a
     wait_for(c, a["job_id"], states=("running",))
-    ok, b = c.submit(JOB)  # waits in the queue: nothing is planned while a real-time job runs
+    ok, b = c.submit(long_job(4))  # waits in the queue: nothing is planned while a real-time job runs
     assert ok and b["state"] == "queued", b
-    ok, full = c.submit(JOB)
+    ok, full = c.submit(long_job(4))
     assert not ok and full["field"] == "queue" and "queue full" in full["error"], full
     assert "daemon.queue_size 1" in full["error"]
     until(lambda: c.status(a["job_id"])[1].get("progress", 0) >= 0.3, 60, "job a at 30 %")
@@ -489,7 +494,7 @@ def test_restart_after_sigkill_accounts_for_every_job_at_its_last_progress(daemo
     results = tmp_path / "results"
     d = daemon("--clock", "realtime", results=results)
     c = client(d)
-    ok, done = c.submit(JOB)
+    ok, done = c.submit(long_job(4))
     done_rec = wait_for(c, done["job_id"])
     assert done_rec["state"] == "done"
     ok, running = c.submit(long_job())
@@ -614,7 +619,9 @@ def test_plant_killed_mid_job_fails_the_job_and_the_daemon_carries_on(daemon, cl
         sc, plant_port, first = on_a_free_port(plant_on)
         d = daemon("--backend", "zenoh", "--scanner", str(sc))
         c = client(d)
-        ok, body = c.submit(long_job(60))  # ~8 k ticks: seconds at the SIL's lockstep rate
+        # ~400 k ticks: seconds even over the shared-memory link (≥ 100 k ticks/s), so the kill at 5 %
+        # lands mid-job; it ends the job there, whatever the link's rate
+        ok, body = c.submit(long_job(3000))
         assert ok, body
         jid = body["job_id"]
         until(lambda: c.status(jid)[1].get("progress", 0) >= 0.05, 60, "5 % of the job")

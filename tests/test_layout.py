@@ -475,3 +475,20 @@ def test_a_built_wheel_installs_and_runs_from_any_folder(tmp_path, model_cache):
     assert r.returncode == 0, r.stderr[-2000:]
     m = json.loads(r.stdout)
     assert m["reason"] == "done" and (work / m["result_path"] / "run.npz").is_file()
+
+
+def test_the_wheel_lists_every_package_and_ships_every_job_file():
+    """The wheel holds the packages pyproject.toml lists (not a discovery), so a new subpackage
+    left out of the list installs without its modules; every file of configs/jobs (a path job's
+    CSV too) must match the package data the wheel carries. Cheap: read from the files."""
+    import fnmatch
+    import tomllib
+
+    cfg = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["setuptools"]
+    found = {str(p.parent.relative_to(REPO)).replace("/", ".")
+             for top in ("plant_sim", "drivers", "scanctl") for p in (REPO / top).rglob("__init__.py")}
+    assert found - set(cfg["packages"]) == set(), "packages not in pyproject.toml"
+    globs = cfg["package-data"]["plant_sim.configs.jobs"]
+    missed = [p.name for p in (REPO / "configs" / "jobs").iterdir()
+              if p.is_file() and not any(fnmatch.fnmatch(p.name, g) for g in globs)]
+    assert not missed, f"job files the wheel would not carry: {missed}"

@@ -186,11 +186,12 @@ def test_the_ramp_is_paced_in_realtime_and_not_in_lockstep(nominal_model):
     lp.run()
     times = np.array([t for t, _, _ in drv.applied])
     gaps = np.diff(times[19:])  # from the last job tick through the ramp
-    # every ramp tick waits for its deadline (a late one is followed by a short gap: the
-    # schedule is absolute), so the 10 ticks take at least 10 periods of wall time; a lower
-    # bound only, which no load can break (a loaded machine makes ticks late, never early)
+    # every ramp tick waits for its deadline t0 + n Ts (a late one is followed by a short gap:
+    # the schedule is absolute), so the last of the 10 ramp ticks (tick 29) arrives no earlier
+    # than 29 periods after t0; a lower bound only, which no load can break (a loaded machine
+    # makes ticks late, never early)
     assert len(gaps) == 10
-    assert times[-1] - times[19] >= 9.9 * Ts
+    assert times[-1] - lp._t0 >= 29 * Ts
     lp, drv = small_loop(nominal_model, Ts, n=20, clock="lockstep", ramp_s=10 * Ts)
     lp.run()
     times = np.array([t for t, _, _ in drv.applied])
@@ -411,10 +412,24 @@ def test_a_plan_the_planner_changed_is_said_by_run(tmp_path, model_cache):
     assert "transition lengthened from 0.1 ms" in r.stdout and "planner: transition lengthened" in r.stderr
 
 
+def sil_scanner(tmp_path, **sections) -> Path:
+    """configs/scanner-sil.yaml with ``sections`` merged in (model paths made absolute)."""
+    raw = yaml.safe_load((CONFIGS / "scanner-sil.yaml").read_text())
+    for k in ("design_model", "plant_model"):
+        raw["scanner"][k] = str(CONFIGS / raw["scanner"][k])
+    for name, keys in sections.items():
+        raw[name] = {**(raw.get(name) or {}), **keys}
+    (tmp_path / "sc.yaml").write_text(yaml.safe_dump(raw))
+    return tmp_path / "sc.yaml"
+
+
 def test_realtime_zenoh_refuses_a_rate_it_cannot_serve(tmp_path, model_cache):
-    """50 kHz is a 20 µs period; the Zenoh SIL round trip is hundreds of µs (measured here: bench/sil.py): the
-    run is refused, with the measured numbers, before any command is sent."""
-    r = run_cli("run", "--clock", "realtime", "--json", "--results", str(tmp_path / "r"), timeout=120)
+    """50 kHz is a 20 µs period; the per-tick Zenoh path's round trip is ~100 µs and more (measured
+    here: bench/sil.py, bench/realtime.py), so over ``backend.link: zenoh`` (a plant on another
+    machine) the run is refused, with the measured numbers, before any command is sent."""
+    sc = sil_scanner(tmp_path, backend={"link": "zenoh"})
+    r = run_cli("run", "--scanner", str(sc), "--clock", "realtime", "--json", "--results", str(tmp_path / "r"),
+                timeout=120)
     assert r.returncode == 2, r.stderr[-1500:]
     body = json.loads(r.stdout)
     assert body["field"] == "control.rate_hz" and "round trip" in body["error"]
@@ -447,8 +462,12 @@ def test_realtime_zenoh_serves_a_rate_it_can(tmp_path, model_cache):
     raw["scan"].update(lines=4, fast_axis_hz=2.5, transition_s=40e-3)
     raw["control"].update(mode="feedforward", rate_hz=200)
     (tmp_path / "j.yaml").write_text(yaml.safe_dump(raw))
-    r = run_cli("run", str(tmp_path / "j.yaml"), "--clock", "realtime", "--json", "-q", "--results",
-                str(tmp_path / "r"), timeout=120)
+    # the plant process publishes a sample each period; a loaded 2-core machine stalls either
+    # process for 1-12 ms (measured), more than the default age limit of two 5 ms periods: this
+    # test is of the read path, so it allows 20 periods (the stale fault has its own tests)
+    sc = sil_scanner(tmp_path, loop={"max_sample_age_s": 0.1})
+    r = run_cli("run", str(tmp_path / "j.yaml"), "--scanner", str(sc), "--clock", "realtime", "--json", "-q",
+                "--results", str(tmp_path / "r"), timeout=120)
     assert r.returncode == 0, r.stderr[-1500:]
     m = json.loads(r.stdout)
     assert m["reason"] == "done" and m["ticks"] == m["ticks_planned"] and m["clock"] == "realtime"
