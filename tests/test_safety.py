@@ -428,8 +428,8 @@ def test_realtime_zenoh_refuses_a_rate_it_cannot_serve(tmp_path, model_cache):
     here: bench/sil.py, bench/realtime.py), so over ``backend.link: zenoh`` (a plant on another
     machine) the run is refused, with the measured numbers, before any command is sent."""
     sc = sil_scanner(tmp_path, backend={"link": "zenoh"})
-    r = run_cli("run", "--scanner", str(sc), "--clock", "realtime", "--json", "--results", str(tmp_path / "r"),
-                timeout=120)
+    r = run_cli("run", "--scanner", str(sc), "--clock", "realtime", "--json",
+                "--results", str(tmp_path / "r"), timeout=120)
     assert r.returncode == 2, r.stderr[-1500:]
     body = json.loads(r.stdout)
     assert body["field"] == "control.rate_hz" and "round trip" in body["error"]
