@@ -231,6 +231,7 @@ class Compiled:
         runs no tick."""
         self.start()
         self.run(0)
+        self.sync()  # in real time it calls the tube's compiled output: its first call loads it (~3 ms)
 
     def run(self, stop: int) -> int:
         lp = self.loop
