@@ -51,9 +51,16 @@ def short_job(lines: int = 4) -> dict:
 
 
 def short_realtime_job(lines: int = 150) -> dict:
-    """~0.3 s of scanning at 50 kHz in real time (a line and its share of the approach is ~2 ms):
-    long enough to overlap."""
-    return short_job(lines)
+    """~0.3 s of scanning at 50 kHz in real time per 150 ``lines`` of the paper raster: long enough
+    to overlap. Its fast axis runs at 25 Hz instead of 250 (``lines`` / 10 lines, the same
+    duration): in real time the plant follows the wall clock, and on a loaded machine a stall of a
+    few ms holds the command while the paper raster's table moves 10 µm a ms; the catch-up is then
+    a step that rings the tube past the sensor's ±50 µm (seen here: a job stopped over-ranged).
+    At a tenth of the speed a stall moves the table a tenth as far; these tests are of the
+    service, not of lateness."""
+    job = short_job(max(2, lines // 10))
+    job["scan"]["fast_axis_hz"] = 25.0
+    return job
 
 
 class RouterProcess:

@@ -69,6 +69,16 @@ def standing_driver(endpoint: str, clock: str, Ts: float, link: str = "shm", rep
     return d
 
 
+def stopped(pid: int, timeout_s: float = 10.0) -> None:
+    """Wait until process ``pid`` is stopped (state T in /proc)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] in ("T", "t"):
+            return
+        time.sleep(0.001)
+    raise AssertionError(f"process {pid} did not stop")
+
+
 @pytest.mark.parametrize("sig, reply_timeout_s, says, error", [
     (signal.SIGKILL, 5.0, "liveliness token", DriverFault),  # the link closes: the token goes at once
     (signal.SIGSTOP, 0.3, "no measurement of tick", DriverTimeout),  # frozen: the reply timeout
@@ -88,6 +98,8 @@ def test_a_dead_or_frozen_plant_ends_a_shm_wait(tmp_path, model_cache, sig, repl
             # 0.3 s is below the 1 s lease, so a frozen plant is the timeout's to catch
             d.shm.timeout_s = reply_timeout_s
             os.kill(pl.pid, sig)
+            if sig == signal.SIGSTOP:  # the stop lands when the plant next enters the kernel: wait
+                stopped(pl.pid)  # for it, or a spinning plant may still answer tick 200
             d.write(200, 1.0, -1.0)
             with pytest.raises(error, match=says):
                 d.read(201)
