@@ -24,7 +24,9 @@ class SimDriver(Driver):
     clock is ``realtime``): the tube follows the wall clock, each command acting from when it
     arrived for as long as it was held (exact ZOH over the real intervals,
     :meth:`plant_sim.chain.PlantChain.apply_at`), and every measurement is stamped
-    (``sample_time_s``). A late loop then costs accuracy, as it would on hardware.
+    (``sample_time_s``). The converter samples on the loop's clock (:meth:`sample_clock`): tick
+    ``n`` reads the tube as it was at its deadline. A late loop then costs accuracy, as it would
+    on hardware.
     """
 
     clock = staticmethod(time.perf_counter)  # the wall clock (a test may give its own)
@@ -57,13 +59,20 @@ class SimDriver(Driver):
         if self.realtime:
             self.chain.start_clock(self.clock())
 
+    def sample_clock(self, t0: float) -> None:
+        """Real time: sample on the loop's clock from ``t0`` on (:meth:`PlantChain.sample_clock`), as a
+        DAQ card's converter clocked by the loop's period does; the loop calls it when it starts."""
+        if self.realtime:
+            self.chain.sample_clock(t0)
+
     def read(self, tick: int) -> tuple[float, float]:
         try:
             if not self.realtime:
                 return self.chain.measure(tick)
             t = self.clock()
             w = self.chain.measure_at(tick, t)
-            self.sample_time_s = t
+            c = self.chain
+            self.sample_time_s = t if c._edge0 is None else c._edge0 + tick * self.Ts
             return w
         except LockstepError as exc:
             raise DriverFault(str(exc)) from None

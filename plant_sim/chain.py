@@ -319,6 +319,8 @@ class PlantChain:
 
     # ----- the wall clock: the tube between the real times commands arrive at ---------------------
 
+    _edge0: float | None = None  # the sample clock's t0 (:meth:`sample_clock`); None: none
+
     def start_clock(self, t: float) -> None:
         """Follow a clock from now (``t``, s) on: :meth:`measure_at` and :meth:`apply_at` move the tube
         over the real intervals between them (exact ZOH over each, :mod:`plant_sim.exact_zoh`)
@@ -326,6 +328,24 @@ class PlantChain:
         self._exact = ExactModal.from_model(self.model)
         self._t = float(t)
         self._held = (0.0, 0.0)
+        self._edge0 = None
+
+    def sample_clock(self, t0: float) -> None:
+        """Sample on a clock from ``t0`` (s) on, as a hardware-timed converter does: the reading of
+        ``tick`` is the tube at ``t0 + tick Ts`` whenever :meth:`measure_at` is called (the
+        converter holds it when the previous command arrived after that edge). Without it a
+        reading is the tube at the time :meth:`measure_at` is given."""
+        self._edge0 = float(t0)
+        self._latch = self._exact.output(self.plant.s)
+
+    def _edge(self, tick: int) -> float | None:
+        """Latch the sample of ``tick``'s clock edge if the tube has not passed it yet; its time."""
+        tb = self._edge0 + tick * self.Ts
+        if tb > self._t:
+            self._catch_up(tb)
+            self._latch = (self.plant.wx, self.plant.wy)
+            return tb
+        return None
 
     def _catch_up(self, t: float) -> None:
         """Move the tube to time ``t`` with the held tube voltage (a time before the last one: none)."""
@@ -339,7 +359,11 @@ class PlantChain:
         """ADC reading (m) of ``tick`` taken at time ``t`` (s): the tube as it is then."""
         if tick != self.tick:
             raise LockstepError(f"lockstep: read of tick {tick}, plant is at tick {self.tick}")
-        self._catch_up(t)
+        if self._edge0 is None:
+            self._catch_up(t)
+            return self.sample()
+        self._edge(tick)
+        self.plant.wx, self.plant.wy = self._latch
         return self.sample()
 
     def apply_at(self, tick: int, t: float, ux: float, uy: float) -> None:
@@ -347,6 +371,8 @@ class PlantChain:
         before, then holds ``(ux, uy)`` (DAC, amplifier, hysteresis) from ``t`` until the next."""
         if tick != self.tick:
             raise LockstepError(f"lockstep: write of tick {tick}, plant is at tick {self.tick}")
+        if self._edge0 is not None and t > self._edge0 + (tick + 1) * self.Ts:
+            self._edge(tick + 1)  # this command is a period late: the next tick's sample is taken first
         self._catch_up(t)
         self._held = self.tube_input(ux, uy)
         self.tick += 1

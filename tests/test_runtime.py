@@ -191,9 +191,11 @@ def test_overrun_policy_fault_stops_a_late_loop(nominal_model):
     u = np.zeros((n, 2))
     loop = ControlLoop(Slow(nominal_model, Ts, 10.0), Ts, u, u, False, ControllerSettings(),
                        LoopSettings(clock="realtime", overrun_policy="fault", max_overruns=5,
-                                    max_consecutive_overruns=100))
+                                    max_consecutive_overruns=100, max_sample_age_s=1.0))
     loop.arm()
     out = loop.run()
+    # (the converter samples at each deadline, so these late ticks read samples periods old: the
+    # stale check is set past that, to test the overrun policy alone)
     # every tick after the first is later than a period: the 6th overrun faults the loop
     assert out.state.value == "faulted" and "overrun" in out.error
     assert out.overruns == 6 and out.ticks < n

@@ -110,8 +110,10 @@ def test_every_axis_and_sign_is_clamped_at_the_plant(nominal_model):
 def test_a_late_loop_faults_and_ramps_what_the_plant_gets_to_zero(nominal_model, policy, late_ticks, expect):
     Ts = 1e-3
     late = set(late_ticks)
+    # the delay sits in the read, after the converter sampled at the deadline: the sample is 2.2
+    # periods old, so the stale check (2 periods by default) is set past it, to test the policy
     lp, drv = small_loop(nominal_model, Ts, clock="realtime", late_s=lambda t: 2.2 * Ts if t in late else 0.0,
-                         **policy)
+                         max_sample_age_s=10 * Ts, **policy)
     out = lp.run()
     assert out.state.value == "faulted" and out.reason == "fault" and expect in out.error
     assert out.ticks < 60 and lp.ramp_ticks == 5
@@ -158,7 +160,9 @@ def test_scattered_late_ticks_do_not_fault_a_realtime_loop(nominal_model, monkey
     clock = FakeClock().install(monkeypatch)
     Ts, n = 1e-3, 120
     late = set(range(5, 105, 10))
-    policy = {"max_overruns": 100, "max_consecutive_overruns": 3}
+    # the lost time comes after the converter sampled at the deadline: those samples are 2.5
+    # periods old, so the stale check is set past that, to test the overrun policy alone
+    policy = {"max_overruns": 100, "max_consecutive_overruns": 3, "max_sample_age_s": 10 * Ts}
     lp, drv = small_loop(nominal_model, Ts, n=n, clock="realtime", **policy)
     read = drv.read
 

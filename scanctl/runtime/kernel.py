@@ -16,7 +16,11 @@ In real time (:func:`run_ticks_rt`) the same tick waits for its deadline (CLOCK_
 clock of ``time.perf_counter``, read through ``clock_gettime`` from compiled code; sleep until
 ``loop.spin_s`` before it, then spin), records its lateness and keeps the overrun policy; the tube
 moves over the real intervals between the read and the command's arrival
-(:func:`plant_sim.exact_zoh.advance`), and chunks are ``CHUNK_S`` of ticks.
+(:func:`plant_sim.exact_zoh.advance`). The loop calls it once for the whole run, on a thread of its
+own (the function holds no GIL), and the clock starts inside it: no Python runs between the
+ticks of a real-time run (a call from Python costs 100-200 µs, five to ten 50 kHz periods). It
+publishes the tick reached in ``io[0]`` after every tick, for the caller's progress, telemetry
+and cancel (``flags``).
 """
 
 from __future__ import annotations
@@ -36,7 +40,6 @@ __all__ = ["CHUNK", "GO", "CANCELLED", "SUPERVISED", "NOT_FINITE", "OVERRUN", "r
 
 # ticks per call: returning to Python costs ~1 µs, a 4096-tick chunk ~1 ms of compiled work
 CHUNK = 4096
-CHUNK_S = 0.02  # in real time: back to Python every 20 ms of ticks (a return costs ~1-5 µs of one tick)
 GO, CANCELLED, SUPERVISED, NOT_FINITE, OVERRUN = 0, 1, 2, 3, 4
 
 
@@ -212,7 +215,7 @@ class Compiled:
             self.tube = (p.s, e.omega, e.zeta, e.b, e.n_held, e.tau, e.frac, e.c, e.d)
             self.rec = (*self.rec, r.lateness)
             ls = loop.settings
-            self.clock = np.zeros(12)
+            self.clock = np.zeros(14)
             self.clock[5:11] = (ls.spin_s, 0.0, 0.0, float(ls.overrun_policy == "fault"), ls.max_overruns,
                                 ls.max_consecutive_overruns)
 
@@ -221,10 +224,11 @@ class Compiled:
         p = self.chain.plant
         self.io[:] = (0, self.drv.clamps, 0)
         self.fio[:] = (0.0, 0.0, p.wx, p.wy, *self.drv.last_command, 0.0, 0.0, 0.0, 0.0)
-        if self.realtime:
+        if self.realtime:  # t0 = 0: :func:`run_ticks_rt` starts the clock at its first tick
             c = self.chain
-            self.clock[:5] = (getattr(self.loop, "_t0", 0.0), c._t, *c._held, c._t)
+            self.clock[:5] = (0.0, c._t, *c._held, c._t)
             self.clock[6:8] = 0.0
+            self.clock[12:14] = c._exact.output(c.plant.s)
 
     def warm(self) -> None:
         """Load (or, once per machine, compile) the machine code before the clock starts: a call that
@@ -340,9 +344,16 @@ def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec,
     moves over the real intervals between reads and command arrivals (:func:`plant_sim.exact_zoh.advance`,
     the tube voltage held in ``clock[2:4]``), and the overrun policy holds.
 
+    The converter samples on the loop's clock, as a DAQ card's hardware-timed single-point input
+    does: tick ``n`` reads the tube as it was at its deadline ``t0 + n Ts`` (the edge's sample,
+    held by the converter when the previous tick wrote later than that), wherever in the period
+    the code gets to the read; the command acts from when the code writes it. A late tick then
+    delays its command, never shifts its sample against its reference, and costs what that costs.
+
     ``tube = (s, omega, zeta, b, n_held, tau, frac, c, d)``; ``clock = [t0, t_tube, held_x, held_y,
-    t_sample, spin, ...]``; ``pace = clock[6:12] = [overruns, in_a_row, fault?, max_total, max_run,
-    late]`` (status ``OVERRUN`` past the policy); ``rec`` has the lateness last.
+    t_sample, spin, pace (6), sample_x, sample_y]``; ``pace = clock[6:12] = [overruns, in_a_row,
+    fault?, max_total, max_run, late]`` (status ``OVERRUN`` past the policy); ``rec`` has the
+    lateness last; ``t0 = 0``: the clock starts at the first tick.
     """
     fb, fbx, fby = law
     ipx, ixx, dx, xx, yx, csx, kix, awx = cxs
@@ -358,15 +369,20 @@ def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec,
     clamps = io[1]
     sat_x, sat_y = fio[0], fio[1]
     status = GO
+    if clock[0] == 0.0:  # the clock starts here, in compiled code: tick 0 is due now
+        clock[0] = _now(ts)
     while n < stop:
         if _wait(ts, clock[0], n, Ts, clock[5], pace, r_late) == 2:
             status = OVERRUN
             break
-        # read: the tube as it is now
-        t = _now(ts)
-        advance(s, t - clock[1], clock[2], clock[3], om, ze, bb, nh, tau, frac)
-        clock[1] = clock[4] = t
-        wx, wy = output(s, cc, dd, nh)
+        # read: the sample the converter latched at this tick's edge of the sample clock (its
+        # deadline), not the tube at the moment the code gets here
+        tb = clock[0] + n * Ts
+        if tb > clock[1]:
+            advance(s, tb - clock[1], clock[2], clock[3], om, ze, bb, nh, tau, frac)
+            clock[1] = clock[4] = tb
+            clock[12], clock[13] = output(s, cc, dd, nh)
+        wx, wy = clock[12], clock[13]
         if n < T:
             wx, wy = wx + noise[n, 0], wy + noise[n, 1]
         if adc_lsb:
@@ -392,8 +408,14 @@ def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec,
         if sy > lim or sy < -lim:
             sy = lim if sy > 0 else -lim
             clamps += 1
-        # write: the command arrives now; the tube moves to now with the old one, then holds it
+        # write: the command arrives now; the tube moves to now with the old one (the converter
+        # latching the next tick's sample on the way, when this tick is that late), then holds the new one
         t = _now(ts)
+        tb = clock[0] + (n + 1) * Ts
+        if t > tb and tb > clock[1]:
+            advance(s, tb - clock[1], clock[2], clock[3], om, ze, bb, nh, tau, frac)
+            clock[1] = clock[4] = tb
+            clock[12], clock[13] = output(s, cc, dd, nh)
         advance(s, t - clock[1], clock[2], clock[3], om, ze, bb, nh, tau, frac)
         clock[1] = t
         px, py = sx, sy
@@ -410,6 +432,7 @@ def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec,
         r_fb[n, 0], r_fb[n, 1] = bx, by
         r_u[n, 0], r_u[n, 1] = sx, sy
         n += 1
+        io[0] = n  # published every tick: the run's own thread watches it for progress
         if sup_on:
             rule = check(par, st, band2, peak, n - 1, wx, wy, bx, by, sx != ux, sy != uy)
             if rule:

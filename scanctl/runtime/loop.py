@@ -30,7 +30,9 @@ from scanctl.feedback.laws import AxisController
 from scanctl.runtime.supervisor import Supervised, Supervisor
 
 __all__ = ["State", "Recording", "RunOutcome", "apply_sched",
-           "restore_sched", "ControlLoop"]
+           "restore_sched", "ControlLoop", "WATCH_S"]
+
+WATCH_S = 20e-3  # real time: the caller's thread looks at the compiled run this often (progress, cancel)
 
 
 class State(StrEnum):
@@ -124,13 +126,14 @@ def _mlockall(restore: dict) -> dict:
     return {"mlock": True}
 
 
-def restore_sched(restore: dict) -> None:
+def restore_sched(restore: dict, memory: bool = True) -> None:
+    """Undo :func:`apply_sched` for the calling thread (and, with ``memory``, the process's lock)."""
     try:
         if "affinity" in restore:
             os.sched_setaffinity(0, restore["affinity"])
         if "policy" in restore:
             os.sched_setscheduler(0, *restore["policy"])
-        if "munlock" in restore:
+        if memory and "munlock" in restore:
             restore["munlock"].munlockall()
     except OSError:
         pass
@@ -225,6 +228,7 @@ class ControlLoop:
         if self.state is not State.ARMED:
             raise RuntimeError(f"run() in state {self.state.value}")
         sched, restore = apply_sched(self.settings)
+        self._sched_restore = restore
         # Ctrl-C becomes a stop request checked between ticks, so it can never land half way
         # through a tick or during the ramp to zero (only possible from the main thread)
         old_handler = None
@@ -295,23 +299,24 @@ class ControlLoop:
         k = self._compiled
         N = self.u_ff.shape[0]
         step_progress = max(1, N // 20)
-        # in real time back every 20 ms of ticks, so Ctrl-C is seen as soon as in the Python tick
-        chunk = kernel.CHUNK if not k.realtime else max(1, int(kernel.CHUNK_S / self.Ts))
         k.start()
         status, n = kernel.GO, 0
         try:
-            while n < N:
-                stop = min(N, n + chunk, (n // step_progress + 1) * step_progress)
-                status = k.run(stop)
-                n = int(k.io[0])
-                if status != kernel.GO:
-                    break
-                if self.cancel_event.is_set():
-                    status = kernel.CANCELLED
-                    break
-                if progress is not None and n % step_progress == 0:
-                    k.sync()
-                    progress(n, N)
+            if k.realtime:
+                status = self._watch_compiled(k, progress, step_progress)
+            else:
+                while n < N:
+                    stop = min(N, n + kernel.CHUNK, (n // step_progress + 1) * step_progress)
+                    status = k.run(stop)
+                    n = int(k.io[0])
+                    if status != kernel.GO:
+                        break
+                    if self.cancel_event.is_set():
+                        status = kernel.CANCELLED
+                        break
+                    if progress is not None and n % step_progress == 0:
+                        k.sync()
+                        progress(n, N)
         finally:
             n = k.sync()
             overruns[0] = k.overruns[0]
@@ -323,6 +328,41 @@ class ControlLoop:
         if status == kernel.NOT_FINITE:
             raise DriverLimit(f"non-finite command ({f[6]}, {f[7]}) at tick {n}")
         return self._stop_reason() if status == kernel.CANCELLED else "done"
+
+    def _watch_compiled(self, k, progress, step_progress: int) -> int:
+        """Real time: the whole run in one compiled call on a thread of its own (its clock starts
+        there, and no Python runs between its ticks); this thread watches it every
+        :data:`WATCH_S`: the tick reached (``rec.n``, so live telemetry follows), the progress marks
+        in order, a cancel or Ctrl-C (the handler runs here) passed on as the cancel flag.
+        The new thread inherits the CPU and the SCHED_FIFO priority of this one, which then goes
+        back to its own, and off ``loop.cpu``, so that it never competes with the ticks for their core."""
+        N = self.u_ff.shape[0]
+        done: list = []
+
+        def ticks() -> None:
+            try:
+                done.append(k.run(N))
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+                done.append(exc)
+
+        worker = threading.Thread(target=ticks, name="scanctl-ticks", daemon=True)
+        worker.start()
+        restore_sched(self._sched_restore, memory=False)
+        _leave_core(self.settings.cpu)
+        mark, alive = step_progress, True
+        while alive:
+            worker.join(WATCH_S)
+            alive = worker.is_alive()
+            self.rec.n = n = int(k.io[0])
+            if self.cancel_event.is_set():
+                self._flags[0] = 1
+            while progress is not None and mark <= n:
+                progress(mark, N)
+                mark += step_progress
+        self._t0 = float(k.clock[0])  # the ramp's deadlines follow the run's own clock
+        if isinstance(done[0], BaseException):
+            raise done[0]
+        return done[0]
 
     def _ticks_python(self, progress, overruns: list) -> str:
         """The job's ticks one Python iteration each, for a driver that is Python: the same compiled
@@ -337,6 +377,8 @@ class ControlLoop:
         cancel = self.cancel_event
         sup = self.supervisor
         pace = _Pacer(self.settings, Ts, self._t0, self.max_sample_age_s, overruns) if realtime else None
+        if realtime and hasattr(drv, "sample_clock"):  # a converter clocked by the loop's period
+            drv.sample_clock(self._t0)
         # flat memoryviews: storing a Python float through them costs a third of ndarray[n, i]
         r_t, r_late = memoryview(rec.t), memoryview(rec.lateness)
         r_ref, r_w, r_ff, r_fb, r_u = (memoryview(a.reshape(-1))
@@ -420,6 +462,18 @@ class ControlLoop:
             except DriverError:
                 pass
         return n - start
+
+
+def _leave_core(cpu: int | None) -> None:
+    """Keep the calling thread off the loop's core ``cpu`` (when there is another to run on)."""
+    if cpu is None or not hasattr(os, "sched_setaffinity"):
+        return
+    try:
+        others = os.sched_getaffinity(0) - {cpu}
+        if others:
+            os.sched_setaffinity(0, others)
+    except OSError:
+        pass
 
 
 class _Overrun(Exception):
