@@ -130,3 +130,20 @@ def test_a_realtime_run_is_one_call_watched_from_the_caller(test_model):
     out = lp.run()
     timer.join()
     assert out.reason == "cancelled" and 0 < out.ticks < 20 * n and lp.ramp_ticks == 3
+
+
+def test_a_progress_hook_that_raises_stops_the_ticks_first(test_model):
+    """Ctrl-C raised in the progress callback (the watching thread): the ticks' thread stops where it
+    is (no tick after the stop), then the loop ramps, as from the Python tick."""
+    Ts, n = 1e-4, 4000  # 0.4 s
+    u = np.zeros((n, 2))
+    lp = ControlLoop(_quiet(test_model, Ts), Ts, u, u, False, ControllerSettings(),
+                     LoopSettings(clock="realtime", overrun_policy="continue", ramp_s=2 * Ts))
+    lp.arm()
+
+    def hook(k, N):
+        raise KeyboardInterrupt
+
+    out = lp.run(hook)
+    assert out.reason == "interrupted" and 0 < out.ticks < n and lp.ramp_ticks == 2
+    assert int(lp._compiled.io[0]) == out.ticks  # nothing ticked on behind the ramp

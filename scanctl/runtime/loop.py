@@ -350,15 +350,20 @@ class ControlLoop:
         restore_sched(self._sched_restore, memory=False)
         _leave_core(self.settings.cpu)
         mark, alive = step_progress, True
-        while alive:
-            worker.join(WATCH_S)
-            alive = worker.is_alive()
-            self.rec.n = n = int(k.io[0])
-            if self.cancel_event.is_set():
+        try:
+            while alive:
+                worker.join(WATCH_S)
+                alive = worker.is_alive()
+                self.rec.n = n = int(k.io[0])
+                if self.cancel_event.is_set():
+                    self._flags[0] = 1
+                while progress is not None and mark <= n:
+                    progress(mark, N)
+                    mark += step_progress
+        finally:  # whatever raised here (a progress hook), the ticks stop before anything else runs
+            if worker.is_alive():
                 self._flags[0] = 1
-            while progress is not None and mark <= n:
-                progress(mark, N)
-                mark += step_progress
+                worker.join()
         self._t0 = float(k.clock[0])  # the ramp's deadlines follow the run's own clock
         if isinstance(done[0], BaseException):
             raise done[0]
