@@ -147,3 +147,33 @@ def test_a_progress_hook_that_raises_stops_the_ticks_first(test_model):
     out = lp.run(hook)
     assert out.reason == "interrupted" and 0 < out.ticks < n and lp.ramp_ticks == 2
     assert int(lp._compiled.io[0]) == out.ticks  # nothing ticked on behind the ramp
+
+
+def test_a_tube_with_hysteresis_runs_compiled_in_real_time(test_model):
+    """The play operators act once per command, when it arrives: rate-independent, so after a real-
+    time run their state is exactly that of the commands sent (the recorded ones, then the ramp's)
+    replayed through fresh operators, whatever the scheduler did to the ticks' times."""
+    from plant_sim.chain import DacSettings, Play
+    from plant_sim.hysteresis import Hysteresis, uniform_weights
+
+    r, p = uniform_weights(0.12, 16, 150.0)
+    real = test_model.with_nonlinearity(Hysteresis(np.stack([r, r]), np.stack([p, p])), None)
+    Ts, n = 1e-4, 300
+    t = np.arange(n) * Ts
+    u = 120.0 * np.stack([np.sin(2 * np.pi * 20 * t), np.cos(2 * np.pi * 30 * t)], axis=1)  # plays move
+    drv = _quiet(real, Ts)
+    lp = ControlLoop(drv, Ts, u, u * 0, False, ControllerSettings(),
+                     LoopSettings(clock="realtime", overrun_policy="continue", ramp_s=3 * Ts))
+    lp.arm()
+    close, seen = drv.close, []
+    drv.close = lambda: (seen.extend(h.z.copy() for h in drv.chain.hyst), close())  # the state at the stop
+    out = lp.run()
+    assert lp._compiled is not None and out.reason == "done"
+    sent = lp.rec.trimmed()["u"]
+    assert len(sent) == n + 3
+    gain = DacSettings().amp_gain
+    for ax, h in enumerate(drv.chain.hyst):
+        fresh = Play(np.concatenate([[0.0], h.r]), np.concatenate([[h.hs[0]], h.p]))
+        for v in sent[:, ax]:
+            fresh.step(v * gain)
+        assert np.any(seen[ax] != 0.0) and np.array_equal(fresh.z, seen[ax])

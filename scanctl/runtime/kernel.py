@@ -158,8 +158,7 @@ def _law(c) -> tuple:
 
 def eligible(loop) -> bool:
     """Whether :func:`run_ticks` can run ``loop``'s ticks: lockstep, against the in-process plant as
-    shipped (no subclass, nothing patched on the instance; a tube with hysteresis in lockstep only),
-    with the controllers
+    shipped (no subclass, nothing patched on the instance), with the controllers
     and the supervisor of the product. Anything else runs the Python tick (the same compiled law)."""
     from drivers.base import Driver
     from drivers.sim import SimDriver
@@ -177,7 +176,7 @@ def eligible(loop) -> bool:
         return False
     if type(chain.plant) is not ModalPlant:
         return False
-    if chain.hyst is not None and (drv.realtime or any(type(h) is not Play for h in chain.hyst)):
+    if chain.hyst is not None and any(type(h) is not Play for h in chain.hyst):
         return False
     if loop.feedback and not (type(loop.cx) is AxisController and type(loop.cy) is AxisController):
         return False
@@ -242,7 +241,7 @@ class Compiled:
         if self.realtime:
             return run_ticks_rt(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, self.tube,
                                 self.chain.noise, self.conv, self.sup, self.rec, self.io, self.fio,
-                                self.flags, self.clock)
+                                self.flags, self.clock, self.hyst)
         return run_ticks(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, self.plant,
                          self.chain.noise, self.conv, self.sup, self.rec, self.io, self.fio, self.flags,
                          self.hyst)
@@ -339,7 +338,7 @@ def _wait(ts, t0, n, Ts, spin, pace, late_rec):
 
 
 @njit
-def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec, io, fio, flags, clock):
+def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec, io, fio, flags, clock, hyst):
     """:func:`run_ticks` in real time: each tick waits for its deadline ``t0 + n Ts``, the tube
     moves over the real intervals between reads and command arrivals (:func:`plant_sim.exact_zoh.advance`,
     the tube voltage held in ``clock[2:4]``), and the overrun policy holds.
@@ -421,7 +420,11 @@ def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec,
         px, py = sx, sy
         if dac_lsb:
             px, py = np.rint(px / dac_lsb) * dac_lsb, np.rint(py / dac_lsb) * dac_lsb
-        clock[2], clock[3] = px * gain, py * gain
+        px, py = px * gain, py * gain
+        if hyst[0]:  # rate-independent: the play operators act once, when the command arrives
+            px = play_step(hyst[1], hyst[2], hyst[3], hyst[4], px)
+            py = play_step(hyst[5], hyst[6], hyst[7], hyst[8], py)
+        clock[2], clock[3] = px, py
         fio[4], fio[5] = sx, sy
         sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
         sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
