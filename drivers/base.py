@@ -88,6 +88,11 @@ class Driver:
     # returned was taken; None: this driver does not stamp its samples (the loop cannot check
     # their age). In real time the loop faults on a measurement older than loop.max_sample_age_s.
     sample_time_s: float | None = None
+    # real time, a backend whose converter runs on a clock of its own (a plant process, a card's
+    # sample clock): the time.perf_counter() time of its tick-0 edge, set when it opened; the loop
+    # puts its deadlines just after those edges (not at a random phase to them, which would add up
+    # to a period of delay). None: it samples when read (or on the loop's clock, sample_clock()).
+    sample_clock_t0_s: float | None = None
 
     def __init__(self, limit_v: float):
         self.limit_v = float(limit_v)

@@ -325,6 +325,7 @@ class ZenohDriver(Driver):
             self.clock_offset_s = 0.0
         self._t0 = float(rep["t0"]) + self.clock_offset_s
         self.sample_time_s = self._t0
+        self.sample_clock_t0_s = self._t0 if self.clock == "realtime" else None
         if self.shm is not None:
             self.shm.started(self.epoch, self._t0)
 

@@ -63,7 +63,8 @@ def test_a_command_a_period_late_leaves_the_next_sample_to_the_old_one(test_mode
     clocked.apply_at(1, 2.3 * TS, V, 0.0)  # past tick 2's edge at 2 Ts
     exact.measure_at(1, TS)
     exact.apply_at(1, 2.0 * TS, U, 0.0)  # U still held at tick 2's edge
-    assert clocked.measure_at(2, 2.4 * TS) == pytest.approx(exact.measure_at(2, 2.0 * TS), rel=1e-12, abs=1e-18)
+    want = exact.measure_at(2, 2.0 * TS)
+    assert clocked.measure_at(2, 2.4 * TS) == pytest.approx(want, rel=1e-12, abs=1e-18)
     clocked.apply_at(2, 2.5 * TS, V, 0.0)  # tick 2 holds V on
     # tick 3's sample: U until 2.3 Ts, V from there (exact: a chain given those arrival times)
     ref = PlantChain(test_model, TS, 150.0)
@@ -119,7 +120,8 @@ def test_a_realtime_run_is_one_call_watched_from_the_caller(test_model):
         seen = marks[clock] = []
         out = lp.run(lambda k, N, seen=seen: seen.append((k, N, threading.current_thread().name)))
         assert out.reason == "done" and out.ticks == n
-    assert [m[:2] for m in marks["realtime"]] == [m[:2] for m in marks["lockstep"]] and len(marks["lockstep"]) == 20
+    assert [m[:2] for m in marks["realtime"]] == [m[:2] for m in marks["lockstep"]]
+    assert len(marks["lockstep"]) == 20
     assert {m[2] for m in marks["realtime"]} == {threading.current_thread().name}
     lp = ControlLoop(_quiet(test_model, Ts), Ts, np.zeros((20 * n, 2)), np.zeros((20 * n, 2)), False,
                      ControllerSettings(), LoopSettings(clock="realtime", overrun_policy="continue",
@@ -177,3 +179,34 @@ def test_a_tube_with_hysteresis_runs_compiled_in_real_time(test_model):
         for v in sent[:, ax]:
             fresh.step(v * gain)
         assert np.any(seen[ax] != 0.0) and np.array_equal(fresh.z, seen[ax])
+
+
+def test_the_loop_puts_its_deadlines_just_after_a_backends_sample_edges(test_model):
+    """A backend whose converter has its own clock (a plant process): the loop's tick 0 is due just
+    after one of its edges, by half the round trip the backend measured (at least a tenth of a
+    period), never at whatever phase the run happened to start at."""
+    from scanctl.runtime.loop import SAMPLE_LAG, _first_deadline
+
+    Ts = 1e-4
+    drv = _quiet(test_model, Ts)
+    assert _first_deadline(drv, Ts, 5.0) == 5.0  # it samples on the loop's clock: no edges to follow
+    drv.sample_clock_t0_s, drv.min_period_s = 3.00001234, 30e-6
+    for t in (3.5, 3.50002, 3.5000149, 7.123456):
+        t0 = _first_deadline(drv, Ts, t)
+        k = (t0 - 15e-6 - drv.sample_clock_t0_s) / Ts
+        assert t <= t0 < t + Ts and abs(k - round(k)) < 1e-6
+    drv.min_period_s = None
+    t0 = _first_deadline(drv, Ts, 3.5)
+    k = (t0 - SAMPLE_LAG * Ts - drv.sample_clock_t0_s) / Ts
+    assert abs(k - round(k)) < 1e-6
+    # a run follows it: the Python tick (a driver with a patched read) takes its deadlines from there
+    n = 30
+    lp = ControlLoop(drv, Ts, np.zeros((n, 2)), np.zeros((n, 2)), False, ControllerSettings(),
+                     LoopSettings(clock="realtime", overrun_policy="continue", max_sample_age_s=1.0))
+    read = drv.read
+    drv.read = lambda tick: read(tick)
+    lp.arm()
+    assert lp._compiled is None
+    out = lp.run()
+    k = (lp._t0 - SAMPLE_LAG * Ts - drv.sample_clock_t0_s) / Ts
+    assert out.reason == "done" and abs(k - round(k)) < 1e-6

@@ -12,6 +12,7 @@ the garbage collector is frozen while the job runs.
 from __future__ import annotations
 
 import gc
+import math
 import os
 import signal
 import threading
@@ -381,6 +382,8 @@ class ControlLoop:
         realtime = self.settings.clock == "realtime"
         cancel = self.cancel_event
         sup = self.supervisor
+        if realtime:
+            self._t0 = _first_deadline(drv, Ts, self._t0)
         pace = _Pacer(self.settings, Ts, self._t0, self.max_sample_age_s, overruns) if realtime else None
         if realtime and hasattr(drv, "sample_clock"):  # a converter clocked by the loop's period
             drv.sample_clock(self._t0)
@@ -467,6 +470,24 @@ class ControlLoop:
             except DriverError:
                 pass
         return n - start
+
+
+SAMPLE_LAG = 0.1  # of a period (at least): where the loop's deadlines sit after a backend's sample edges
+
+
+def _first_deadline(drv: Driver, Ts: float, t: float) -> float:
+    """Tick 0's deadline from time ``t`` on: ``t``, or for a backend with a sample clock of its own
+    (``sample_clock_t0_s``) just after its next edge, by the time a sample takes to reach the loop
+    (half the round trip the backend measured at open, ``min_period_s``, and at least
+    :data:`SAMPLE_LAG` of a period), so that every tick reads the sample of the edge just before
+    it, the same delay each tick. Without it the phase between the two clocks is wherever the
+    run happened to start: up to a period of delay more, different every run."""
+    e0 = drv.sample_clock_t0_s
+    if e0 is None:
+        return t
+    lag = max(SAMPLE_LAG * Ts, 0.5 * (drv.min_period_s or 0.0))
+    lag -= math.floor(lag / Ts) * Ts
+    return e0 + math.ceil((t - e0 - lag) / Ts) * Ts + lag
 
 
 def _leave_core(cpu: int | None) -> None:
