@@ -63,7 +63,7 @@ def test_a_program_round_trips_and_a_bad_one_names_its_field():
     tweaked = program()
     y = tweaked["controller"]["y"]
     tweaked["controller"]["y"] = dict(y, D=y["D"] * (1 + 1e-15))
-    cases = [(program(version=2), "program.version"),
+    cases = [(program(version=3), "program.version"),
              (program(u_ff=np.full((20, 2), np.nan)), "program.u_ff"),
              (program(u_ff=np.full((20, 2), 200.0)), "program.u_ff"),
              (program(w_ref=np.zeros((19, 2))), "program.w_ref"),

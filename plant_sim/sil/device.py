@@ -4,9 +4,10 @@ The host compiles a *program* (:func:`validate` says what one holds), uploads it
 reads the recording back, in chunks while it runs (for live views); the device runs the loop at
 its own clock next to the plant, so only tables and telemetry cross the network.
 
-Program, version 1 (SI units; arrays float64, C order)::
+Program, version 2 (SI units; arrays float64, C order; a version 1 program is version 2 without
+``supervisor`` and ``loop``, and runs as it always did)::
 
-    version          1
+    version          2 (or 1)
     Ts               the period, s (> 0)
     u_ff, w_ref      (N, 2): the feedforward voltage (commanded V) and the reference (m) per tick
     feedback         true: close the loop of each axis in ``axes``
@@ -21,6 +22,18 @@ Program, version 1 (SI units; arrays float64, C order)::
     n_ramp           ticks of the linear ramp to 0 V at every stop (>= 1)
     seed             sensor noise seed of the emulated plant
     clock            lockstep | realtime: the device's clock (default lockstep)
+    supervisor       (optional) the supervisor's parameters, checked by the device at every tick:
+                     {full_scale_m: [x, y] | null (no over-range check), limit_v (V, for the
+                     message), envelope: null (no feedback) | {peak_t, band_t: (T, 2) arrays,
+                     noise_peak_v, noise_band_rms_v: [x, y], band_hz, window_s}}; a rule that
+                     fires stops the loop at that tick (ramped), and the outcome's
+                     ``supervisor`` names it (rule, axis, tick, message)
+    loop             (optional) the device loop's realtime settings (:class:`LoopParams`, each
+                     key optional): overrun_policy, max_overruns, max_consecutive_overruns,
+                     spin_s, max_sample_age_s, cpu, fifo_priority
+
+Arrays nested in a mapping field travel as ``.npz`` entries named by their dotted path
+(``supervisor.envelope.peak_t``).
 
 :class:`Device` is the device's side (upload, start, status, recording, cancel), with the loop
 itself given as ``firmware``. A bad program is refused at upload with a :class:`ConfigError`
@@ -39,14 +52,47 @@ from typing import Any
 
 import numpy as np
 
-from plant_sim.schema import ConfigError, ServiceError
+from plant_sim.schema import (
+    ConfigError,
+    ServiceError,
+    check_keys,
+    mapping,
+    number,
+    one_of,
+    optional,
+    parse_section,
+    real,
+    setting,
+    vector,
+    whole,
+)
 
-__all__ = ["PROGRAM_VERSION", "Program", "validate", "encode", "decode", "Device", "DeviceError"]
+__all__ = ["PROGRAM_VERSION", "Program", "LoopParams", "validate", "encode", "decode", "Device",
+           "DeviceError"]
 
-PROGRAM_VERSION = 1
+PROGRAM_VERSION = 2
+VERSIONS = (1, 2)  # what this device reads
 REC_KEYS = ("t", "w_ref", "w", "u_ff", "u_fb", "u", "lateness")  # the recording's channels
 CLOCKS = ("lockstep", "realtime")
 _AXES = ("x", "y")
+
+
+@dataclass(frozen=True)
+class LoopParams:
+    """The program's ``loop``: the device loop's realtime settings (those of the scanner's
+    ``loop`` section that apply on the device; the defaults are that section's)."""
+
+    overrun_policy: str = setting("fault", one_of("continue", "fault"),
+                                  "what ticks later than one period do: fault (and ramp), or continue")
+    max_overruns: int = setting(100, whole(lo=0), "with policy fault: fault past this many late ticks")
+    max_consecutive_overruns: int = setting(3, whole(lo=0),
+                                            "with policy fault: fault past this many late ticks in a row")
+    spin_s: float = setting(200e-6, real(0.0, 0.1), "sleep until this long before a deadline, then spin, s")
+    max_sample_age_s: float | None = setting(None, optional(real(0.0, 1.0, lo_open=True)),
+                                             "fault when a measurement is older than this, s; "
+                                             "null: two periods")
+    cpu: int | None = setting(None, optional(whole(lo=0)), "pin the loop thread to this CPU when permitted")
+    fifo_priority: int | None = setting(None, optional(whole(1, 99)), "SCHED_FIFO priority when permitted")
 
 
 class DeviceError(ServiceError):
@@ -69,6 +115,8 @@ class Program:
     n_ramp: int
     seed: int
     clock: str = "lockstep"
+    supervisor: dict | None = None  # {full_scale_m, limit_v, envelope}; None: no supervisor
+    loop: LoopParams = LoopParams()
 
     @property
     def ticks(self) -> int:
@@ -113,11 +161,61 @@ def _axis_ss(raw: Any, field: str) -> dict:
     return {"A": A, "B": B, "C": C, "D": float(D), "antiwindup": raw["antiwindup"]}
 
 
+def _array(raw: Mapping, key: str, field: str) -> np.ndarray:
+    a = raw.get(key)
+    if not isinstance(a, np.ndarray) or a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 1 \
+            or a.dtype != np.float64 or not (np.isfinite(a).all() and (a >= 0).all()):
+        raise ConfigError(f"{field}.{key}", f"must be a (T, 2) float64 array, finite and >= 0, got "
+                                            f"{getattr(a, 'shape', a)!r}")
+    return np.ascontiguousarray(a)
+
+
+def _envelope(raw: Any, field: str) -> dict | None:
+    if raw is None:
+        return None
+    raw = mapping(raw, field)
+    keys = {"peak_t", "band_t", "noise_peak_v", "noise_band_rms_v", "band_hz", "window_s"}
+    check_keys(raw, field, keys, set())
+    env = {k: _array(raw, k, field) for k in ("peak_t", "band_t")}
+    if env["peak_t"].shape != env["band_t"].shape:
+        raise ConfigError(f"{field}.band_t", f"has {env['band_t'].shape}, peak_t {env['peak_t'].shape}")
+    for k in ("noise_peak_v", "noise_band_rms_v"):
+        env[k] = vector(raw[k], f"{field}.{k}", 2)
+        if min(env[k]) < 0:
+            raise ConfigError(f"{field}.{k}", f"must be >= 0, got {raw[k]!r}")
+    for k in ("band_hz", "window_s"):
+        env[k] = number(raw[k], f"{field}.{k}", lo=0.0, lo_open=True)
+    return env
+
+
+def _supervisor(raw: Any, Ts: float) -> dict | None:
+    """The program's ``supervisor`` (module docstring), checked; ``None``: the device runs none."""
+    if raw is None:
+        return None
+    f = "program.supervisor"
+    raw = mapping(raw, f)
+    check_keys(raw, f, {"limit_v"}, {"full_scale_m", "envelope"})
+    fs = raw.get("full_scale_m")
+    if fs is not None:
+        fs = vector(fs, f"{f}.full_scale_m", 2)
+        if min(fs) <= 0:
+            raise ConfigError(f"{f}.full_scale_m", f"must be > 0 on both axes, got {raw['full_scale_m']!r}")
+    env = _envelope(raw.get("envelope"), f"{f}.envelope")
+    if env is not None and 2.0 * env["band_hz"] * Ts >= 1.0:
+        raise ConfigError(f"{f}.envelope.band_hz", f"must be below the Nyquist frequency {0.5 / Ts:g} Hz, "
+                                                   f"got {env['band_hz']:g}")
+    return {"full_scale_m": fs, "limit_v": number(raw["limit_v"], f"{f}.limit_v", lo=0.0), "envelope": env}
+
+
 def validate(raw: Mapping[str, Any]) -> Program:
     """A :class:`Program` from its raw fields, every one checked (errors name ``program.<field>``)."""
-    if raw.get("version") != PROGRAM_VERSION:
-        raise ConfigError("program.version", f"this device runs version {PROGRAM_VERSION}, "
-                                             f"got {raw.get('version')!r}")
+    version = raw.get("version")
+    if version not in VERSIONS or isinstance(version, bool):
+        raise ConfigError("program.version", f"this device runs versions {', '.join(map(str, VERSIONS))}, "
+                                             f"got {version!r}")
+    for k in ("supervisor", "loop"):
+        if version < 2 and k in raw:
+            raise ConfigError(f"program.{k}", "needs a version 2 program (version 1 has no such field)")
     Ts = _num(raw, "Ts", 0.0, lo_open=True)
     u_ff = _table(raw, "u_ff", None)
     w_ref = _table(raw, "w_ref", u_ff.shape[0])
@@ -145,12 +243,30 @@ def validate(raw: Mapping[str, Any]) -> Program:
     clock = raw.get("clock", "lockstep")
     if clock not in CLOCKS:
         raise ConfigError("program.clock", f"must be one of {', '.join(CLOCKS)}, got {clock!r}")
-    return Program(PROGRAM_VERSION, Ts, u_ff, w_ref, fb, (axes[0], axes[1]), controller, dict(src), limit,
-                   n_ramp, seed, clock)
+    sup = _supervisor(raw.get("supervisor"), Ts)
+    loop = parse_section(LoopParams, raw.get("loop"), "program.loop")
+    return Program(int(version), Ts, u_ff, w_ref, fb, (axes[0], axes[1]), controller, dict(src), limit,
+                   n_ramp, seed, clock, sup, loop)
+
+
+def _split(value: Any, path: str, arrays: dict) -> Any:
+    """``value`` with its arrays moved to ``arrays`` under their dotted paths (JSON is left)."""
+    if isinstance(value, np.ndarray):
+        arrays[path] = value
+        return None
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            out[k] = _split(v, f"{path}.{k}", arrays)
+            if isinstance(v, np.ndarray):
+                out.pop(k)
+        return out
+    return list(value) if isinstance(value, tuple) else value
 
 
 def encode(raw: Mapping[str, Any]) -> bytes:
-    """A program as bytes: its arrays in an ``.npz``, everything else as JSON in ``header``."""
+    """A program as bytes: its arrays in an ``.npz`` (nested ones by dotted path), everything else
+    as JSON in ``header``."""
     arrays, header = {}, {}
     for k, v in raw.items():
         if isinstance(v, np.ndarray):
@@ -159,7 +275,7 @@ def encode(raw: Mapping[str, Any]) -> bytes:
             header[k] = {a: {kk: (vv.tolist() if isinstance(vv, np.ndarray) else vv) for kk, vv in ss.items()}
                          for a, ss in v.items()}
         else:
-            header[k] = v
+            header[k] = _split(v, k, arrays)
     buf = io.BytesIO()
     np.savez(buf, header=np.array(json.dumps(header)), **arrays)
     return buf.getvalue()
@@ -170,7 +286,15 @@ def decode(data: bytes) -> dict[str, Any]:
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             raw = json.loads(str(z["header"]))
-            raw.update({k: z[k] for k in z.files if k != "header"})
+            for k in z.files:
+                if k == "header":
+                    continue
+                *parents, leaf = k.split(".")
+                d = raw
+                for p in parents:
+                    d = d.setdefault(p, {}) if isinstance(d, dict) else {}
+                if isinstance(d, dict):
+                    d[leaf] = z[k]
     except Exception as exc:
         raise ConfigError("program", f"not a program file ({type(exc).__name__}: {exc})") from None
     return raw

@@ -15,9 +15,11 @@ refuses a program whose coefficients are not those its ``controller_source`` giv
 the project's tick, not arbitrary coefficients), so in lockstep its results equal the host
 loop's to the bit.
 
-The supervisor (the envelope check of every tick) runs on the host over the streamed recording:
-when it fires the device is cancelled and ramps, within one poll (5 ms) of the tick it
-fired on rather than at that tick.
+The supervisor (the envelope and sensor-range checks of every tick) runs on the device: its
+parameters travel in the program (:func:`supervisor_params`), the device's loop checks every
+tick and stops at the tick a rule fires, as a host loop does; the outcome names the stop. The
+loop's realtime settings (overrun policy, pacing, scheduling) travel with it too
+(:func:`loop_params`): the device's loop runs with the scanner's, not its own defaults.
 """
 
 from __future__ import annotations
@@ -35,25 +37,28 @@ from drivers.base import Driver, DriverFault, DriverTimeout
 from drivers.registry import DriverContext, DriverKind
 from drivers.sim import SimDriver
 from plant_sim.schema import ConfigError, one_of, setting
-from plant_sim.sil.device import PROGRAM_VERSION, REC_KEYS, Device, Program, encode
+from plant_sim.sil.device import PROGRAM_VERSION, REC_KEYS, Device, LoopParams, Program, encode
 from plant_sim.sil.device_serve import device_key, unpack
 from plant_sim.sil.session import open_session, session_config
 from scanctl.config.controller import ControllerSettings, parse_controller
 from scanctl.config.loop import LoopSettings
+from scanctl.feedback.envelope import Envelope
 from scanctl.feedback.laws import controller_ss
 from scanctl.runtime.backends import _zenoh_lose, _zenoh_output_v, zenoh_driver
 from scanctl.runtime.loop import ControlLoop, Recording, RunOutcome, State
-from scanctl.runtime.supervisor import Supervised
+from scanctl.runtime.supervisor import Supervisor
 
 POLL_S = 5e-3  # how often the host reads the device's recording (the live views, the supervisor)
 
-__all__ = ["compile_program", "firmware", "DeviceLoop", "DeviceDriver", "DeviceSettings", "DEVICE"]
+__all__ = ["compile_program", "supervisor_params", "loop_params", "firmware", "DeviceLoop", "DeviceDriver",
+           "DeviceSettings", "DEVICE"]
 
 
 def compile_program(Ts: float, u_ff: np.ndarray, w_ref: np.ndarray, feedback: bool,
                     controller: ControllerSettings, settings: LoopSettings, axes: tuple[bool, bool],
-                    limit_v: float, seed: int) -> dict:
-    """The raw program of one run (see :mod:`plant_sim.sil.device` for the format)."""
+                    limit_v: float, seed: int, supervisor: Supervisor | None = None) -> dict:
+    """The raw program of one run (see :mod:`plant_sim.sil.device` for the format): the tables,
+    the controller's coefficients, the supervisor's parameters and the loop's realtime settings."""
     n_ramp = max(1, int(round(settings.ramp_s / Ts)))
     ctrl = {}
     if feedback:
@@ -63,7 +68,45 @@ def compile_program(Ts: float, u_ff: np.ndarray, w_ref: np.ndarray, feedback: bo
     return {"version": PROGRAM_VERSION, "Ts": float(Ts), "u_ff": np.ascontiguousarray(u_ff, float),
             "w_ref": np.ascontiguousarray(w_ref, float), "feedback": bool(feedback), "axes": list(axes),
             "controller": ctrl, "controller_source": _source_of(controller, feedback),
-            "limit_v": float(limit_v), "n_ramp": n_ramp, "seed": int(seed)}
+            "limit_v": float(limit_v), "n_ramp": n_ramp, "seed": int(seed), "clock": settings.clock,
+            "supervisor": supervisor_params(supervisor), "loop": loop_params(settings)}
+
+
+def supervisor_params(sup: Supervisor | None) -> dict | None:
+    """The program's ``supervisor``: what :class:`Supervisor` is made from (the device makes the
+    same one, so it checks every tick as the host loop would)."""
+    if sup is None:
+        return None
+    env = sup.env
+    return {"full_scale_m": None if sup.full_scale_m is None else [float(v) for v in sup.full_scale_m],
+            "limit_v": sup.limit_v,
+            "envelope": None if env is None else {
+                "peak_t": np.ascontiguousarray(env.peak_t, float),
+                "band_t": np.ascontiguousarray(env.band_t, float),
+                "noise_peak_v": [float(v) for v in env.noise_peak_v],
+                "noise_band_rms_v": [float(v) for v in env.noise_band_rms_v],
+                "band_hz": float(env.band_hz), "window_s": float(env.window_s)}}
+
+
+def loop_params(s: LoopSettings) -> dict:
+    """The program's ``loop``: the scanner's realtime settings that apply on the device."""
+    return {f.name: getattr(s, f.name) for f in dataclasses.fields(LoopParams)}
+
+
+def _supervisor_of(p: Program) -> Supervisor | None:
+    """The device's supervisor: the host's, from the program's parameters."""
+    sp = p.supervisor
+    if sp is None:
+        return None
+    e = sp["envelope"]
+    env = None if e is None else Envelope(e["peak_t"], e["band_t"], tuple(e["noise_peak_v"]),
+                                          tuple(e["noise_band_rms_v"]), e["band_hz"], e["window_s"])
+    return Supervisor(p.Ts, sp["full_scale_m"], env, sp["limit_v"])
+
+
+def _settings_of(p: Program) -> LoopSettings:
+    """The device loop's settings: the program's clock, ramp and realtime settings."""
+    return LoopSettings(clock=p.clock, ramp_s=p.n_ramp * p.Ts, **dataclasses.asdict(p.loop))
 
 
 def _source_of(c: ControllerSettings, feedback: bool) -> dict:
@@ -97,8 +140,8 @@ def firmware(plant, sensor, dac):
     def run(p: Program, cancel: threading.Event, publish) -> dict:
         c = _source(p)
         drv = SimDriver(plant, p.Ts, p.limit_v, replace(sensor, seed=p.seed), dac)
-        loop = ControlLoop(drv, p.Ts, p.u_ff, p.w_ref, p.feedback, c,
-                           LoopSettings(clock=p.clock, ramp_s=p.n_ramp * p.Ts), axes=p.axes)
+        loop = ControlLoop(drv, p.Ts, p.u_ff, p.w_ref, p.feedback, c, _settings_of(p),
+                           supervisor=_supervisor_of(p), axes=p.axes)
         loop.arm()
         stop = threading.Event()
 
@@ -115,7 +158,8 @@ def firmware(plant, sensor, dac):
             stop.set()
         publish({"n": loop.rec.n, "rec": loop.rec})
         o = {"state": out.state.value, "reason": out.reason, "ticks": out.ticks, "elapsed_s": out.elapsed_s,
-             "overruns": out.overruns, "clamps": out.clamps, "error": out.error}
+             "overruns": out.overruns, "clamps": out.clamps, "error": out.error, "supervisor": out.supervisor,
+             "sched": out.sched}
         return {"outcome": o, **loop.rec.trimmed(), "n_ramp": loop.n_ramp}
     return run
 
@@ -173,19 +217,18 @@ class RemoteDevice:
 class DeviceLoop:
     """A run on a device that ticks by itself: ControlLoop's interface, the loop elsewhere.
 
-    Parameters are :class:`ControlLoop`'s. The ``supervisor`` runs on the host over the
-    recording as it streams in: when it fires, the device is cancelled (it ramps) and the run
-    ends faulted with the supervisor's stop — within one poll of the tick it fired on, not at it.
+    Parameters are :class:`ControlLoop`'s. The ``supervisor``'s parameters go into the program:
+    the device checks every tick and stops at the tick a rule fires (ramped); the run ends
+    faulted with the supervisor's stop (``RunOutcome.supervisor``), as a host loop's does.
     """
 
     def __init__(self, driver: DeviceDriver, Ts: float, u_ff: np.ndarray, w_ref: np.ndarray,
                  feedback: bool, controller: ControllerSettings, settings: LoopSettings,
-                 supervisor=None, axes: tuple[bool, bool] = (True, True)):
+                 supervisor: Supervisor | None = None, axes: tuple[bool, bool] = (True, True)):
         self.driver, self.Ts, self.settings = driver, float(Ts), settings
         self.program = compile_program(Ts, u_ff, w_ref, feedback, controller, settings, axes,
-                                       driver.limit_v, driver.seed)
-        self.program["clock"] = settings.clock
-        self.supervisor, self.supervised = supervisor, None
+                                       driver.limit_v, driver.seed, supervisor)
+        self.supervisor = supervisor
         self.state = State.CONFIGURED
         self.rec: Recording | None = None
         self.interrupted = False
@@ -197,9 +240,6 @@ class DeviceLoop:
         N = self.program["u_ff"].shape[0]
         self.n_ramp = self.program["n_ramp"]
         self.rec = Recording.allocate(N + self.n_ramp + 1)
-        if self.supervisor is not None:
-            self.supervisor.reset()
-            self.supervisor.bind(self.rec.u_fb)
         self.driver.open()
         self.driver.device.upload(encode(self.program))  # validated there: a bad one names its field
         self.state = State.ARMED
@@ -221,20 +261,6 @@ class DeviceLoop:
         for k in REC_KEYS:
             getattr(self.rec, k)[a:n] = arrays[k][: n - a]
         self.rec.n = n
-        self._supervise(a, min(n, self.program["u_ff"].shape[0]))
-
-    def _supervise(self, a: int, b: int) -> None:
-        """The supervisor over ticks ``a..b`` of the job (the ramp is not checked, as on the host)."""
-        sup, r = self.supervisor, self.rec
-        if sup is None or self.supervised is not None:
-            return
-        try:
-            for n in range(a, b):
-                (wx, wy), (fx, fy), (bx, by), (sx, sy) = r.w[n], r.u_ff[n], r.u_fb[n], r.u[n]
-                sup.tick(n, float(wx), float(wy), float(bx), float(by), sx != fx + bx, sy != fy + by)
-        except Supervised as exc:
-            self.supervised = {"rule": exc.rule, "axis": exc.axis, "tick": exc.tick, "message": str(exc)}
-            self.driver.device.cancel()
 
     def run(self, progress=None) -> RunOutcome:
         if self.state is not State.ARMED:
@@ -266,13 +292,9 @@ class DeviceLoop:
         self.driver.last_command = tuple(float(v) for v in r["u"][-1]) if len(r["u"]) else (0.0, 0.0)
         self.driver.clamps = o["clamps"]
         self.driver.close()
-        if self.supervised is not None:  # stopped by the host's supervisor: faulted, ramped by the device
-            self.state = State.FAULTED
-            return RunOutcome(self.state, "fault", o["ticks"], o["elapsed_s"], o["overruns"], o["clamps"],
-                              self.supervised["message"], supervisor=self.supervised)
         self.state = State(o["state"])
         return RunOutcome(self.state, o["reason"], o["ticks"], o["elapsed_s"], o["overruns"], o["clamps"],
-                          o["error"])
+                          o["error"], sched=o.get("sched") or {}, supervisor=o.get("supervisor"))
 
 
 @dataclass(frozen=True)
