@@ -68,7 +68,7 @@ from plant_sim.schema import (
 )
 
 __all__ = ["PROGRAM_VERSION", "Program", "LoopParams", "validate", "encode", "decode", "Device",
-           "DeviceError"]
+           "DeviceError", "StopRequest"]
 
 PROGRAM_VERSION = 2
 VERSIONS = (1, 2)  # what this device reads
@@ -303,6 +303,40 @@ def decode(data: bytes) -> dict[str, Any]:
 Firmware = Callable[[Program, threading.Event, Callable[[dict], None]], dict]
 
 
+class StopRequest(threading.Event):
+    """The host's stop request to the running program: set by ``cancel`` or ``interrupt``
+    (``interrupt`` says which). A firmware that registers ``notify(fn)`` has ``fn(interrupt)``
+    called at the request itself (no thread of its own polling the event while the loop runs)."""
+
+    def __init__(self):
+        super().__init__()
+        self.interrupt = False
+        self._fns: list[Callable[[bool], None]] = []
+        self._lock = threading.Lock()
+
+    def notify(self, fn: Callable[[bool], None]) -> None:
+        """Call ``fn(interrupt)`` when the stop is requested (at once if it already was)."""
+        with self._lock:
+            self._fns.append(fn)
+            now = self.is_set()
+        if now:
+            fn(self.interrupt)
+
+    def request(self, interrupt: bool) -> None:
+        with self._lock:
+            self.interrupt = interrupt
+            self.set()
+            fns = list(self._fns)
+        for fn in fns:
+            fn(interrupt)
+
+    def clear(self) -> None:
+        with self._lock:
+            super().clear()
+            self.interrupt = False
+            self._fns.clear()
+
+
 class Device:
     """The device's side: ``upload`` (validated), ``start``, ``status``, ``recording``, ``cancel``.
 
@@ -316,7 +350,7 @@ class Device:
         self.firmware, self.accept = firmware, accept
         self.program: Program | None = None
         self.lock = threading.Lock()
-        self.cancel_event = threading.Event()
+        self.cancel_event = StopRequest()
         self.thread: threading.Thread | None = None
         self.result: dict | None = None
         self.live: dict[str, Any] = {"n": 0}
@@ -379,13 +413,15 @@ class Device:
             return max(n, start), {}
         return n, {k: np.array(getattr(rec, k)[start:n]) for k in REC_KEYS}
 
+    def poll(self, start: int) -> tuple[dict, int, dict[str, np.ndarray]]:
+        """``status()`` and ``chunk(start)`` at once (what the host asks while the program runs)."""
+        return (self.status(), *self.chunk(start))
+
     def cancel(self) -> dict:
-        self.cancel_event.interrupt = False  # type: ignore[attr-defined]
-        self.cancel_event.set()
+        self.cancel_event.request(False)
         return self.status()
 
     def interrupt(self) -> dict:
         """Stop as Ctrl-C does (reason ``interrupted``), ramped."""
-        self.cancel_event.interrupt = True  # type: ignore[attr-defined]
-        self.cancel_event.set()
+        self.cancel_event.request(True)
         return self.status()

@@ -2,7 +2,8 @@
 
 Key ``scanctl/plant/<name>/device``; a query's payload is the operation's name, a newline, and
 its body: ``upload`` (body: a program, :func:`plant_sim.sil.device.encode`), ``start``,
-``status``, ``chunk`` (body: JSON ``{"from": tick}``: the live recording since that tick),
+``status``, ``chunk`` (body: JSON ``{"from": tick}``: the live recording since that tick and the
+status: the one query the host makes while the program runs),
 ``recording`` (the whole recording and the outcome), ``cancel``, ``interrupt``. Replies are JSON,
 or an ``.npz`` for ``chunk`` and ``recording``; a refusal is an error reply, JSON ``{"error",
 "field"}``. Only tables go up and recordings come down: the loop itself never crosses the network.
@@ -51,8 +52,8 @@ def _handle(dev: Device, op: str, body: bytes) -> bytes:
     if op in ("start", "status", "cancel", "interrupt"):
         return json.dumps(getattr(dev, op)()).encode()
     if op == "chunk":
-        n, arrays = dev.chunk(int(json.loads(body or b"{}").get("from", 0)))
-        return pack(arrays, {"n": n, "status": dev.status()})
+        status, n, arrays = dev.poll(int(json.loads(body or b"{}").get("from", 0)))
+        return pack(arrays, {"n": n, "status": status})
     if op == "recording":
         r = dev.recording()
         return pack({k: v for k, v in r.items() if isinstance(v, np.ndarray)},

@@ -143,15 +143,7 @@ def firmware(plant, sensor, dac):
         loop = ControlLoop(drv, p.Ts, p.u_ff, p.w_ref, p.feedback, c, _settings_of(p),
                            supervisor=_supervisor_of(p), axes=p.axes)
         loop.arm()
-        stop = threading.Event()
-
-        def watch() -> None:  # the host's cancel reaches the loop between ticks
-            while not stop.wait(1e-3):
-                if cancel.is_set():
-                    loop.interrupt() if getattr(cancel, "interrupt", False) else loop.cancel()
-                    return
-
-        threading.Thread(target=watch, daemon=True).start()
+        stop = _on_stop(cancel, loop)
         try:
             out = loop.run(lambda n, N: publish({"n": loop.rec.n, "rec": loop.rec}))
         finally:
@@ -162,6 +154,27 @@ def firmware(plant, sensor, dac):
              "sched": out.sched}
         return {"outcome": o, **loop.rec.trimmed(), "n_ramp": loop.n_ramp}
     return run
+
+
+def _on_stop(cancel: threading.Event, loop: ControlLoop) -> threading.Event:
+    """The host's cancel reaches the loop between ticks: at the request when ``cancel`` notifies
+    (:class:`plant_sim.sil.device.StopRequest`), else polled every millisecond by a thread until
+    the returned event is set."""
+    def stop(interrupt: bool) -> None:
+        loop.interrupt() if interrupt else loop.cancel()
+
+    done = threading.Event()
+    if hasattr(cancel, "notify"):
+        cancel.notify(lambda interrupt: None if done.is_set() else stop(interrupt))
+        return done
+
+    def watch() -> None:
+        while not done.wait(1e-3):
+            if cancel.is_set():
+                return stop(getattr(cancel, "interrupt", False))
+
+    threading.Thread(target=watch, daemon=True).start()
+    return done
 
 
 def sil_firmware(plant, sensor, dac):
@@ -203,8 +216,12 @@ class RemoteDevice:
         return json.loads(self._query("interrupt"))
 
     def chunk(self, start: int) -> tuple[int, dict]:
+        return self.poll(start)[1:]
+
+    def poll(self, start: int) -> tuple[dict, int, dict]:
+        """The status and the recording since ``start``, in one query."""
         arrays, header = unpack(self._query("chunk", json.dumps({"from": start}).encode()))
-        return header["n"], arrays
+        return header["status"], header["n"], arrays
 
     def recording(self) -> dict:
         arrays, header = unpack(self._query("recording"))
@@ -271,13 +288,13 @@ class DeviceLoop:
             old = signal.signal(signal.SIGINT, lambda *a: self.interrupt())
         self.state = State.RUNNING
         try:
-            dev.start()
-            while dev.status()["state"] == "running":  # the recording streams in while the device runs
+            st = dev.start()
+            while st["state"] == "running":  # the recording streams in while the device runs
                 dev.wait(POLL_S)
-                self._copy(*dev.chunk(self.rec.n))
+                st, n, arrays = dev.poll(self.rec.n)
+                self._copy(n, arrays)
                 if progress is not None:
                     progress(min(self.rec.n, N), N)
-            st = dev.status()
             if st["state"] != "done":
                 raise DriverFault(f"device: {st['error'] or st['state']}")
             r = dev.recording()
