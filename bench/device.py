@@ -20,6 +20,7 @@ row, the frame faults and ramps) unless ``--policy continue``. Real-time numbers
 machine are its load's: the load average is in the output, say it with the numbers.
 
     .venv/bin/python bench/device.py [--lines 16] [--jobs paper-raster,learning] [--policy continue]
+                                     [--fifo-priority 80 --cpu 1]
 """
 
 from __future__ import annotations
@@ -47,9 +48,10 @@ from scanctl.runtime.run import Run, setup  # noqa: E402
 JOBS = {"paper-raster": "paper-raster.yaml", "learning": "paper-raster-ilc.yaml"}
 
 
-def device_setup(scanner, job, clock: str, policy: str | None):
-    """The run's setup on the device backend in the plant process, at ``clock``."""
-    loop = replace(scanner.loop, clock=clock)
+def device_setup(scanner, job, clock: str, policy: str | None, sched: dict | None = None):
+    """The run's setup on the device backend in the plant process, at ``clock`` (``sched``: the
+    loop's ``cpu`` / ``fifo_priority`` where given)."""
+    loop = replace(scanner.loop, clock=clock, **{k: v for k, v in (sched or {}).items() if v is not None})
     if policy is not None:
         loop = replace(loop, overrun_policy=policy)
     b = replace(scanner.backend, kind="device", sections={**(scanner.backend.sections or {}),
@@ -95,7 +97,7 @@ def compare(ls: dict, rt: dict, clock_s: float) -> dict:
                         "max": 1e6 * float(late.max()) if late.size else None},
         "rms_error_nm": nm(m["rms_error_m"]), "rms_error_lockstep_nm": nm(ml["rms_error_m"]),
         "rms_vs_lockstep_nm": rms_nm(np.concatenate(diff)) if diff else None,
-        "wall_s": clock_s,
+        "wall_s": clock_s, "sched": m.get("sched"),
     }
     if m.get("frames"):
         row["frame_rms_nm"] = [{"rt": [1e9 * (r["rms_x_m"] or 0), 1e9 * (r["rms_y_m"] or 0)],
@@ -112,12 +114,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=50000.0, help="control.rate_hz, Hz")
     p.add_argument("--policy", choices=("scanner", "continue"), default="scanner",
                    help="the realtime runs' overrun policy (default: the scanner's, fault)")
+    p.add_argument("--fifo-priority", type=int, default=None,
+                   help="the device loop's SCHED_FIFO priority (loop.fifo_priority; default: the scanner's)")
+    p.add_argument("--cpu", type=int, default=None,
+                   help="the device loop's CPU (loop.cpu; default: the scanner's)")
     p.add_argument("--json", action="store_true", help="only the JSON object on stdout")
     args = p.parse_args(argv)
+    sched = {"cpu": args.cpu, "fifo_priority": args.fifo_priority}
     scanner = load_scanner(Path(args.scanner))
     policy = None if args.policy == "scanner" else args.policy
     out: dict = {"machine": {"cpus": os.cpu_count(), "load_avg": list(os.getloadavg())},
-                 "rate_hz": args.rate, "lines": args.lines, "policy": args.policy, "jobs": {}}
+                 "rate_hz": args.rate, "lines": args.lines, "policy": args.policy, "sched": sched, "jobs": {}}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for name in [j for j in args.jobs.split(",") if j]:
@@ -128,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             ls = one_run(device_setup(scanner, job, "lockstep", None), tmp / f"{name}-ls")
             print(f"device.py: {name}, realtime ...", file=sys.stderr, flush=True)
             t0 = time.perf_counter()
-            rt = one_run(device_setup(scanner, job, "realtime", policy), tmp / f"{name}-rt")
+            rt = one_run(device_setup(scanner, job, "realtime", policy, sched), tmp / f"{name}-rt")
             out["jobs"][name] = row = compare(ls, rt, time.perf_counter() - t0)
             if not args.json:
                 print(f"  {name}: {row['reason']} faults {row['faults']}/{row['frames']} late "
