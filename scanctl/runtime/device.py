@@ -257,7 +257,7 @@ class DeviceLoop:
         N = self.program["u_ff"].shape[0]
         self.n_ramp = self.program["n_ramp"]
         self.rec = Recording.allocate(N + self.n_ramp + 1)
-        self.driver.open()
+        getattr(self.driver, "open_program", self.driver.open)()
         self.driver.device.upload(encode(self.program))  # validated there: a bad one names its field
         self.state = State.ARMED
 
@@ -355,15 +355,47 @@ class DeviceDriver(Driver):
         self.direct.prepare(ticks)
 
     def open(self) -> None:
+        """Open the direct mode (the host ticks: ``read``/``write``) and the link to the device."""
         self.direct.open()
         self.min_period_s = self.direct.min_period_s
         if self.target == "zenoh":
-            d = self.direct
-            cfg = session_config(connect=[d.endpoint], config_file=d.settings.zenoh_config,
-                                 lease_ms=d.settings.lease_ms)
-            self.session = open_session(cfg, d.endpoint)
-            self.device = RemoteDevice(self.session, d.settings.name, d.settings.connect_timeout_s)
+            self._connect(self.direct.endpoint)
         super().open()
+
+    def open_program(self) -> None:
+        """Open for a program (:class:`DeviceLoop`): the link to the device alone. The direct
+        mode's plant stays idle (reset, a realtime plant process would run its own time line
+        next to the device's loop, sampling it every period for nobody)."""
+        if self.target == "zenoh":
+            d = self.direct
+            try:
+                if d.launcher is not None:
+                    d.endpoint = d.launcher.start()
+                self._connect(d.endpoint)
+                self._wait_device(d.settings.connect_timeout_s)
+            except BaseException:
+                self.close()
+                raise
+        super().open()
+
+    def _connect(self, endpoint: str) -> None:
+        d = self.direct
+        cfg = session_config(connect=[endpoint], config_file=d.settings.zenoh_config,
+                             lease_ms=d.settings.lease_ms)
+        self.session = open_session(cfg, endpoint)
+        self.device = RemoteDevice(self.session, d.settings.name, d.settings.connect_timeout_s)
+
+    def _wait_device(self, timeout_s: float) -> None:
+        """Until the device answers (a fresh session may not reach its queryable at once)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                self.device.status()
+                return
+            except DriverTimeout:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.02)
 
     def close(self) -> None:
         if self.session is not None:
