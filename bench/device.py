@@ -13,7 +13,8 @@ Reported per job: ``state`` / ``reason`` and ``faults`` (frames of the realtime 
 end done), ``late_ticks`` (the device loop's ticks later than one period, every frame, from the
 recorded lateness), ``lateness_us`` {p50, p99, max} over them, the tracking RMS of the realtime
 run and of lockstep (the last frame's for learning, and each frame's), and
-``rms_vs_lockstep_nm``: the RMS of the difference of the two runs' measured trajectories.
+``rms_vs_lockstep_nm``: the RMS of the difference of the two runs' measured trajectories (over
+the frames that ran to their end; null when none did).
 
 The device's loop keeps the scanner's overrun policy (``fault``: past 100 late ticks, or 3 in a
 row, the frame faults and ramps) unless ``--policy continue``. Real-time numbers on a loaded
@@ -84,9 +85,10 @@ def compare(ls: dict, rt: dict, clock_s: float) -> dict:
     m, ml = rt["metrics"], ls["metrics"]
     late = np.concatenate([f["lateness"] for f in rt["frames"]]) if rt["frames"] else np.zeros(0)
     late_ticks = sum(int(np.count_nonzero(f["lateness"] > f["Ts"])) for f in rt["frames"])
-    diff = [f["w"][: min(len(f["w"]), len(g["w"]))] - g["w"][: min(len(f["w"]), len(g["w"]))]
-            for f, g in zip(rt["frames"], ls["frames"], strict=False)]
     rows = m.get("frames") or [m]
+    # the frames that ran to their end (a stopped one's recording ends in its ramp)
+    diff = [f["w"][: min(len(f["w"]), len(g["w"]))] - g["w"][: min(len(f["w"]), len(g["w"]))]
+            for f, g, r in zip(rt["frames"], ls["frames"], rows, strict=False) if r["reason"] == "done"]
     row = {
         "state": m["state"], "reason": m["reason"], "error": m["error"], "exit_code": m.get("exit_code"),
         "frames": len(rt["frames"]), "faults": sum(int(r["state"] != "stopped" or r["reason"] != "done")
