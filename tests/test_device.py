@@ -178,10 +178,10 @@ def test_the_recording_streams_into_the_runs_record_while_the_device_runs():
     assert np.array_equal(loop.rec.w[:N, 0], np.arange(N) * 1e-9)
 
 
-def test_the_supervisor_stops_the_device_from_the_streamed_recording(tmp_path, test_model, nominal_model):
+def test_the_supervisor_stops_the_device_at_the_hosts_tick(tmp_path, test_model, nominal_model):
     """A sensor whose full scale (4 µm) the 20 µm raster leaves: the host loop's supervisor stops
-    it at the first reading past the scale; on the device the same rule fires on the same tick of
-    the streamed recording, and the device is cancelled and ramps."""
+    it at the first reading past the scale; the device's own supervisor (its parameters in the
+    program) fires the same rule on the same tick, and the device ramps."""
     s = short_setup("feedforward")
     s = replace(s, sensor=replace(s.sensor, adc_range_m=4e-6))
     host = run_job(s, driver_factory("sim"), results_dir=tmp_path / "host")

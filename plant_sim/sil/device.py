@@ -255,12 +255,8 @@ def _split(value: Any, path: str, arrays: dict) -> Any:
         arrays[path] = value
         return None
     if isinstance(value, Mapping):
-        out = {}
-        for k, v in value.items():
-            out[k] = _split(v, f"{path}.{k}", arrays)
-            if isinstance(v, np.ndarray):
-                out.pop(k)
-        return out
+        out = {k: _split(v, f"{path}.{k}", arrays) for k, v in value.items()}
+        return {k: v for k, v in out.items() if not isinstance(value[k], np.ndarray)}
     return list(value) if isinstance(value, tuple) else value
 
 

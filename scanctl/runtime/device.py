@@ -48,7 +48,7 @@ from scanctl.runtime.backends import _zenoh_lose, _zenoh_output_v, zenoh_driver
 from scanctl.runtime.loop import ControlLoop, Recording, RunOutcome, State
 from scanctl.runtime.supervisor import Supervisor
 
-POLL_S = 5e-3  # how often the host reads the device's recording (the live views, the supervisor)
+POLL_S = 5e-3  # how often the host reads the device's recording and status (the live views)
 
 __all__ = ["compile_program", "supervisor_params", "loop_params", "firmware", "DeviceLoop", "DeviceDriver",
            "DeviceSettings", "DEVICE"]
