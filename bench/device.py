@@ -21,7 +21,7 @@ row, the frame faults and ramps) unless ``--policy continue``. Real-time numbers
 machine are its load's: the load average is in the output, say it with the numbers.
 
     .venv/bin/python bench/device.py [--lines 16] [--jobs paper-raster,learning] [--policy continue]
-                                     [--fifo-priority 80 --cpu 1]
+                                     [--fifo-priority 80 --cpu 1] [--target sil]
 """
 
 from __future__ import annotations
@@ -49,14 +49,15 @@ from scanctl.runtime.run import Run, setup  # noqa: E402
 JOBS = {"paper-raster": "paper-raster.yaml", "learning": "paper-raster-ilc.yaml"}
 
 
-def device_setup(scanner, job, clock: str, policy: str | None, sched: dict | None = None):
-    """The run's setup on the device backend in the plant process, at ``clock`` (``sched``: the
-    loop's ``cpu`` / ``fifo_priority`` where given)."""
+def device_setup(scanner, job, clock: str, policy: str | None, sched: dict | None = None,
+                 target: str = "zenoh"):
+    """The run's setup on the device backend (``target``: zenoh, the plant process; sil, this
+    process), at ``clock`` (``sched``: the loop's ``cpu`` / ``fifo_priority`` where given)."""
     loop = replace(scanner.loop, clock=clock, **{k: v for k, v in (sched or {}).items() if v is not None})
     if policy is not None:
         loop = replace(loop, overrun_policy=policy)
     b = replace(scanner.backend, kind="device", sections={**(scanner.backend.sections or {}),
-                                                          "device": {"target": "zenoh"}})
+                                                          "device": {"target": target}})
     return setup(job, replace(scanner, loop=loop, backend=b))
 
 
@@ -120,13 +121,16 @@ def main(argv: list[str] | None = None) -> int:
                    help="the device loop's SCHED_FIFO priority (loop.fifo_priority; default: the scanner's)")
     p.add_argument("--cpu", type=int, default=None,
                    help="the device loop's CPU (loop.cpu; default: the scanner's)")
+    p.add_argument("--target", choices=("zenoh", "sil"), default="zenoh",
+                   help="backend.device.target: zenoh (the plant process, default) or sil (this process)")
     p.add_argument("--json", action="store_true", help="only the JSON object on stdout")
     args = p.parse_args(argv)
     sched = {"cpu": args.cpu, "fifo_priority": args.fifo_priority}
     scanner = load_scanner(Path(args.scanner))
     policy = None if args.policy == "scanner" else args.policy
     out: dict = {"machine": {"cpus": os.cpu_count(), "load_avg": list(os.getloadavg())},
-                 "rate_hz": args.rate, "lines": args.lines, "policy": args.policy, "sched": sched, "jobs": {}}
+                 "rate_hz": args.rate, "lines": args.lines, "policy": args.policy, "sched": sched,
+                 "target": args.target, "jobs": {}}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for name in [j for j in args.jobs.split(",") if j]:
@@ -134,10 +138,11 @@ def main(argv: list[str] | None = None) -> int:
             scan = job.scan if name == "learning" else replace(job.scan, lines=args.lines)
             job = replace(job, scan=scan, control=replace(job.control, rate_hz=args.rate))
             print(f"device.py: {name}, lockstep ...", file=sys.stderr, flush=True)
-            ls = one_run(device_setup(scanner, job, "lockstep", None), tmp / f"{name}-ls")
+            ls = one_run(device_setup(scanner, job, "lockstep", None, target=args.target), tmp / f"{name}-ls")
             print(f"device.py: {name}, realtime ...", file=sys.stderr, flush=True)
             t0 = time.perf_counter()
-            rt = one_run(device_setup(scanner, job, "realtime", policy, sched), tmp / f"{name}-rt")
+            rt_setup = device_setup(scanner, job, "realtime", policy, sched, args.target)
+            rt = one_run(rt_setup, tmp / f"{name}-rt")
             out["jobs"][name] = row = compare(ls, rt, time.perf_counter() - t0)
             if not args.json:
                 print(f"  {name}: {row['reason']} faults {row['faults']}/{row['frames']} late "
