@@ -63,7 +63,7 @@ def test_a_program_round_trips_and_a_bad_one_names_its_field():
     tweaked = program()
     y = tweaked["controller"]["y"]
     tweaked["controller"]["y"] = dict(y, D=y["D"] * (1 + 1e-15))
-    cases = [(program(version=2), "program.version"),
+    cases = [(program(version=3), "program.version"),
              (program(u_ff=np.full((20, 2), np.nan)), "program.u_ff"),
              (program(u_ff=np.full((20, 2), 200.0)), "program.u_ff"),
              (program(w_ref=np.zeros((19, 2))), "program.w_ref"),
@@ -178,10 +178,10 @@ def test_the_recording_streams_into_the_runs_record_while_the_device_runs():
     assert np.array_equal(loop.rec.w[:N, 0], np.arange(N) * 1e-9)
 
 
-def test_the_supervisor_stops_the_device_from_the_streamed_recording(tmp_path, test_model, nominal_model):
+def test_the_supervisor_stops_the_device_at_the_hosts_tick(tmp_path, test_model, nominal_model):
     """A sensor whose full scale (4 µm) the 20 µm raster leaves: the host loop's supervisor stops
-    it at the first reading past the scale; on the device the same rule fires on the same tick of
-    the streamed recording, and the device is cancelled and ramps."""
+    it at the first reading past the scale; the device's own supervisor (its parameters in the
+    program) fires the same rule on the same tick, and the device ramps."""
     s = short_setup("feedforward")
     s = replace(s, sensor=replace(s.sensor, adc_range_m=4e-6))
     host = run_job(s, driver_factory("sim"), results_dir=tmp_path / "host")
