@@ -34,7 +34,7 @@ from plant_sim.chain import plant_step, play_step
 from plant_sim.exact_zoh import advance, output
 from plant_sim.jit import njit
 from scanctl.feedback.laws import law_update
-from scanctl.runtime.supervisor import check
+from scanctl.runtime.supervisor import check, late
 
 __all__ = ["CHUNK", "GO", "CANCELLED", "SUPERVISED", "NOT_FINITE", "OVERRUN", "run_ticks", "run_ticks_rt"]
 
@@ -202,7 +202,7 @@ class Compiled:
         self.conv = np.array([chain._dac_lsb, chain._adc_lsb, chain._range, chain._gain, drv.limit_v], float)
         sup = loop.supervisor
         self.sup = ((True, sup.par, sup.st, sup.band2, sup.peak) if sup is not None else
-                    (False, np.zeros(12), np.zeros(10), np.zeros((1, 2)), np.zeros((1, 2))))
+                    (False, np.zeros(13), np.zeros(11), np.zeros((1, 2)), np.zeros((1, 2))))
         r = loop.rec
         self.rec = (r.t, r.w_ref, r.w, r.u_ff, r.u_fb, r.u)
         self.io = np.zeros(3, np.int64)
@@ -279,6 +279,7 @@ def warm_parts(loop) -> None:
     sup = loop.supervisor
     if sup is not None:
         check(sup.par, sup.st.copy(), sup.band2, sup.peak, 0, 0.0, 0.0, 0.0, 0.0, False, False)
+        late(sup.par, sup.st.copy(), 0)
     chain = getattr(loop.driver, "chain", None)
     p = getattr(chain, "plant", None)
     if p is not None and hasattr(p, "csr"):
@@ -371,9 +372,12 @@ def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec,
     if clock[0] == 0.0:  # the clock starts here, in compiled code: tick 0 is due now
         clock[0] = _now(ts)
     while n < stop:
-        if _wait(ts, clock[0], n, Ts, clock[5], pace, r_late) == 2:
+        lag = _wait(ts, clock[0], n, Ts, clock[5], pace, r_late)
+        if lag == 2:
             status = OVERRUN
             break
+        if lag == 1 and sup_on:  # a late tick: the supervisor's envelope rules hold their verdict a while
+            late(par, st, n)
         # read: the sample the converter latched at this tick's edge of the sample clock (its
         # deadline), not the tube at the moment the code gets here
         tb = clock[0] + n * Ts

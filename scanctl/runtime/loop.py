@@ -396,7 +396,9 @@ class ControlLoop:
         n = 0
         while n < N:
             if pace is not None:
-                r_late[n] = pace.wait(n)
+                r_late[n] = lag = pace.wait(n)
+                if lag > Ts and sup is not None:  # the supervisor's envelope rules hold a while
+                    sup.late(n)
             # read
             wx, wy = drv.read(n)
             if pace is not None:

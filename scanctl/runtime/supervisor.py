@@ -17,6 +17,14 @@ stops it (a fault, the stop ramp) when it is no longer what the design predicted
   sensor no longer sees the tube, the error it reports is a lower bound, and a loop closed on it
   is blind.
 
+The envelope is the loop's **when it keeps its period**. A real-time tick later than a period
+(one the overrun policy counts) holds the previous command that much longer: on a fast ramp of
+the table a kick the design never predicted (one 66 µs stall at 20 kHz: 3× the band's
+prediction, measured, and gone within a few windows). So for ``LATE_HOLD_WINDOWS`` windows after
+such a tick the two envelope rules hold their verdict (their filters run on, and a loop still
+beyond its envelope after that is stopped); the overrun policy judges the timing, and the
+clamping and over-range rules never pause.
+
 The predictions (:func:`scanctl.feedback.envelope.predict_envelope`) come from the design model
 and the uncertainty set the controller was designed for, never from the plant. The margins are
 the method's constants: on the shipped SIL tube (1.6 % softer than its design model, coupling at
@@ -38,12 +46,14 @@ import numpy as np
 from plant_sim.jit import njit
 from scanctl.feedback.envelope import Envelope, highpass
 
-__all__ = ["MARGIN", "PEAK_TICKS_S", "CLAMP_WINDOW_S", "CLAMP_FRACTION", "Supervised", "check", "Supervisor"]
+__all__ = ["MARGIN", "PEAK_TICKS_S", "CLAMP_WINDOW_S", "CLAMP_FRACTION", "LATE_HOLD_WINDOWS", "HOLD",
+           "Supervised", "check", "late", "Supervisor"]
 
 MARGIN = 3.0  # x the predicted envelope (see the module docstring)
 PEAK_TICKS_S = 0.2e-3  # |u_fb| beyond its bound this long in a row
 CLAMP_WINDOW_S = 1e-3  # the running window of the clamping rule
 CLAMP_FRACTION = 0.2  # of it at the limit (a tenth of a 1 ms window is 0.1 ms at the rail)
+LATE_HOLD_WINDOWS = 4.0  # after a late tick the envelope rules wait this many windows (e^-4: 2 % left)
 
 
 class Supervised(Exception):
@@ -54,8 +64,10 @@ class Supervised(Exception):
         self.rule, self.axis, self.tick = rule, axis, tick
 
 
-# the state array: high-pass states, running mean squares, ticks beyond the peak, running clamps
-_STATE = ("sx1", "sx2", "sy1", "sy2", "mx", "my", "px", "py", "cx", "cy")
+# the state array: high-pass states, running mean squares, ticks beyond the peak, running clamps,
+# the tick until which the envelope rules hold (a late tick's kick)
+_STATE = ("sx1", "sx2", "sy1", "sy2", "mx", "my", "px", "py", "cx", "cy", "hold")
+HOLD = 10
 # what check() returns: 0 nothing fired; else the rule and its axis
 OVER_RANGE, OSCILLATION, PEAK, CLAMPING = 1, 2, 4, 6  # + axis (0: x, 1: y) for the last three
 
@@ -65,8 +77,9 @@ def check(par: np.ndarray, st: np.ndarray, band2: np.ndarray, peak: np.ndarray, 
           bx: float, by: float, cx: bool, cy: bool) -> int:
     """One tick of the supervisor (module docstring), compiled; returns the rule that fired (0: none).
 
-    ``par = [fs_x, fs_y, b0, b1, b2, a1, a2, aw, peak_ticks, ac, clamp_limit, feedback]``, ``st`` the
-    state (``_STATE``), ``band2`` and ``peak`` (T, 2) the squared band and the peak bounds per tick.
+    ``par = [fs_x, fs_y, b0, b1, b2, a1, a2, aw, peak_ticks, ac, clamp_limit, feedback, hold_ticks]``,
+    ``st`` the state (``_STATE``), ``band2`` and ``peak`` (T, 2) the squared band and the peak bounds
+    per tick.
     """
     if wx >= par[0] or wx <= -par[0] or wy >= par[1] or wy <= -par[1]:
         return OVER_RANGE
@@ -85,15 +98,16 @@ def check(par: np.ndarray, st: np.ndarray, band2: np.ndarray, peak: np.ndarray, 
     st[5] = aw * st[5] + (1.0 - aw) * yy * yy
     T = band2.shape[0]
     i = n if n < T else T - 1
-    if st[4] > band2[i, 0]:
+    judge = n >= st[HOLD]  # not within a late tick's hold
+    if judge and st[4] > band2[i, 0]:
         return OSCILLATION
-    if st[5] > band2[i, 1]:
+    if judge and st[5] > band2[i, 1]:
         return OSCILLATION + 1
     st[6] = st[6] + 1.0 if (bx > peak[i, 0] or -bx > peak[i, 0]) else 0.0
     st[7] = st[7] + 1.0 if (by > peak[i, 1] or -by > peak[i, 1]) else 0.0
-    if st[6] >= par[8]:
+    if judge and st[6] >= par[8]:
         return PEAK
-    if st[7] >= par[8]:
+    if judge and st[7] >= par[8]:
         return PEAK + 1
     ac = par[9]
     st[8] = ac * st[8] + (1.0 if cx else 0.0)
@@ -103,6 +117,13 @@ def check(par: np.ndarray, st: np.ndarray, band2: np.ndarray, peak: np.ndarray, 
     if st[9] > par[10]:
         return CLAMPING + 1
     return 0
+
+
+@njit
+def late(par: np.ndarray, st: np.ndarray, n: int) -> None:
+    """Tick ``n`` came later than a period (real time): the envelope rules hold their verdict for
+    the next ``par[12]`` ticks (module docstring)."""
+    st[HOLD] = n + par[12]
 
 
 def _state_property(k: int) -> property:
@@ -147,15 +168,17 @@ class Supervisor:
         self.ac = math.exp(-Ts / CLAMP_WINDOW_S)
         self.clamp_limit = CLAMP_FRACTION / (1.0 - self.ac)
         fb = self.feedback
+        hold = math.ceil(LATE_HOLD_WINDOWS * envelope.window_s / Ts) if fb else 0
         self.par = np.array([self.fs[0], self.fs[1], *((self.b0, self.b1, self.b2, self.a1, self.a2, self.aw)
-                             if fb else (0.0,) * 6), self.peak_ticks, self.ac, self.clamp_limit, float(fb)])
+                             if fb else (0.0,) * 6), self.peak_ticks, self.ac, self.clamp_limit, float(fb),
+                             float(hold)])
         self.band2 = np.ascontiguousarray(self._band2 if fb else np.zeros((1, 2)), float).reshape(-1, 2)
         self.peak = np.ascontiguousarray(self._peak if fb else np.zeros((1, 2)), float).reshape(-1, 2)
         self.st = np.zeros(len(_STATE))
         self._rec = None
         self.reset()
 
-    sx1, sx2, sy1, sy2, mx, my, px, py, cx, cy = (_state_property(k) for k in range(len(_STATE)))
+    sx1, sx2, sy1, sy2, mx, my, px, py, cx, cy, hold = (_state_property(k) for k in range(len(_STATE)))
 
     def reset(self) -> None:
         self.st[:] = 0.0
@@ -167,6 +190,10 @@ class Supervisor:
         rule = check(self.par, self.st, self.band2, self.peak, n, wx, wy, bx, by, cx, cy)
         if rule:
             self.fire(rule, n, wx, wy, bx, by)
+
+    def late(self, n: int) -> None:
+        """Tick ``n`` came later than a period: :func:`late`."""
+        late(self.par, self.st, n)
 
     def fire(self, rule: int, n: int, wx: float, wy: float, bx: float, by: float) -> None:
         """Raise the :class:`Supervised` of ``rule`` (what :func:`check` returned) at tick ``n``."""
