@@ -20,7 +20,8 @@ scanner's), so a late loop costs accuracy, as on hardware, and the numbers show 
 Defaults run ~1 s of raster per case; ``--lines`` lengthens them. A loaded machine (other
 processes on the cores) shows its load here: say so with the numbers.
 
-    .venv/bin/python bench/realtime.py [--rates 10000,50000] [--backends sim,shm] [--lines 100] [--json]
+    .venv/bin/python bench/realtime.py [--rates 10000,50000] [--backends sim,shm] [--lines 100]
+        [--job configs/jobs/paper-raster-ilc.yaml] [--fifo-priority 80 --cpu 1] [--json]
 """
 
 from __future__ import annotations
@@ -72,11 +73,15 @@ def job_at(job_path: Path, rate_hz: float, lines: int, where: Path) -> Path:
     return p
 
 
-def one_run(scanner, job: Path, backend: str, clock: str, policy: str | None, out: Path) -> dict:
-    """One run: its metrics, trajectory ``w`` and the drivers used."""
+def one_run(scanner, job: Path, backend: str, clock: str, policy: str | None, out: Path,
+            sched: dict | None = None) -> dict:
+    """One run: its metrics, trajectory ``w`` and the drivers used (``sched``: loop settings of a
+    realtime run, ``cpu`` / ``fifo_priority``)."""
     loop = replace(scanner.loop, clock=clock)
     if policy is not None:
         loop = replace(loop, overrun_policy=policy)
+    if clock == "realtime" and sched:
+        loop = replace(loop, **sched)
     s = setup(load_job(job), replace(scanner, loop=loop))
     seen: list = []
     try:
@@ -92,9 +97,9 @@ def nm(d: dict | None) -> dict | None:
     return None if d is None else {k: (None if v is None else 1e9 * v) for k, v in d.items()}
 
 
-def case(scanner, job: Path, backend: str, policy: str | None, tmp: Path) -> dict:
+def case(scanner, job: Path, backend: str, policy: str | None, tmp: Path, sched: dict | None = None) -> dict:
     ls = one_run(scanner, job, backend, "lockstep", None, tmp / f"{backend}-ls")
-    rt = one_run(scanner, job, backend, "realtime", policy, tmp / f"{backend}-rt")
+    rt = one_run(scanner, job, backend, "realtime", policy, tmp / f"{backend}-rt", sched)
     row: dict = {"backend": backend}
     if "refused" in rt:
         row.update(refused=rt["refused"], faults=0)
@@ -111,7 +116,7 @@ def case(scanner, job: Path, backend: str, policy: str | None, tmp: Path) -> dic
         rms_error_nm=nm(m["rms_error_m"]), rms_error_lockstep_nm=nm(ls["metrics"]["rms_error_m"]),
         rms_vs_lockstep_nm={"x": 1e9 * float(np.sqrt(np.mean(diff[:, 0] ** 2))) if n else None,
                             "y": 1e9 * float(np.sqrt(np.mean(diff[:, 1] ** 2))) if n else None},
-        plant_timing=m.get("plant_timing"),
+        plant_timing=m.get("plant_timing"), sched=m.get("sched"),
         round_trip_p90_us=None if getattr(d, "min_period_s", None) is None else 1e6 * d.min_period_s,
     )
     return row
@@ -134,14 +139,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lines", type=int, default=100, help="raster lines per realtime case (2 ms each)")
     p.add_argument("--throughput-lines", type=int, default=100, help="raster lines of the lockstep ticks/s")
     p.add_argument("--policy", choices=("continue", "fault", "scanner"), default="continue")
+    p.add_argument("--fifo-priority", type=int, default=None, help="realtime runs: loop.fifo_priority")
+    p.add_argument("--cpu", type=int, default=None, help="realtime runs: loop.cpu (pin the ticks to it)")
     p.add_argument("--json", action="store_true", help="only the JSON object on stdout")
     args = p.parse_args(argv)
+    sched = {k: v for k, v in (("fifo_priority", args.fifo_priority), ("cpu", args.cpu)) if v is not None}
     scanner = load_scanner(Path(args.scanner))
     rates = [float(r) for r in args.rates.split(",") if r]
     backends = [b for b in args.backends.split(",") if b]
     policy = None if args.policy == "scanner" else args.policy
     out: dict = {"machine": {"cpus": os.cpu_count(), "load_avg": list(os.getloadavg())},
-                 "lines": args.lines, "policy": args.policy, "cases": []}
+                 "lines": args.lines, "policy": args.policy, "job": Path(args.job).name, "sched": sched,
+                 "cases": []}
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
@@ -149,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
             job = job_at(Path(args.job), rate, args.lines, tmp)
             for b in backends:
                 print(f"realtime.py: {rate:g} Hz, {b} ...", file=sys.stderr, flush=True)
-                row = {"rate_hz": rate, **case(scanner, job, b, policy, tmp / f"{int(rate)}")}
+                row = {"rate_hz": rate, **case(scanner, job, b, policy, tmp / f"{int(rate)}", sched)}
                 out["cases"].append(row)
                 if not args.json:
                     print(summary_line(row), file=sys.stderr, flush=True)
