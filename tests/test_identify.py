@@ -184,6 +184,19 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
     assert not list(tmp_path.glob("m*"))
 
 
+def test_an_experiment_that_faults_exits_1_and_writes_nothing(tmp_path, model_cache):
+    """In real time at 10 MHz (a 0.1 µs period no tick keeps) the scanner's overrun policy faults the
+    experiment within its first ticks: ramped to 0 V, so exit 1 (a fault), not 2 (bad input, which
+    means nothing was ever written to the tube), the reason in the JSON, no model file."""
+    r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "--clock", "realtime",
+                        "--rate-hz", "1e7", "--periods", "1", "--settle-periods", "0", "-o",
+                        str(tmp_path / "m.npz"), "--json"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, (r.returncode, r.stderr[-500:])
+    out = json.loads(r.stdout)
+    assert out["field"] == "backend" and out["reason"] == "fault" and "overrun policy" in out["error"]
+    assert "Traceback" not in r.stderr and not list(tmp_path.glob("m*"))
+
+
 def test_an_frf_that_is_noise_is_refused(model_cache, tmp_path):
     """A sensor 10⁴ times noisier than the shipped one: the FRF is noise. Either no resonance
     stands above it (a ConfigError on the sensor noise) or the gate refuses the fit, with raising

@@ -9,6 +9,7 @@ growing oscillation, and a loop still beyond its envelope once the hold is over 
 from __future__ import annotations
 
 import numpy as np
+from test_supervisor import N_SYN, TS, feed, flat_envelope
 
 import scanctl.runtime.supervisor as sv
 from drivers.sim import SimDriver
@@ -16,9 +17,7 @@ from plant_sim.chain import SensorSettings
 from scanctl.config.controller import ControllerSettings
 from scanctl.config.loop import LoopSettings
 from scanctl.runtime.loop import ControlLoop
-from test_supervisor import N_SYN, TS, feed, flat_envelope
 
-WINDOW_TICKS = round(0.5e-3 / TS)  # flat_envelope's 0.5 ms window
 HOLD = int(np.ceil(sv.LATE_HOLD_WINDOWS * 0.5e-3 / TS))
 
 

@@ -11,8 +11,10 @@ from typing import Any
 
 from drivers.base import DriverError
 from plant_sim.schema import ConfigError, integer, number
+from scanctl.cli.identify import stopped
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.runtime.backends import BACKENDS, driver_factory
+from scanctl.runtime.hooks import RunStopped
 
 __all__ = ["add_commission_command", "cmd_commission", "NOT_COMMISSIONED"]
 
@@ -51,11 +53,8 @@ def cmd_commission(args: argparse.Namespace) -> int:
     try:
         res = commission(scanner, factory, out, jobs, hysteresis=args.hysteresis, force=args.force,
                          periods=periods, settle_periods=settle, amplitude_v=amplitude)
-    except DriverError as exc:
-        if args.json:
-            print(json.dumps({"error": str(exc), "field": "backend"}))
-        print(f"error: backend: {exc}", file=sys.stderr)
-        return 1
+    except (DriverError, RunStopped) as exc:  # the experiment did not run to its end: nothing written
+        return stopped(exc, args.json)
     s = summary(res)
     if args.json:
         print(json.dumps(s))

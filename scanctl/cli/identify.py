@@ -22,6 +22,7 @@ from plant_sim.files import save_npz
 from plant_sim.schema import ConfigError, integer, number
 from scanctl.config.scanner import default_configs_dir, load_scanner
 from scanctl.runtime.backends import BACKENDS, driver_factory
+from scanctl.runtime.hooks import RunStopped
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +70,21 @@ def refuse(ident: Any, as_json: bool) -> int:
     return REFUSED
 
 
+def stopped(exc: Exception, as_json: bool) -> int:
+    """The experiment did not run to its end, nothing written: exit 3 when no plant answered, 5 when the
+    supervisor stopped it (or the sensor over-ranged), else 1 (faulted, cancelled, interrupted:
+    ramped to 0 V); the JSON ``{"error", "field": "backend"}`` (and ``reason``, a stopped run's)."""
+    out = {"error": str(exc), "field": "backend"}
+    if isinstance(exc, RunStopped):
+        out["reason"] = exc.outcome.reason
+    if as_json:
+        print(json.dumps(out))
+    print(f"error: backend: {exc}", file=sys.stderr)
+    if isinstance(exc, NoPlant):
+        return 3  # no plant answered: a service error
+    return 5 if isinstance(exc, RunStopped) and exc.supervised else 1
+
+
 def frf_path(model_path: Path) -> Path:
     """The measured FRF is stored beside the model: ``<model>.frf.npz``."""
     return model_path.with_name(model_path.stem + ".frf.npz")
@@ -102,11 +118,8 @@ def cmd_identify(args: argparse.Namespace) -> int:
     try:
         ident = identify(scanner, scanner.design_model(), factory, rate_hz=rate, clock=args.clock,
                          periods=periods, settle_periods=settle, amplitude_v=amplitude)
-    except DriverError as exc:  # the plant did not answer, or was lost: nothing is written
-        if args.json:
-            print(json.dumps({"error": str(exc), "field": "backend"}))
-        print(f"error: backend: {exc}", file=sys.stderr)
-        return 3 if isinstance(exc, NoPlant) else 1  # no plant answered: a service error
+    except (DriverError, RunStopped) as exc:  # nothing is written
+        return stopped(exc, args.json)
     if not ident.verdict.ok and not args.force:
         return refuse(ident, args.json)
     if args.force and not ident.verdict.ok:
@@ -171,11 +184,8 @@ def cmd_identify_hysteresis(args: argparse.Namespace, scanner: Any, factory: Any
     try:
         fit = identify_hysteresis(scanner, scanner.design_model(), factory, rate_hz=rate, clock=args.clock,
                                   **options)
-    except DriverError as exc:  # the plant did not answer, or was lost: nothing is written
-        if args.json:
-            print(json.dumps({"error": str(exc), "field": "backend"}))
-        print(f"error: backend: {exc}", file=sys.stderr)
-        return 3 if isinstance(exc, NoPlant) else 1  # no plant answered: a service error
+    except (DriverError, RunStopped) as exc:  # nothing is written
+        return stopped(exc, args.json)
     fit.model.save(out)
     s = hysteresis_summary(fit, out)
     if args.json:

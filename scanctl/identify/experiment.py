@@ -26,7 +26,7 @@ from scanctl.identify.fit import ModalFit, fit_modal_model
 from scanctl.identify.frf import Frf, estimate_frf
 from scanctl.identify.validate import Verdict, stamp, validate
 from scanctl.planning.hysteresis_inverse import inverse
-from scanctl.runtime.hooks import RunHooks
+from scanctl.runtime.hooks import RunHooks, RunStopped
 from scanctl.runtime.run import play_table
 
 log = logging.getLogger(__name__)
@@ -146,7 +146,7 @@ def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz
     played = inverse(ex.table, design, rate_hz, scanner.amp_gain)  # a known hysteresis: through its inverse
     out, rec = play_table(scanner, design, driver_factory, played, ex.Ts, clock, hooks)  # no job
     if out.reason != "done":
-        raise ConfigError("backend", f"the identification run stopped: {out.reason}: {out.error}")
+        raise RunStopped("identification", out)  # ramped to 0 V: a fault, not bad input
     w = rec["w"][:N].copy()
     frf = estimate_frf(ex.table, w, ex.ms, ex.settle_periods, ex.periods, ex.Ts)
     frf = frf.scaled(scanner.amp_gain)  # per tube volt

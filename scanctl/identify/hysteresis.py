@@ -38,6 +38,7 @@ from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from plant_sim.zoh import discretize
 from scanctl.config.scanner import ScannerConfig
+from scanctl.runtime.hooks import RunStopped
 from scanctl.runtime.run import play_table
 
 log = logging.getLogger(__name__)
@@ -178,7 +179,7 @@ def _play(scanner: ScannerConfig, design: ModalModel, driver_factory, table: np.
     """Play ``table`` (N, 2) open loop through a fresh driver; the measured ``w`` (N, 2)."""
     out, rec = play_table(scanner, design, driver_factory, table, Ts, clock)
     if out.reason != "done":
-        raise ConfigError("backend", f"the hysteresis run stopped: {out.reason}: {out.error}")
+        raise RunStopped("hysteresis", out)  # ramped to 0 V: a fault, not bad input
     return rec["w"][: table.shape[0]].copy()
 
 

@@ -35,6 +35,21 @@ class RunCancelled(Exception):
     that frame was written, nothing of the job is recorded."""
 
 
+class RunStopped(RuntimeError):
+    """A table played without a job (:func:`scanctl.runtime.run.play_table`: identification) did not
+    run to its end: faulted, cancelled, interrupted or stopped by the supervisor, ramped to 0 V.
+    ``outcome`` is the loop's :class:`scanctl.runtime.loop.RunOutcome`."""
+
+    def __init__(self, what: str, outcome):
+        super().__init__(f"the {what} run stopped: {outcome.reason}: {outcome.error}")
+        self.outcome = outcome
+
+    @property
+    def supervised(self) -> bool:
+        """Stopped by the supervisor (or the sensor over-ranged): the scan is not trustworthy."""
+        return self.outcome.supervisor is not None
+
+
 @dataclass
 class RunHooks:
     """The callbacks of one run (see the module for their order).
