@@ -176,6 +176,6 @@ class ShmLink:
 
     def close(self) -> None:
         """Tell the plant the exchange is over (its thread ends) and unmap. Safe to repeat."""
-        if not self.seg.mm.closed:
+        if not self.seg.closed:
             self.q[H.CLOSED] = 1
             self.seg.close()

@@ -8,7 +8,7 @@ driver's nonce, and **unlinks the name at once**, so nothing is left behind whic
 dies. Layout (little endian, 8-byte words; each mailbox on its own 64-byte cache line)::
 
     line 0  header   magic | version | nonce | plant pid | driver closed | ping | pong | watchdog trips
-    line 1  command  seq | epoch | tick | ux (f64) | uy (f64) | plant waits | - | -
+    line 1  command  seq | epoch | tick | ux (f64) | uy (f64) | plant waits | plant fast | -
     line 2  measure  seq | epoch | tick | wx (f64) | wy (f64) | code | t_sample (f64) | driver waits
     line 3+ text     the reason of an error reply (code != 0), UTF-8, NUL padded
 
@@ -31,7 +31,13 @@ its write of ``seq``) costs at most the wait's timeout (1 ms), never the exchang
 isolated core the reader never gets that far: the answer comes within the spin.
 
 A Python loop spinning on ``seq`` re-reads memory every pass (each ``memoryview`` item access is
-a load); a compiled spin would need a volatile load (LLVM may hoist a plain one out of the loop).
+a load). The compiled ends (:mod:`plant_sim.sil.shm_fast` on the plant's side,
+:mod:`scanctl.runtime.kernel_shm` on the driver's) read and write the same words through numpy
+views of the segment (:meth:`Segment.arrays`) with the atomic acquire loads and release stores of
+:mod:`plant_sim.atomics` (a plain compiled load may be hoisted out of a spin), and leave every
+rare case — an error reply, a command out of order, a doorbell to ring or wait on, a timeout — to
+the Python code here. Word 6 of the command line counts the commands the plant's compiled loop
+answered (:data:`C.FAST`, written by the plant when it returns to Python).
 """
 
 from __future__ import annotations
@@ -41,6 +47,8 @@ import os
 import secrets
 import select
 from dataclasses import dataclass
+
+import numpy as np
 
 __all__ = ["SHM_DIR", "SHM_MAGIC", "SHM_VERSION", "SEGMENT_BYTES", "TEXT_BYTES", "SPIN_PASSES", "MIN_SPIN",
            "WAIT_S",
@@ -63,7 +71,7 @@ class H:
 class C:
     """Word indices of the command mailbox (line 1)."""
 
-    SEQ, EPOCH, TICK, UX, UY, WAITS = (LINE + i for i in range(6))
+    SEQ, EPOCH, TICK, UX, UY, WAITS, FAST = (LINE + i for i in range(7))
 
 
 class M:
@@ -119,6 +127,7 @@ class Segment:
     owner: bool  # created it (the driver): unlinks it if the plant never did
     cmd_bell: Doorbell | None = None  # rung by the driver, waited on by the plant
     meas_bell: Doorbell | None = None  # rung by the plant, waited on by the driver
+    closed: bool = False
 
     @property
     def path(self) -> str:
@@ -131,6 +140,12 @@ class Segment:
     def read_text(self) -> str:
         raw = bytes(self.mm[TEXT_OFFSET:TEXT_OFFSET + TEXT_BYTES])
         return raw.split(b"\0", 1)[0].decode("utf-8", "replace")
+
+    def arrays(self) -> tuple:
+        """``(int64 words, float64 words)``: numpy views of the segment for compiled code (they keep
+        the mapping alive: :meth:`close` then leaves the unmapping to the last of them to go)."""
+        a = np.frombuffer(self.mm, np.int64, SEGMENT_BYTES // 8)
+        return a, a.view(np.float64)
 
     def unlink(self) -> None:
         """Remove the names (the mappings stay valid). Safe to repeat, and after the plant did it."""
@@ -146,8 +161,9 @@ class Segment:
 
     def close(self) -> None:
         """Unmap (after :meth:`unlink` by the owner). Safe to repeat."""
-        if self.mm.closed:
+        if self.closed:
             return
+        self.closed = True
         if self.owner:
             self.unlink()
         for b in (self.cmd_bell, self.meas_bell):
@@ -155,7 +171,10 @@ class Segment:
                 b.close()
         for v in (self.q, self.d):
             v.release()
-        self.mm.close()
+        try:
+            self.mm.close()
+        except BufferError:  # numpy views (arrays()) still hold it: unmapped when the last one goes
+            pass
 
 
 def shm_available() -> bool:

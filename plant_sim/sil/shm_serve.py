@@ -8,6 +8,11 @@ arrival), each period boundary's sample is published with its sample time ``t0 +
 the watchdog drives the outputs to zero when commands stop (also when the driver's process is
 gone: a dead driver sends nothing). The thread answers the header's ``ping`` with ``pong``.
 
+Lockstep, when the chain is the shipped one (:func:`plant_sim.sil.shm_fast.fast_eligible`), the
+spin and every in-order command run compiled (:mod:`plant_sim.sil.shm_fast`); the thread comes
+back here for everything else — a command ``accept`` refuses, a doorbell to ring, the driver's
+close, and an idle spin, after which it blocks on the command doorbell as below.
+
 Lockstep: after :data:`plant_sim.sil.shm.SPIN_PASSES` idle passes the thread blocks on the command
 doorbell (the driver rings it), so an idle plant, or one sharing a loaded core with its driver,
 does not spin away the CPU the driver needs. Realtime: the thread spins without blocking — it
@@ -19,6 +24,7 @@ from __future__ import annotations
 import threading
 import time
 
+from plant_sim.sil import shm_fast
 from plant_sim.sil.shm import MIN_SPIN, SPIN_PASSES, WAIT_S, C, H, M, Segment
 
 __all__ = ["publish", "serve_shm"]
@@ -53,7 +59,20 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
     dozed = False
     budget = SPIN_PASSES  # spin passes before blocking, adapted as the driver's
     next_boundary = core.next_deadline() if realtime else 0.0
+    fast = shm_fast.FastServe(core, seg) if shm_fast.fast_eligible(core) else None
     while True:
+        if fast is not None:
+            got, last = fast.serve(last)
+            if got == shm_fast.RING:
+                ring()
+                continue
+            if got == shm_fast.IDLE:
+                if stop.is_set() or q[H.CLOSED]:
+                    return
+                _doze(seg, last)
+                continue
+            if got == shm_fast.CLOSED:
+                return
         s1 = q[C.SEQ]
         if s1 != last and not s1 & 1:
             epoch, tick, ux, uy = q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY]

@@ -1,0 +1,188 @@
+"""The plant's compiled fast path over the shared-memory link (lockstep).
+
+:func:`serve_fast` spins on the command mailbox with the atomic loads of :mod:`plant_sim.atomics`
+and, for every command on the fast path — the plant's epoch, the tick it is at, finite and within
+±limit, so exactly the commands :meth:`plant_sim.sil.server.PlantCore.accept` would apply — runs
+the plant chain's period as :class:`plant_sim.chain.PlantChain` does (:meth:`~PlantChain.advance`:
+DAC, amplifier, the play operators, :func:`plant_sim.chain.plant_step`; then
+:meth:`~PlantChain.sample`: the tick's sensor noise, the ADC) and publishes the measurement
+(seqlock, release stores). Anything else returns to Python without taking the command
+(:data:`SLOW`: :func:`plant_sim.sil.shm_serve.serve_shm` hands it to ``accept``, which refuses it
+with its reason), as do a driver waiting on its doorbell (:data:`RING`), the driver's close
+(:data:`CLOSED`) and an idle spin (:data:`IDLE`: Python looks at its stop flag and blocks on the
+command doorbell). The chain's state arrays are stepped in place; :meth:`FastServe.sync` hands
+the tick, the output and the command count back to the chain and the core.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from plant_sim.atomics import load_acquire, now, store_release
+from plant_sim.chain import ModalPlant, Play, plant_step, play_step
+from plant_sim.jit import njit
+from plant_sim.sil.shm import C, H, M
+
+__all__ = ["IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "serve_fast", "FastServe", "fast_eligible"]
+
+IDLE, SLOW, RING, CLOSED = 0, 1, 2, 3
+# the layout's word indices as plain ints (compiled code takes module-level constants)
+C_EPOCH = C.EPOCH
+C_SEQ = C.SEQ
+C_TICK = C.TICK
+C_UX = C.UX
+C_UY = C.UY
+H_CLOSED = H.CLOSED
+H_PING = H.PING
+H_PONG = H.PONG
+M_CODE = M.CODE
+M_EPOCH = M.EPOCH
+M_SEQ = M.SEQ
+M_TICK = M.TICK
+M_T_SAMPLE = M.T_SAMPLE
+M_WAITS = M.WAITS
+M_WX = M.WX
+M_WY = M.WY
+IDLE_PASSES = 1 << 16  # idle spin passes before Python looks at its stop flag (≈ 20-60 µs)
+
+
+@njit
+def _adc(w: float, lsb: float, r: float) -> float:
+    """The ADC of :meth:`PlantChain.sample`: ``min(max(round(w / lsb) * lsb, -r), r)`` (``round``
+    is ``rint``, half to even)."""
+    q = np.rint(w / lsb) * lsb
+    q = q if not (-r > q) else -r
+    return q if not (r < q) else r
+
+
+@njit
+def _period(plant, hyst, conv, ux, uy):
+    """:meth:`PlantChain.advance`: DAC, amplifier, hysteresis, one exact-ZOH period → the output."""
+    pip, pix, pd, xu, pout = plant
+    lsb, gain = conv[0], conv[3]
+    if lsb:
+        ux, uy = np.rint(ux / lsb) * lsb, np.rint(uy / lsb) * lsb
+    ux, uy = ux * gain, uy * gain
+    if hyst[0]:
+        ux = play_step(hyst[1], hyst[2], hyst[3], hyst[4], ux)
+        uy = play_step(hyst[5], hyst[6], hyst[7], hyst[8], uy)
+    return plant_step(pip, pix, pd, xu, pout, ux, uy)
+
+
+@njit
+def _publish(a, f, ep, tick, wx, wy, ts):
+    """The measurement mailbox, seqlock (odd while writing), code 0."""
+    s = load_acquire(a, M_SEQ)
+    store_release(a, M_SEQ, s + 1)
+    store_release(a, M_EPOCH, ep)
+    store_release(a, M_TICK, tick)
+    store_release(f, M_WX, wx)
+    store_release(f, M_WY, wy)
+    store_release(a, M_CODE, 0)
+    store_release(f, M_T_SAMPLE, now(ts))
+    store_release(a, M_SEQ, s + 2)
+
+
+@njit
+def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
+    """Serve fast-path commands until something else needs Python; returns ``IDLE | SLOW | RING |
+    CLOSED``.
+
+    ``st = [last command seq, epoch, tick, served]`` (int64, updated); ``conv = [dac_lsb, adc_lsb,
+    adc_range, amp_gain, limit_v]``; ``pw = [w_x, w_y]`` the tube's output (updated); ``plant``,
+    ``hyst`` as :func:`scanctl.runtime.kernel.run_ticks` takes them.
+    """
+    last, epoch, tick = st[0], st[1], st[2]
+    adc_lsb, rng, lim = conv[1], conv[2], conv[4]
+    T = noise.shape[0]
+    ts = np.zeros(2, np.int64)
+    status = IDLE
+    idle = 0
+    while idle < max_idle:
+        s1 = load_acquire(a, C_SEQ)
+        if s1 != last and not s1 & 1:
+            ep, t = load_acquire(a, C_EPOCH), load_acquire(a, C_TICK)
+            ux, uy = load_acquire(f, C_UX), load_acquire(f, C_UY)
+            if load_acquire(a, C_SEQ) != s1:
+                continue  # overwritten while read: read again
+            if ((ep & 0xFFFFFFFF) != epoch or t != tick or not (math.isfinite(ux) and math.isfinite(uy))
+                    or not (-lim <= ux <= lim and -lim <= uy <= lim)):
+                status = SLOW  # accept() refuses it, with its reason
+                break
+            wx, wy = _period(plant, hyst, conv, ux, uy)
+            pw[0], pw[1] = wx, wy
+            tick += 1
+            if tick < T:
+                wx, wy = wx + noise[tick, 0], wy + noise[tick, 1]
+            if adc_lsb:
+                wx, wy = _adc(wx, adc_lsb, rng), _adc(wy, adc_lsb, rng)
+            _publish(a, f, ep, tick, wx, wy, ts)
+            last = s1
+            st[3] += 1
+            idle = 0
+            if load_acquire(a, M_WAITS):
+                status = RING
+                break
+            continue
+        p = load_acquire(a, H_PING)
+        if p != load_acquire(a, H_PONG):
+            store_release(a, H_PONG, p)
+        if load_acquire(a, H_CLOSED):
+            status = CLOSED
+            break
+        idle += 1
+    st[0], st[2] = last, tick
+    return status
+
+
+def fast_eligible(core) -> bool:
+    """Whether the compiled path can serve ``core``: lockstep, the chain and tube as shipped."""
+    from plant_sim.chain import PlantChain
+
+    ch = core.chain
+    if core.realtime or type(ch) is not PlantChain or type(ch.plant) is not ModalPlant:
+        return False
+    if set(vars(ch)) & {"advance", "sample", "apply", "measure"}:
+        return False
+    return ch.hyst is None or all(type(h) is Play for h in ch.hyst)
+
+
+class FastServe:
+    """:func:`serve_fast`'s arguments for one core and segment, and the state synced back."""
+
+    def __init__(self, core, seg):
+        ch = core.chain
+        p = ch.plant
+        self.core, self.chain, self.seg = core, ch, seg
+        self.a, self.f = seg.arrays()
+        self.plant = (*p.csr, p._buf[0], p._buf[1])
+        h = ch.hyst
+        self.hyst = ((True, h[0].hs, h[0].z, h[0].r, h[0].p, h[1].hs, h[1].z, h[1].r, h[1].p) if h is not None
+                     else (False, np.zeros(7), *(np.zeros(0),) * 3, np.zeros(7), *(np.zeros(0),) * 3))
+        self.conv = np.array([ch._dac_lsb, ch._adc_lsb, ch._range, ch._gain, core.limit_v], float)
+        self.st = np.zeros(4, np.int64)
+        self.pw = np.zeros(2)
+        self.served = 0  # commands the compiled path answered (also in the segment's C.FAST word)
+
+    def serve(self, last: int) -> tuple[int, int]:
+        """Run the fast path from the command seq ``last`` → ``(status, the last seq taken)``."""
+        ch, core = self.chain, self.core
+        if core.epoch is None:
+            return SLOW, last
+        self.st[:] = (last, core.epoch, ch.tick, 0)
+        self.pw[:] = (ch.plant.wx, ch.plant.wy)
+        status = serve_fast(self.a, self.f, self.st, self.plant, self.hyst, ch.noise, self.conv, self.pw,
+                            IDLE_PASSES)
+        n = int(self.st[3])
+        if n:
+            ch.tick = int(self.st[2])
+            ch.plant.wx, ch.plant.wy = float(self.pw[0]), float(self.pw[1])
+            core.commands += n
+            self.served += n
+            self.a[C.FAST] = self.served
+        return status, int(self.st[0])
+
+    def close(self) -> None:
+        self.a = self.f = None
