@@ -215,6 +215,12 @@ class ControlLoop:
             self._compiled = kernel.Compiled(self, self._flags)
             self._compiled.warm()
             return
+        from scanctl.runtime import kernel_shm  # the plant process over shared memory
+
+        if kernel_shm.eligible(self):
+            self._compiled = kernel_shm.Compiled(self, self._flags)
+            self._compiled.warm()
+            return
         kernel.warm_parts(self)
 
     def cancel(self) -> None:
