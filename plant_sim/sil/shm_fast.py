@@ -12,11 +12,16 @@ with its reason), as do a driver waiting on its doorbell (:data:`RING`), the dri
 (:data:`CLOSED`) and an idle spin (:data:`IDLE`: Python looks at its stop flag and blocks on the
 command doorbell). The chain's state arrays are stepped in place; :meth:`FastServe.sync` hands
 the tick, the output and the command count back to the chain and the core.
+
+``SCANCTL_SHM_COMPILED=0`` in the environment turns the compiled ends of the link off (this one in
+the plant process, :mod:`scanctl.runtime.kernel_shm` in the driver's): every tick then takes the
+Python path, with the same results — the baseline of ``bench/sil.py``, and a fallback.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 
@@ -25,7 +30,7 @@ from plant_sim.chain import ModalPlant, Play, plant_step, play_step
 from plant_sim.jit import njit
 from plant_sim.sil.shm import C, H, M
 
-__all__ = ["IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "serve_fast", "FastServe", "fast_eligible"]
+__all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "serve_fast", "FastServe", "fast_eligible"]
 
 IDLE, SLOW, RING, CLOSED = 0, 1, 2, 3
 # the layout's word indices as plain ints (compiled code takes module-level constants)
@@ -137,12 +142,17 @@ def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
     return status
 
 
+def compiled_enabled() -> bool:
+    """Whether the compiled ends of the shm link may run (``SCANCTL_SHM_COMPILED`` is not ``0``)."""
+    return os.environ.get("SCANCTL_SHM_COMPILED", "1").strip() != "0"
+
+
 def fast_eligible(core) -> bool:
     """Whether the compiled path can serve ``core``: lockstep, the chain and tube as shipped."""
     from plant_sim.chain import PlantChain
 
     ch = core.chain
-    if core.realtime or type(ch) is not PlantChain or type(ch.plant) is not ModalPlant:
+    if not compiled_enabled() or core.realtime or type(ch) is not PlantChain or type(ch.plant) is not ModalPlant:
         return False
     if set(vars(ch)) & {"advance", "sample", "apply", "measure"}:
         return False

@@ -29,6 +29,7 @@ from drivers.base import DriverFault
 from plant_sim.atomics import load_acquire, store_release
 from plant_sim.jit import njit
 from plant_sim.sil.shm import C, M
+from plant_sim.sil.shm_fast import compiled_enabled
 from scanctl.feedback.laws import law_update
 from scanctl.runtime.kernel import CANCELLED, GO, NOT_FINITE, SUPERVISED, _law, _no_law
 from scanctl.runtime.supervisor import check
@@ -157,7 +158,8 @@ def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, fla
 def eligible(loop) -> bool:
     """Whether :func:`run_ticks_shm` can run ``loop``'s ticks: lockstep, a
     :class:`drivers.zenoh_driver.ZenohDriver` as shipped whose per-tick exchange is on the
-    shared-memory link, and the controllers and supervisor of the product."""
+    shared-memory link, and the controllers and supervisor of the product (and
+    ``SCANCTL_SHM_COMPILED`` is not ``0``: :func:`plant_sim.sil.shm_fast.compiled_enabled`)."""
     from drivers.base import Driver
     from drivers.shm_link import ShmLink
     from drivers.zenoh_driver import ZenohDriver
@@ -165,7 +167,7 @@ def eligible(loop) -> bool:
     from scanctl.runtime.supervisor import Supervisor
 
     drv = loop.driver
-    if type(drv) is not ZenohDriver or loop.settings.clock != "lockstep" or drv.clock != "lockstep":
+    if not compiled_enabled() or type(drv) is not ZenohDriver or loop.settings.clock != "lockstep" or drv.clock != "lockstep":
         return False
     link = drv.shm
     if drv.link != "shm" or type(link) is not ShmLink or type(drv).write is not Driver.write:
@@ -205,6 +207,7 @@ class Compiled:
         self.fio = np.zeros(10)
         self.flags = flags
         self.waits = 0
+        self.rings = 0
 
     @property
     def answers(self) -> int:
@@ -234,6 +237,7 @@ class Compiled:
             status = run_ticks_shm(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, lim,
                                    self.sup, self.rec, self.io, self.fio, self.flags, self.a, self.f, SPIN)
             if status == RING:
+                self.rings += 1
                 self.link._ring()
             elif status == WAIT:
                 self._wait()

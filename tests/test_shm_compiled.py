@@ -1,0 +1,184 @@
+"""The compiled ends of the shared-memory link, with a real plant process on 127.0.0.1.
+
+The atomic loads of :mod:`plant_sim.atomics` must re-read memory in a spin (a plain compiled load
+is hoisted out of it: shown here too); a job over shm through the compiled tick on both sides
+must give the in-process numbers to the last bit, and actually take the compiled paths (counted);
+the rare cases must still reach the loop as the Python path raises them: an error reply of the
+plant mid-run as :class:`DriverFault`, a killed plant as a fault with the last command 0 V.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numba
+import numpy as np
+from test_sil import sim_reference, trajectories, wait_until, write_job, write_scanner
+
+from plant_sim.atomics import load_acquire, spin_until_changed, store_release
+from plant_sim.sil.shm import C
+from scanctl.config.job import load_job
+from scanctl.config.scanner import load_scanner
+from scanctl.runtime import kernel_shm
+from scanctl.runtime.backends import zenoh_driver
+from scanctl.runtime.run import run_job, setup
+
+
+@numba.njit(nogil=True)
+def _plain_spin(a, i, old, max_passes):
+    """:func:`spin_until_changed` with a plain load: the control that shows the hoisting."""
+    k = 0
+    while k < max_passes:
+        if a[i] != old:
+            return k
+        k += 1
+    return k
+
+
+def _spin_against_a_writer(fn, max_passes: int) -> int:
+    a = np.zeros(8, np.int64)
+    fn(a, 3, 1, 10)  # compiled (or loaded) before the writer starts
+    started = threading.Event()
+
+    def writer() -> None:
+        started.wait()
+        time.sleep(0.02)  # the spinner is spinning by then (it started before the event was set)
+        a[3] = 1
+
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        started.set()
+        return fn(a, 3, 0, max_passes)  # nogil: the writer runs while it spins
+    finally:
+        t.join()
+
+
+def test_an_atomic_spin_sees_another_threads_store_and_a_plain_one_is_hoisted():
+    """The acquire load re-reads the word every pass: the spin returns after the writer's store,
+    having spun (> 0 passes: it started before), well before its pass budget (2^40 passes ≈ 5 min
+    at 0.3 ns each). The same loop with a plain load returns its whole budget at once: LLVM
+    hoisted the load, the spin never looked again (the failure the atomics prevent)."""
+    k = _spin_against_a_writer(spin_until_changed, 1 << 40)
+    assert 0 < k < 1 << 40
+    assert _spin_against_a_writer(_plain_spin, 1 << 34) == 1 << 34
+
+
+def test_release_stores_and_acquire_loads_of_int_and_float_words():
+    a = np.zeros(4, np.int64)
+    f = a.view(np.float64)
+
+    @numba.njit
+    def roundtrip(a, f):
+        store_release(a, 1, 7)
+        store_release(f, 2, -2.5)
+        return load_acquire(a, 1), load_acquire(f, 2)
+
+    assert roundtrip(a, f) == (7, -2.5) and a[1] == 7 and f[2] == -2.5
+
+
+def _run(tmp_path, name: str, lines: int, on_compiled=None, **backend):
+    """A job over shm through an embedded plant; the loop's compiled exchange is handed to
+    ``on_compiled`` (with the driver) before it runs. Returns the metrics, driver and exchange."""
+    job = write_job(tmp_path, lines)
+    sc = write_scanner(tmp_path, name=name, link="shm", **backend)
+    got: dict = {}
+
+    def factory(s, Ts):
+        got["driver"] = zenoh_driver(s, Ts)
+        return got["driver"]
+
+    def on_loop(loop) -> None:
+        got["k"] = loop._compiled
+        if on_compiled is not None:
+            on_compiled(loop._compiled, got["driver"])
+
+    m = run_job(setup(load_job(job), load_scanner(sc)), factory, results_dir=tmp_path / name,
+                on_loop=on_loop)
+    return m, got["driver"], got["k"], job, sc
+
+
+def test_the_compiled_exchange_equals_in_process_to_the_bit_and_is_the_one_used(tmp_path, model_cache):
+    """The paper raster (2DOF, the supervisor on; noise, ADC, DAC) cut to 4 lines over shm: the
+    loop's compiled tick took the plant's answers (only a loaded machine's stalls go to the Python
+    wait), the plant's compiled path answered them, and the recording is the in-process one."""
+    seen: dict = {}
+
+    def plant_count(k, d) -> None:
+        orig = d.close
+
+        def close() -> None:  # after the ramp, before the segment goes
+            sent = d.shm._cseq // 2  # the commands written (seq += 2 each)
+            # the plant writes its count when its compiled spin returns (idle, after the last one)
+            seen["plant_fast"] = wait_until(lambda: int(k.a[C.FAST]) == sent and sent, timeout=10.0)
+            orig()
+        d.close = close
+
+    m, d, k, job, sc = _run(tmp_path, "cx", 4, plant_count, reply_timeout_s=5.0)
+    assert m["reason"] == "done" and d.link == "shm"
+    assert isinstance(k, kernel_shm.Compiled)
+    ticks = m["ticks"]
+    assert k.answers + k.waits == ticks  # every job tick's answer taken once, either way
+    assert k.answers > ticks // 2  # mostly compiled, on any load
+    assert seen["plant_fast"] > ticks  # the plant's compiled path answered every command (and the ramp's)
+    z, s = trajectories(tmp_path / "cx"), sim_reference(job, sc, tmp_path / "sim")
+    for key in ("t", "w", "u", "u_fb"):
+        assert np.array_equal(z[key], s[key]), key
+
+
+def test_with_the_compiled_ends_off_the_python_path_gives_the_same_bits(tmp_path, model_cache, monkeypatch):
+    """``SCANCTL_SHM_COMPILED=0`` (the bench's baseline): no compiled exchange, the same recording."""
+    monkeypatch.setenv("SCANCTL_SHM_COMPILED", "0")
+    m, d, k, job, sc = _run(tmp_path, "py", 2, reply_timeout_s=5.0)
+    assert m["reason"] == "done" and d.link == "shm" and k is None
+    monkeypatch.delenv("SCANCTL_SHM_COMPILED")
+    m2, _, k2, _, _ = _run(tmp_path, "cc", 2, reply_timeout_s=5.0)
+    assert isinstance(k2, kernel_shm.Compiled) and k2.answers > 0
+    z, c = trajectories(tmp_path / "py"), trajectories(tmp_path / "cc")
+    assert np.array_equal(z["w"], c["w"]) and np.array_equal(z["u"], c["u"])
+
+
+def _at_tick(k, tick: int, act) -> None:
+    """Call ``act()`` once, between two compiled chunks, when the loop has reached ``tick``."""
+    orig = k.run
+    done = []
+
+    def run(stop: int) -> int:
+        if not done and int(k.io[0]) >= tick:
+            done.append(True)
+            act()
+        return orig(stop)
+    k.run = run
+
+
+def test_an_error_reply_mid_run_reaches_the_loop_as_a_driver_fault(tmp_path, model_cache):
+    """From tick 300 on the loop's commands carry another epoch (as after a reset by another client):
+    the plant's compiled path hands the command to ``accept``, which refuses it; the loop's
+    compiled spin hands the reply to the Python read, which raises the plant's reason."""
+    def wrong_epoch(k, d) -> None:
+        _at_tick(k, 300, lambda: k.io.__setitem__(6, (int(k.io[6]) + 1) & 0xFFFFFFFF))
+
+    m, d, k, _, _ = _run(tmp_path, "ep", 4, wrong_epoch, reply_timeout_s=5.0)
+    assert m["state"] == "faulted" and "WRONG_EPOCH" in m["error"], m["error"]
+    assert "refused the command of tick" in m["error"]
+    assert 300 <= m["ticks"] < 400  # the first command of the wrong epoch, within a chunk
+    assert k.waits >= 1
+    assert d.last_command == (0.0, 0.0)
+
+
+def test_a_killed_plant_faults_the_run_and_the_last_command_is_zero(tmp_path, model_cache):
+    """SIGKILL to the plant process at tick 300: the compiled spin gets no answer, the Python wait
+    learns the plant is gone (its process exited, its token went), the run faults, and the zero
+    command is the last in the mailbox."""
+    def kill(k, d) -> None:
+        _at_tick(k, 300, lambda: (os.kill(d.launcher.proc.pid, signal.SIGKILL), d.launcher.proc.wait(10)))
+
+    m, d, k, _, _ = _run(tmp_path, "kl", 4, kill, reply_timeout_s=5.0)
+    assert m["state"] == "faulted" and "plant 'tube0'" in m["error"], m["error"]
+    assert "exited" in m["error"] or "liveliness" in m["error"], m["error"]
+    assert 300 <= m["ticks"] < 400
+    assert d.last_command == (0.0, 0.0)
+    assert (k.f[C.UX], k.f[C.UY]) == (0.0, 0.0)
