@@ -141,30 +141,36 @@ def test_with_the_compiled_ends_off_the_python_path_gives_the_same_bits(tmp_path
     assert np.array_equal(z["w"], c["w"]) and np.array_equal(z["u"], c["u"])
 
 
-def _at_tick(k, tick: int, act) -> None:
-    """Call ``act()`` once, between two compiled chunks, when the loop has reached ``tick``."""
+def _at_tick(k, tick: int, act, at: list) -> None:
+    """Call ``act()`` once, between two compiled chunks, when the loop has reached ``tick`` (the tick
+    it had reached goes into ``at``)."""
     orig = k.run
-    done = []
 
     def run(stop: int) -> int:
-        if not done and int(k.io[0]) >= tick:
-            done.append(True)
+        if not at and int(k.io[0]) >= tick:
+            at.append(int(k.io[0]))
             act()
         return orig(stop)
     k.run = run
 
 
-def test_an_error_reply_mid_run_reaches_the_loop_as_a_driver_fault(tmp_path, model_cache):
-    """From tick 300 on the loop's commands carry another epoch (as after a reset by another client):
-    the plant's compiled path hands the command to ``accept``, which refuses it; the loop's
-    compiled spin hands the reply to the Python read, which raises the plant's reason."""
+def test_an_error_reply_mid_run_reaches_the_loop_as_a_driver_fault(tmp_path, model_cache, monkeypatch):
+    """From tick ~300 on the loop's commands carry another epoch (as after a reset by another
+    client): the plant's compiled path hands the first one to ``accept``, which refuses it; the
+    loop's compiled spin hands the reply to the Python read, which raises the plant's reason at
+    the next tick's read (that tick is recorded, none after it). The loop's spin budget is made
+    long enough (2^36 passes, ≈ 20 s) that the compiled spin, not its budget running out, meets
+    the reply: it must tell an error from a measurement itself."""
+    monkeypatch.setattr(kernel_shm, "SPIN", 1 << 36)
+    at: list = []
+
     def wrong_epoch(k, d) -> None:
-        _at_tick(k, 300, lambda: k.io.__setitem__(6, (int(k.io[6]) + 1) & 0xFFFFFFFF))
+        _at_tick(k, 300, lambda: k.io.__setitem__(6, (int(k.io[6]) + 1) & 0xFFFFFFFF), at)
 
     m, d, k, _, _ = _run(tmp_path, "ep", 4, wrong_epoch, reply_timeout_s=5.0)
     assert m["state"] == "faulted" and "WRONG_EPOCH" in m["error"], m["error"]
-    assert "refused the command of tick" in m["error"]
-    assert 300 <= m["ticks"] < 400  # the first command of the wrong epoch, within a chunk
+    assert f"refused the command of tick {at[0]} " in m["error"], (at, m["error"])
+    assert m["ticks"] == at[0] + 1
     assert k.waits >= 1
     assert d.last_command == (0.0, 0.0)
 
@@ -173,12 +179,14 @@ def test_a_killed_plant_faults_the_run_and_the_last_command_is_zero(tmp_path, mo
     """SIGKILL to the plant process at tick 300: the compiled spin gets no answer, the Python wait
     learns the plant is gone (its process exited, its token went), the run faults, and the zero
     command is the last in the mailbox."""
+    at: list = []
+
     def kill(k, d) -> None:
-        _at_tick(k, 300, lambda: (os.kill(d.launcher.proc.pid, signal.SIGKILL), d.launcher.proc.wait(10)))
+        _at_tick(k, 300, lambda: (os.kill(d.launcher.proc.pid, signal.SIGKILL), d.launcher.proc.wait(10)), at)
 
     m, d, k, _, _ = _run(tmp_path, "kl", 4, kill, reply_timeout_s=5.0)
     assert m["state"] == "faulted" and "plant 'tube0'" in m["error"], m["error"]
     assert "exited" in m["error"] or "liveliness" in m["error"], m["error"]
-    assert 300 <= m["ticks"] < 400
+    assert m["ticks"] == at[0] + 1  # its first command after the kill, recorded; none answered
     assert d.last_command == (0.0, 0.0)
     assert (k.f[C.UX], k.f[C.UY]) == (0.0, 0.0)

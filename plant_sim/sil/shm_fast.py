@@ -30,7 +30,8 @@ from plant_sim.chain import ModalPlant, Play, plant_step, play_step
 from plant_sim.jit import njit
 from plant_sim.sil.shm import C, H, M
 
-__all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "serve_fast", "FastServe", "fast_eligible"]
+__all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "serve_fast", "FastServe",
+           "fast_eligible"]
 
 IDLE, SLOW, RING, CLOSED = 0, 1, 2, 3
 # the layout's word indices as plain ints (compiled code takes module-level constants)
@@ -152,7 +153,9 @@ def fast_eligible(core) -> bool:
     from plant_sim.chain import PlantChain
 
     ch = core.chain
-    if not compiled_enabled() or core.realtime or type(ch) is not PlantChain or type(ch.plant) is not ModalPlant:
+    if not compiled_enabled() or core.realtime:
+        return False
+    if type(ch) is not PlantChain or type(ch.plant) is not ModalPlant:
         return False
     if set(vars(ch)) & {"advance", "sample", "apply", "measure"}:
         return False

@@ -167,7 +167,9 @@ def eligible(loop) -> bool:
     from scanctl.runtime.supervisor import Supervisor
 
     drv = loop.driver
-    if not compiled_enabled() or type(drv) is not ZenohDriver or loop.settings.clock != "lockstep" or drv.clock != "lockstep":
+    if not compiled_enabled() or type(drv) is not ZenohDriver:
+        return False
+    if loop.settings.clock != "lockstep" or drv.clock != "lockstep":
         return False
     link = drv.shm
     if drv.link != "shm" or type(link) is not ShmLink or type(drv).write is not Driver.write:
@@ -248,8 +250,8 @@ class Compiled:
         """The answer to the last command, the Python way: block, time out, raise the plant's refusal."""
         self.sync()
         n = int(self.io[0])
-        wx, wy = self.drv.read(n)  # raises DriverFault / DriverTimeout
         self.waits += 1
+        wx, wy = self.drv.read(n)  # raises DriverFault / DriverTimeout
         self.io[3], self.io[5] = 0, self.link._mseq
         self.fio[2], self.fio[3] = wx, wy
 
