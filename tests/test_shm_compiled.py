@@ -187,6 +187,8 @@ def test_a_killed_plant_faults_the_run_and_the_last_command_is_zero(tmp_path, mo
     m, d, k, _, _ = _run(tmp_path, "kl", 4, kill, reply_timeout_s=5.0)
     assert m["state"] == "faulted" and "plant 'tube0'" in m["error"], m["error"]
     assert "exited" in m["error"] or "liveliness" in m["error"], m["error"]
-    assert m["ticks"] == at[0] + 1  # its first command after the kill, recorded; none answered
+    # the token's loss, if heard before the next chunk, stops it before a tick; else that chunk's
+    # first command is recorded and never answered
+    assert m["ticks"] in (at[0], at[0] + 1)
     assert d.last_command == (0.0, 0.0)
     assert (k.f[C.UX], k.f[C.UY]) == (0.0, 0.0)
