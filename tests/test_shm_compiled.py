@@ -101,10 +101,14 @@ def _run(tmp_path, name: str, lines: int, on_compiled=None, **backend):
     return m, got["driver"], got["k"], job, sc
 
 
-def test_the_compiled_exchange_equals_in_process_to_the_bit_and_is_the_one_used(tmp_path, model_cache):
+def test_the_compiled_exchange_equals_in_process_to_the_bit_and_is_the_one_used(tmp_path, model_cache,
+                                                                               monkeypatch):
     """The paper raster (2DOF, the supervisor on; noise, ADC, DAC) cut to 4 lines over shm: the
-    loop's compiled tick took the plant's answers (only a loaded machine's stalls go to the Python
-    wait), the plant's compiled path answered them, and the recording is the in-process one."""
+    loop's compiled tick took every answer of the plant, the plant's compiled path answered every
+    command, and the recording is the in-process one. The loop's spin budget is made long (2^36
+    passes, ≈ 20 s) so that no stall of a loaded machine sends an answer to the Python wait (with
+    the shipped budget, ≈ 20 µs, a loaded machine's stalls do, and the count is the load's)."""
+    monkeypatch.setattr(kernel_shm, "SPIN", 1 << 36)
     seen: dict = {}
 
     def plant_count(k, d) -> None:
@@ -121,8 +125,7 @@ def test_the_compiled_exchange_equals_in_process_to_the_bit_and_is_the_one_used(
     assert m["reason"] == "done" and d.link == "shm"
     assert isinstance(k, kernel_shm.Compiled)
     ticks = m["ticks"]
-    assert k.answers + k.waits == ticks  # every job tick's answer taken once, either way
-    assert k.answers > ticks // 2  # mostly compiled, on any load
+    assert (k.answers, k.waits) == (ticks, 0)  # every job tick's answer taken by compiled code
     assert seen["plant_fast"] > ticks  # the plant's compiled path answered every command (and the ramp's)
     z, s = trajectories(tmp_path / "cx"), sim_reference(job, sc, tmp_path / "sim")
     for key in ("t", "w", "u", "u_fb"):
