@@ -14,11 +14,20 @@ Two processes: this one (the controller side) and one ``plant-sim serve`` proces
 (c) the full control loop (PI + damping, recording) against the same plant, lockstep;
 (d) realtime: the plant free-running at a rate, the loop paced at the same rate through the
     driver (feedforward only): the loop's late ticks (later than one period), the plant's
-    catch-up periods (integrated late, more than one per wake-up) and commands it received.
+    catch-up periods (integrated late, more than one per wake-up) and commands it received;
+(e) ``shm_lockstep``: the paper raster (2DOF, recording, the supervisor; ``configs/scanner-sil.yaml``)
+    in lockstep through the plant process over the shared-memory link, with the compiled ends of
+    the link (:mod:`scanctl.runtime.kernel_shm`, :mod:`plant_sim.sil.shm_fast`) and without them
+    (``SCANCTL_SHM_COMPILED=0``: the Python tick and the plant's Python thread), in alternating
+    rounds: ticks/s of each, the median of the paired ratios, and whether the recordings are
+    the same bits.
+
+    .venv/bin/python bench/sil.py [--only shm] [--shm-lines 500] [--shm-rounds 3]
 """
 
 from __future__ import annotations
 
+import argparse
 import gc
 import json
 import os
@@ -202,15 +211,83 @@ def realtime(model: Path) -> list[dict]:
     return [loop_run(model, "realtime", rate, int(rate), spin_s=0.0) for rate in (1e3, 2e3, 5e3, 1e4)]
 
 
-def main() -> None:
+def shm_run(job: Path, compiled: bool, out: Path) -> dict:
+    """One lockstep run of ``job`` over the shm link, the compiled ends on or off."""
+    from dataclasses import replace
+
+    from scanctl.config.job import load_job
+    from scanctl.config.scanner import load_scanner
+    from scanctl.runtime.backends import zenoh_driver
+    from scanctl.runtime.run import run_job, setup
+
+    sc = load_scanner(ROOT / "configs" / "scanner-sil.yaml")
+    b = replace(sc.backend, link="shm", reply_timeout_s=5.0)
+    sc = replace(sc, backend=b, loop=replace(sc.loop, clock="lockstep"))
+    os.environ["SCANCTL_SHM_COMPILED"] = "1" if compiled else "0"  # read by this process and the plant's
+    used: list = []
+
+    def factory(s, Ts):
+        used.append(zenoh_driver(s, Ts))
+        return used[-1]
+
+    kind: list = []
+    try:
+        m = run_job(setup(load_job(job), sc), factory, results_dir=out,
+                    on_loop=lambda lp: kind.append(type(lp._compiled).__module__ if lp._compiled
+                                                   else "python"))
+    finally:
+        os.environ.pop("SCANCTL_SHM_COMPILED", None)
+    with np.load(out / "run.npz") as z:
+        w = z["w"].copy()
+    return {"ticks": m["ticks"], "ticks_per_s": m["ticks_per_s"], "reason": m["reason"],
+            "link": used[-1].link, "tick": kind[0], "w": w}
+
+
+def shm_lockstep(lines: int, rounds: int) -> dict:
+    """(e): compiled against Python over shm, in alternating rounds (drift cancels in each ratio)."""
+    import yaml
+
+    tmp = Path(tempfile.mkdtemp(prefix="sil-shm-"))
+    raw = yaml.safe_load((ROOT / "configs" / "jobs" / "paper-raster.yaml").read_text())
+    raw["scan"]["lines"] = lines
+    job = tmp / "job.yaml"
+    job.write_text(yaml.safe_dump(raw))
+    shm_run(job, True, tmp / "warm")  # compile (once per machine) and load, outside the rounds
+    py, cc, same = [], [], True
+    for i in range(rounds):
+        order = (False, True) if i % 2 == 0 else (True, False)
+        got = {c: shm_run(job, c, tmp / f"r{i}-{int(c)}") for c in order}
+        assert got[True]["tick"] == "scanctl.runtime.kernel_shm" and got[False]["tick"] == "python", got
+        py.append(got[False]["ticks_per_s"])
+        cc.append(got[True]["ticks_per_s"])
+        same = same and np.array_equal(got[True]["w"], got[False]["w"])
+        print(f"sil.py: shm round {i}: python {py[-1]:.0f}, compiled {cc[-1]:.0f} ticks/s", file=sys.stderr,
+              flush=True)
+    return {"job": "paper-raster (2dof, recording)", "lines": lines, "ticks": got[True]["ticks"],
+            "rounds": rounds, "python_ticks_per_s": py, "compiled_ticks_per_s": cc,
+            "python_median": float(np.median(py)), "compiled_median": float(np.median(cc)),
+            "ratio_compiled_over_python": float(np.median([c / p for c, p in zip(cc, py, strict=True)])),
+            "same_bits": bool(same)}
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", choices=("all", "shm"), default="all", help="shm: only part (e)")
+    p.add_argument("--shm-lines", type=int, default=500, help="raster lines of part (e) (≈ 100 ticks each)")
+    p.add_argument("--shm-rounds", type=int, default=3)
+    args = p.parse_args(argv)
     os.environ.setdefault("SCANCTL_CACHE", tempfile.mkdtemp(prefix="sil-bench-"))
     from plant_sim.cache import build_cached
     from plant_sim.fe.tube_config import load_tube_config
 
-    model = build_cached(load_tube_config(ROOT / "configs" / "tube-test.yaml"))[1]
-    res = {"lockstep": lockstep(model)}
-    res["loop_lockstep"] = loop_run(model, "lockstep", 1 / TS, 10_000)
-    res["loop_realtime"] = realtime(model)
+    res: dict = {"load_avg": list(os.getloadavg())}
+    if args.only == "all":
+        model = build_cached(load_tube_config(ROOT / "configs" / "tube-test.yaml"))[1]
+        res["lockstep"] = lockstep(model)
+        res["loop_lockstep"] = loop_run(model, "lockstep", 1 / TS, 10_000)
+        res["loop_realtime"] = realtime(model)
+    res["shm_lockstep"] = shm_lockstep(args.shm_lines, args.shm_rounds)
+    res["load_avg_end"] = list(os.getloadavg())
     print(json.dumps(res))
 
 

@@ -25,11 +25,15 @@ from numba.extending import intrinsic
 
 from plant_sim.jit import njit
 
-__all__ = ["load_acquire", "store_release", "now", "spin_until_changed", "CLOCK_MONOTONIC"]
+__all__ = ["load_acquire", "store_release", "now", "relax", "spin_until_changed", "CLOCK_MONOTONIC",
+           "YIELD_AFTER", "YIELD_EVERY"]
 
 CLOCK_MONOTONIC = 1  # what time.perf_counter reads on Linux
 _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.voidptr))
+_sched_yield = types.ExternalFunction("sched_yield", types.int32())
 _WORD = (types.int64, types.uint64, types.float64)
+YIELD_AFTER = 2048  # spin passes (≈ 1-2 µs) before a spin starts to offer its core ...
+YIELD_EVERY = 64  # ... every this many passes (a sched_yield costs ≈ 0.3-1 µs when nobody takes it)
 
 
 def _pointer(context, builder, aty, ary_val, idx_val, idx_ty):
@@ -76,6 +80,16 @@ def now(ts: np.ndarray) -> float:
     """``time.perf_counter()`` from compiled code: CLOCK_MONOTONIC, s (``ts``: an int64 scratch of 2+)."""
     _clock_gettime(CLOCK_MONOTONIC, ts.ctypes)
     return ts[0] + ts[1] * 1e-9
+
+
+@njit
+def relax(k: int) -> None:
+    """Pass ``k`` of a spin: past :data:`YIELD_AFTER` passes, every :data:`YIELD_EVERY`-th one
+    yields the core (``sched_yield``), so that a peer process waiting to run on this core — two ends
+    of a link on one loaded core — runs now rather than at the end of this one's time slice; on
+    a core of its own it costs a system call that returns at once."""
+    if k > YIELD_AFTER and k % YIELD_EVERY == 0:
+        _sched_yield()
 
 
 @njit

@@ -25,7 +25,7 @@ import os
 
 import numpy as np
 
-from plant_sim.atomics import load_acquire, now, store_release
+from plant_sim.atomics import load_acquire, now, relax, store_release
 from plant_sim.chain import ModalPlant, Play, plant_step, play_step
 from plant_sim.jit import njit
 from plant_sim.sil.shm import C, H, M
@@ -139,6 +139,7 @@ def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
             status = CLOSED
             break
         idle += 1
+        relax(idle)
     st[0], st[2] = last, tick
     return status
 

@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from drivers.base import DriverFault
-from plant_sim.atomics import load_acquire, store_release
+from plant_sim.atomics import load_acquire, relax, store_release
 from plant_sim.jit import njit
 from plant_sim.sil.shm import C, M
 from plant_sim.sil.shm_fast import compiled_enabled
@@ -73,6 +73,7 @@ def _answer(a, f, last, tick, epoch, spin, w):
             w[0], w[1] = wx, wy
             return s1
         k += 1
+        relax(k)
     return -1
 
 
