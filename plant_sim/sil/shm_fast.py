@@ -30,7 +30,8 @@ from plant_sim.chain import ModalPlant, Play, plant_step, play_step
 from plant_sim.jit import njit
 from plant_sim.sil.shm import C, H, M
 
-__all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "serve_fast", "FastServe",
+__all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "MIN_IDLE", "serve_fast",
+           "FastServe",
            "fast_eligible"]
 
 IDLE, SLOW, RING, CLOSED = 0, 1, 2, 3
@@ -51,7 +52,8 @@ M_T_SAMPLE = M.T_SAMPLE
 M_WAITS = M.WAITS
 M_WX = M.WX
 M_WY = M.WY
-IDLE_PASSES = 1 << 16  # idle spin passes before Python looks at its stop flag (≈ 20-60 µs)
+IDLE_PASSES = 1 << 16  # idle spin passes before Python looks at its stop flag (≈ 1 ms, yielding)
+MIN_IDLE = 256  # ... and after idle returns in a row (≈ 1-3 µs, then the doorbell)
 
 
 @njit
@@ -179,17 +181,23 @@ class FastServe:
         self.st = np.zeros(4, np.int64)
         self.pw = np.zeros(2)
         self.served = 0  # commands the compiled path answered (also in the segment's C.FAST word)
+        self.idle = IDLE_PASSES
 
     def serve(self, last: int) -> tuple[int, int]:
-        """Run the fast path from the command seq ``last`` → ``(status, the last seq taken)``."""
+        """Run the fast path from the command seq ``last`` → ``(status, the last seq taken)``.
+
+        The idle spin before an ``IDLE`` return is :data:`IDLE_PASSES` after a call that served a
+        command, and a quarter of the last one (down to :data:`MIN_IDLE`) after one that did not:
+        an idle plant spends its time blocked on the doorbell, not spinning between two waits."""
         ch, core = self.chain, self.core
         if core.epoch is None:
             return SLOW, last
         self.st[:] = (last, core.epoch, ch.tick, 0)
         self.pw[:] = (ch.plant.wx, ch.plant.wy)
         status = serve_fast(self.a, self.f, self.st, self.plant, self.hyst, ch.noise, self.conv, self.pw,
-                            IDLE_PASSES)
+                            self.idle)
         n = int(self.st[3])
+        self.idle = IDLE_PASSES if n else max(self.idle >> 2, MIN_IDLE)
         if n:
             ch.tick = int(self.st[2])
             ch.plant.wx, ch.plant.wy = float(self.pw[0]), float(self.pw[1])
