@@ -16,8 +16,11 @@ import time
 
 import numba
 import numpy as np
+import pytest
+from test_shm_link import stopped
 from test_sil import sim_reference, trajectories, wait_until, write_job, write_scanner
 
+from drivers.base import DriverFault, DriverTimeout
 from plant_sim.atomics import load_acquire, spin_until_changed, store_release
 from plant_sim.sil.shm import C
 from scanctl.config.job import load_job
@@ -178,20 +181,57 @@ def test_an_error_reply_mid_run_reaches_the_loop_as_a_driver_fault(tmp_path, mod
     assert d.last_command == (0.0, 0.0)
 
 
-def test_a_killed_plant_faults_the_run_and_the_last_command_is_zero(tmp_path, model_cache):
-    """SIGKILL to the plant process at tick 300: the compiled spin gets no answer, the Python wait
-    learns the plant is gone (its process exited, its token went), the run faults, and the zero
-    command is the last in the mailbox."""
+def _kill(d, sig: signal.Signals) -> None:
+    pid = d.launcher.proc.pid
+    if sig == signal.SIGSTOP:
+        # the timeout under test from here on (0.3 s: below the 1 s lease, so a frozen plant is the
+        # timeout's to catch; a loaded machine may stall the start for longer)
+        d.shm.timeout_s = 0.3
+        os.kill(pid, sig)
+        stopped(pid)  # the stop lands when the plant next enters the kernel: it may answer till then
+    else:
+        os.kill(pid, sig)
+        d.launcher.proc.wait(10)
+
+
+@pytest.mark.parametrize("sig, error, says", [
+    (signal.SIGKILL, DriverFault, ("exited", "liveliness token")),
+    (signal.SIGSTOP, DriverTimeout, ("no measurement of tick",)),
+], ids=["kill", "stop"])
+def test_a_killed_or_frozen_plant_faults_the_run_and_the_last_command_is_zero(tmp_path, model_cache, sig,
+                                                                              error, says):
+    """SIGKILL (SIGSTOP) to the plant process at tick ~300: the compiled spin gets no answer, the
+    Python wait learns the plant is gone (its process exited, its token went) or silent past the
+    reply timeout, the run faults with that error, and the zero command is the last in the mailbox."""
     at: list = []
+    raised: list = []
 
     def kill(k, d) -> None:
-        _at_tick(k, 300, lambda: (os.kill(d.launcher.proc.pid, signal.SIGKILL), d.launcher.proc.wait(10)), at)
+        _at_tick(k, 300, lambda: _kill(d, sig), at)
+        orig = k._wait
+
+        def wait() -> None:  # the error the Python wait raised, as the loop got it
+            try:
+                orig()
+            except Exception as exc:
+                raised.append(exc)
+                raise
+        k._wait = wait
+        close = d.close
+
+        def cont_and_close() -> None:  # a stopped plant is let go on, so that the driver can end it
+            if sig == signal.SIGSTOP:
+                os.kill(d.launcher.proc.pid, signal.SIGCONT)
+            close()
+        d.close = cont_and_close
 
     m, d, k, _, _ = _run(tmp_path, "kl", 4, kill, reply_timeout_s=5.0)
     assert m["state"] == "faulted" and "plant 'tube0'" in m["error"], m["error"]
-    assert "exited" in m["error"] or "liveliness" in m["error"], m["error"]
+    assert any(w in m["error"] for w in says), m["error"]
     # the token's loss, if heard before the next chunk, stops it before a tick; else that chunk's
     # first command is recorded and never answered
     assert m["ticks"] in (at[0], at[0] + 1)
+    if sig == signal.SIGSTOP or raised:  # a kill may be heard (the token) before the next wait
+        assert isinstance(raised[0], error), raised
     assert d.last_command == (0.0, 0.0)
     assert (k.f[C.UX], k.f[C.UY]) == (0.0, 0.0)
