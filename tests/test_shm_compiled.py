@@ -235,3 +235,39 @@ def test_a_killed_or_frozen_plant_faults_the_run_and_the_last_command_is_zero(tm
         assert isinstance(raised[0], error), raised
     assert d.last_command == (0.0, 0.0)
     assert (k.f[C.UX], k.f[C.UY]) == (0.0, 0.0)
+
+
+def test_the_plant_fast_path_is_warm_and_steps_as_accept_does(test_model):
+    """In process, no Zenoh: a plant core loads its compiled path when made (the one signature the
+    real call runs: the first command over shm is not answered a compile late), and three commands
+    through it give the measurements ``PlantCore.accept`` gives, to the bit."""
+    from plant_sim.chain import DacSettings, SensorSettings
+    from plant_sim.sil import shm_fast
+    from plant_sim.sil.server import PlantCore, ServeOptions
+    from plant_sim.sil.shm import M, create_segment
+
+    opts = ServeOptions(sensor=SensorSettings(noise_m=2e-9, adc_bits=18, seed=7), dac=DacSettings(bits=16))
+    core, ref = PlantCore(test_model, opts), PlantCore(test_model, opts)
+    signatures = len(shm_fast.serve_fast.signatures)
+    seg = create_segment()
+    try:
+        core.reset(ticks=10, shm=seg.name)
+        ref.reset(ticks=10)
+        ref.epoch = core.epoch  # the same epoch, so the same commands are in order for both
+        fast = shm_fast.FastServe(core, core.segment)
+        q, d = seg.q, seg.d
+        last = 0
+        for n, (ux, uy) in enumerate([(12.5, -3.0), (40.0, 7.25), (-149.0, 0.5)]):
+            q[C.SEQ] = 2 * n + 1
+            q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY] = core.epoch, n, ux, uy
+            q[C.SEQ] = 2 * n + 2
+            status, last = fast.serve(last)
+            assert status == shm_fast.IDLE and last == 2 * n + 2
+            code, _, t, wx, wy = ref.accept(core.epoch, n, ux, uy)
+            assert code == 0 and (q[M.TICK], q[M.CODE]) == (t, 0) == (n + 1, 0)
+            assert (d[M.WX], d[M.WY]) == (wx, wy)
+        assert fast.served == 3 == core.commands and core.chain.tick == 3
+        assert len(shm_fast.serve_fast.signatures) == signatures >= 1  # nothing compiled for the call
+    finally:
+        core._drop_segment()
+        seg.close()

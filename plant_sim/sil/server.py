@@ -45,6 +45,7 @@ from plant_sim.chain import DacSettings, PlantChain, SensorSettings
 from plant_sim.modal import ModalModel
 from plant_sim.progress import log_to_stderr
 from plant_sim.schema import ConfigError
+from plant_sim.sil import shm_fast
 from plant_sim.sil.device_serve import declare_device
 from plant_sim.sil.hold import HonestHold
 from plant_sim.sil.session import open_session, session_config
@@ -116,6 +117,8 @@ class PlantCore:
         self.segment = None  # the shared-memory segment of the per-tick exchange, if any
         self.link = "zenoh"
         self._clear_motion()
+        if not self.realtime:  # the compiled shm path loaded (or compiled) now, not at the first command
+            shm_fast.warm()
         if self.realtime:  # the compiled exact ZOH loaded (or compiled) now, not at the first wake
             self.line.run_to(self.line.t0 + 1.5 * self.chain.Ts)
             self.chain.tick = 0

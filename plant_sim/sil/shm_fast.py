@@ -28,11 +28,11 @@ import numpy as np
 from plant_sim.atomics import load_acquire, now, relax, store_release
 from plant_sim.chain import ModalPlant, Play, plant_step, play_step
 from plant_sim.jit import njit
-from plant_sim.sil.shm import C, H, M
+from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
 
 __all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "MIN_IDLE", "serve_fast",
            "FastServe",
-           "fast_eligible"]
+           "fast_eligible", "warm"]
 
 IDLE, SLOW, RING, CLOSED = 0, 1, 2, 3
 # the layout's word indices as plain ints (compiled code takes module-level constants)
@@ -144,6 +144,19 @@ def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
         relax(idle)
     st[0], st[2] = last, tick
     return status
+
+
+def warm() -> None:
+    """Load (or, once per machine, compile: ≈ 2-3 s) :func:`serve_fast` on scratch arrays of the
+    real call's types, so that the first command over shm is not answered a compile late (the
+    driver's reply timeout is 0.5 s by default). A call that serves nothing."""
+    if not compiled_enabled():
+        return
+    a = np.zeros(SEGMENT_BYTES // 8, np.int64)
+    i, z = np.zeros(3, np.int64), np.zeros(4)
+    hyst = (False, np.zeros(7), *(np.zeros(0),) * 3, np.zeros(7), *(np.zeros(0),) * 3)
+    serve_fast(a, a.view(np.float64), np.zeros(4, np.int64), (i, i[:2].copy(), z[:2].copy(), z, z.copy()),
+               hyst, np.zeros((1, 2)), np.zeros(5), np.zeros(2), 1)
 
 
 def compiled_enabled() -> bool:
