@@ -271,3 +271,22 @@ def test_the_plant_fast_path_is_warm_and_steps_as_accept_does(test_model):
     finally:
         core._drop_segment()
         seg.close()
+
+
+def test_the_compiled_clamp_is_the_drivers():
+    """The compiled write clamps and counts as :meth:`Driver.write` does (no shipped raster over shm
+    saturates: the planner refuses one that needs more than the amplifier gives)."""
+    from drivers.base import Driver
+
+    class Null(Driver):
+        def _write(self, tick, ux, uy):
+            pass
+
+    lim = 150.0
+    d = Null(lim)
+    for u in (-1e9, -150.0000001, -150.0, -3.5, 0.0, -0.0, 149.99, 150.0, 150.0000001, 1e9):
+        c0 = d.clamps
+        sent, _ = d.write(0, u, 0.0)
+        got, clamped = kernel_shm._clamp(u, lim)
+        assert (got, clamped) == (sent, d.clamps - c0), u
+        assert np.signbit(got) == np.signbit(sent)

@@ -78,6 +78,40 @@ def _answer(a, f, last, tick, epoch, spin, w):
 
 
 @njit
+def _update(law, cxs, cys, rx, ry, wx, wy, sat_x, sat_y):
+    """The feedback commands of the closed axes (:func:`law_update`), as :func:`run_ticks`."""
+    fb, fbx, fby = law
+    bx = by = 0.0
+    if fb:
+        if fbx:
+            ipx, ixx, dx, xx, yx, csx, kix, awx = cxs
+            bx = law_update(ipx, ixx, dx, xx, yx, csx, kix, awx, rx - wx, sat_x)
+        if fby:
+            ipy, ixy, dy, xy, yy, csy, kiy, awy = cys
+            by = law_update(ipy, ixy, dy, xy, yy, csy, kiy, awy, ry - wy, sat_y)
+    return bx, by
+
+
+@njit
+def _clamp(u, lim):
+    """:meth:`drivers.base.Driver.write`'s clamp of one channel → ``(sent, 1 if clamped else 0)``."""
+    if u > lim or u < -lim:
+        return (lim if u > 0 else -lim), 1
+    return u, 0
+
+
+@njit
+def _record(rec, n, Ts, rx, ry, wx, wy, fx, fy, bx, by, sx, sy):
+    r_t, r_ref, r_w, r_ff, r_fb, r_u = rec
+    r_t[n] = n * Ts
+    r_ref[n, 0], r_ref[n, 1] = rx, ry
+    r_w[n, 0], r_w[n, 1] = wx, wy
+    r_ff[n, 0], r_ff[n, 1] = fx, fy
+    r_fb[n, 0], r_fb[n, 1] = bx, by
+    r_u[n, 0], r_u[n, 1] = sx, sy
+
+
+@njit
 def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, flags, a, f, spin):
     """Run ticks ``io[0] .. stop - 1`` through the segment ``(a, f)``; returns ``GO | CANCELLED |
     SUPERVISED | NOT_FINITE`` as :func:`scanctl.runtime.kernel.run_ticks` does, or ``WAIT | RING``.
@@ -86,11 +120,7 @@ def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, fla
     1 while the answer to the command of tick ``n - 1`` is still to be taken; ``answers`` counts the
     answers taken here. ``fio`` as :func:`run_ticks` (``w_x, w_y``: the last measurement taken).
     """
-    fb, fbx, fby = law
-    ipx, ixx, dx, xx, yx, csx, kix, awx = cxs
-    ipy, ixy, dy, xy, yy, csy, kiy, awy = cys
     sup_on, par, st, band2, peak = sup
-    r_t, r_ref, r_w, r_ff, r_fb, r_u = rec
     n, clamps, pending, cseq, mseq, epoch = io[0], io[1], io[3], io[4], io[5], io[6]
     sat_x, sat_y = fio[0], fio[1]
     w = fio[2:4]
@@ -106,37 +136,21 @@ def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, fla
         if n >= stop:
             break
         wx, wy = w[0], w[1]  # read
-        rx, ry = ref[n, 0], ref[n, 1]  # update
-        fx, fy = uff[n, 0], uff[n, 1]
-        bx = by = 0.0
-        if fb:
-            if fbx:
-                bx = law_update(ipx, ixx, dx, xx, yx, csx, kix, awx, rx - wx, sat_x)
-            if fby:
-                by = law_update(ipy, ixy, dy, xy, yy, csy, kiy, awy, ry - wy, sat_y)
+        rx, ry, fx, fy = ref[n, 0], ref[n, 1], uff[n, 0], uff[n, 1]  # update
+        bx, by = _update(law, cxs, cys, rx, ry, wx, wy, sat_x, sat_y)
         ux, uy = fx + bx, fy + by
         if not (math.isfinite(ux) and math.isfinite(uy)):  # write: the driver's check and clamp
             fio[6], fio[7] = ux, uy
             status = NOT_FINITE
             break
-        sx, sy = ux, uy
-        if sx > lim or sx < -lim:
-            sx = lim if sx > 0 else -lim
-            clamps += 1
-        if sy > lim or sy < -lim:
-            sy = lim if sy > 0 else -lim
-            clamps += 1
-        cseq = _command(a, f, cseq, epoch, n, sx, sy)
+        (sx, cx), (sy, cy) = _clamp(ux, lim), _clamp(uy, lim)
+        clamps += cx + cy
+        cseq = _command(a, f, cseq, epoch, n, sx, sy)  # ... then the command to the plant
         pending = 1
         fio[4], fio[5] = sx, sy
         sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
         sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
-        r_t[n] = n * Ts  # record
-        r_ref[n, 0], r_ref[n, 1] = rx, ry
-        r_w[n, 0], r_w[n, 1] = wx, wy
-        r_ff[n, 0], r_ff[n, 1] = fx, fy
-        r_fb[n, 0], r_fb[n, 1] = bx, by
-        r_u[n, 0], r_u[n, 1] = sx, sy
+        _record(rec, n, Ts, rx, ry, wx, wy, fx, fy, bx, by, sx, sy)
         n += 1
         if sup_on:
             rule = check(par, st, band2, peak, n - 1, wx, wy, bx, by, sx != ux, sy != uy)
