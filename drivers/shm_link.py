@@ -8,6 +8,11 @@ the status stay on Zenoh (:class:`drivers.zenoh_driver.ZenohDriver`, which owns 
 A spinning read checks, every :data:`CHECK_EVERY` passes, that the plant is still there (the
 driver's liveliness flag, the embedded process) and the reply timeout, so a plant that dies or
 freezes is a :class:`DriverFault` / :class:`DriverTimeout` as on Zenoh, never a hang.
+
+A lockstep loop whose driver is on this link runs its ticks compiled
+(:mod:`scanctl.runtime.kernel_shm`): the same mailboxes written and read from compiled code, the
+link's ``_cseq`` / ``_mseq`` kept in step, and :meth:`read_lockstep` called for every answer the
+compiled spin does not take (an error reply, a silent or lost plant).
 """
 
 from __future__ import annotations
