@@ -9,8 +9,9 @@ DAC, amplifier, the play operators, :func:`plant_sim.chain.plant_step`; then
 (seqlock, release stores). Anything else returns to Python without taking the command
 (:data:`SLOW`: :func:`plant_sim.sil.shm_serve.serve_shm` hands it to ``accept``, which refuses it
 with its reason), as do a driver waiting on its doorbell (:data:`RING`), the driver's close
-(:data:`CLOSED`) and an idle spin (:data:`IDLE`: Python looks at its stop flag and blocks on the
-command doorbell). The chain's state arrays are stepped in place; :meth:`FastServe.sync` hands
+(:data:`CLOSED`), an idle spin (:data:`IDLE`: Python looks at its stop flag and blocks on the
+command doorbell) and every :data:`CHUNK_COMMANDS` commands (:data:`CHUNK`: the core's counts
+synced, the stop flag looked at). The chain's state arrays are stepped in place; :meth:`FastServe.sync` hands
 the tick, the output and the command count back to the chain and the core.
 
 ``SCANCTL_SHM_COMPILED=0`` in the environment turns the compiled ends of the link off (this one in
@@ -30,11 +31,11 @@ from plant_sim.chain import ModalPlant, Play, plant_step, play_step
 from plant_sim.jit import njit
 from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
 
-__all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "IDLE_PASSES", "MIN_IDLE", "serve_fast",
-           "FastServe",
-           "fast_eligible", "warm"]
+__all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "CHUNK", "CHUNK_COMMANDS", "IDLE_PASSES",
+           "MIN_IDLE", "serve_fast", "FastServe", "fast_eligible", "warm"]
 
-IDLE, SLOW, RING, CLOSED = 0, 1, 2, 3
+IDLE, SLOW, RING, CLOSED, CHUNK = 0, 1, 2, 3, 4
+CHUNK_COMMANDS = 4096  # commands served before Python looks (its stop flag; the status's counts)
 # the layout's word indices as plain ints (compiled code takes module-level constants)
 C_EPOCH = C.EPOCH
 C_SEQ = C.SEQ
@@ -96,7 +97,7 @@ def _publish(a, f, ep, tick, wx, wy, ts):
 @njit
 def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
     """Serve fast-path commands until something else needs Python; returns ``IDLE | SLOW | RING |
-    CLOSED``.
+    CLOSED | CHUNK`` (:data:`CHUNK_COMMANDS` served: Python syncs the counts, looks at its stop flag).
 
     ``st = [last command seq, epoch, tick, served]`` (int64, updated); ``conv = [dac_lsb, adc_lsb,
     adc_range, amp_gain, limit_v]``; ``pw = [w_x, w_y]`` the tube's output (updated); ``plant``,
@@ -132,6 +133,9 @@ def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
             idle = 0
             if load_acquire(a, M_WAITS):
                 status = RING
+                break
+            if st[3] >= CHUNK_COMMANDS:
+                status = CHUNK
                 break
             continue
         p = load_acquire(a, H_PING)

@@ -66,6 +66,10 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
             if got == shm_fast.RING:
                 ring()
                 continue
+            if got == shm_fast.CHUNK:
+                if stop.is_set():
+                    return
+                continue
             if got == shm_fast.IDLE:
                 if stop.is_set() or q[H.CLOSED]:
                     return
