@@ -23,10 +23,12 @@ from test_sil import sim_reference, trajectories, wait_until, write_job, write_s
 from drivers.base import DriverFault, DriverTimeout
 from plant_sim.atomics import load_acquire, spin_until_changed, store_release
 from plant_sim.sil.shm import C
+from plant_sim.sil.shm_fast import CHUNK_COMMANDS
 from scanctl.config.job import load_job
 from scanctl.config.scanner import load_scanner
 from scanctl.runtime import kernel_shm
 from scanctl.runtime.backends import zenoh_driver
+from scanctl.runtime.kernel import CHUNK
 from scanctl.runtime.run import run_job, setup
 
 
@@ -106,11 +108,12 @@ def _run(tmp_path, name: str, lines: int, on_compiled=None, **backend):
 
 def test_the_compiled_exchange_equals_in_process_to_the_bit_and_is_the_one_used(tmp_path, model_cache,
                                                                                monkeypatch):
-    """The paper raster (2DOF, the supervisor on; noise, ADC, DAC) cut to 4 lines over shm: the
-    loop's compiled tick took every answer of the plant, the plant's compiled path answered every
-    command, and the recording is the in-process one. The loop's spin budget is made long (2^36
-    passes, ≈ 20 s) so that no stall of a loaded machine sends an answer to the Python wait (with
-    the shipped budget, ≈ 20 µs, a loaded machine's stalls do, and the count is the load's)."""
+    """The paper raster (2DOF, the supervisor on; noise, ADC, DAC) cut to 45 lines over shm (more
+    ticks than one compiled chunk of either end, 4096): the loop's compiled tick took every answer
+    of the plant, the plant's compiled path answered every command, and the recording is the
+    in-process one. The loop's spin budget is made long (2^36 passes, ≈ 20 s) so that no stall of
+    a loaded machine sends an answer to the Python wait (with the shipped budget, ≈ 1 ms of
+    yielding spin, a loaded machine's stalls do, and the count is the load's)."""
     monkeypatch.setattr(kernel_shm, "SPIN", 1 << 36)
     seen: dict = {}
 
@@ -124,10 +127,11 @@ def test_the_compiled_exchange_equals_in_process_to_the_bit_and_is_the_one_used(
             orig()
         d.close = close
 
-    m, d, k, job, sc = _run(tmp_path, "cx", 4, plant_count, reply_timeout_s=5.0)
+    m, d, k, job, sc = _run(tmp_path, "cx", 45, plant_count, reply_timeout_s=5.0)
     assert m["reason"] == "done" and d.link == "shm"
     assert isinstance(k, kernel_shm.Compiled)
     ticks = m["ticks"]
+    assert ticks > max(CHUNK, CHUNK_COMMANDS)  # past one chunk of each end
     assert (k.answers, k.waits) == (ticks, 0)  # every job tick's answer taken by compiled code
     assert seen["plant_fast"] > ticks  # the plant's compiled path answered every command (and the ramp's)
     z, s = trajectories(tmp_path / "cx"), sim_reference(job, sc, tmp_path / "sim")
