@@ -36,7 +36,8 @@ from scanctl.runtime.supervisor import check
 
 __all__ = ["SPIN", "WAIT", "RING", "run_ticks_shm", "eligible", "Compiled"]
 
-SPIN = 1 << 16  # passes spun for an answer before Python waits (≈ 20-100 µs; a round trip is ≈ 1-5 µs)
+SPIN = 1 << 16  # passes spun for an answer before Python waits: ≈ 0.5-1 ms with the yields of
+# plant_sim.atomics.relax past the first 2048 (a round trip is ≈ 1-5 µs when both ends have a core)
 WAIT, RING = 10, 11  # back to Python: wait for the answer there; ring the plant's doorbell
 # the layout's word indices as plain ints (compiled code takes module-level constants)
 C_SEQ, C_EPOCH, C_TICK, C_UX, C_UY, C_WAITS = C.SEQ, C.EPOCH, C.TICK, C.UX, C.UY, C.WAITS
