@@ -67,9 +67,13 @@ def test_an_atomic_spin_sees_another_threads_store_and_a_plain_one_is_hoisted():
     having spun (> 0 passes: it started before), well before its pass budget (2^40 passes ≈ 5 min
     at 0.3 ns each). The same loop with a plain load returns its whole budget at once: LLVM
     hoisted the load, the spin never looked again (the failure the atomics prevent)."""
-    k = _spin_against_a_writer(spin_until_changed, 1 << 40)
-    assert 0 < k < 1 << 40
-    assert _spin_against_a_writer(_plain_spin, 1 << 34) == 1 << 34
+    # a try whose spinner only started after the store (a stall > 20 ms of a loaded machine) shows
+    # nothing either way (0 passes): up to 5 tries, the first that shows counts
+    tries = [_spin_against_a_writer(spin_until_changed, 1 << 40) for _ in range(5)]
+    k = next((k for k in tries if k), 0)
+    assert 0 < k < 1 << 40, tries
+    plain = next(k for _ in range(5) if (k := _spin_against_a_writer(_plain_spin, 1 << 34)))
+    assert plain == 1 << 34
 
 
 def test_release_stores_and_acquire_loads_of_int_and_float_words():
