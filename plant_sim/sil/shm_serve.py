@@ -49,6 +49,8 @@ def publish(seg: Segment, epoch: int, tick: int, wx: float, wy: float, code: int
 
 def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
     """Serve ``core``'s per-tick exchange over ``seg`` until ``stop`` is set or the driver closes."""
+    if not core.realtime and shm_fast.fast_eligible(core):
+        return _serve_compiled(core, seg, stop)
     q, d = seg.q, seg.d
     realtime = core.realtime
     accept, lock, poll = core.accept, core.lock, core.poll
@@ -59,24 +61,7 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
     dozed = False
     budget = SPIN_PASSES  # spin passes before blocking, adapted as the driver's
     next_boundary = core.next_deadline() if realtime else 0.0
-    fast = shm_fast.FastServe(core, seg) if shm_fast.fast_eligible(core) else None
     while True:
-        if fast is not None:
-            got, last = fast.serve(last)
-            if got == shm_fast.RING:
-                ring()
-                continue
-            if got == shm_fast.CHUNK:
-                if stop.is_set():
-                    return
-                continue
-            if got == shm_fast.IDLE:
-                if stop.is_set() or q[H.CLOSED]:
-                    return
-                _doze(seg, last)
-                continue
-            if got == shm_fast.CLOSED:
-                return
         s1 = q[C.SEQ]
         if s1 != last and not s1 & 1:
             epoch, tick, ux, uy = q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY]
@@ -112,6 +97,49 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
             dozed = True
             _doze(seg, last)
             idle = 1023  # and look at stop and closed at once
+
+
+def _serve_compiled(core, seg: Segment, stop: threading.Event) -> None:
+    """Lockstep through the compiled path (:mod:`plant_sim.sil.shm_fast`); the rest here."""
+    q = seg.q
+    ring = seg.meas_bell.ring
+    fast = shm_fast.FastServe(core, seg)
+    last = q[C.SEQ]
+    while True:
+        got, last = fast.serve(last)
+        if got == shm_fast.RING:
+            ring()
+        elif got == shm_fast.CHUNK:
+            if stop.is_set():
+                return
+        elif got == shm_fast.IDLE:
+            if stop.is_set() or q[H.CLOSED]:
+                return
+            _doze(seg, last)
+        elif got == shm_fast.CLOSED:
+            return
+        else:  # SLOW: a command the fast path does not take goes through accept, which refuses it
+            taken = _accept_one(core, seg, last)
+            if taken == last:  # nothing whole there (a plant not reset, a command being rewritten)
+                _doze(seg, last)
+            last = taken
+
+
+def _accept_one(core, seg: Segment, last: int) -> int:
+    """The new command (if one is there, whole) through :meth:`PlantCore.accept` and its answer or
+    error published, as :func:`serve_shm` does in lockstep; returns the command seq now taken."""
+    q, d = seg.q, seg.d
+    s1 = q[C.SEQ]
+    if s1 == last or s1 & 1:
+        return last
+    epoch, tick, ux, uy = q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY]
+    if q[C.SEQ] != s1:
+        return last  # overwritten while read: the next pass reads it again
+    code, text, t, wx, wy = core.accept(epoch & 0xFFFFFFFF, tick, ux, uy)
+    publish(seg, epoch, t, wx, wy, code, 0.0 if code else time.perf_counter(), text)
+    if q[M.WAITS]:
+        seg.meas_bell.ring()
+    return s1
 
 
 def _doze(seg: Segment, last: int) -> None:
