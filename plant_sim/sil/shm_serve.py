@@ -8,6 +8,11 @@ arrival), each period boundary's sample is published with its sample time ``t0 +
 the watchdog drives the outputs to zero when commands stop (also when the driver's process is
 gone: a dead driver sends nothing). The thread answers the header's ``ping`` with ``pong``.
 
+Lockstep, when the chain is the shipped one (:func:`plant_sim.sil.shm_fast.fast_eligible`), the
+spin and every in-order command run compiled (:mod:`plant_sim.sil.shm_fast`); the thread comes
+back here for everything else — a command ``accept`` refuses, a doorbell to ring, the driver's
+close, and an idle spin, after which it blocks on the command doorbell as below.
+
 Lockstep: after :data:`plant_sim.sil.shm.SPIN_PASSES` idle passes the thread blocks on the command
 doorbell (the driver rings it), so an idle plant, or one sharing a loaded core with its driver,
 does not spin away the CPU the driver needs. Realtime: the thread spins without blocking — it
@@ -19,6 +24,7 @@ from __future__ import annotations
 import threading
 import time
 
+from plant_sim.sil import shm_fast
 from plant_sim.sil.shm import MIN_SPIN, SPIN_PASSES, WAIT_S, C, H, M, Segment
 
 __all__ = ["publish", "serve_shm"]
@@ -43,6 +49,8 @@ def publish(seg: Segment, epoch: int, tick: int, wx: float, wy: float, code: int
 
 def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
     """Serve ``core``'s per-tick exchange over ``seg`` until ``stop`` is set or the driver closes."""
+    if not core.realtime and shm_fast.fast_eligible(core):
+        return _serve_compiled(core, seg, stop)
     q, d = seg.q, seg.d
     realtime = core.realtime
     accept, lock, poll = core.accept, core.lock, core.poll
@@ -89,6 +97,49 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
             dozed = True
             _doze(seg, last)
             idle = 1023  # and look at stop and closed at once
+
+
+def _serve_compiled(core, seg: Segment, stop: threading.Event) -> None:
+    """Lockstep through the compiled path (:mod:`plant_sim.sil.shm_fast`); the rest here."""
+    q = seg.q
+    ring = seg.meas_bell.ring
+    fast = shm_fast.FastServe(core, seg)
+    last = q[C.SEQ]
+    while True:
+        got, last = fast.serve(last)
+        if got == shm_fast.RING:
+            ring()
+        elif got == shm_fast.CHUNK:
+            if stop.is_set():
+                return
+        elif got == shm_fast.IDLE:
+            if stop.is_set() or q[H.CLOSED]:
+                return
+            _doze(seg, last)
+        elif got == shm_fast.CLOSED:
+            return
+        else:  # SLOW: a command the fast path does not take goes through accept, which refuses it
+            taken = _accept_one(core, seg, last)
+            if taken == last:  # nothing whole there (a plant not reset, a command being rewritten)
+                _doze(seg, last)
+            last = taken
+
+
+def _accept_one(core, seg: Segment, last: int) -> int:
+    """The new command (if one is there, whole) through :meth:`PlantCore.accept` and its answer or
+    error published, as :func:`serve_shm` does in lockstep; returns the command seq now taken."""
+    q, d = seg.q, seg.d
+    s1 = q[C.SEQ]
+    if s1 == last or s1 & 1:
+        return last
+    epoch, tick, ux, uy = q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY]
+    if q[C.SEQ] != s1:
+        return last  # overwritten while read: the next pass reads it again
+    code, text, t, wx, wy = core.accept(epoch & 0xFFFFFFFF, tick, ux, uy)
+    publish(seg, epoch, t, wx, wy, code, 0.0 if code else time.perf_counter(), text)
+    if q[M.WAITS]:
+        seg.meas_bell.ring()
+    return s1
 
 
 def _doze(seg: Segment, last: int) -> None:
