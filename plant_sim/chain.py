@@ -84,6 +84,15 @@ def plant_step(indptr: np.ndarray, indices: np.ndarray, data: np.ndarray, xu: np
 
 
 @njit
+def adc_step(w: float, lsb: float, r: float) -> float:
+    """The ADC of :meth:`PlantChain.sample`, compiled: ``min(max(round(w / lsb) * lsb, -r), r)``
+    (``round`` is ``rint``: half to even), for the compiled loops."""
+    q = np.rint(w / lsb) * lsb
+    q = q if not (-r > q) else -r  # Python's max(q, -r)
+    return q if not (r < q) else r  # min(., r)
+
+
+@njit
 def play_step(hs: np.ndarray, z: np.ndarray, r: np.ndarray, p: np.ndarray, u: float) -> float:
     """One sample of :class:`plant_sim.hysteresis.PlayStack`, compiled, the same operations in the
     same order: ``hs = [p0, d, k, P, S, C, u_prev]``, ``z`` the plays, ``r``, ``p`` the thresholds

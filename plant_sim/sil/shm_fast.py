@@ -27,7 +27,7 @@ import os
 import numpy as np
 
 from plant_sim.atomics import load_acquire, now, relax, store_release
-from plant_sim.chain import ModalPlant, Play, plant_step, play_step
+from plant_sim.chain import ModalPlant, Play, adc_step, plant_step, play_step
 from plant_sim.jit import njit
 from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
 
@@ -55,15 +55,6 @@ M_WX = M.WX
 M_WY = M.WY
 IDLE_PASSES = 1 << 16  # idle spin passes before Python looks at its stop flag (≈ 1 ms, yielding)
 MIN_IDLE = 256  # ... and after idle returns in a row (≈ 1-3 µs, then the doorbell)
-
-
-@njit
-def _adc(w: float, lsb: float, r: float) -> float:
-    """The ADC of :meth:`PlantChain.sample`: ``min(max(round(w / lsb) * lsb, -r), r)`` (``round``
-    is ``rint``, half to even)."""
-    q = np.rint(w / lsb) * lsb
-    q = q if not (-r > q) else -r
-    return q if not (r < q) else r
 
 
 @njit
@@ -126,7 +117,7 @@ def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
             if tick < T:
                 wx, wy = wx + noise[tick, 0], wy + noise[tick, 1]
             if adc_lsb:
-                wx, wy = _adc(wx, adc_lsb, rng), _adc(wy, adc_lsb, rng)
+                wx, wy = adc_step(wx, adc_lsb, rng), adc_step(wy, adc_lsb, rng)
             _publish(a, f, ep, tick, wx, wy, ts)
             last = s1
             st[3] += 1

@@ -30,7 +30,7 @@ import math
 import numpy as np
 from numba import types
 
-from plant_sim.chain import plant_step, play_step
+from plant_sim.chain import adc_step, plant_step, play_step
 from plant_sim.exact_zoh import advance, output
 from plant_sim.jit import njit
 from scanctl.feedback.laws import law_update
@@ -41,14 +41,6 @@ __all__ = ["CHUNK", "GO", "CANCELLED", "SUPERVISED", "NOT_FINITE", "OVERRUN", "r
 # ticks per call: returning to Python costs ~1 µs, a 4096-tick chunk ~1 ms of compiled work
 CHUNK = 4096
 GO, CANCELLED, SUPERVISED, NOT_FINITE, OVERRUN = 0, 1, 2, 3, 4
-
-
-@njit
-def _adc(w: float, lsb: float, r: float) -> float:
-    """The ADC of :meth:`plant_sim.chain.PlantChain.sample` (``round`` is ``rint``: half to even)."""
-    q = np.rint(w / lsb) * lsb
-    q = q if not (-r > q) else -r  # Python's max(q, -r)
-    return q if not (r < q) else r  # min(., r)
 
 
 @njit
@@ -89,7 +81,7 @@ def run_ticks(stop, Ts, uff, ref, law, cxs, cys, plant, noise, conv, sup, rec, i
         if n < T:
             wx, wy = wx + noise[n, 0], wy + noise[n, 1]
         if adc_lsb:
-            wx, wy = _adc(wx, adc_lsb, rng), _adc(wy, adc_lsb, rng)
+            wx, wy = adc_step(wx, adc_lsb, rng), adc_step(wy, adc_lsb, rng)
         # update
         rx, ry = ref[n, 0], ref[n, 1]
         fx, fy = uff[n, 0], uff[n, 1]
@@ -389,7 +381,7 @@ def run_ticks_rt(stop, Ts, uff, ref, law, cxs, cys, tube, noise, conv, sup, rec,
         if n < T:
             wx, wy = wx + noise[n, 0], wy + noise[n, 1]
         if adc_lsb:
-            wx, wy = _adc(wx, adc_lsb, rng), _adc(wy, adc_lsb, rng)
+            wx, wy = adc_step(wx, adc_lsb, rng), adc_step(wy, adc_lsb, rng)
         # update
         rx, ry = ref[n, 0], ref[n, 1]
         fx, fy = uff[n, 0], uff[n, 1]
