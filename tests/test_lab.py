@@ -17,6 +17,7 @@ import threading
 from pathlib import Path
 
 import pytest
+import yaml
 import zenoh
 from test_daemon import (
     CONFIGS,
@@ -82,6 +83,12 @@ class Proc:
         self._log.close()
 
 
+def _pin_zenoh_link(scanner: Path) -> None:
+    raw = yaml.safe_load(scanner.read_text())
+    raw["backend"]["link"] = "zenoh"
+    scanner.write_text(yaml.safe_dump(raw, sort_keys=False))
+
+
 class SecureLab:
     """``scanctl lab init`` on ports ``port`` (router), ``port + 1``, ``port + 2`` (plants), then
     every process; :meth:`close` ends them all."""
@@ -93,6 +100,8 @@ class SecureLab:
         plan = plan_lab(",".join(SCANNERS), USERS, router=self.router_ep,
                         plants=",".join(f"{s}={e}" for s, e in self.plant_ep.items()))
         self.files = init_lab(self.root, plan, base_scanner=CONFIGS / "scanner-sil.yaml")["files"]
+        for s in SCANNERS:  # per tick over TLS (the link the lab's remote plants use): a 400-line job
+            _pin_zenoh_link(Path(self.files[f"scanner-{s}"]))  # takes seconds, not a shm link's 0.2 s
         self.procs: list = []
         py = sys.executable
         try:
@@ -237,7 +246,8 @@ def test_an_observer_looks_and_watches_but_may_not_submit_or_cancel(lab, users):
     sub.undeclare()
     ok, listing = alice.status()
     assert len(listing["jobs"]) == n_jobs  # nothing of bob's got in
-    assert alice.status(mine["job_id"])[1]["state"] in ("queued", "planning", "running")  # not cancelled
+    st = alice.status(mine["job_id"])[1]
+    assert st["state"] != "cancelled" and st.get("cancelled_by") is None, st  # bob's cancel never got in
     alice.cancel(mine["job_id"])
 
 
