@@ -210,3 +210,21 @@ def test_the_loop_puts_its_deadlines_just_after_a_backends_sample_edges(test_mod
     out = lp.run()
     k = (lp._t0 - SAMPLE_LAG * Ts - drv.sample_clock_t0_s) / Ts
     assert out.reason == "done" and abs(k - round(k)) < 1e-6
+
+
+def test_sched_fifo_reports_the_kernels_realtime_throttling():
+    """With SCHED_FIFO applied the metrics say whether the kernel throttles it (a busy-waiting
+    loop is stopped ~50 ms after each 0.95 s when it does); where FIFO is not permitted, why not."""
+    from pathlib import Path
+
+    from scanctl.runtime.loop import RT_RUNTIME, apply_sched, restore_sched
+
+    sched, restore = apply_sched(LoopSettings(clock="realtime", fifo_priority=10, mlock=False))
+    try:
+        if "fifo_error" in sched:
+            assert sched["fifo_priority"] is None
+        else:
+            assert sched["fifo_priority"] == 10
+            assert sched["rt_runtime_us"] == int(Path(RT_RUNTIME).read_text())
+    finally:
+        restore_sched(restore)

@@ -12,6 +12,7 @@ the garbage collector is frozen while the job runs.
 from __future__ import annotations
 
 import gc
+import logging
 import math
 import os
 import signal
@@ -32,6 +33,8 @@ from scanctl.runtime.supervisor import Supervised, Supervisor
 
 __all__ = ["State", "Recording", "RunOutcome", "apply_sched",
            "restore_sched", "ControlLoop", "WATCH_S"]
+
+log = logging.getLogger(__name__)
 
 WATCH_S = 20e-3  # real time: the caller's thread looks at the compiled run this often (progress, cancel)
 
@@ -100,6 +103,7 @@ def apply_sched(s: LoopSettings) -> tuple[dict, dict]:
             restore["policy"] = (os.sched_getscheduler(0), os.sched_getparam(0))
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(s.fifo_priority))
             out["fifo_priority"] = s.fifo_priority
+            out.update(_rt_throttle())
         except OSError as exc:
             out["fifo_error"] = str(exc)
     if s.clock == "realtime" and s.mlock:
@@ -108,6 +112,23 @@ def apply_sched(s: LoopSettings) -> tuple[dict, dict]:
 
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h> on Linux
+RT_RUNTIME = "/proc/sys/kernel/sched_rt_runtime_us"
+
+
+def _rt_throttle() -> dict:
+    """The kernel's realtime throttling, for the metrics (``rt_runtime_us``, -1: off). On (the
+    default, 950000 of each 1000000 µs), a SCHED_FIFO loop that busy-waits is stopped for 50 ms
+    after 0.95 s of running: measured, a 46.5 ms stall 1 s into a 50 kHz identification."""
+    try:
+        with open(RT_RUNTIME) as f:
+            us = int(f.read().strip())
+    except (OSError, ValueError):
+        return {}
+    if us >= 0:
+        log.warning("loop: SCHED_FIFO with the kernel's realtime throttling on (%s = %d): a busy-waiting "
+                    "loop is stopped for a while after each %.2f s of running; -1 turns it off "
+                    "(docs/realtime.md)", RT_RUNTIME, us, us * 1e-6)
+    return {"rt_runtime_us": us}
 
 
 def _mlockall(restore: dict) -> dict:
