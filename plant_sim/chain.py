@@ -365,7 +365,8 @@ class PlantChain:
         self.plant.wx, self.plant.wy = self._exact.output(self.plant.s)
 
     def measure_at(self, tick: int, t: float) -> tuple[float, float]:
-        """ADC reading (m) of ``tick`` taken at time ``t`` (s): the tube as it is then."""
+        """ADC reading (m) of ``tick`` read at time ``t`` (s): the tube as it is then, or with a
+        :meth:`sample_clock`, as it was at the tick's edge."""
         if tick != self.tick:
             raise LockstepError(f"lockstep: read of tick {tick}, plant is at tick {self.tick}")
         if self._edge0 is None:
