@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import atexit
 import collections
+import logging
 import os
 import signal
 import socket
@@ -21,6 +22,8 @@ import weakref
 from collections.abc import Sequence
 
 from drivers.base import DriverFault, DriverTimeout
+
+log = logging.getLogger(__name__)
 
 __all__ = ["READY", "free_port", "EmbeddedPlant"]
 
@@ -127,6 +130,7 @@ class EmbeddedPlant:
                 os.kill(p.pid, signal.SIGCONT)  # a stopped (frozen) plant acts on SIGTERM once continued
                 p.wait(timeout_s)
             except subprocess.TimeoutExpired:
+                log.warning("plant-sim (pid %d) did not end within %g s of SIGTERM: killed", p.pid, timeout_s)
                 p.kill()
                 p.wait(timeout_s)
             except ProcessLookupError:

@@ -483,9 +483,9 @@ def embedded_plants(pid: int) -> list[int]:
 
 def test_a_frozen_embedded_plant_ends_the_run_at_its_reply_timeout(tmp_path, model_cache):
     """SIGSTOP of the plant ``scanctl run`` started itself: the run faults at the 0.5 s reply
-    timeout and exits soon after (the frozen plant is continued to take its SIGTERM, not waited
-    for 2 s and killed). Bound: 0.5 s + 1.5 s for the ramp, the results and the exit on a loaded
-    machine; the 2 s SIGTERM wait it replaces alone would break it."""
+    timeout and ends the frozen plant: continued, it takes its SIGTERM (a plant still there 2 s
+    after it is killed, and the run says so on stderr: without the SIGCONT that is every frozen
+    plant)."""
     from test_sil import Proc, scanctl_run, write_job, write_scanner
 
     name = f"frz{os.getpid()}"
@@ -495,14 +495,12 @@ def test_a_frozen_embedded_plant_ends_the_run_at_its_reply_timeout(tmp_path, mod
         run.wait_for("running:", timeout=300)  # the first test of a session builds the models
         (pid,) = until(lambda: embedded_plants(run.pid), 10, "the embedded plant")
         os.kill(pid, signal.SIGSTOP)
-        t0 = time.monotonic()
         rc, out = run.finish(timeout=30)
-        took = time.monotonic() - t0
     finally:
         run.kill()
     m = json.loads(out)
     assert rc == 1 and m["state"] == "faulted" and "within 0.5 s" in m["error"], m["error"]
-    assert took <= 2.0, f"exited {took:.2f} s after SIGSTOP"
+    assert not any("of SIGTERM: killed" in ln for ln in run.err), "".join(run.err)
     assert pid not in alive({pid})
 
 
