@@ -315,15 +315,7 @@ class PlantChain:
     def advance(self, ux: float, uy: float) -> None:
         """One period with ``(ux, uy)`` (V) held: DAC quantisation, amplifier, hysteresis, exact
         ZOH step (creep in it)."""
-        lsb = self._dac_lsb
-        if lsb:
-            ux, uy = round(ux / lsb) * lsb, round(uy / lsb) * lsb
-        g = self._gain
-        h = self.hyst
-        if h is None:
-            self.plant.step(ux * g, uy * g)
-        else:
-            self.plant.step(h[0].step(ux * g), h[1].step(uy * g))
+        self.plant.step(*self.tube_input(ux, uy))
         self.tick += 1
 
     # ----- the wall clock: the tube between the real times commands arrive at ---------------------
