@@ -36,11 +36,12 @@ from plant_sim.jit import njit
 from scanctl.feedback.laws import law_update
 from scanctl.runtime.supervisor import check, late
 
-__all__ = ["CHUNK", "GO", "CANCELLED", "SUPERVISED", "NOT_FINITE", "OVERRUN", "run_ticks", "run_ticks_rt"]
+__all__ = ["CHUNK", "GO", "CANCELLED", "SUPERVISED", "NOT_FINITE", "OVERRUN", "STALE", "run_ticks",
+           "run_ticks_rt"]
 
 # ticks per call: returning to Python costs ~1 µs, a 4096-tick chunk ~1 ms of compiled work
 CHUNK = 4096
-GO, CANCELLED, SUPERVISED, NOT_FINITE, OVERRUN = 0, 1, 2, 3, 4
+GO, CANCELLED, SUPERVISED, NOT_FINITE, OVERRUN, STALE = 0, 1, 2, 3, 4, 5
 
 
 @njit

@@ -22,26 +22,42 @@ every tick, and a dead one stops answering, which ends a spin.
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from drivers.base import DriverFault
 from plant_sim.atomics import load_acquire, relax, store_release
 from plant_sim.jit import njit
-from plant_sim.sil.shm import C, M
+from plant_sim.sil.shm import C, H, M
 from plant_sim.sil.shm_fast import compiled_enabled
+from plant_sim.sil.wire import Status, status_name
 from scanctl.feedback.laws import law_update
-from scanctl.runtime.kernel import CANCELLED, GO, NOT_FINITE, SUPERVISED, _law, _no_law
-from scanctl.runtime.supervisor import check
+from scanctl.runtime.kernel import (
+    CANCELLED,
+    GO,
+    NOT_FINITE,
+    OVERRUN,
+    STALE,
+    SUPERVISED,
+    _law,
+    _no_law,
+    _now,
+    _wait,
+)
+from scanctl.runtime.supervisor import check, late
 
-__all__ = ["SPIN", "WAIT", "RING", "run_ticks_shm", "eligible", "Compiled"]
+__all__ = ["SPIN", "WAIT", "RING", "REFUSED", "WATCHDOG", "run_ticks_shm", "run_ticks_shm_rt", "eligible",
+           "Compiled"]
 
 SPIN = 1 << 16  # passes spun for an answer before Python waits: ≈ 0.5-1 ms with the yields of
 # plant_sim.atomics.relax past the first 2048 (a round trip is ≈ 1-5 µs when both ends have a core)
 WAIT, RING = 10, 11  # back to Python: wait for the answer there; ring the plant's doorbell
+REFUSED, WATCHDOG = 12, 13  # real time: the plant refused a command (error reply); its watchdog tripped
 # the layout's word indices as plain ints (compiled code takes module-level constants)
 C_SEQ, C_EPOCH, C_TICK, C_UX, C_UY, C_WAITS = C.SEQ, C.EPOCH, C.TICK, C.UX, C.UY, C.WAITS
 M_SEQ, M_EPOCH, M_TICK, M_WX, M_WY, M_CODE = M.SEQ, M.EPOCH, M.TICK, M.WX, M.WY, M.CODE
+M_T_SAMPLE, H_WATCHDOG = M.T_SAMPLE, H.WATCHDOG
 
 
 @njit
@@ -171,11 +187,119 @@ def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, fla
     return status
 
 
+# ----- real time: the plant's sample clock through the segment ----------------------------------
+
+
+@njit
+def _sample(a, f, mseq, want, give_up, ts, have, wd0):
+    """Spin until the measurement mailbox holds the sample of the plant's tick ``want`` or a newer
+    one (taken into ``have = [w_x, w_y, tick, t_sample, code]``), or until the time ``give_up``
+    (the newest sample there is stays in ``have``: its age decides); returns ``(seq taken, GO |
+    REFUSED | WATCHDOG)`` (an error reply, its code in ``have[4]``; the plant's watchdog count
+    moved from ``wd0``)."""
+    while True:
+        s1 = load_acquire(a, M_SEQ)
+        if s1 != mseq and not s1 & 1:
+            t, code = load_acquire(a, M_TICK), load_acquire(a, M_CODE)
+            wx, wy, tsm = load_acquire(f, M_WX), load_acquire(f, M_WY), load_acquire(f, M_T_SAMPLE)
+            if load_acquire(a, M_SEQ) == s1:
+                mseq = s1
+                if code != 0:
+                    have[4] = code
+                    return mseq, REFUSED
+                have[0], have[1], have[2], have[3] = wx, wy, t, tsm
+        if have[2] >= want:
+            return mseq, GO
+        if load_acquire(a, H_WATCHDOG) != wd0:
+            return mseq, WATCHDOG
+        if _now(ts) > give_up:
+            return mseq, GO
+
+
+@njit
+def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, io, fio, flags, a, f, clock,
+                     have):
+    """:func:`run_ticks_shm` in real time: each tick waits for its deadline, reads the sample the
+    plant process took at its own clock's edge just before it, and writes its command, which the
+    plant latches when it sees it (its honest time line).
+
+    The deadlines sit ``lag`` after the plant's sample edges ``e0 + k Ts`` (the plant's ``t0``):
+    tick 0's is the first ``e0 + k0 Ts + lag`` from the call on (computed here: no Python runs
+    between it and the first tick), and tick ``n`` uses the sample of the plant's tick ``k0 + n``,
+    spinning for it if it is not there yet, until it is ``max_age`` old; the sample used is then
+    checked for its age (``STALE``), as :meth:`scanctl.runtime.loop._Pacer.check_age` does. A dead
+    or frozen plant therefore stops the run within ``max_age``.
+
+    ``clock = [t0, e0, lag, max_age, -, spin, pace (6)]`` (``t0 = 0``: set here; ``pace`` as
+    :func:`scanctl.runtime.kernel.run_ticks_rt`); ``io = [n, clamps, rule, k0, command seq,
+    measurement seq, epoch, the plant's watchdog count]``; ``fio`` as :func:`run_ticks_shm`
+    (``fio[6]``: the stale sample's age); ``r_late`` each tick's lateness.
+    """
+    sup_on, par, st, band2, peak = sup
+    ts = np.zeros(4, np.int64)
+    pace = clock[6:12]
+    n, clamps, cseq, mseq, epoch, wd0 = io[0], io[1], io[4], io[5], io[6], io[7]
+    sat_x, sat_y = fio[0], fio[1]
+    status = GO
+    if clock[0] == 0.0:  # the clock starts here: the next deadline just after a plant's edge
+        k0 = math.ceil((_now(ts) - clock[1] - clock[2]) / Ts)
+        clock[0] = clock[1] + k0 * Ts + clock[2]
+        io[3] = k0
+    t0, k0, max_age = clock[0], io[3], clock[3]
+    while n < stop:
+        lag = _wait(ts, t0, n, Ts, clock[5], pace, r_late)
+        if lag == 2:
+            status = OVERRUN
+            break
+        if lag == 1 and sup_on:  # a late tick: the supervisor's envelope rules hold their verdict a while
+            late(par, st, n)
+        # read: the sample of the plant's edge before this deadline
+        mseq, got = _sample(a, f, mseq, k0 + n, clock[1] + (k0 + n) * Ts + max_age, ts, have, wd0)
+        if got != GO:
+            status = got
+            break
+        age = _now(ts) - have[3]
+        if age > max_age:
+            fio[6] = age
+            status = STALE
+            break
+        wx, wy = have[0], have[1]
+        rx, ry, fx, fy = ref[n, 0], ref[n, 1], uff[n, 0], uff[n, 1]  # update
+        bx, by = _update(law, cxs, cys, rx, ry, wx, wy, sat_x, sat_y)
+        ux, uy = fx + bx, fy + by
+        if not (math.isfinite(ux) and math.isfinite(uy)):  # write: the driver's check and clamp
+            fio[6], fio[7] = ux, uy
+            status = NOT_FINITE
+            break
+        (sx, cx), (sy, cy) = _clamp(ux, lim), _clamp(uy, lim)
+        clamps += cx + cy
+        cseq = _command(a, f, cseq, epoch, n, sx, sy)  # the plant latches it when it sees it
+        fio[2], fio[3], fio[4], fio[5] = wx, wy, sx, sy
+        sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
+        sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
+        _record(rec, n, Ts, rx, ry, wx, wy, fx, fy, bx, by, sx, sy)
+        n += 1
+        io[0] = n  # published every tick: the run's own thread watches it for progress
+        if sup_on:
+            rule = check(par, st, band2, peak, n - 1, wx, wy, bx, by, sx != ux, sy != uy)
+            if rule:
+                io[2] = rule
+                fio[6], fio[7], fio[8], fio[9] = wx, wy, bx, by
+                status = SUPERVISED
+                break
+        if flags[0]:
+            status = CANCELLED
+            break
+    io[0], io[1], io[4], io[5] = n, clamps, cseq, mseq
+    fio[0], fio[1] = sat_x, sat_y
+    return status
+
+
 def eligible(loop) -> bool:
-    """Whether :func:`run_ticks_shm` can run ``loop``'s ticks: lockstep, a
-    :class:`drivers.zenoh_driver.ZenohDriver` as shipped whose per-tick exchange is on the
-    shared-memory link, and the controllers and supervisor of the product (and
-    ``SCANCTL_SHM_COMPILED`` is not ``0``: :func:`plant_sim.sil.shm_fast.compiled_enabled`)."""
+    """Whether :func:`run_ticks_shm` (lockstep) or :func:`run_ticks_shm_rt` (real time) can run
+    ``loop``'s ticks: a :class:`drivers.zenoh_driver.ZenohDriver` as shipped on the loop's clock whose
+    per-tick exchange is on the shared-memory link, and the controllers and supervisor of the
+    product (and ``SCANCTL_SHM_COMPILED`` is not ``0``: :func:`plant_sim.sil.shm_fast.compiled_enabled`)."""
     from drivers.base import Driver
     from drivers.shm_link import ShmLink
     from drivers.zenoh_driver import ZenohDriver
@@ -185,13 +309,14 @@ def eligible(loop) -> bool:
     drv = loop.driver
     if not compiled_enabled() or type(drv) is not ZenohDriver:
         return False
-    if loop.settings.clock != "lockstep" or drv.clock != "lockstep":
+    if loop.settings.clock != drv.clock:
         return False
     link = drv.shm
     if drv.link != "shm" or type(link) is not ShmLink or type(drv).write is not Driver.write:
         return False
     v = vars(drv)
-    if "write" in v or v.get("read") != drv._read_shm_lockstep or v.get("_write") != link.write:
+    read = drv._read_shm_lockstep if drv.clock == "lockstep" else drv._read_shm_latest
+    if "write" in v or v.get("read") != read or v.get("_write") != link.write:
         return False
     if loop.feedback and not (type(loop.cx) is AxisController and type(loop.cy) is AxisController):
         return False
@@ -199,14 +324,12 @@ def eligible(loop) -> bool:
 
 
 class Compiled:
-    """:func:`run_ticks_shm`'s arguments for one armed loop, the rare cases in Python, and the
-    driver's and link's state synced back (the interface of :class:`scanctl.runtime.kernel.Compiled`).
+    """:func:`run_ticks_shm`'s (or, in real time, :func:`run_ticks_shm_rt`'s) arguments for one armed
+    loop, the rare cases in Python, and the driver's and link's state synced back (the interface of
+    :class:`scanctl.runtime.kernel.Compiled`).
 
     ``answers`` counts the plant's answers taken by compiled code, ``waits`` those Python waited
     for (the budget ran out, or the answer was not the expected measurement)."""
-
-    realtime = False
-    overruns = (0, 0, 0.0)
 
     def __init__(self, loop, flags: np.ndarray):
         drv = loop.driver
@@ -217,7 +340,7 @@ class Compiled:
         self.cys = _law(loop.cy) if fb else _no_law()
         sup = loop.supervisor
         self.sup = ((True, sup.par, sup.st, sup.band2, sup.peak) if sup is not None else
-                    (False, np.zeros(12), np.zeros(10), np.zeros((1, 2)), np.zeros((1, 2))))
+                    (False, np.zeros(13), np.zeros(11), np.zeros((1, 2)), np.zeros((1, 2))))
         r = loop.rec
         self.rec = (r.t, r.w_ref, r.w, r.u_ff, r.u_fb, r.u)
         self.a, self.f = self.link.seg.arrays()
@@ -226,34 +349,60 @@ class Compiled:
         self.flags = flags
         self.waits = 0
         self.rings = 0
+        self.realtime = drv.clock == "realtime"
+        self.clock = np.zeros(12)
+        self.have = np.zeros(5)
 
     @property
     def answers(self) -> int:
-        return int(self.io[7])
+        return int(self.io[7]) if not self.realtime else 0
+
+    @property
+    def overruns(self) -> tuple[int, int, float]:
+        """Real time: (late ticks, late in a row, the last lateness past the policy)."""
+        if not self.realtime:
+            return 0, 0, 0.0
+        return int(self.clock[6]), int(self.clock[7]), float(self.clock[11])
 
     def start(self) -> None:
         """Take the driver's and the link's state (tick 0: the reset's measurement in hand)."""
         drv, link = self.drv, self.link
-        n = 0
-        pending = int(drv._have_tick != n)
-        self.io[:] = (n, drv.clamps, 0, pending, link._cseq, link._mseq, link.epoch, self.io[7])
         self.fio[:] = (0.0, 0.0, *drv._have, *drv.last_command, 0.0, 0.0, 0.0, 0.0)
+        if self.realtime:  # t0 = 0: run_ticks_shm_rt starts the clock after the plant's next edge
+            from scanctl.runtime.loop import sample_lag
+
+            lp, ls = self.loop, self.loop.settings
+            self.io[:] = (0, drv.clamps, 0, 0, link._cseq, link._mseq, link.epoch, link._watchdog)
+            self.clock[:] = (0.0, drv.sample_clock_t0_s, sample_lag(drv, lp.Ts), lp.max_sample_age_s, 0.0,
+                             ls.spin_s, 0.0, 0.0, float(ls.overrun_policy == "fault"), ls.max_overruns,
+                             ls.max_consecutive_overruns, 0.0)
+            self.have[:] = (*drv._have, -1.0, link.sample_time_s or 0.0, 0.0)
+            return
+        pending = int(drv._have_tick != 0)
+        self.io[:] = (0, drv.clamps, 0, pending, link._cseq, link._mseq, link.epoch, self.io[7])
 
     def warm(self) -> None:
         """Load (or, once per machine, compile) the machine code: a call that runs no tick."""
         self.start()
-        run_ticks_shm(0, self.loop.Ts, self.loop.u_ff, self.loop.w_ref, self.law, self.cxs, self.cys,
-                      float(self.drv.limit_v), self.sup, self.rec, self.io, self.fio, self.flags, self.a,
-                      self.f, SPIN)
+        self._call(0)
         self.sync()
 
-    def run(self, stop: int) -> int:
+    def _call(self, stop: int) -> int:
         lp, lim = self.loop, float(self.drv.limit_v)
+        if self.realtime:
+            return run_ticks_shm_rt(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, lim,
+                                    self.sup, self.rec, lp.rec.lateness, self.io, self.fio, self.flags,
+                                    self.a, self.f, self.clock, self.have)
+        return run_ticks_shm(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, lim, self.sup,
+                             self.rec, self.io, self.fio, self.flags, self.a, self.f, SPIN)
+
+    def run(self, stop: int) -> int:
+        if self.realtime:
+            return self._run_rt(stop)
         while True:
             if self.drv._lost is not None:
                 raise DriverFault(self.drv._lost)
-            status = run_ticks_shm(stop, lp.Ts, lp.u_ff, lp.w_ref, self.law, self.cxs, self.cys, lim,
-                                   self.sup, self.rec, self.io, self.fio, self.flags, self.a, self.f, SPIN)
+            status = self._call(stop)
             if status == RING:
                 self.rings += 1
                 self.link._ring()
@@ -261,6 +410,22 @@ class Compiled:
                 self._wait()
             else:
                 return status
+
+    def _run_rt(self, stop: int) -> int:
+        """The whole real-time run in one call; the plant's refusal, its watchdog and its loss are
+        :class:`drivers.base.DriverFault` as :meth:`drivers.shm_link.ShmLink.read_latest` raises them."""
+        status = self._call(stop)
+        where, seg = self.drv.where, self.link.seg
+        if status == REFUSED:
+            code = status_name(int(self.have[4]))
+            raise DriverFault(f"{where} refused a command ({code}): {seg.read_text()}")
+        if status == WATCHDOG:
+            raise DriverFault(f"{where} reports {Status.WATCHDOG.name}: {seg.read_text()}")
+        if status == STALE:
+            why = self.drv._why_lost()
+            if why is not None:  # a plant that died stops publishing: say that, not "stale"
+                raise DriverFault(why)
+        return status
 
     def _wait(self) -> None:
         """The answer to the last command, the Python way: block, time out, raise the plant's refusal."""
@@ -273,12 +438,20 @@ class Compiled:
 
     def sync(self) -> int:
         """Give the driver, the link and the loop the state the ticks left; returns the tick reached."""
-        n, pending = int(self.io[0]), int(self.io[3])
+        n = int(self.io[0])
         drv, link = self.drv, self.link
         f = self.fio.tolist()
         drv.clamps = int(self.io[1])
         drv.last_command = (f[4], f[5])
         link._cseq, link._mseq = int(self.io[4]), int(self.io[5])
-        drv._have_tick, drv._have = n - pending, (f[2], f[3])
+        if self.realtime:
+            h = self.have.tolist()
+            drv._have = (h[0], h[1])
+            if h[2] >= 0:
+                link.sample_time_s = drv.sample_time_s = h[3]
+                link._latest_t = time.perf_counter()
+        else:
+            pending = int(self.io[3])
+            drv._have_tick, drv._have = n - pending, (f[2], f[3])
         self.loop.rec.n = n
         return n

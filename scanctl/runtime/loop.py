@@ -351,6 +351,8 @@ class ControlLoop:
         f = k.fio.tolist()
         if status == kernel.OVERRUN:
             raise _Overrun(*k.overruns)
+        if status == kernel.STALE:
+            raise _Stale(_stale_message(n, f[6], self.max_sample_age_s))
         if status == kernel.SUPERVISED:
             self.supervisor.fire(int(k.io[2]), n - 1, f[6], f[7], f[8], f[9])
         if status == kernel.NOT_FINITE:
@@ -504,18 +506,24 @@ class ControlLoop:
 SAMPLE_LAG = 0.1  # of a period (at least): where the loop's deadlines sit after a backend's sample edges
 
 
+def sample_lag(drv: Driver, Ts: float) -> float:
+    """How long after a backend's sample edge (``sample_clock_t0_s + k Ts``) the loop's deadlines
+    sit: the time a sample takes to reach the loop (half the round trip the backend measured at
+    open, ``min_period_s``), at least :data:`SAMPLE_LAG` of a period, within one period."""
+    lag = max(SAMPLE_LAG * Ts, 0.5 * (drv.min_period_s or 0.0))
+    return lag - math.floor(lag / Ts) * Ts
+
+
 def _first_deadline(drv: Driver, Ts: float, t: float) -> float:
     """Tick 0's deadline from time ``t`` on: ``t``, or for a backend with a sample clock of its own
-    (``sample_clock_t0_s``) just after its next edge, by the time a sample takes to reach the loop
-    (half the round trip the backend measured at open, ``min_period_s``, and at least
-    :data:`SAMPLE_LAG` of a period), so that every tick reads the sample of the edge just before
-    it, the same delay each tick. Without it the phase between the two clocks is wherever the
-    run happened to start: up to a period of delay more, different every run."""
+    (``sample_clock_t0_s``) just after its next edge, by :func:`sample_lag`, so that every tick
+    reads the sample of the edge just before it, the same delay each tick. Without it the phase
+    between the two clocks is wherever the run happened to start: up to a period of delay more,
+    different every run."""
     e0 = drv.sample_clock_t0_s
     if e0 is None:
         return t
-    lag = max(SAMPLE_LAG * Ts, 0.5 * (drv.min_period_s or 0.0))
-    lag -= math.floor(lag / Ts) * Ts
+    lag = sample_lag(drv, Ts)
     return e0 + math.ceil((t - e0 - lag) / Ts) * Ts + lag
 
 
@@ -581,6 +589,10 @@ class _Pacer:
             return
         age = time.perf_counter() - sample_time_s
         if age > self.max_age:
-            raise _Stale(f"stale measurement at tick {n}: taken {age * 1e6:.0f} µs before it was used, more "
-                         f"than loop.max_sample_age_s = {self.max_age * 1e6:.0f} µs: the loop would close on "
-                         f"where the tube was, not where it is")
+            raise _Stale(_stale_message(n, age, self.max_age))
+
+
+def _stale_message(n: int, age: float, max_age: float) -> str:
+    return (f"stale measurement at tick {n}: taken {age * 1e6:.0f} µs before it was used, more than "
+            f"loop.max_sample_age_s = {max_age * 1e6:.0f} µs: the loop would close on where the tube was, "
+            f"not where it is")

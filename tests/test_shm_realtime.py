@@ -1,0 +1,153 @@
+"""The compiled real-time tick through the plant process over the shared-memory link.
+
+In real time over shm the loop's ticks run in one compiled call (:func:`run_ticks_shm_rt`): each
+deadline sits just after one of the plant's sample edges, and each tick reads the sample of that
+edge. Shown here: the read takes the sample of its edge, or a newer one, else leaves the newest
+(its age decides), on a segment written by the test; with a real plant process on 127.0.0.1, the
+compiled path is the one used, its first deadline is on the plant's clock, and a plant killed
+mid-run faults the run with the plant's own reason, the last command 0 V. No wall-clock time is
+asserted.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from dataclasses import replace
+
+import numpy as np
+import yaml
+from test_sil import write_job, write_scanner
+
+from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
+from scanctl.config.job import load_job
+from scanctl.config.scanner import load_scanner
+from scanctl.runtime import kernel_shm
+from scanctl.runtime.backends import zenoh_driver
+from scanctl.runtime.loop import sample_lag
+from scanctl.runtime.run import run_job, setup
+
+RATE_HZ = 2000.0  # slow enough for the plant's Python fallback, and for a loaded machine's stalls
+
+
+def _slow_job(tmp_path, lines: int, mode: str):
+    """The paper's raster slowed down 10× (25 Hz lines, 5 ms transitions) at 2 kHz: the tube moves
+    ≈ 0.5 µm on y between two samples, far above the sensor noise (2 nm)."""
+    p = write_job(tmp_path, lines)
+    raw = yaml.safe_load(p.read_text())
+    raw["scan"].update(fast_axis_hz=25.0, transition_s=5e-3)
+    raw["control"].update(rate_hz=RATE_HZ, mode=mode)
+    p.write_text(yaml.safe_dump(raw))
+    return p
+
+
+def _run_rt(tmp_path, name: str, job, on_loop=None):
+    sc = write_scanner(tmp_path, name=name, link="shm", reply_timeout_s=5.0)
+    s = load_scanner(sc)
+    # an age bound above a loaded machine's scheduler stalls (1-12 ms), and late ticks allowed:
+    # what is tested is which sample a tick uses, not whether this machine keeps the rate
+    s = replace(s, loop=replace(s.loop, clock="realtime", overrun_policy="continue", max_sample_age_s=0.25))
+    got: dict = {}
+
+    def factory(s_, Ts):
+        got["driver"] = d = zenoh_driver(s_, Ts)
+        opened = d.open
+
+        def open_() -> None:  # the rate this loaded machine's round trip allows is not at issue
+            opened()          # (the loop refuses a faster one before any voltage)
+            d.min_period_s = None
+        d.open = open_
+        return d
+
+    def hook(loop) -> None:
+        got["loop"] = loop
+        if on_loop is not None:
+            on_loop(loop, got["driver"])
+
+    m = run_job(setup(load_job(job), s), factory, results_dir=tmp_path / name, on_loop=hook)
+    return m, got["driver"], got["loop"], sc
+
+
+def _mailbox(a, f, tick: int, w: tuple[float, float], t_sample: float, code: int = 0) -> None:
+    """Publish one measurement as the plant does (seqlock: odd while writing)."""
+    s = int(a[M.SEQ])
+    a[M.SEQ] = s + 1
+    a[M.TICK], f[M.WX], f[M.WY], a[M.CODE], f[M.T_SAMPLE] = tick, w[0], w[1], code, t_sample
+    a[M.SEQ] = s + 2
+
+
+def test_a_tick_takes_the_sample_of_its_edge_or_a_newer_one_and_else_the_newest_there_is():
+    """:func:`kernel_shm._sample`, the read of the compiled real-time tick, on a segment written
+    here: it takes the sample of the tick it wants (or a newer one); when that is not there by its
+    give-up time it leaves the newest it has (whose age the tick then checks); an error reply and
+    the plant's watchdog are told apart from a sample."""
+    a = np.zeros(SEGMENT_BYTES // 8, np.int64)
+    f = a.view(np.float64)
+    ts = np.zeros(4, np.int64)
+    have = np.array([0.0, 0.0, -1.0, 0.0, 0.0])
+    far = time.perf_counter() + 60.0
+    _mailbox(a, f, 5, (1e-6, 2e-6), 0.5)
+    seq, got = kernel_shm._sample(a, f, 0, 5, far, ts, have, 0)
+    assert (seq, got) == (2, kernel_shm.GO) and have.tolist() == [1e-6, 2e-6, 5.0, 0.5, 0.0]
+    _mailbox(a, f, 7, (3e-6, 4e-6), 0.7)  # a newer one than wanted: taken
+    seq, got = kernel_shm._sample(a, f, seq, 6, far, ts, have, 0)
+    assert (seq, got) == (4, kernel_shm.GO) and have[2] == 7.0 and have[0] == 3e-6
+    seq2, got = kernel_shm._sample(a, f, seq, 8, 0.0, ts, have, 0)  # not there, given up: the newest stays
+    assert (seq2, got) == (seq, kernel_shm.GO) and have[2] == 7.0
+    a[M.SEQ] += 1  # a sample being written (odd seq) is never taken
+    seq2, got = kernel_shm._sample(a, f, seq, 8, 0.0, ts, have, 0)
+    assert have[2] == 7.0 and seq2 == seq
+    a[M.SEQ] -= 1
+    _mailbox(a, f, 8, (np.nan, np.nan), 0.0, code=5)
+    seq, got = kernel_shm._sample(a, f, seq, 8, far, ts, have, 0)
+    assert got == kernel_shm.REFUSED and have[4] == 5 and have[2] == 7.0
+    a[H.WATCHDOG] = 1
+    seq, got = kernel_shm._sample(a, f, seq, 9, far, ts, have, 0)
+    assert got == kernel_shm.WATCHDOG
+
+
+def test_a_realtime_run_over_shm_is_compiled_and_its_clock_is_the_plants(tmp_path, model_cache):
+    """A realtime 2DOF job over shm: the compiled real-time path ran it, tick 0's deadline is
+    ``lag`` after one of the plant's sample edges, and every tick's lateness is recorded."""
+    job = _slow_job(tmp_path, 4, "2dof")
+    m, d, loop, sc = _run_rt(tmp_path, "rt", job)
+    assert m["reason"] == "done", m["error"]
+    k = loop._compiled
+    assert isinstance(k, kernel_shm.Compiled) and k.realtime
+    Ts = 1.0 / RATE_HZ
+    phase = (loop._t0 - d.sample_clock_t0_s - sample_lag(d, Ts)) / Ts  # to float rounding of the times
+    assert abs(phase - round(phase)) < 1e-6, phase
+    n = m["ticks"]
+    assert n == m["ticks_planned"]
+    with np.load(tmp_path / "rt" / "run.npz") as z:
+        late = z["lateness"][:n]
+    assert np.all(late >= 0.0) and np.count_nonzero(late) > n // 2  # each tick measured its own
+    assert m["overruns"] == int(np.count_nonzero(late > Ts))
+
+
+def test_a_plant_killed_mid_run_faults_the_realtime_run_with_its_reason(tmp_path, model_cache):
+    """SIGKILL to the plant process once the loop is past tick 200: the compiled ticks find no
+    sample newer than the age bound, the driver knows the process exited, and the run faults with
+    that (not "stale"), ramped; the last command in the mailbox is 0 V."""
+    job = _slow_job(tmp_path, 40, "2dof")
+    killed: list = []
+
+    def kill_later(loop, d) -> None:
+        def later() -> None:
+            while loop.rec is None or loop.rec.n < 200:
+                time.sleep(0.005)
+            killed.append(loop.rec.n)
+            os.kill(d.launcher.proc.pid, signal.SIGKILL)
+        threading.Thread(target=later, daemon=True).start()
+
+    m, d, loop, _ = _run_rt(tmp_path, "kill", job, kill_later)
+    assert killed
+    assert m["state"] == "faulted", m
+    assert "exited" in m["error"] or "liveliness" in m["error"], m["error"]
+    assert killed[0] <= m["ticks"] < m["ticks_planned"]
+    k = loop._compiled
+    assert isinstance(k, kernel_shm.Compiled) and k.realtime
+    assert d.last_command == (0.0, 0.0)
+    assert (k.f[C.UX], k.f[C.UY]) == (0.0, 0.0)
