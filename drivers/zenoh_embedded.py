@@ -53,11 +53,15 @@ class EmbeddedPlant:
     name : the plant name (for messages).
     startup_timeout_s : how long the process may take to print its readiness line.
     attempts : ports tried when the one picked was taken in between.
+    avoid_cpu : a core the plant must not run on (the loop's ``loop.cpu``): the process is kept on
+        the others, so that its spinning thread never shares the loop's core.
     """
 
-    def __init__(self, args: Sequence[str], name: str, startup_timeout_s: float = 30.0, attempts: int = 3):
+    def __init__(self, args: Sequence[str], name: str, startup_timeout_s: float = 30.0, attempts: int = 3,
+                 avoid_cpu: int | None = None):
         self.args = list(args)
         self.name = name
+        self.avoid_cpu = avoid_cpu
         self.startup_timeout_s = startup_timeout_s
         self.attempts = attempts
         self.proc: subprocess.Popen | None = None
@@ -96,6 +100,7 @@ class EmbeddedPlant:
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.PIPE, text=True, start_new_session=True)
         _running.add(self)
+        _keep_off(self.proc.pid, self.avoid_cpu)
         self._reader = threading.Thread(target=self._read_stderr, args=(self.proc,), daemon=True,
                                         name=f"plant-{self.name}-stderr")
         self._reader.start()
@@ -139,3 +144,16 @@ class EmbeddedPlant:
         if p.stderr is not None and not self._reader.is_alive():
             p.stderr.close()
         _running.discard(self)
+
+
+def _keep_off(pid: int, cpu: int | None) -> None:
+    """Keep process ``pid`` off core ``cpu`` (set before it starts its threads, which inherit it),
+    when there is another core for it."""
+    if cpu is None or not hasattr(os, "sched_setaffinity"):
+        return
+    try:
+        others = os.sched_getaffinity(0) - {cpu}
+        if others:
+            os.sched_setaffinity(pid, others)
+    except OSError:  # gone already, or not ours to place: its own choice of core stands
+        pass

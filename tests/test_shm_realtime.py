@@ -13,14 +13,18 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import replace
 
 import numpy as np
+import pytest
 import yaml
 from test_sil import write_job, write_scanner
 
+from drivers.zenoh_embedded import _keep_off
 from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
 from scanctl.config.job import load_job
 from scanctl.config.scanner import load_scanner
@@ -151,3 +155,18 @@ def test_a_plant_killed_mid_run_faults_the_realtime_run_with_its_reason(tmp_path
     assert isinstance(k, kernel_shm.Compiled) and k.realtime
     assert d.last_command == (0.0, 0.0)
     assert (k.f[C.UX], k.f[C.UY]) == (0.0, 0.0)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs two cores and Linux affinity")
+def test_the_embedded_plant_is_kept_off_the_loops_core():
+    """``loop.cpu`` set: the embedded plant process is placed on the other cores (its spinning thread
+    would otherwise share the loop's core); with one core left to it, it gets exactly that."""
+    cpu = min(os.sched_getaffinity(0))
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        _keep_off(p.pid, cpu)
+        assert os.sched_getaffinity(p.pid) == os.sched_getaffinity(0) - {cpu}
+    finally:
+        p.kill()
+        p.wait()

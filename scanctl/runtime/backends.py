@@ -75,7 +75,8 @@ def zenoh_driver(s: RunSetup, Ts: float, *, endpoint: str | None = None, zenoh_c
                  name: str | None = None) -> ZenohDriver:
     """Driver factory ``(RunSetup, Ts) -> Driver`` of the zenoh backend (keywords: CLI overrides)."""
     b = backend_settings(s, endpoint, zenoh_config, name)
-    launcher = None if b.endpoint is not None else EmbeddedPlant(embedded_args(s, b, Ts), b.name)
+    launcher = (None if b.endpoint is not None else
+                EmbeddedPlant(embedded_args(s, b, Ts), b.name, avoid_cpu=s.loop.cpu))
     return ZenohDriver(b, Ts, s.scanner.command_limit_v, seed=s.sensor.seed, clock=s.loop.clock,
                        amp_gain=s.dac.amp_gain, adc_range_m=s.sensor.adc_range_m, launcher=launcher)
 
