@@ -166,21 +166,28 @@ def test_the_zenoh_plant_identifies_the_same_model(model_cache):
 
 
 def test_bad_input_writes_nothing(tmp_path, model_cache):
-    r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "-o",
-                        str(tmp_path / "m.txt")], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and "error: -o: " in r.stderr
+    base = [PY, "-m", "scanctl.cli", "identify"]
+    cases = [  # (arguments, exit code, what stderr must say); the processes run at once
+        (["--backend", "sim", "-o", str(tmp_path / "m.txt")], 2, "error: -o: "),
+        # a plant that does not answer: a service error (exit 3), nothing is written
+        (["--backend", "zenoh", "--plant-endpoint", f"tcp/127.0.0.1:{closed_port()}", "-o",
+          str(tmp_path / "m.npz")], 3, "error: backend: "),
+    ]
     # an excitation beyond the amplifier's range and slew is refused before any voltage
     for flag, value in (("--rate-hz", "-5"), ("--periods", "0"), ("--settle-periods", "-1"),
                         ("--amplitude", "100")):
-        r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "-o",
-                            str(tmp_path / "m.npz"), flag, value],
-                           capture_output=True, text=True, timeout=120)
-        assert r.returncode == 2 and f"error: {flag}: " in r.stderr and "Traceback" not in r.stderr
-    # a plant that does not answer: a service error (exit 3), nothing is written
-    r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "zenoh", "--plant-endpoint",
-                        f"tcp/127.0.0.1:{closed_port()}", "-o", str(tmp_path / "m.npz")],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 3 and "error: backend: " in r.stderr and "Traceback" not in r.stderr
+        cases.append((["--backend", "sim", "-o", str(tmp_path / "m.npz"), flag, value], 2, f"error: {flag}: "))
+    procs = [subprocess.Popen(base + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for args, _, _ in cases]
+    try:
+        for (args, code, says), p in zip(cases, procs):
+            _, err = p.communicate(timeout=120)
+            assert p.returncode == code and says in err and "Traceback" not in err, (args, p.returncode, err)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
     assert not list(tmp_path.glob("m*"))
 
 

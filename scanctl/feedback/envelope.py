@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import maximum_filter1d
-from scipy.signal import butter, lfilter
 
 from plant_sim.modal import ModalModel
 from scanctl.config.controller import ControllerSettings
@@ -71,6 +70,8 @@ class Envelope:
 
 def highpass(band_hz: float, Ts: float) -> tuple[np.ndarray, np.ndarray]:
     """``(b, a)`` of the second-order Butterworth high-pass at ``band_hz`` (bilinear, prewarped)."""
+    from scipy.signal import butter  # scipy.signal costs 0.8 s to import: only when a run needs it
+
     b, a = butter(2, band_hz, "highpass", fs=1.0 / Ts)
     return np.asarray(b, float), np.asarray(a, float)
 
@@ -86,6 +87,8 @@ def band_corner_hz(model: ModalModel, s: ControllerSettings, Ts: float) -> float
 
 def running_rms(x: np.ndarray, Ts: float, window_s: float) -> np.ndarray:
     """``sqrt(m[n])``, ``m[n] = a m[n-1] + (1 - a) x[n]^2``, ``a = exp(-Ts / window_s)``, per column."""
+    from scipy.signal import lfilter
+
     a = float(np.exp(-Ts / window_s))
     return np.sqrt(lfilter([1.0 - a], [1.0, -a], x * x, axis=0))
 
@@ -116,6 +119,8 @@ def predict_envelope(model: ModalModel, s: ControllerSettings, Ts: float, u_ff: 
     coupling : the x-y coupling allowed for.
     slack_s : each tick's bound is the largest prediction within this time of it.
     """
+    from scipy.signal import lfilter
+
     from scanctl.feedback.auto.family import AxisModel, scaled_model
     from scanctl.feedback.auto.predict import response_fast
 
@@ -157,6 +162,8 @@ def predict_envelope(model: ModalModel, s: ControllerSettings, Ts: float, u_ff: 
 
 
 def _impulse(b: np.ndarray, a: np.ndarray, n: int) -> np.ndarray:
+    from scipy.signal import lfilter
+
     x = np.zeros(n)
     x[0] = 1.0
     return lfilter(b, a, x)
