@@ -38,22 +38,28 @@ class TimingStats:
     def __init__(self, Ts: float, capacity: int):
         self.Ts = float(Ts)
         self._late = np.zeros(max(1, min(int(capacity) + 1, MAX_KEPT)))
-        self._mv = memoryview(self._late)
-        self.n = 0  # samples published
-        self.late = 0  # of which later than one period
-        self.overruns = 0  # boundaries never published
-        self.max_s = 0.0
+        # the counts as arrays, so that a compiled publisher (:mod:`plant_sim.sil.shm_rt`) keeps them
+        # in place and a status reads them live: [samples, late, overruns] and [max lateness (s)]
+        self._c = np.zeros(3, np.int64)
+        self._m = np.zeros(1)
+
+    n = property(lambda self: int(self._c[0]), doc="samples published")
+    late = property(lambda self: int(self._c[1]), doc="of which later than one period")
+    overruns = property(lambda self: int(self._c[2]), doc="boundaries never published")
+    max_s = property(lambda self: float(self._m[0]), doc="the largest lateness (s)")
 
     def published(self, lateness_s: float, skipped: int) -> None:
         """One sample went out ``lateness_s`` after its boundary, ``skipped`` boundaries unpublished
         since the previous one."""
-        self._mv[self.n % len(self._mv)] = lateness_s
-        self.n += 1
+        c = self._c
+        n = int(c[0])
+        self._late[n % len(self._late)] = lateness_s
+        c[0] = n + 1
         if lateness_s > self.Ts:
-            self.late += 1
-        if lateness_s > self.max_s:
-            self.max_s = lateness_s
-        self.overruns += skipped
+            c[1] += 1
+        if lateness_s > self._m[0]:
+            self._m[0] = lateness_s
+        c[2] += skipped
 
     def summary(self) -> dict:
         """``samples``, ``late``, ``overruns``, ``lateness_us`` {p50, p99, max} (JSON-ready)."""
