@@ -45,7 +45,7 @@ from plant_sim.chain import DacSettings, PlantChain, SensorSettings
 from plant_sim.modal import ModalModel
 from plant_sim.progress import log_to_stderr
 from plant_sim.schema import ConfigError
-from plant_sim.sil import shm_fast
+from plant_sim.sil import shm_fast, shm_rt
 from plant_sim.sil.device_serve import declare_device
 from plant_sim.sil.hold import HonestHold
 from plant_sim.sil.session import open_session, session_config
@@ -116,6 +116,7 @@ class PlantCore:
         self.line: HonestHold | None = None
         self.segment = None  # the shared-memory segment of the per-tick exchange, if any
         self.link = "zenoh"
+        self.rt_serve = None  # realtime over shm, compiled: the loop's arrays (status reads them)
         self._clear_motion()
         if not self.realtime:  # the compiled shm path loaded (or compiled) now, not at the first command
             shm_fast.warm()
@@ -123,6 +124,7 @@ class PlantCore:
             self.line.run_to(self.line.t0 + 1.5 * self.chain.Ts)
             self.chain.tick = 0
             self.line.restart(self.t0)
+            shm_rt.warm(self)  # and the compiled realtime shm loop
 
     def _clear_motion(self) -> None:
         """No command held, no tick seen, watchdog and overrun count cleared (start, reset)."""
@@ -176,6 +178,9 @@ class PlantCore:
             seg.close()
 
     def status(self) -> dict[str, Any]:
+        rt = self.rt_serve
+        if rt is not None and rt.inside:  # the compiled realtime loop's counts, as they are now
+            rt.sync()
         ch = self.chain
         return {
             "name": self.opts.name, "clock": self.opts.clock, "Ts": ch.Ts, "rate_hz": 1.0 / ch.Ts,

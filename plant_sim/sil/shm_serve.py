@@ -13,6 +13,11 @@ spin and every in-order command run compiled (:mod:`plant_sim.sil.shm_fast`); th
 back here for everything else — a command ``accept`` refuses, a doorbell to ring, the driver's
 close, and an idle spin, after which it blocks on the command doorbell as below.
 
+Realtime, likewise (:func:`plant_sim.sil.shm_rt.rt_eligible`), the thread spends the whole run in
+one compiled call (:mod:`plant_sim.sil.shm_rt`: the time line, the commands, the boundaries'
+samples, ping), and comes back here only for a command ``accept`` must see (refused, or the first
+after a watchdog trip), the watchdog, more sensor noise, the driver's close and the stop event.
+
 Lockstep: after :data:`plant_sim.sil.shm.SPIN_PASSES` idle passes the thread blocks on the command
 doorbell (the driver rings it), so an idle plant, or one sharing a loaded core with its driver,
 does not spin away the CPU the driver needs. Realtime: the thread spins without blocking — it
@@ -24,7 +29,7 @@ from __future__ import annotations
 import threading
 import time
 
-from plant_sim.sil import shm_fast
+from plant_sim.sil import shm_fast, shm_rt
 from plant_sim.sil.shm import MIN_SPIN, SPIN_PASSES, WAIT_S, C, H, M, Segment
 
 __all__ = ["publish", "serve_shm"]
@@ -51,9 +56,11 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
     """Serve ``core``'s per-tick exchange over ``seg`` until ``stop`` is set or the driver closes."""
     if not core.realtime and shm_fast.fast_eligible(core):
         return _serve_compiled(core, seg, stop)
+    if core.realtime and shm_rt.rt_eligible(core):
+        return _serve_rt(core, seg, stop)
     q, d = seg.q, seg.d
     realtime = core.realtime
-    accept, lock, poll = core.accept, core.lock, core.poll
+    accept = core.accept
     perf = time.perf_counter
     ring = seg.meas_bell.ring
     last = q[C.SEQ]
@@ -77,13 +84,7 @@ def serve_shm(core, seg: Segment, stop: threading.Event) -> None:
                     ring()
             continue
         if realtime and perf() >= next_boundary:
-            with lock:
-                msg, got = poll(perf())
-            if got is not None:
-                publish(seg, core.epoch, got[0], got[1], got[2], 0, got[3])
-            if msg is not None:  # sticky, unlike a mailbox a newer sample overwrites
-                seg.write_text(core.last_error or "watchdog")
-                q[H.WATCHDOG] += 1
+            _poll(core, seg)
             next_boundary = core.next_deadline()
             continue
         p = q[H.PING]
@@ -125,9 +126,46 @@ def _serve_compiled(core, seg: Segment, stop: threading.Event) -> None:
             last = taken
 
 
-def _accept_one(core, seg: Segment, last: int) -> int:
-    """The new command (if one is there, whole) through :meth:`PlantCore.accept` and its answer or
-    error published, as :func:`serve_shm` does in lockstep; returns the command seq now taken."""
+def _poll(core, seg: Segment) -> None:
+    """Realtime: :meth:`PlantCore.poll` now (watchdog, time line); the new boundary's sample, the
+    watchdog's text and count published."""
+    with core.lock:
+        msg, got = core.poll(time.perf_counter())
+    if got is not None:
+        publish(seg, core.epoch, got[0], got[1], got[2], 0, got[3])
+    if msg is not None:  # sticky, unlike a mailbox a newer sample overwrites
+        seg.write_text(core.last_error or "watchdog")
+        seg.q[H.WATCHDOG] += 1
+
+
+def _serve_rt(core, seg: Segment, stop: threading.Event) -> None:
+    """Realtime through the compiled loop (:mod:`plant_sim.sil.shm_rt`); the rare cases here."""
+    rt = shm_rt.RtServe(core, seg)
+    rt.watch(stop)
+    core.rt_serve = rt
+    last = seg.q[C.SEQ]
+    try:
+        while True:
+            got, last = rt.serve(last)
+            if got in (shm_rt.STOP, shm_rt.CLOSED):
+                return
+            if got == shm_rt.SLOW:  # accept refuses it with its reason, or latches it from when seen
+                seen = rt.fl[shm_rt.L_SEEN] if seg.q[C.SEQ] == rt.st[shm_rt.S_SEEN] else None
+                last = _accept_one(core, seg, last, seen)
+            elif got == shm_rt.WATCHDOG:
+                _poll(core, seg)
+            elif got == shm_rt.NOISE:
+                with core.lock:
+                    core._integrate(time.perf_counter())  # draws the noise ahead
+    finally:
+        core.rt_serve = None
+        rt.close()
+
+
+def _accept_one(core, seg: Segment, last: int, now: float | None = None) -> int:
+    """The new command (if one is there, whole) through :meth:`PlantCore.accept` (realtime: seen at
+    ``now``) and its answer (lockstep) or error published, as :func:`serve_shm` does; returns the
+    command seq now taken."""
     q, d = seg.q, seg.d
     s1 = q[C.SEQ]
     if s1 == last or s1 & 1:
@@ -135,10 +173,11 @@ def _accept_one(core, seg: Segment, last: int) -> int:
     epoch, tick, ux, uy = q[C.EPOCH], q[C.TICK], d[C.UX], d[C.UY]
     if q[C.SEQ] != s1:
         return last  # overwritten while read: the next pass reads it again
-    code, text, t, wx, wy = core.accept(epoch & 0xFFFFFFFF, tick, ux, uy)
-    publish(seg, epoch, t, wx, wy, code, 0.0 if code else time.perf_counter(), text)
-    if q[M.WAITS]:
-        seg.meas_bell.ring()
+    code, text, t, wx, wy = core.accept(epoch & 0xFFFFFFFF, tick, ux, uy, now)
+    if code or not core.realtime:
+        publish(seg, epoch, t, wx, wy, code, 0.0 if code else time.perf_counter(), text)
+        if q[M.WAITS]:
+            seg.meas_bell.ring()
     return s1
 
 
