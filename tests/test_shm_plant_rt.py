@@ -169,6 +169,8 @@ def test_the_compiled_loop_publishes_each_boundary_and_latches_what_was_sent(ser
     st = core.status()
     assert st["held_v"] == [5.0, -3.0] and core.rt_serve is not None and core.rt_serve.inside
     assert core.line.held == (5.0, -3.0)
+    # a command from elsewhere (Zenoh) while the compiled loop owns the time line: refused, not raced
+    assert core.accept(core.epoch, 50, 9.0, 9.0)[0] == Status.WRONG_EPOCH
     later = _samples(w, 3)  # and it goes on
     assert later[-1][2] > ticks[-1] and np.isfinite(later[-1][3])
     assert st["timing"]["samples"] >= 4
@@ -176,6 +178,7 @@ def test_the_compiled_loop_publishes_each_boundary_and_latches_what_was_sent(ser
     th.join(5.0)
     assert not th.is_alive()  # the stop flag ended the compiled call
     assert w.q[C.FAST] == 1  # the command was taken by the compiled loop, not by Python
+    assert core.status()["held_v"] == [5.0, -3.0] and core.commands == 1
 
 
 # 20 Hz: the error reply stays in the mailbox a period (the next sample replaces it), time to see it

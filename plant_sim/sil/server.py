@@ -253,6 +253,10 @@ class PlantCore:
                        "(reset by another client?)")
                 return self._refuse_t(Status.WRONG_EPOCH, why, tick)
             if self.realtime:
+                if self.rt_serve is not None and self.rt_serve.inside:  # two writers of one time line
+                    why = ("the time line is this epoch's shm link's (the compiled loop serves it): "
+                           "a command from elsewhere is not applied")
+                    return self._refuse_t(Status.WRONG_EPOCH, why, tick)
                 return self._hold(tick, ux, uy, now)
             k = self.chain.tick
             if tick != k:
