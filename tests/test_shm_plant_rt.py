@@ -18,7 +18,7 @@ import pytest
 from test_realtime_plant import TS, exact, since_t0, two_mode_model
 from test_sil import wait_until
 
-from plant_sim.chain import DacSettings, quantiser
+from plant_sim.chain import DacSettings, SensorSettings, quantiser
 from plant_sim.exact_zoh import ExactModal
 from plant_sim.sil import shm_rt
 from plant_sim.sil.server import PlantCore, ServeOptions
@@ -128,7 +128,9 @@ def served(request):
     reset onto a fresh segment and served by :func:`serve_shm` in a thread; yields ``(core, writer,
     stop, thread)``; ends the thread."""
     Ts = getattr(request, "param", RT_TS)
-    core = PlantCore(two_mode_model(), ServeOptions(clock="realtime", Ts=Ts, watchdog_s=0.3))
+    sensor = SensorSettings(noise_m=2e-9, adc_bits=18, adc_range_m=50e-6, seed=3)  # as tests/test_sil.py's
+    opts = ServeOptions(clock="realtime", Ts=Ts, watchdog_s=0.3, sensor=sensor, dac=DacSettings(bits=16))
+    core = PlantCore(two_mode_model(), opts)
     seg = create_segment()
     core.reset(ticks=1000, shm=seg.name)
     assert core.link == "shm" and shm_rt.rt_eligible(core)
@@ -178,6 +180,10 @@ def test_the_compiled_loop_publishes_each_boundary_and_latches_what_was_sent(ser
     th.join(5.0)
     assert not th.is_alive()  # the stop flag ended the compiled call
     assert w.q[C.FAST] == 1  # the command was taken by the compiled loop, not by Python
+    # the loop stopped at its last boundary: the sample it published is the Python chain's reading
+    # there (the tick's noise, the ADC), to the bit
+    _, code, k, wx, wy, _ = w.measurement()
+    assert code == 0 and k == core.chain.tick == core.published and (wx, wy) == core.line.sample()
     assert core.status()["held_v"] == [5.0, -3.0] and core.commands == 1
 
 
