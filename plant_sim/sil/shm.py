@@ -37,7 +37,8 @@ views of the segment (:meth:`Segment.arrays`) with the atomic acquire loads and 
 :mod:`plant_sim.atomics` (a plain compiled load may be hoisted out of a spin), and leave every
 rare case — an error reply, a command out of order, a doorbell to ring or wait on, a timeout — to
 the Python code here. Word 6 of the command line counts the commands the plant's compiled loop
-answered (:data:`C.FAST`, written by the plant when it returns to Python).
+answered (:data:`C.FAST`, written by the plant when it returns to Python, and by the realtime loop
+of :mod:`plant_sim.sil.shm_rt` every 1024 commands while it runs).
 """
 
 from __future__ import annotations

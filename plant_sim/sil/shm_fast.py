@@ -1,4 +1,5 @@
-"""The plant's compiled fast path over the shared-memory link (lockstep).
+"""The plant's compiled fast path over the shared-memory link (lockstep; realtime:
+:mod:`plant_sim.sil.shm_rt`).
 
 :func:`serve_fast` spins on the command mailbox with the atomic loads of :mod:`plant_sim.atomics`
 and, for every command on the fast path — the plant's epoch, the tick it is at, finite and within
