@@ -12,6 +12,7 @@ is asserted: the period is 1 ms and every wait is for an event, with a generous 
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from test_sil import wait_until
 
 from plant_sim.chain import DacSettings, SensorSettings, quantiser
 from plant_sim.exact_zoh import ExactModal
+from plant_sim.modal import ModalModel
 from plant_sim.sil import shm_rt
 from plant_sim.sil.server import PlantCore, ServeOptions
 from plant_sim.sil.shm import C, H, M, create_segment
@@ -124,13 +126,14 @@ class Writer:
 
 @pytest.fixture
 def served(request):
-    """A realtime core (two modes, period 1 ms or the test's indirect parameter, watchdog 0.3 s)
-    reset onto a fresh segment and served by :func:`serve_shm` in a thread; yields ``(core, writer,
-    stop, thread)``; ends the thread."""
-    Ts = getattr(request, "param", RT_TS)
+    """A realtime core (two modes, period 1 ms, watchdog 0.3 s; or the test's indirect parameter:
+    ``{"Ts": ..., "model": ...}``) reset onto a fresh segment and served by :func:`serve_shm` in a
+    thread; yields ``(core, writer, stop, thread)``; ends the thread."""
+    p = getattr(request, "param", {})
     sensor = SensorSettings(noise_m=2e-9, adc_bits=18, adc_range_m=50e-6, seed=3)  # as tests/test_sil.py's
-    opts = ServeOptions(clock="realtime", Ts=Ts, watchdog_s=0.3, sensor=sensor, dac=DacSettings(bits=16))
-    core = PlantCore(two_mode_model(), opts)
+    opts = ServeOptions(clock="realtime", Ts=p.get("Ts", RT_TS), watchdog_s=0.3, sensor=sensor,
+                        dac=DacSettings(bits=16))
+    core = PlantCore(p.get("model", two_mode_model()), opts)
     seg = create_segment()
     core.reset(ticks=1000, shm=seg.name)
     assert core.link == "shm" and shm_rt.rt_eligible(core)
@@ -188,7 +191,7 @@ def test_the_compiled_loop_publishes_each_boundary_and_latches_what_was_sent(ser
 
 
 # 20 Hz: the error reply stays in the mailbox a period (the next sample replaces it), time to see it
-@pytest.mark.parametrize("served", [0.05], indirect=True)
+@pytest.mark.parametrize("served", [{"Ts": 0.05}], indirect=True)
 @pytest.mark.parametrize("bad, code", [("epoch", Status.WRONG_EPOCH), ("range", Status.OUT_OF_RANGE),
                                        ("stale", Status.STALE_TICK), ("nan", Status.NON_FINITE)])
 def test_a_refused_command_is_answered_through_python_and_the_loop_goes_on(served, bad, code):
@@ -226,3 +229,43 @@ def test_the_watchdog_trips_in_python_and_the_next_command_resumes(served):
     stop.set()
     th.join(5.0)
     assert w.q[C.FAST] == 2  # the first and the third
+
+
+def slow_ringing_model() -> ModalModel:
+    """Two lightly damped modes at 300 and 1100 Hz: their ringing lasts ~0.3 s, so when a command
+    started to act within its 1 ms period still shows at the boundary a stop lands on."""
+    w = 2 * np.pi * np.array([300.0, 1100.0])
+    b = np.array([[6.0, 0.0], [20.0, 15.0]]) * 1e-2
+    c = np.array([[6.0, 20.0], [0.0, 25.0]])
+    return ModalModel(w, b, c, np.array([0.002, 0.005]), ("x", "xy"), d_static=np.diag([2.0e-9, 1.0e-9]))
+
+
+@pytest.mark.parametrize("served", [{"model": slow_ringing_model()}], indirect=True)
+def test_a_command_acts_from_when_the_compiled_loop_saw_it(served):
+    """A command written mid-period: the loop integrates to the time it saw it, then latches it.
+    The boundary output it stopped at equals the exact continuous-time answer for a step (the DAC's
+    value) at that time — the time the core reports as the last command's (CLOCK_MONOTONIC, the
+    clock of perf_counter) — to rounding; a command counted from the start of its period (the
+    plant of old, or a latch before the integration) is far off."""
+    core, w, stop, th = served
+    Ts, model = core.chain.Ts, core.model
+    _samples(w, 1)
+    k0 = int((time.perf_counter() - core.t0) / Ts) + 1
+    while time.perf_counter() < core.t0 + (k0 + 0.5) * Ts:  # aim at mid-period
+        pass
+    w.command(core.epoch, 1, 30.0, -20.0)
+    wait_until(lambda: core.status()["commands"] == 1, 5.0)
+    _samples(w, 2)  # boundaries after it
+    stop.set()
+    th.join(5.0)
+    r_a = core.last_cmd_time - core.t0
+    lsb = quantiser(16, core.limit_v)
+    u = (float(np.rint(30.0 / lsb) * lsb), float(np.rint(-20.0 / lsb) * lsb))
+    k = core.chain.tick
+    got = core.line._f[shm_rt.F_BW:shm_rt.F_BW + 2]
+    want = exact(model, [(r_a, u)], k * Ts)
+    assert np.abs(got - want).max() <= 1e-9 * np.abs(want).max()  # rounding: a few intervals, ~1e-15 each
+    frac = r_a / Ts % 1.0
+    if 0.2 < frac < 0.8:  # it came near mid-period (a scheduler stall may move the writer)
+        early = exact(model, [(np.floor(r_a / Ts) * Ts, u)], k * Ts)
+        assert np.abs(early - want).max() > 0.01 * np.abs(want).max()
