@@ -269,3 +269,19 @@ def test_a_command_acts_from_when_the_compiled_loop_saw_it(served):
     if 0.2 < frac < 0.8:  # it came near mid-period (a scheduler stall may move the writer)
         early = exact(model, [(np.floor(r_a / Ts) * Ts, u)], k * Ts)
         assert np.abs(early - want).max() > 0.01 * np.abs(want).max()
+
+
+def test_the_compiled_loop_is_off_with_the_environment_switch_and_for_a_replaced_method(monkeypatch):
+    """``SCANCTL_SHM_COMPILED=0`` (the baseline, a fallback), or a chain whose reading is not the
+    shipped one: the Python realtime path serves (it calls what was replaced; the loop would not)."""
+    core = PlantCore(two_mode_model(), ServeOptions(clock="realtime", Ts=RT_TS))
+    core.reset(ticks=10)
+    assert shm_rt.rt_eligible(core)
+    monkeypatch.setenv("SCANCTL_SHM_COMPILED", "0")
+    assert not shm_rt.rt_eligible(core)
+    monkeypatch.delenv("SCANCTL_SHM_COMPILED")
+    core.chain.sample = lambda: (0.0, 0.0)
+    assert not shm_rt.rt_eligible(core)
+    lockstep = PlantCore(two_mode_model(), ServeOptions(clock="lockstep", Ts=RT_TS))
+    lockstep.reset(ticks=10)
+    assert not shm_rt.rt_eligible(lockstep)
