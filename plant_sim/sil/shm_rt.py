@@ -239,7 +239,9 @@ class RtServe:
         return t
 
     def close(self) -> None:
+        """The watcher ends; the segment's views go (the mapping with the last of them)."""
         self.stop[1] = 1
+        self.a = self.f = None
 
 
 def rt_eligible(core) -> bool:
