@@ -145,6 +145,7 @@ def serve_rt(a, f, st, fl, stop, s, hf, hk, ex, conv, hyst, noise, late, tc, tm)
             run_to(s, hf, hk, tn - t0, Ts, ex)  # the command held so far, to this one's arrival
             latch(hf, conv, hyst, ux, uy)
             last, ctick, fl[L_CMD_TIME] = s1, tk, tn
+            st[S_CMD_TICK] = tk  # (live: a status reads it)
             st[S_COMMANDS] += 1
             st[S_FAST] += 1
             if st[S_FAST] % FAST_EVERY == 0:
