@@ -126,16 +126,17 @@ class Writer:
 
 @pytest.fixture
 def served(request):
-    """A realtime core (two modes, period 1 ms, watchdog 0.3 s; or the test's indirect parameter:
-    ``{"Ts": ..., "model": ...}``) reset onto a fresh segment and served by :func:`serve_shm` in a
-    thread; yields ``(core, writer, stop, thread)``; ends the thread."""
+    """A realtime core (two modes, period 1 ms, watchdog 0.3 s, noise for 1000 ticks; or as the
+    test's indirect parameter ``{"Ts": ..., "model": ..., "ticks": ...}`` says) reset onto a fresh
+    segment and served by :func:`serve_shm` in a thread; yields ``(core, writer, stop, thread)``;
+    ends the thread."""
     p = getattr(request, "param", {})
     sensor = SensorSettings(noise_m=2e-9, adc_bits=18, adc_range_m=50e-6, seed=3)  # as tests/test_sil.py's
     opts = ServeOptions(clock="realtime", Ts=p.get("Ts", RT_TS), watchdog_s=0.3, sensor=sensor,
                         dac=DacSettings(bits=16))
     core = PlantCore(p.get("model", two_mode_model()), opts)
     seg = create_segment()
-    core.reset(ticks=1000, shm=seg.name)
+    core.reset(ticks=p.get("ticks", 1000), shm=seg.name)
     assert core.link == "shm" and shm_rt.rt_eligible(core)
     stop = threading.Event()
     th = threading.Thread(target=serve_shm, args=(core, core.segment, stop), daemon=True)
@@ -285,3 +286,17 @@ def test_the_compiled_loop_is_off_with_the_environment_switch_and_for_a_replaced
     lockstep = PlantCore(two_mode_model(), ServeOptions(clock="lockstep", Ts=RT_TS))
     lockstep.reset(ticks=10)
     assert not shm_rt.rt_eligible(lockstep)
+
+
+@pytest.mark.parametrize("served", [{"ticks": 4}], indirect=True)
+def test_the_loop_goes_back_to_python_for_more_noise_and_goes_on(served):
+    """Noise for 5 ticks drawn at reset: the loop returns before it runs out, Python draws more
+    (as the Python path does), and the loop publishes on past it, each sample with its own tick's
+    noise: the last one is the Python chain's reading at its boundary, to the bit."""
+    core, w, stop, th = served
+    wait_until(lambda: w.measurement()[2] > 10, 10.0, poll=1e-3)
+    stop.set()
+    th.join(5.0)
+    assert core.chain.noise_ticks > 10
+    _, code, k, wx, wy, _ = w.measurement()
+    assert code == 0 and k == core.chain.tick > 10 and (wx, wy) == core.line.sample()
