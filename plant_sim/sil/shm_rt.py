@@ -206,6 +206,7 @@ class RtServe:
         c.overruns = c.timing.overruns
 
     def call(self) -> int:
+        """:func:`serve_rt` on the arrays as they are (no load, no sync): its status."""
         line, tm = self.line, self.core.timing
         return serve_rt(self.a, self.f, self.st, self.fl, self.stop, line._s, line._f, line._k, line._ex,
                         line._conv, line._hyst, self.core.chain.noise, tm._late, tm._c, tm._m)
