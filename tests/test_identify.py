@@ -176,11 +176,12 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
     # an excitation beyond the amplifier's range and slew is refused before any voltage
     for flag, value in (("--rate-hz", "-5"), ("--periods", "0"), ("--settle-periods", "-1"),
                         ("--amplitude", "100")):
-        cases.append((["--backend", "sim", "-o", str(tmp_path / "m.npz"), flag, value], 2, f"error: {flag}: "))
+        cases.append((["--backend", "sim", "-o", str(tmp_path / "m.npz"), flag, value], 2,
+                      f"error: {flag}: "))
     procs = [subprocess.Popen(base + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for args, _, _ in cases]
     try:
-        for (args, code, says), p in zip(cases, procs):
+        for (args, code, says), p in zip(cases, procs, strict=True):
             _, err = p.communicate(timeout=120)
             assert p.returncode == code and says in err and "Traceback" not in err, (args, p.returncode, err)
     finally:
