@@ -177,6 +177,8 @@ class ZenohDriver(Driver):
             self._wait_alive()
             self._reset()
             if self.clock == "realtime":
+                if self.shm is not None:
+                    self.shm.ping(4)  # the plant's shm thread may still be starting: not a round trip
                 self.round_trip_s = (self.shm.ping() if self.shm is not None
                                      else self._measure_round_trip(session, qos))
                 # a realtime tick reads what the plant measured after the last command: its data

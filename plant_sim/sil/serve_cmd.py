@@ -82,6 +82,8 @@ def options_from(args: argparse.Namespace):
         zenoh_config=None if zc is None else zenoh_config_path(zc, "--zenoh-config"),
         lease_ms=lease,
         watchdog_s=number(args.watchdog_s, "--watchdog-s", lo=1e-4, hi=60.0),
+        fifo_priority=None if args.fifo_priority is None else integer(args.fifo_priority, "--fifo-priority",
+                                                                       lo=1, hi=99),
     )
     return model, opts
 
@@ -128,6 +130,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lease-ms", type=int, help="Zenoh link lease, ms; 0 keeps the config file's (1000)")
     p.add_argument("--watchdog-s", type=float, default=0.1,
                    help="realtime: outputs to zero after this long without a command (0.1)")
+    p.add_argument("--fifo-priority", type=int,
+                   help="realtime: SCHED_FIFO priority (1-99) of the shm link's thread, where permitted")
     p.add_argument("--exit-with-parent", action="store_true", help="exit when the parent process is gone")
     p.set_defaults(func=cmd_serve)
 

@@ -88,6 +88,7 @@ class ServeOptions:
     zenoh_config: Path | None = None
     lease_ms: int | None = 1000
     watchdog_s: float = 0.1  # realtime: outputs to zero after this long without a command
+    fifo_priority: int | None = None  # realtime: SCHED_FIFO priority of the thread serving the shm link
 
 
 class PlantCore:
@@ -387,6 +388,8 @@ class PlantServer:
         core = self.core
 
         def run() -> None:
+            if core.realtime and self.opts.fifo_priority is not None:
+                _fifo(self.opts.fifo_priority)
             try:
                 serve_shm(core, seg, stop)
             finally:
@@ -481,6 +484,16 @@ class PlantServer:
         if self.session is not None:
             self.session.close()
             self.session = None
+
+
+def _fifo(priority: int) -> None:
+    """SCHED_FIFO at ``priority`` for the calling thread (Linux: the policy is per thread), where
+    permitted; refused, the thread runs on as it was, and says so."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        log.info(f"shm link served at SCHED_FIFO priority {priority}")
+    except (AttributeError, OSError) as exc:
+        log.warning(f"--fifo-priority {priority}: not permitted here ({exc}); the shm link runs as before")
 
 
 def serve(model: ModalModel, opts: ServeOptions, exit_with_parent: bool = False) -> int:

@@ -13,6 +13,7 @@ with the scanner's plant model, range, sensor and DAC, and ends it after the job
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Iterator, Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -68,7 +69,16 @@ def embedded_args(s: RunSetup, b: ZenohSettings, Ts: float) -> list[str]:
             "--lease-ms", str(b.lease_ms or 0)]
     if b.zenoh_config is not None:
         args += ["--zenoh-config", str(b.zenoh_config)]
+    if s.loop.clock == "realtime" and s.loop.fifo_priority is not None and _cores() >= 3:
+        # the plant keeps time as the loop does; with two cores, two SCHED_FIFO spinners (the loop's
+        # and the plant's) would leave no core to anything else, the plant's own Zenoh session included
+        args += ["--fifo-priority", str(s.loop.fifo_priority)]
     return args
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def zenoh_driver(s: RunSetup, Ts: float, *, endpoint: str | None = None, zenoh_config: str | None = None,

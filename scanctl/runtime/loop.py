@@ -11,6 +11,7 @@ the garbage collector is frozen while the job runs.
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import logging
 import math
@@ -378,6 +379,7 @@ class ControlLoop:
         worker = threading.Thread(target=ticks, name="scanctl-ticks", daemon=True)
         worker.start()
         restore_sched(self._sched_restore, memory=False)
+        cores = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
         _leave_core(self.settings.cpu)
         mark, alive = step_progress, True
         try:
@@ -394,6 +396,9 @@ class ControlLoop:
             if worker.is_alive():
                 self._flags[0] = 1
                 worker.join()
+            if cores is not None:  # the ramp may run on the loop's core again
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(0, cores)
         self._t0 = float(k.clock[0])  # the ramp's deadlines follow the run's own clock
         if isinstance(done[0], BaseException):
             raise done[0]
