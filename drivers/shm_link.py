@@ -24,6 +24,7 @@ import numpy as np
 
 from drivers.base import DriverFault, DriverTimeout
 from plant_sim.sil.shm import MIN_SPIN, SPIN_PASSES, WAIT_S, C, H, M, Segment, create_segment
+from plant_sim.sil.shm_fast import compiled_enabled, ping_rounds
 from plant_sim.sil.wire import Status, status_name
 
 __all__ = ["CHECK_EVERY", "ShmLink"]
@@ -161,9 +162,17 @@ class ShmLink:
         return have
 
     def ping(self, n: int = 40) -> np.ndarray:
-        """Round trips (s) of ``n`` pings through the header (the plant's thread echoes them)."""
+        """Round trips (s) of ``n`` pings through the header (the plant's thread echoes them), timed
+        by compiled code when the plant spins for them (:func:`plant_sim.sil.shm_fast.ping_rounds`:
+        no other thread of this process can hold the GIL inside a round trip), else here."""
         q = self.q
         out = np.empty(n)
+        if compiled_enabled() and not q[C.WAITS]:
+            a, _ = self.seg.arrays()
+            got = ping_rounds(a, n, out, self.timeout_s)
+            if got < n:
+                raise DriverTimeout(f"{self.where}: no echo of shm ping {got} within {self.timeout_s:g} s")
+            return out
         perf = time.perf_counter
         for i in range(n):
             p = q[H.PING] + 1

@@ -32,7 +32,8 @@ from plant_sim.chain import ModalPlant, Play, adc_step, plant_step, play_step
 from plant_sim.jit import njit
 from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
 
-__all__ = ["compiled_enabled", "IDLE", "SLOW", "RING", "CLOSED", "CHUNK", "CHUNK_COMMANDS", "IDLE_PASSES",
+__all__ = ["compiled_enabled", "ping_rounds", "IDLE", "SLOW", "RING", "CLOSED", "CHUNK", "CHUNK_COMMANDS",
+           "IDLE_PASSES",
            "MIN_IDLE", "serve_fast", "FastServe", "fast_eligible", "warm"]
 
 IDLE, SLOW, RING, CLOSED, CHUNK = 0, 1, 2, 3, 4
@@ -140,6 +141,24 @@ def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
         relax(idle)
     st[0], st[2] = last, tick
     return status
+
+
+@njit
+def ping_rounds(a, n, out, timeout_s):
+    """``n`` round trips through the header's ping and pong words (the plant's serving thread echoes
+    them), each timed (s) into ``out`` from compiled code, which holds no GIL: another thread of the
+    caller's process (a log line read, a Zenoh callback) never sits inside one. Returns the pings
+    echoed: ``n``, or the index of the first one not echoed within ``timeout_s``."""
+    ts = np.zeros(2, np.int64)
+    for i in range(n):
+        p = load_acquire(a, H_PING) + 1
+        t0 = now(ts)
+        store_release(a, H_PING, p)
+        while load_acquire(a, H_PONG) != p:
+            if now(ts) - t0 > timeout_s:
+                return i
+        out[i] = now(ts) - t0
+    return n
 
 
 def warm() -> None:
