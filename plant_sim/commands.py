@@ -173,6 +173,8 @@ def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:  # Ctrl-C outside a loop (which ramps and reports by itself)
+        if getattr(args, "json", False):
+            print(json.dumps({"error": "interrupted (Ctrl-C)", "field": None, "reason": "interrupted"}))
         print("interrupted (Ctrl-C)", file=sys.stderr)
         return 1
     except MemoryError:  # a check let through more than the machine holds: one line, not a traceback

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -192,17 +194,43 @@ def test_bad_input_writes_nothing(tmp_path, model_cache):
     assert not list(tmp_path.glob("m*"))
 
 
-def test_an_experiment_that_faults_exits_1_and_writes_nothing(tmp_path, model_cache):
-    """In real time at 10 MHz (a 0.1 µs period no tick keeps) the scanner's overrun policy faults the
-    experiment within its first ticks: ramped to 0 V, so exit 1 (a fault), not 2 (bad input, which
-    means nothing was ever written to the tube), the reason in the JSON, no model file."""
+def test_an_experiment_too_late_for_its_rate_is_refused_and_writes_nothing(tmp_path, model_cache):
+    """In real time at 10 MHz (a 0.1 µs period no tick keeps) the open-loop experiment runs to its
+    end (late ticks are counted, not faulted: nothing closes on the readings), and identify
+    refuses the model because nearly every tick was late (the excitation played is not the one
+    planned): exit 2, the reason in the JSON, no model file."""
     r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "--clock", "realtime",
                         "--rate-hz", "1e7", "--periods", "1", "--settle-periods", "0", "-o",
                         str(tmp_path / "m.npz"), "--json"], capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1, (r.returncode, r.stderr[-500:])
+    assert r.returncode == 2, (r.returncode, r.stderr[-500:])
     out = json.loads(r.stdout)
-    assert out["field"] == "backend" and out["reason"] == "fault" and "overrun policy" in out["error"]
+    assert out["field"] == "identify" and "ticks" in out["error"] and "were late" in out["error"], out
+    assert not out["verdict"]["ok"]
     assert "Traceback" not in r.stderr and not list(tmp_path.glob("m*"))
+
+
+def test_an_experiment_stopped_mid_run_exits_1_and_writes_nothing(tmp_path, model_cache):
+    """Ctrl-C (SIGINT) once the experiment runs, in real time at 50 kHz (7.9 s of it): the loop
+    stops between two ticks and ramps to 0 V, so exit 1 (stopped), not 2 (bad input, which means
+    nothing was ever written to the tube), the reason in the JSON, no model file."""
+    p = subprocess.Popen([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "--clock", "realtime",
+                          "-o", str(tmp_path / "m.npz"), "--json"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        for line in p.stderr:  # the experiment's plan is said just before it plays
+            if line.startswith("identify: ") and "periods per axis" in line:
+                break
+        time.sleep(2.0)  # into the experiment (it plays for 7.9 s), after its arming on most machines
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 1, (p.returncode, err[-500:])
+    res = json.loads(out)  # stopped in the loop (field backend: ramped), or before it started (none)
+    assert res["reason"] == "interrupted" and res["field"] in ("backend", None), res
+    assert "Traceback" not in err and not list(tmp_path.glob("m*"))
 
 
 def test_an_frf_that_is_noise_is_refused(model_cache, tmp_path):

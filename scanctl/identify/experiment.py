@@ -117,6 +117,22 @@ def aliased_modes(design: ModalModel, rate_hz: float, min_participation: float =
     return design.f_hz[(design.f_hz > rate_hz / 2) & (part >= min_participation) & inside]
 
 
+LATE_MAX = 1e-3  # real time: an experiment with more of its ticks late than this is refused
+
+
+def late_verdict(verdict: Verdict, late: int, ticks: int) -> Verdict:
+    """``verdict``, refused too when more than :data:`LATE_MAX` of the experiment's ``ticks`` were
+    late (real time: each late tick's command reached the tube late, so the excitation played is
+    not the one the FRF divides by; a few, at random, average out over the periods)."""
+    if late <= LATE_MAX * ticks:
+        return verdict
+    why = (f"{late} of the experiment's {ticks} ticks ({100 * late / ticks:.2g} %) were late, more than "
+           f"{100 * LATE_MAX:g} %: the excitation played was not the one planned")
+    return replace(verdict, ok=False, reasons=[*verdict.reasons, why],
+                   remedy=verdict.remedy or "identify in lockstep, or in real time on a core of its own "
+                                            "(loop.cpu, loop.fifo_priority; docs/realtime.md)")
+
+
 def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz: float = 50_000.0,
              clock: str = "lockstep", hooks: RunHooks | None = None, **experiment: Any) -> Identified:
     """Excite the scanner's tube through its driver and fit a modal model to what it measured.
@@ -157,7 +173,8 @@ def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz
             "design_model": str(scanner.design_model_path)}
     fit = fit_modal_model(frf, design, 0.999 * f_max, meta)
     fit.model.meta["fit_error"] = fit.fit_error
-    verdict = validate(fit, frf, ex.amplitude_v, ex.max_amplitude_v)
+    verdict = late_verdict(validate(fit, frf, ex.amplitude_v, ex.max_amplitude_v), out.overruns, N)
+    fit.model.meta["late_ticks"] = int(out.overruns)
     stamp(fit.model.meta, verdict, fit)
     fit = replace(fit, model=fit.model.with_nonlinearity(design.hysteresis, design.creep))  # kept with it
     log.info("identify: fitted %d modes, misfit %.3g x the noise, %s", fit.model.n_modes, fit.misfit,

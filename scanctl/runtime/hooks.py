@@ -41,7 +41,8 @@ class RunStopped(RuntimeError):
     ``outcome`` is the loop's :class:`scanctl.runtime.loop.RunOutcome`."""
 
     def __init__(self, what: str, outcome):
-        super().__init__(f"the {what} run stopped: {outcome.reason}: {outcome.error}")
+        why = outcome.reason if outcome.error is None else f"{outcome.reason}: {outcome.error}"
+        super().__init__(f"the {what} run stopped: {why}")
         self.outcome = outcome
 
     @property

@@ -216,12 +216,32 @@ def run_job(
     return Run(s, driver_factory, results_dir, hooks, start_table).run()
 
 
+OPEN_LOOP_MAX_AGE_S = 5e-3  # real time, open loop: how long a tick waits for its sample at most
+
+
+def open_loop_timing(ls: LoopSettings, Ts: float) -> LoopSettings:
+    """The loop settings of an open-loop experiment in real time: late ticks counted, not faulted
+    (``overrun_policy: continue``), and a sample as old as :data:`OPEN_LOOP_MAX_AGE_S` allowed.
+
+    The overrun policy and the sample age bound guard a *closed* loop: its stability check
+    assumes every period is kept and every reading is fresh. Open loop, nothing closes on the
+    reading, so a late tick costs only its command's timing, and a tick that waits for the
+    sample of its own edge (a plant process late in publishing it) records the right sample;
+    what the late ticks cost the measurement is the experiment's to judge (identification refuses
+    a run with too many: :data:`scanctl.identify.experiment.LATE_MAX`)."""
+    if ls.clock != "realtime":
+        return ls
+    age = max(OPEN_LOOP_MAX_AGE_S, 2.0 * Ts if ls.max_sample_age_s is None else ls.max_sample_age_s)
+    return replace(ls, overrun_policy="continue", max_sample_age_s=age)
+
+
 def play_table(scanner: ScannerConfig, design: ModalModel, driver_factory, u: np.ndarray, Ts: float,
                clock: str, hooks: RunHooks | None = None) -> tuple[RunOutcome, dict[str, np.ndarray]]:
     """Play a commanded table ``u`` (N, 2) open loop through a fresh driver, without a job.
 
     The identification experiments' path: the same loop and hooks as a job's frame (feedback
-    off, reference 0), ended by the ramp to 0 V. Returns the outcome and the trimmed recording.
+    off, reference 0), ended by the ramp to 0 V, in real time with :func:`open_loop_timing`.
+    Returns the outcome and the trimmed recording.
 
     Parameters
     ----------
@@ -233,7 +253,7 @@ def play_table(scanner: ScannerConfig, design: ModalModel, driver_factory, u: np
     clock : ``lockstep`` or ``realtime``.
     hooks : the caller's callbacks (``None``: none).
     """
-    loop_settings = replace(scanner.loop, clock=clock)
+    loop_settings = open_loop_timing(replace(scanner.loop, clock=clock), Ts)
     s = RunSetup(None, scanner, design, ControllerSettings(), loop_settings, scanner.sensor, scanner.dac)
     driver = driver_factory(s, Ts)
     loop_class = getattr(driver, "loop_class", ControlLoop)  # a device that runs the loop itself
