@@ -31,6 +31,7 @@ A job knows nothing of the instrument (limits, gains and models are in the scann
       uncertainty: 0.04            # Q keeps |Q (1 - L G)| < 1 for every mode frequency +-4 %
       growth_tolerance: 0.05       # a frame is worse only beyond this fraction of the last
       worse_factor: 1.5            # a frame this much worse than the last on either axis stops learning
+      late_retries: 3              # real time: late frames played again (never learned from), in all
       reset: false                 # true: start over, not from the stored learned table
 
 ``scan.frames: K`` (default 1) plays the scan K times; with ``learning.mode: ilc`` the tables
@@ -394,6 +395,10 @@ class Learning:
     worse_factor: float = setting(1.5, real(1.0, 100.0, lo_open=True),
                                   "a frame worse than the one before by more than this factor on either "
                                   "axis stops learning at once (never learned from)")
+    late_retries: int = setting(3, whole(0, 100),
+                                "real time: how many frames with ticks later than one period the job plays "
+                                "again with the same tables (in all; never learned from); the next one stops "
+                                "learning")
     reset: bool = setting(False, flag, "true: start from the planned table, not from a stored learned one")
 
     def cutoff_hz(self, rate_hz: float) -> float:
@@ -467,7 +472,8 @@ class Job:
         ``learning.reset`` is left out: a job that starts over is the same job, and the learned
         table it leaves is the next identical job's start (:mod:`scanctl.learning.store`).
         ``scan.frames: 1``, a default ``learning`` section and a default ``learning.worse_factor``
-        are left out too, so a job that does not use them keeps the hash it had before they existed."""
+        or ``learning.late_retries`` are left out too, so a job that does not use them keeps the hash
+        it had before they existed."""
         d = self.to_dict()
         if d["scan"]["frames"] == 1:
             del d["scan"]["frames"]
@@ -475,8 +481,9 @@ class Job:
             del d["scan"]["pattern"]
         if self.scan.path is not None:  # a user path is its file's content, not its name
             d["scan"]["path"] = _file_digest(self.scan.path)
-        # reset left out, and a default worse_factor (added later: the jobs before it keep their hash)
-        later = {"worse_factor": Learning().worse_factor}
+        # reset left out, and a default worse_factor or late_retries (added later: the jobs before
+        # them keep their hash)
+        later = {"worse_factor": Learning().worse_factor, "late_retries": Learning().late_retries}
         d["learning"] = {k: v for k, v in d["learning"].items()
                          if k != "reset" and (k not in later or later[k] != v)}
         if d["learning"] == {k: v for k, v in vars(Learning()).items() if k != "reset" and k not in later}:

@@ -14,6 +14,15 @@ frame that stopped it never learned from — on the first of, per axis:
   ``growth_tolerance`` (the sensor noise alone makes the RMS error of a converged loop wander by a
   few per cent).
 
+A frame in which the loop was **late** (real time: ticks that came more than a period after their
+deadline, the ticks the overrun policy counts) measured another system: a late tick holds the
+previous command past its period, and the kick it gives the tube is the timing's, not the table's
+error, and no other frame repeats it. Such a frame is never learned from, never judged by the two
+rules above (it is not "the frame before" of the next one either), never the best; while
+learning, it is played again with the same tables, up to ``late_retries`` times in the job, and
+the next late frame past those stops learning (back to the best table, as a clamped frame does).
+Lockstep is never late.
+
 (A frame stopped by the loop's supervisor, or by a fault, ends the job: it is never observed.)
 """
 
@@ -53,20 +62,25 @@ class FrameLearner:
     growth_tolerance : a frame is worse than the one before only beyond this fraction.
     start : ``(u_ff, ref)`` of a learned table to start from, else the planned tables.
     worse_factor : a frame worse than the one before by more than this on either axis stops learning.
+    late_retries : how many late frames the job plays again (in all); the next one stops learning.
     """
 
     def __init__(self, law: IlcLaw | None, u0: np.ndarray, r0: np.ndarray, limit_v: float, max_step_v: float,
                  growth_tolerance: float, start: tuple[np.ndarray, np.ndarray] | None = None,
-                 worse_factor: float = 1.5):
+                 worse_factor: float = 1.5, late_retries: int = 3):
         self.law, self.u0, self.r0 = law, np.asarray(u0, float), np.asarray(r0, float)
         self.limit_v, self.max_step_v, self.tol = float(limit_v), float(max_step_v), float(growth_tolerance)
         self.learning = law is not None
         self.stop_reason: str | None = None
         self.best: Best | None = None
         self.worse_factor = float(worse_factor)
-        self.scores: list[float] = []
+        self.late_retries = int(late_retries)
+        self.scores: list[float] = []  # of the frames judged (never a late one), in order
         self.axis_scores: list[tuple[float, float]] = []
+        self.judged: list[int] = []  # their numbers
         self.learned_from: list[int] = []
+        self.retried: list[int] = []  # late frames played again
+        self.late_frames: list[int] = []  # every frame that had late ticks
         self.clipped_total = 0
         self.started_from_table = start is not None
         if start is None:
@@ -86,7 +100,7 @@ class FrameLearner:
         return self.u, self.r
 
     def observe(self, frame: int, w: np.ndarray, score_m: tuple[float, float] | float, last: bool = False,
-                clamped: int = 0) -> dict[str, Any]:
+                clamped: int = 0, late_ticks: int = 0, late_max_s: float = 0.0) -> dict[str, Any]:
         """The frame just played: its measured output and its score; decides the next tables.
 
         Parameters
@@ -97,11 +111,15 @@ class FrameLearner:
             the one of least ``sqrt(x² + y²)`` (a single number: that combined score, both axes alike).
         last : no frame follows (nothing to update).
         clamped : commands the driver clamped in the frame.
+        late_ticks : the frame's ticks later than one period (real time); ``late_max_s`` the latest (s).
 
-        Returns what was done: ``{"learning": "updated" | "stopped" | "off" | "done",
-        "clipped_samples": ...}`` (the samples of the *played* table the limits changed).
+        Returns what was done: ``{"learning": "updated" | "stopped" | "retried" | "off" | "done",
+        "clipped_samples": ...}`` (the samples of the *played* table the limits changed);
+        ``retried``: a late frame, to be played again with the same tables (:meth:`tables`).
         """
         played_clipped = self.clipped
+        if late_ticks:
+            return {"learning": self._late(frame, late_ticks, late_max_s), "clipped_samples": played_clipped}
         if np.ndim(score_m) == 0:  # one combined score: both axes alike
             sx = sy = float(score_m) / np.sqrt(2.0)
         else:
@@ -109,23 +127,14 @@ class FrameLearner:
         score = float(np.hypot(sx, sy))
         self.scores.append(score)
         self.axis_scores.append((sx, sy))
+        self.judged.append(frame)
         if clamped == 0 and (self.best is None or score < self.best.score_m):
             self.best = Best(frame, score, self.u, self.r, self.dr)
         action = "off"
         if self.learning:
             why = self._stop_rule(frame, clamped)
             if why is not None:
-                b = self.best
-                back = ("" if b is None else
-                        f"back to the table of frame {b.frame} ({b.score_m * 1e9:.3f} nm), ")
-                self.stop_reason = f"{why}: {back}learning stopped"
-                self.learning = False
-                if b is not None:
-                    self.dr = b.dr
-                    self._set(b.u_ff, b.ref)
-                else:  # no clean frame at all: the planned tables
-                    self.dr = np.zeros_like(self.r0)
-                    self._set(self.u0, self.r0)
+                self._stop(why)
                 action = "stopped"
             elif last:
                 action = "done"
@@ -137,21 +146,50 @@ class FrameLearner:
                 action = "updated"
         return {"learning": action, "clipped_samples": played_clipped}
 
+    def _late(self, frame: int, late_ticks: int, late_max_s: float) -> str:
+        """A late frame (see the module docstring): ``retried`` while learning and a retry is left,
+        else ``stopped`` (learning stops here) or ``off``. Never scored, never the best."""
+        self.late_frames.append(frame)
+        if not self.learning:
+            return "off"
+        if len(self.retried) < self.late_retries:
+            self.retried.append(frame)
+            return "retried"
+        ticks = f"{late_ticks} tick{'s' if late_ticks > 1 else ''}"
+        self._stop(f"frame {frame} had {ticks} later than one period (the latest "
+                   f"{late_max_s * 1e6:.1f} µs late), {len(self.retried)} late frames played again "
+                   f"already (learning.late_retries: {self.late_retries}); a late frame measures the "
+                   f"loop's timing, never learned from")
+        return "stopped"
+
+    def _stop(self, why: str) -> None:
+        """Learning stops: back to the best table so far (the planned tables if no frame was clean)."""
+        b = self.best
+        back = "" if b is None else f"back to the table of frame {b.frame} ({b.score_m * 1e9:.3f} nm), "
+        self.stop_reason = f"{why}: {back}learning stopped"
+        self.learning = False
+        if b is not None:
+            self.dr = b.dr
+            self._set(b.u_ff, b.ref)
+        else:  # no clean frame at all: the planned tables
+            self.dr = np.zeros_like(self.r0)
+            self._set(self.u0, self.r0)
+
     def _stop_rule(self, frame: int, clamped: int) -> str | None:
         """Why learning stops at this frame (see the module docstring), or ``None``."""
         if clamped:
             return f"frame {frame} clamped {clamped} commands at the amplifier's limit (never learned from)"
-        s = self.axis_scores
+        s, f = self.axis_scores, self.judged  # the frames judged: a late one is never "the one before"
         tol, fac = self.tol, self.worse_factor
         for i, ax in enumerate("xy"):
             if len(s) >= 2 and s[-1][i] > fac * s[-2][i]:
-                return (f"frame {frame} is {s[-1][i] / s[-2][i]:.2f}x worse than frame {frame - 1} on {ax} "
+                return (f"frame {frame} is {s[-1][i] / s[-2][i]:.2f}x worse than frame {f[-2]} on {ax} "
                         f"({s[-2][i] * 1e9:.3f} -> {s[-1][i] * 1e9:.3f} nm, beyond the factor {fac:g}; "
                         f"never learned from)")
         for i, ax in enumerate("xy"):
             if len(s) >= 3 and s[-1][i] > s[-2][i] * (1 + tol) and s[-2][i] > s[-3][i] * (1 + tol):
                 return (f"the RMS error on {ax} grew two frames in a row ({s[-3][i] * 1e9:.3f} -> "
-                        f"{s[-2][i] * 1e9:.3f} -> {s[-1][i] * 1e9:.3f} nm, frames {frame - 2}-{frame}, "
+                        f"{s[-2][i] * 1e9:.3f} -> {s[-1][i] * 1e9:.3f} nm, frames {_span(f[-3:])}, "
                         f"beyond the {tol:.0%} tolerance)")
         return None
 
@@ -163,8 +201,17 @@ class FrameLearner:
             "best_frame": None if b is None else b.frame, "best_rms_m": None if b is None else b.score_m,
             "clipped_samples": self.clipped_total, "started_from_table": self.started_from_table,
             "learned_from": list(self.learned_from),
+            "late_retries": self.late_retries, "retries": len(self.retried),
+            "retried_frames": list(self.retried), "late_frames": list(self.late_frames),
         }
         if self.law is not None:
             out.update(gain=self.law.gain, padded_samples=self.law.m,
                        learned_band_hz=self.law.learned_band_hz)
         return out
+
+
+def _span(frames: list[int]) -> str:
+    """``1-3`` for frames in a row, else ``3, 5, 6`` (a late frame between them was not judged)."""
+    if frames == list(range(frames[0], frames[-1] + 1)):
+        return f"{frames[0]}-{frames[-1]}"
+    return ", ".join(map(str, frames))

@@ -249,4 +249,4 @@ def frame_learner(s, table, u_ff: np.ndarray, ref: np.ndarray, controller,
     start = None if start_table is None else (start_table.u_ff, start_table.w_ref)
     max_step_v = s.scanner.slew_v_per_s / s.dac.amp_gain * Ts  # the slew limit, in commanded volts a tick
     return FrameLearner(law, u_ff, ref, s.scanner.command_limit_v, max_step_v, L.growth_tolerance, start,
-                        L.worse_factor)
+                        L.worse_factor, L.late_retries)
