@@ -8,6 +8,15 @@ seed ``sensor.seed + k``: the noise of one frame is not the next one's, as on a 
 seed for all would be noise the law could learn). A frame that does not end ``done`` (cancel,
 fault) ends the job. Every frame runs under its supervisor
 (:func:`scanctl.runtime.prepare.watchdog`).
+
+In real time, a frame with ticks later than one period (``late_ticks`` in its row: the job's
+ticks whose ``lateness`` exceeds the period, the ticks the overrun policy counts; the stop ramp's
+are left out, they come after the measurement) measured the loop's timing as well as the table:
+the learner never learns from it (:class:`scanctl.learning.frames.FrameLearner`), and while
+learning it is played again with the same tables (``learning: retried``), up to
+``learning.late_retries`` times in the job. ``scan.frames`` counts the frames that are not
+replayed, so a job plays ``scan.frames`` plus its retries; every frame played has its row, its
+number (from 1, in the order played) and its own seed; the results' arrays are the last frame's.
 """
 
 from __future__ import annotations
@@ -31,7 +40,7 @@ from scanctl.runtime.results import tracking_metrics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Played", "play_frames", "play_loop", "frame_row", "check_driver"]
+__all__ = ["Played", "play_frames", "play_loop", "frame_row", "late_ticks", "check_driver"]
 
 
 @dataclass
@@ -64,24 +73,28 @@ def play_frames(s, p: Prepared, driver_factory, hooks: RunHooks) -> Played:
     rows: list[dict[str, Any]] = []
     base = hooks.progress or say_progress()
     offset_s = 0.0
+    counted = k = 0  # the frames that count (``scan.frames`` of them), the frames played
     with FrameInterrupt(frames) as ctrl_c:
-        for k in range(frames):
+        while counted < frames:
             if hooks.cancelled():
                 raise RunCancelled
             s_k = s if k == 0 else replace(s, sensor=replace(s.sensor, seed=s.sensor.seed + k))
             loop = _open_frame(s, s_k, p, k, driver_factory)
             if ctrl_c.requested:  # Ctrl-C while the frame was being set up: it stops at once, ramped
                 loop.interrupt()
-            outcome, rec = play_loop(loop, hooks, _job_progress(base, k, frames), p.table,
+            total = frames + k - counted  # the frames the job plays, as far as it knows
+            outcome, rec = play_loop(loop, hooks, _job_progress(base, k, total), p.table,
                                      None if k == 0 else offset_s)  # later frames follow on the time line
             offset_s += len(rec["t"]) * p.Ts
             done = outcome.state is State.STOPPED and outcome.reason == "done"
-            row = _frame_row(s, p, k, s_k.sensor.seed, outcome, rec, done)
+            row = _frame_row(s, p, k, s_k.sensor.seed, outcome, rec, done, counted == frames - 1, total)
             rows.append(row)
             if hooks.on_frame:
                 hooks.on_frame(row)
             if not done:
                 break
+            counted += row.get("learning") != "retried"
+            k += 1
     return Played(outcome, rec, rows)
 
 
@@ -158,33 +171,58 @@ def _job_progress(base: Callable[[int, int], None], k: int, frames: int) -> Call
 
 
 def _frame_row(s, p: Prepared, k: int, seed: int, outcome: RunOutcome, rec: dict[str, np.ndarray],
-               done: bool) -> dict[str, Any]:
-    """Frame ``k``'s row; the learner observes a frame that ended ``done``."""
+               done: bool, last: bool, total: int) -> dict[str, Any]:
+    """Frame ``k``'s row (of ``total`` played so far); the learner observes a frame that ended
+    ``done`` (``last``: the last one that counts, if it is not played again)."""
     frames = s.job.scan.frames
     table, learner = p.table, p.learner
     tm = tracking_metrics(rec["w"][:outcome.ticks], table.w_des, table.active)
-    row = frame_row(k + 1, tm, outcome, seed)
+    late, late_max_s = late_ticks(rec["lateness"][:outcome.ticks], p.Ts)
+    row = frame_row(k + 1, tm, outcome, seed, late)
     if done and tm["rms_error_m"]["x"] is not None:
         rms = (tm["rms_error_m"]["x"], tm["rms_error_m"]["y"])
-        row.update(learner.observe(k + 1, rec["w"][:table.t.size], rms, last=k == frames - 1,
-                                   clamped=outcome.clamps))
+        row.update(learner.observe(k + 1, rec["w"][:table.t.size], rms, last=last, clamped=outcome.clamps,
+                                   late_ticks=late, late_max_s=late_max_s))
     if frames > 1 and not done:
-        log.info("frame %d/%d: %s %s", k + 1, frames, outcome.state.value, outcome.reason)
+        log.info("frame %d/%d: %s %s", k + 1, total, outcome.state.value, outcome.reason)
     elif frames > 1:
-        log.info("frame %d/%d: RMS x %.3f nm, y %.3f nm; max x %.3f nm, y %.3f nm%s", k + 1, frames,
+        log.info("frame %d/%d: RMS x %.3f nm, y %.3f nm; max x %.3f nm, y %.3f nm%s", k + 1, total,
                  *(1e9 * (row[key] or 0.0) for key in ("rms_x_m", "rms_y_m", "max_x_m", "max_y_m")),
                  f" ({row['learning']})" if "learning" in row else "")
+    if late and "learning" in row:
+        log.warning("frame %d: %d tick%s later than one period (the latest %.1f µs late): %s", k + 1, late,
+                    "s" if late > 1 else "", late_max_s * 1e6, _late_verdict(row["learning"], learner))
     if learner.stop_reason and row.get("learning") == "stopped":
         log.warning("learning: %s", learner.stop_reason)
     return row
 
 
-def frame_row(frame: int, tm: dict[str, Any], out: RunOutcome, seed: int) -> dict[str, Any]:
-    """One frame's row of ``metrics["frames"]``."""
+def _late_verdict(action: str, learner) -> str:
+    """What a late frame's log line says was done with it."""
+    if action == "retried":
+        return (f"not learned from, played again with the same tables (retry {len(learner.retried)} of "
+                f"{learner.late_retries})")
+    return "never learned from, never the best frame"
+
+
+def late_ticks(lateness: np.ndarray, Ts: float) -> tuple[int, float]:
+    """The ticks later than one period (those the overrun policy counts) and the latest lateness (s).
+
+    Parameters
+    ----------
+    lateness : (N,) each tick's lateness past its deadline (s; 0 in lockstep).
+    Ts : the period (s).
+    """
+    late = lateness > Ts
+    return int(np.count_nonzero(late)), float(lateness.max(initial=0.0))
+
+
+def frame_row(frame: int, tm: dict[str, Any], out: RunOutcome, seed: int, late: int = 0) -> dict[str, Any]:
+    """One frame's row of ``metrics["frames"]`` (``late_ticks``: its ticks later than one period)."""
     return {"frame": frame, "rms_x_m": tm["rms_error_m"]["x"], "rms_y_m": tm["rms_error_m"]["y"],
             "max_x_m": tm["max_error_m"]["x"], "max_y_m": tm["max_error_m"]["y"], "state": out.state.value,
             "reason": out.reason, "ticks": out.ticks, "clamps": out.clamps, "saturated": out.clamps > 0,
-            "seed": seed, "error": out.error, "supervisor": out.supervisor}
+            "seed": seed, "error": out.error, "supervisor": out.supervisor, "late_ticks": late}
 
 
 class FrameInterrupt:
