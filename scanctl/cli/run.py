@@ -175,7 +175,8 @@ def print_run(m: dict) -> None:
     if len(frames) > 1:
         for r in frames:
             print(f"  frame {r['frame']:<4d}     RMS x {_nm(r['rms_x_m'])} nm   y {_nm(r['rms_y_m'])} nm"
-                  + (f"   ({r['learning']})" if r.get("learning") else ""))
+                  + (f"   ({r['learning']})" if r.get("learning") else "")
+                  + (f"   {r['late_ticks']} late ticks" if r.get("late_ticks") else ""))
     lr = m.get("learning") or {}
     if lr.get("stop_reason"):
         print(f"  learning       stopped: {lr['stop_reason']}")
