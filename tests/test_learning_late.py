@@ -213,6 +213,7 @@ def test_a_late_frame_in_a_learning_job_is_played_again_and_learning_goes_on(sil
     rows = m["frames"]
     assert [r["frame"] for r in rows] == [1, 2, 3, 4, 5, 6]
     assert [r["late_ticks"] for r in rows] == [0, 0, 0, 1, 0, 0]
+    assert rows[3]["lateness_max_s"] == (HOLD + 0.5) * 20e-6 and rows[4]["lateness_max_s"] == 0.0
     assert [r["learning"] for r in rows] == ["updated", "updated", "updated", "retried", "updated", "done"]
     assert np.any(_rms(rows[3]) > 1.5 * _rms(rows[2])), (rows[2], rows[3])  # what would have stopped it
     np.testing.assert_array_equal(Played.tables[3], Played.tables[4])  # the replay: the same tables

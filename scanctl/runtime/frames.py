@@ -179,6 +179,7 @@ def _frame_row(s, p: Prepared, k: int, seed: int, outcome: RunOutcome, rec: dict
     tm = tracking_metrics(rec["w"][:outcome.ticks], table.w_des, table.active)
     late, late_max_s = late_ticks(rec["lateness"][:outcome.ticks], p.Ts)
     row = frame_row(k + 1, tm, outcome, seed, late)
+    row["lateness_max_s"] = late_max_s
     if done and tm["rms_error_m"]["x"] is not None:
         rms = (tm["rms_error_m"]["x"], tm["rms_error_m"]["y"])
         row.update(learner.observe(k + 1, rec["w"][:table.t.size], rms, last=last, clamped=outcome.clamps,
@@ -218,7 +219,8 @@ def late_ticks(lateness: np.ndarray, Ts: float) -> tuple[int, float]:
 
 
 def frame_row(frame: int, tm: dict[str, Any], out: RunOutcome, seed: int, late: int = 0) -> dict[str, Any]:
-    """One frame's row of ``metrics["frames"]`` (``late_ticks``: its ticks later than one period)."""
+    """One frame's row of ``metrics["frames"]`` (``late_ticks``: its ticks later than one period;
+    the runner adds ``lateness_max_s``, its latest tick's lateness, and what the learner did)."""
     return {"frame": frame, "rms_x_m": tm["rms_error_m"]["x"], "rms_y_m": tm["rms_error_m"]["y"],
             "max_x_m": tm["max_error_m"]["x"], "max_y_m": tm["max_error_m"]["y"], "state": out.state.value,
             "reason": out.reason, "ticks": out.ticks, "clamps": out.clamps, "saturated": out.clamps > 0,
