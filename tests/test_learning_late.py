@@ -96,6 +96,14 @@ def test_no_retries_stops_learning_at_the_first_late_frame(nominal_model):
     assert "frame 2 had 1 tick later than one period" in fl.stop_reason and fl.best.frame == 1
 
 
+def test_a_late_frame_that_clamped_stops_learning_as_any_clamped_frame(nominal_model):
+    """The amplifier's limit comes first: a clamped frame is not played again, late or not."""
+    fl = _learner(nominal_model)
+    fl.observe(1, W, (2.0e-9, 2.0e-9))
+    assert fl.observe(2, W, (1.0e-9, 1.0e-9), clamped=12, late_ticks=2)["learning"] == "stopped"
+    assert "frame 2 clamped 12 commands" in fl.stop_reason and fl.best.frame == 1 and fl.retried == []
+
+
 def test_a_late_last_frame_is_played_again_so_the_job_ends_on_a_clean_one(nominal_model):
     fl = _learner(nominal_model)
     fl.observe(1, W, (2.0e-9, 2.0e-9))

@@ -21,7 +21,7 @@ error, and no other frame repeats it. Such a frame is never learned from, never 
 rules above (it is not "the frame before" of the next one either), never the best; while
 learning, it is played again with the same tables, up to ``late_retries`` times in the job, and
 the next late frame past those stops learning (back to the best table, as a clamped frame does).
-Lockstep is never late.
+A frame that clamped stops learning whether it was late or not. Lockstep is never late.
 
 (A frame stopped by the loop's supervisor, or by a fault, ends the job: it is never observed.)
 """
@@ -118,7 +118,7 @@ class FrameLearner:
         ``retried``: a late frame, to be played again with the same tables (:meth:`tables`).
         """
         played_clipped = self.clipped
-        if late_ticks:
+        if late_ticks and not clamped:  # a clamped frame stops learning, late or not: the limit comes first
             return {"learning": self._late(frame, late_ticks, late_max_s), "clipped_samples": played_clipped}
         if np.ndim(score_m) == 0:  # one combined score: both axes alike
             sx = sy = float(score_m) / np.sqrt(2.0)
