@@ -24,7 +24,7 @@ from plant_sim.schema import ConfigError
 from scanctl.config.job import parse_job
 from scanctl.config.scanner import load_scanner
 from scanctl.learning import FrameLearner, build_law
-from scanctl.runtime.frames import late_ticks
+from scanctl.runtime.frames import late_ticks, plant_late_samples
 from scanctl.runtime.loop import ControlLoop
 from scanctl.runtime.run import Run, plan_job, setup, sim_driver
 
@@ -137,6 +137,19 @@ def test_late_means_later_than_one_period():
     assert late_ticks(np.zeros(10), Ts) == (0, 0.0)  # lockstep: never late
 
 
+def test_a_frame_whose_plant_process_was_late_is_late_too(nominal_model):
+    """The plant process's own late or unpublished samples (its timing counts) make the frame late:
+    the loop read an older measurement than its period promised."""
+    assert plant_late_samples(None) == 0
+    assert plant_late_samples({"samples": 2151, "late": 2, "overruns": 1, "lateness_us": {}}) == 3
+    fl = _learner(nominal_model, late_retries=1)
+    fl.observe(1, W, (2.0e-9, 2.0e-9))
+    assert fl.observe(2, W, (1.0e-9, 1.0e-9), plant_late=3)["learning"] == "retried"
+    assert fl.observe(3, W, (1.0e-9, 1.0e-9), late_ticks=1, plant_late=1)["learning"] == "stopped"
+    assert "frame 3 had 1 tick later than one period" in fl.stop_reason
+    assert "and 1 plant sample published later than one period or never" in fl.stop_reason, fl.stop_reason
+
+
 def test_late_retries_is_a_checked_setting_that_keeps_the_jobs_hash():
     raw = json.loads(json.dumps(ILC))
     assert parse_job(raw).learning.late_retries == 3
@@ -192,8 +205,9 @@ def sil(test_model, nominal_model):
     return load_scanner(CONFIGS / "scanner-sil.yaml")
 
 
-def _late_job(sil, late_frame: int, frames: int = 5, **learning):
-    """The 10-frame learning job cut to ``frames``, frame ``late_frame`` (as played) late."""
+def _late_job(sil, late_frame: int, frames: int = 5, plant_late: bool = False, **learning):
+    """The 10-frame learning job cut to ``frames``, frame ``late_frame`` (as played) late (the
+    loop's tick, or with ``plant_late`` the plant process's counts alone)."""
     raw = json.loads(json.dumps(ILC))
     raw["scan"]["frames"] = frames
     raw["learning"].update(learning)
@@ -203,7 +217,10 @@ def _late_job(sil, late_frame: int, frames: int = 5, **learning):
 
     def factory(s_k, Ts):
         d = sim_driver(s_k, Ts)
-        d.loop_class = LateTick if len(Played.tables) + 1 == late_frame else Played
+        here = len(Played.tables) + 1 == late_frame
+        d.loop_class = LateTick if here and not plant_late else Played
+        if here and plant_late:  # what a realtime plant process reports at close
+            d.plant_timing = {"samples": 2151, "late": 1, "overruns": 0, "lateness_us": {}}
         return d
 
     return Run(s, factory).run(table, plan_s)
@@ -241,3 +258,12 @@ def test_a_late_frame_past_the_retries_stops_learning_and_is_never_the_best(sil)
     assert "back to the table of frame 3" in lr["stop_reason"] and lr["best_frame"] in (3, 5)
     assert lr["learned_from"] == [1, 2, 3] and lr["late_frames"] == [4]
     np.testing.assert_array_equal(Played.tables[4], Played.tables[2])  # frame 3's table, played again
+
+
+def test_a_frame_whose_plant_process_was_late_is_played_again(sil):
+    m = _late_job(sil, late_frame=1, frames=2, plant_late=True)
+    rows = m["frames"]
+    assert [(r["late_ticks"], r["plant_late_samples"], r["learning"]) for r in rows] == [
+        (0, 1, "retried"), (0, 0, "updated"), (0, 0, "done")]
+    np.testing.assert_array_equal(Played.tables[0], Played.tables[1])
+    assert m["learning"]["learned_from"] == [2] and m["learning"]["retried_frames"] == [1]

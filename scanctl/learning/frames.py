@@ -100,7 +100,8 @@ class FrameLearner:
         return self.u, self.r
 
     def observe(self, frame: int, w: np.ndarray, score_m: tuple[float, float] | float, last: bool = False,
-                clamped: int = 0, late_ticks: int = 0, late_max_s: float = 0.0) -> dict[str, Any]:
+                clamped: int = 0, late_ticks: int = 0, late_max_s: float = 0.0,
+                plant_late: int = 0) -> dict[str, Any]:
         """The frame just played: its measured output and its score; decides the next tables.
 
         Parameters
@@ -112,14 +113,17 @@ class FrameLearner:
         last : no frame follows (nothing to update).
         clamped : commands the driver clamped in the frame.
         late_ticks : the frame's ticks later than one period (real time); ``late_max_s`` the latest (s).
+        plant_late : the samples a plant process published later than one period, or never
+            (real time): late too, on the plant's side.
 
         Returns what was done: ``{"learning": "updated" | "stopped" | "retried" | "off" | "done",
         "clipped_samples": ...}`` (the samples of the *played* table the limits changed);
         ``retried``: a late frame, to be played again with the same tables (:meth:`tables`).
         """
         played_clipped = self.clipped
-        if late_ticks and not clamped:  # a clamped frame stops learning, late or not: the limit comes first
-            return {"learning": self._late(frame, late_ticks, late_max_s), "clipped_samples": played_clipped}
+        if (late_ticks or plant_late) and not clamped:  # a clamped frame stops learning, late or not
+            why = _lateness(frame, late_ticks, late_max_s, plant_late)
+            return {"learning": self._late(frame, why), "clipped_samples": played_clipped}
         if np.ndim(score_m) == 0:  # one combined score: both axes alike
             sx = sy = float(score_m) / np.sqrt(2.0)
         else:
@@ -146,20 +150,18 @@ class FrameLearner:
                 action = "updated"
         return {"learning": action, "clipped_samples": played_clipped}
 
-    def _late(self, frame: int, late_ticks: int, late_max_s: float) -> str:
-        """A late frame (see the module docstring): ``retried`` while learning and a retry is left,
-        else ``stopped`` (learning stops here) or ``off``. Never scored, never the best."""
+    def _late(self, frame: int, why: str) -> str:
+        """A late frame (see the module docstring; ``why``: what was late): ``retried`` while
+        learning and a retry is left, else ``stopped`` (learning stops here) or ``off``. Never
+        scored, never the best."""
         self.late_frames.append(frame)
         if not self.learning:
             return "off"
         if len(self.retried) < self.late_retries:
             self.retried.append(frame)
             return "retried"
-        ticks = f"{late_ticks} tick{'s' if late_ticks > 1 else ''}"
-        self._stop(f"frame {frame} had {ticks} later than one period (the latest "
-                   f"{late_max_s * 1e6:.1f} µs late), {len(self.retried)} late frames played again "
-                   f"already (learning.late_retries: {self.late_retries}); a late frame measures the "
-                   f"loop's timing, never learned from")
+        self._stop(f"{why}, {len(self.retried)} late frames played again already (learning.late_retries: "
+                   f"{self.late_retries}); a late frame measures the loop's timing, never learned from")
         return "stopped"
 
     def _stop(self, why: str) -> None:
@@ -208,6 +210,18 @@ class FrameLearner:
             out.update(gain=self.law.gain, padded_samples=self.law.m,
                        learned_band_hz=self.law.learned_band_hz)
         return out
+
+
+def _lateness(frame: int, late_ticks: int, late_max_s: float, plant_late: int) -> str:
+    """``frame 5 had 2 ticks later than one period (the latest 41.0 µs late)``, and the plant's."""
+    parts = []
+    if late_ticks:
+        parts.append(f"{late_ticks} tick{'s' if late_ticks > 1 else ''} later than one period (the latest "
+                     f"{late_max_s * 1e6:.1f} µs late)")
+    if plant_late:
+        parts.append(f"{plant_late} plant sample{'s' if plant_late > 1 else ''} published later than one "
+                     f"period or never")
+    return f"frame {frame} had " + " and ".join(parts)
 
 
 def _span(frames: list[int]) -> str:

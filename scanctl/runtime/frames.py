@@ -11,7 +11,8 @@ fault) ends the job. Every frame runs under its supervisor
 
 In real time, a frame with ticks later than one period (``late_ticks`` in its row: the job's
 ticks whose ``lateness`` exceeds the period, the ticks the overrun policy counts; the stop ramp's
-are left out, they come after the measurement) measured the loop's timing as well as the table:
+are left out, they come after the measurement), or whose plant process published samples later
+than one period or never (``plant_late_samples``), measured the loop's timing as well as the table:
 the learner never learns from it (:class:`scanctl.learning.frames.FrameLearner`), and while
 learning it is played again with the same tables (``learning: retried``), up to
 ``learning.late_retries`` times in the job. ``scan.frames`` counts the frames that are not
@@ -40,7 +41,8 @@ from scanctl.runtime.results import tracking_metrics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Played", "play_frames", "play_loop", "frame_row", "late_ticks", "check_driver"]
+__all__ = ["Played", "play_frames", "play_loop", "frame_row", "late_ticks", "plant_late_samples",
+           "check_driver"]
 
 
 @dataclass
@@ -180,10 +182,11 @@ def _frame_row(s, p: Prepared, k: int, seed: int, outcome: RunOutcome, rec: dict
     late, late_max_s = late_ticks(rec["lateness"][:outcome.ticks], p.Ts)
     row = frame_row(k + 1, tm, outcome, seed, late)
     row["lateness_max_s"] = late_max_s
+    row["plant_late_samples"] = plant_late = plant_late_samples(outcome.plant_timing)
     if done and tm["rms_error_m"]["x"] is not None:
         rms = (tm["rms_error_m"]["x"], tm["rms_error_m"]["y"])
         row.update(learner.observe(k + 1, rec["w"][:table.t.size], rms, last=last, clamped=outcome.clamps,
-                                   late_ticks=late, late_max_s=late_max_s))
+                                   late_ticks=late, late_max_s=late_max_s, plant_late=plant_late))
     if frames > 1 and not done:
         log.info("frame %d/%d: %s %s", k + 1, total, outcome.state.value, outcome.reason)
     elif frames > 1:
@@ -193,6 +196,9 @@ def _frame_row(s, p: Prepared, k: int, seed: int, outcome: RunOutcome, rec: dict
     if late and "learning" in row:
         log.warning("frame %d: %d tick%s later than one period (the latest %.1f µs late): %s", k + 1, late,
                     "s" if late > 1 else "", late_max_s * 1e6, _late_verdict(row["learning"], learner))
+    if plant_late and "learning" in row:
+        log.warning("frame %d: the plant process published %d samples later than one period or never: %s",
+                    k + 1, plant_late, _late_verdict(row["learning"], learner))
     if learner.stop_reason and row.get("learning") == "stopped":
         log.warning("learning: %s", learner.stop_reason)
     return row
@@ -216,6 +222,15 @@ def late_ticks(lateness: np.ndarray, Ts: float) -> tuple[int, float]:
     """
     late = lateness > Ts
     return int(np.count_nonzero(late)), float(lateness.max(initial=0.0))
+
+
+def plant_late_samples(timing: dict | None) -> int:
+    """The samples a realtime plant process published later than one period (``late``) or never
+    (``overruns``) in the frame (its own counts, :class:`plant_sim.sil.timing.TimingStats`; 0
+    without a plant process or in lockstep)."""
+    if not timing:
+        return 0
+    return int(timing.get("late", 0)) + int(timing.get("overruns", 0))
 
 
 def frame_row(frame: int, tm: dict[str, Any], out: RunOutcome, seed: int, late: int = 0) -> dict[str, Any]:
