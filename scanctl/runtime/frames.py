@@ -62,7 +62,8 @@ def check_driver(driver, s) -> None:
 
 
 def play_frames(s, p: Prepared, driver_factory, hooks: RunHooks) -> Played:
-    """Play the job's ``scan.frames`` frames (:mod:`the module <scanctl.runtime.frames>`).
+    """Play the job's ``scan.frames`` frames, and the late ones played again
+    (:mod:`the module <scanctl.runtime.frames>`).
 
     Parameters
     ----------
