@@ -129,6 +129,41 @@ def test_the_growth_rule_skips_a_late_frame_and_names_the_frames_it_judged(nomin
     assert "grew two frames in a row" in fl.stop_reason and "frames 1, 2, 4" in fl.stop_reason
 
 
+def test_a_kick_within_the_growth_tolerance_is_learned_from_and_beyond_it_is_not(nominal_model):
+    """With the learning model's prediction of the kick: the frame is late when the kick raised its
+    RMS error beyond the growth tolerance (5 %: a kick over sqrt(1 − 1/1.05²) = 0.305 of the RMS),
+    late ticks or not; a late tick whose kick is nothing (the commands did not move) is not."""
+    fl = _learner(nominal_model)
+    fl.observe(1, W, (2.0e-9, 2.0e-9))
+    assert fl.observe(2, W, (1.0e-9, 1.0e-9), late_ticks=2, late_max_s=45e-6,
+                      kick_m=(0.0, 0.0))["learning"] == "updated"
+    assert fl.observe(3, W, (1.0e-9, 1.0e-9), kick_m=(0.1e-9, 0.29e-9))["learning"] == "updated"
+    assert fl.observe(4, W, (1.0e-9, 1.0e-9), kick_m=(0.1e-9, 0.32e-9))["learning"] == "retried"
+    assert fl.late_frames == [4] and fl.learned_from == [1, 2, 3]
+    assert "frame 4's lateness (0 ticks later than one period" in fl.late_why
+    assert "kicked it by 0.100 / 0.320 nm RMS" in fl.late_why
+
+
+def test_the_timing_kick_is_zero_on_time_linear_in_the_lateness_and_lags(nominal_model):
+    """``IlcLaw.timing_kick``: nothing in lockstep or where the commands hold still; twice the
+    lateness, twice the kick; a step up that arrives late leaves the output below (a lag first)."""
+    Ts, n = 2e-5, 64
+    law = build_law(nominal_model, None, Ts, n, gain=0.5, cutoff_hz=5e3, order=4, uncertainty=0.0)
+    u = np.zeros((n, 2))
+    u[10:, 1] = 1.0  # a 1 V step on y at tick 10
+    lat = np.zeros(n)
+    assert np.all(law.timing_kick(u, lat, Ts) == 0.0)
+    lat[30] = 3 * Ts  # late where the command holds still
+    assert np.all(law.timing_kick(u, lat, Ts) == 0.0)
+    lat[:] = 0.0
+    lat[10] = 0.5 * Ts
+    k1 = law.timing_kick(u, lat, Ts)
+    lat[10] = Ts
+    k2 = law.timing_kick(u, lat, Ts)
+    np.testing.assert_allclose(k2, 2 * k1, rtol=1e-12, atol=1e-30)
+    assert np.all(k1[:, 0] == 0.0) and k1[:, 1].min() < 0 and abs(k1[:, 1].min()) > abs(k1[:, 1].max())
+
+
 def test_late_means_later_than_one_period():
     """The overrun policy's count: a tick exactly one period late is not counted, one past it is."""
     Ts = 20e-6
@@ -147,7 +182,7 @@ def test_a_frame_whose_plant_process_was_late_is_late_too(nominal_model):
     assert fl.observe(2, W, (1.0e-9, 1.0e-9), plant_late=3)["learning"] == "retried"
     assert fl.observe(3, W, (1.0e-9, 1.0e-9), late_ticks=1, plant_late=1)["learning"] == "stopped"
     assert "frame 3 had 1 tick later than one period" in fl.stop_reason
-    assert "and 1 plant sample published later than one period or never" in fl.stop_reason, fl.stop_reason
+    assert "frame 3 had 1 plant sample published later than one period or never" in fl.stop_reason
 
 
 def test_late_retries_is_a_checked_setting_that_keeps_the_jobs_hash():
@@ -165,7 +200,7 @@ def test_late_retries_is_a_checked_setting_that_keeps_the_jobs_hash():
 
 # ----- a job of frames with a late tick injected ------------------------------------------------------
 
-N0, HOLD = 1000, 2  # the late tick: mid-raster (a fast ramp), the table held two periods
+N0, HOLD = 1000, 3  # the late tick: mid-raster (a fast ramp of y), three periods late
 
 
 class Played(ControlLoop):
@@ -179,24 +214,29 @@ class Played(ControlLoop):
 
 
 class LateTick(Played):
-    """A tick ``HOLD`` periods late at ``N0``, deterministically in lockstep: the table's command
-    reaches the tube ``HOLD`` periods late (held), the tick's lateness is recorded and the
-    supervisor told (as the realtime loop does: its envelope rules hold after a late tick)."""
+    """Tick ``N0`` ``HOLD`` periods late, deterministically in lockstep: the commands of ticks
+    ``N0 .. N0 + HOLD − 1`` reach the tube late, so the one before them stays there (the table's
+    feedforward held), while the loop computed and sent them (the recording says so: its ``u``
+    is the table's), each tick's lateness recorded (``HOLD − j`` periods and a hair: the
+    schedule is absolute, so the ticks after a late one are late by a period less each) and the
+    supervisor told, as the realtime loop does."""
 
     def __init__(self, driver, Ts, u_ff, w_ref, *args, **kw):
         Played.tables.append(np.array(u_ff))
-        u_ff, w_ref = np.array(u_ff), np.array(w_ref)
-        u_ff[N0:N0 + HOLD] = u_ff[N0 - 1]
-        w_ref[N0:N0 + HOLD] = w_ref[N0 - 1]
-        ControlLoop.__init__(self, driver, Ts, u_ff, w_ref, *args, **kw)
+        self.planned = np.array(u_ff)
+        held = np.array(u_ff)
+        held[N0:N0 + HOLD] = held[N0 - 1]
+        ControlLoop.__init__(self, driver, Ts, held, w_ref, *args, **kw)
 
     def run(self, *args, **kw):
-        late_at = N0 + HOLD - 1
         if self.supervisor is not None:
-            self.supervisor.late(late_at)
+            self.supervisor.late(N0)
         out = super().run(*args, **kw)
-        self.rec.lateness[late_at] = (HOLD + 0.5) * self.Ts
-        out.overruns += 1
+        fix = self.planned[N0:N0 + HOLD] - self.u_ff[N0:N0 + HOLD]  # what the loop sent, not what arrived
+        self.rec.u[N0:N0 + HOLD] += fix
+        self.rec.u_ff[N0:N0 + HOLD] += fix
+        self.rec.lateness[N0:N0 + HOLD] = (HOLD - np.arange(HOLD) + 0.01) * self.Ts
+        out.overruns += HOLD
         return out
 
 
@@ -231,16 +271,23 @@ def _rms(row: dict) -> np.ndarray:
 
 
 def test_a_late_frame_in_a_learning_job_is_played_again_and_learning_goes_on(sil):
-    """Frame 4 of 5 is late: the kick makes it more than 1.5x worse than frame 3 on an axis (the
-    worse rule stops learning on it if it judged it: measured 5.1 -> 11.6 nm on y); it is played
-    again (frame 5, the same tables), learning goes on, the job plays 6 frames for its 5."""
+    """Frame 4 of 5 is three periods late on the fast ramp: the kick makes it more than 1.5x worse
+    than frame 3 on y (the worse rule stops learning on it if it judged it: measured 5.07 -> 9.44
+    nm); it is played again (frame 5, the same tables), learning goes on, the job plays 6 frames
+    for its 5. The learning model's prediction of the kick is what the kick measured: the late
+    frame's y error beyond its replay's (the same tables), ``sqrt(9.44² − 2.55²) = 9.09`` nm,
+    against 8.90 nm predicted (2 %; the bound 25 % leaves room for the plant 1.6 % off the
+    learning model and the pulse's place within its period)."""
     m = _late_job(sil, late_frame=4)
     rows = m["frames"]
     assert [r["frame"] for r in rows] == [1, 2, 3, 4, 5, 6]
-    assert [r["late_ticks"] for r in rows] == [0, 0, 0, 1, 0, 0]
-    assert rows[3]["lateness_max_s"] == (HOLD + 0.5) * 20e-6 and rows[4]["lateness_max_s"] == 0.0
+    assert [r["late_ticks"] for r in rows] == [0, 0, 0, HOLD, 0, 0]
+    assert rows[3]["lateness_max_s"] == (HOLD + 0.01) * 20e-6 and rows[4]["lateness_max_s"] == 0.0
     assert [r["learning"] for r in rows] == ["updated", "updated", "updated", "retried", "updated", "done"]
     assert np.any(_rms(rows[3]) > 1.5 * _rms(rows[2])), (rows[2], rows[3])  # what would have stopped it
+    assert all(r["timing_kick_m"] == {"x": 0.0, "y": 0.0} for r in rows if r["frame"] != 4)  # on time
+    excess = np.sqrt(rows[3]["rms_y_m"] ** 2 - rows[4]["rms_y_m"] ** 2)
+    assert abs(rows[3]["timing_kick_m"]["y"] - excess) < 0.25 * excess, (rows[3]["timing_kick_m"], excess)
     np.testing.assert_array_equal(Played.tables[3], Played.tables[4])  # the replay: the same tables
     assert not np.array_equal(Played.tables[4], Played.tables[5])  # learned from the replay
     lr = m["learning"]
@@ -254,7 +301,8 @@ def test_a_late_frame_past_the_retries_stops_learning_and_is_never_the_best(sil)
     m = _late_job(sil, late_frame=4, frames=5, late_retries=0)
     rows, lr = m["frames"], m["learning"]
     assert len(rows) == 5 and rows[3]["learning"] == "stopped" and rows[4]["learning"] == "off"
-    assert "frame 4 had 1 tick later than one period" in lr["stop_reason"], lr["stop_reason"]
+    assert "frame 4's lateness (3 ticks later than one period" in lr["stop_reason"], lr["stop_reason"]
+    assert "kicked it by" in lr["stop_reason"] and "learning.late_retries: 0" in lr["stop_reason"]
     assert "back to the table of frame 3" in lr["stop_reason"] and lr["best_frame"] in (3, 5)
     assert lr["learned_from"] == [1, 2, 3] and lr["late_frames"] == [4]
     np.testing.assert_array_equal(Played.tables[4], Played.tables[2])  # frame 3's table, played again

@@ -80,7 +80,8 @@ class FrameLearner:
         self.judged: list[int] = []  # their numbers
         self.learned_from: list[int] = []
         self.retried: list[int] = []  # late frames played again
-        self.late_frames: list[int] = []  # every frame that had late ticks
+        self.late_frames: list[int] = []  # every frame that was late
+        self.late_why = ""  # why the last one was
         self.clipped_total = 0
         self.started_from_table = start is not None
         if start is None:
@@ -101,7 +102,7 @@ class FrameLearner:
 
     def observe(self, frame: int, w: np.ndarray, score_m: tuple[float, float] | float, last: bool = False,
                 clamped: int = 0, late_ticks: int = 0, late_max_s: float = 0.0,
-                plant_late: int = 0) -> dict[str, Any]:
+                plant_late: int = 0, kick_m: tuple[float, float] | None = None) -> dict[str, Any]:
         """The frame just played: its measured output and its score; decides the next tables.
 
         Parameters
@@ -115,19 +116,23 @@ class FrameLearner:
         late_ticks : the frame's ticks later than one period (real time); ``late_max_s`` the latest (s).
         plant_late : the samples a plant process published later than one period, or never
             (real time): late too, on the plant's side.
+        kick_m : the RMS per axis (m, active samples) of the output the frame's lateness added, as
+            the learning model predicts it (:meth:`scanctl.learning.law.IlcLaw.timing_kick`); the
+            frame is late when it raised the RMS error beyond ``growth_tolerance`` on an axis.
+            ``None`` (no prediction): late when a tick was later than one period.
 
         Returns what was done: ``{"learning": "updated" | "stopped" | "retried" | "off" | "done",
         "clipped_samples": ...}`` (the samples of the *played* table the limits changed);
         ``retried``: a late frame, to be played again with the same tables (:meth:`tables`).
         """
         played_clipped = self.clipped
-        if (late_ticks or plant_late) and not clamped:  # a clamped frame stops learning, late or not
-            why = _lateness(frame, late_ticks, late_max_s, plant_late)
-            return {"learning": self._late(frame, why), "clipped_samples": played_clipped}
         if np.ndim(score_m) == 0:  # one combined score: both axes alike
             sx = sy = float(score_m) / np.sqrt(2.0)
         else:
             sx, sy = (float(v) for v in score_m)
+        late = _late_why(frame, (sx, sy), self.tol, late_ticks, late_max_s, plant_late, kick_m)
+        if late is not None and not clamped:  # a clamped frame stops learning, late or not
+            return {"learning": self._late(frame, late), "clipped_samples": played_clipped}
         score = float(np.hypot(sx, sy))
         self.scores.append(score)
         self.axis_scores.append((sx, sy))
@@ -155,6 +160,7 @@ class FrameLearner:
         learning and a retry is left, else ``stopped`` (learning stops here) or ``off``. Never
         scored, never the best."""
         self.late_frames.append(frame)
+        self.late_why = why
         if not self.learning:
             return "off"
         if len(self.retried) < self.late_retries:
@@ -212,16 +218,29 @@ class FrameLearner:
         return out
 
 
-def _lateness(frame: int, late_ticks: int, late_max_s: float, plant_late: int) -> str:
-    """``frame 5 had 2 ticks later than one period (the latest 41.0 µs late)``, and the plant's."""
+def _late_why(frame: int, score: tuple[float, float], tol: float, late_ticks: int, late_max_s: float,
+              plant_late: int, kick: tuple[float, float] | None) -> str | None:
+    """What made frame ``frame`` late (see :meth:`FrameLearner.observe`), or ``None``.
+
+    With a predicted kick ``k`` per axis, the frame's RMS error ``s`` without it would be
+    ``sqrt(s² − k²)`` (the kick is not the repeated error: they add in power); the frame is late
+    when that raised it by more than ``1 + tol``: ``k² > s² (1 − 1 / (1 + tol)²)``.
+    """
+    ticks = f"{late_ticks} tick{'s' if late_ticks != 1 else ''} later than one period"
     parts = []
-    if late_ticks:
-        parts.append(f"{late_ticks} tick{'s' if late_ticks > 1 else ''} later than one period (the latest "
-                     f"{late_max_s * 1e6:.1f} µs late)")
+    if kick is not None:
+        share = 1.0 - 1.0 / (1.0 + tol) ** 2
+        if any(k * k > s * s * share for k, s in zip(kick, score, strict=True)):
+            parts.append(f"frame {frame}'s lateness ({ticks}, the latest tick {late_max_s * 1e6:.1f} µs "
+                         f"late) kicked it by {kick[0] * 1e9:.3f} / {kick[1] * 1e9:.3f} nm RMS (x / y, "
+                         f"predicted by the learning model), beyond the {tol:.0%} growth tolerance of its "
+                         f"{score[0] * 1e9:.3f} / {score[1] * 1e9:.3f} nm")
+    elif late_ticks:
+        parts.append(f"frame {frame} had {ticks} (the latest {late_max_s * 1e6:.1f} µs late)")
     if plant_late:
-        parts.append(f"{plant_late} plant sample{'s' if plant_late > 1 else ''} published later than one "
-                     f"period or never")
-    return f"frame {frame} had " + " and ".join(parts)
+        parts.append(f"frame {frame} had {plant_late} plant sample{'s' if plant_late > 1 else ''} published "
+                     f"later than one period or never")
+    return "; ".join(parts) if parts else None
 
 
 def _span(frames: list[int]) -> str:

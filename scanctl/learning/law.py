@@ -73,6 +73,8 @@ class IlcLaw:
     p_inv : (F, 2) complex, ``1 / P_l`` per bin and axis.
     rho : (F, 2) the worst ``|1 − γ M|`` of the family per bin (before Q).
     f_hz : (F,) the bins' frequencies.
+    sp : (F, 2) complex, ``S P_l``: the closed loop from an error of the tube's input to the
+        output (``P_l`` without feedback), for :meth:`timing_kick`.
     """
 
     n: int
@@ -82,6 +84,7 @@ class IlcLaw:
     p_inv: np.ndarray
     rho: np.ndarray
     f_hz: np.ndarray
+    sp: np.ndarray | None = None
 
     def _fft(self, a: np.ndarray) -> np.ndarray:
         return np.fft.rfft(a, self.m, axis=0)  # zero-padded to m
@@ -103,6 +106,27 @@ class IlcLaw:
     def feedforward(self, dr: np.ndarray) -> np.ndarray:
         """``P_l⁻¹ δr``: the feedforward consistent with a learned reference (V)."""
         return self._ifft(self.p_inv * self._fft(dr))
+
+    def timing_kick(self, u: np.ndarray, lateness: np.ndarray, Ts: float) -> np.ndarray:
+        """(n, 2) the output a frame's lateness added (m), predicted by the learning model.
+
+        A command that reaches the tube ``δ`` late leaves the one before it there ``δ`` longer:
+        the input of a ZOH whose steps ``Δu_k`` act at ``t_k + δ_k`` instead of ``t_k`` differs
+        from the planned one by ``−Δu_k`` over ``[t_k, t_k + δ_k)``, exactly (a stall included:
+        each command it delays counts with its own ``δ``). Each is taken as a pulse of that area at
+        sample ``k`` (``−Δu_k δ_k / Ts``), through ``S P_l``.
+
+        Parameters
+        ----------
+        u : (n, 2) the commands the loop sent (commanded V).
+        lateness : (n,) each tick's lateness (s; 0 in lockstep: no kick).
+        Ts : the period (s).
+        """
+        n = min(len(u), self.n)
+        du = np.diff(u[:n], axis=0, prepend=u[:1])
+        a = np.zeros((self.n, 2))
+        a[:n] = -du * (np.asarray(lateness[:n], float) / Ts)[:, None]
+        return self._ifft(self.sp * self._fft(a))
 
     @property
     def learned_band_hz(self) -> dict[str, float]:
@@ -199,4 +223,4 @@ def build_law(model: ModalModel, controller, Ts: float, n: int, *, gain: float, 
         M = (P / P_l + P * kz) / (1.0 + P * kz)
         rho = np.maximum(rho, np.abs(1.0 - gain * M))
     q = robust_q(np.repeat(butterworth_q(f, cutoff_hz, order)[:, None], 2, axis=1), rho, MARGIN)
-    return IlcLaw(n, m, float(gain), q, 1.0 / P_l, rho, f)
+    return IlcLaw(n, m, float(gain), q, 1.0 / P_l, rho, f, P_l / (1.0 + P_l * kz))

@@ -42,7 +42,7 @@ from scanctl.runtime.results import tracking_metrics
 log = logging.getLogger(__name__)
 
 __all__ = ["Played", "play_frames", "play_loop", "frame_row", "late_ticks", "plant_late_samples",
-           "check_driver"]
+           "timing_kick", "check_driver"]
 
 
 @dataclass
@@ -184,22 +184,21 @@ def _frame_row(s, p: Prepared, k: int, seed: int, outcome: RunOutcome, rec: dict
     row = frame_row(k + 1, tm, outcome, seed, late)
     row["lateness_max_s"] = late_max_s
     row["plant_late_samples"] = plant_late = plant_late_samples(outcome.plant_timing)
+    kick = timing_kick(learner.law, rec, table, p.Ts) if done else None
+    row["timing_kick_m"] = None if kick is None else {"x": kick[0], "y": kick[1]}
     if done and tm["rms_error_m"]["x"] is not None:
         rms = (tm["rms_error_m"]["x"], tm["rms_error_m"]["y"])
         row.update(learner.observe(k + 1, rec["w"][:table.t.size], rms, last=last, clamped=outcome.clamps,
-                                   late_ticks=late, late_max_s=late_max_s, plant_late=plant_late))
+                                   late_ticks=late, late_max_s=late_max_s, plant_late=plant_late,
+                                   kick_m=kick))
     if frames > 1 and not done:
         log.info("frame %d/%d: %s %s", k + 1, total, outcome.state.value, outcome.reason)
     elif frames > 1:
         log.info("frame %d/%d: RMS x %.3f nm, y %.3f nm; max x %.3f nm, y %.3f nm%s", k + 1, total,
                  *(1e9 * (row[key] or 0.0) for key in ("rms_x_m", "rms_y_m", "max_x_m", "max_y_m")),
                  f" ({row['learning']})" if "learning" in row else "")
-    if late and "learning" in row:
-        log.warning("frame %d: %d tick%s later than one period (the latest %.1f µs late): %s", k + 1, late,
-                    "s" if late > 1 else "", late_max_s * 1e6, _late_verdict(row["learning"], learner))
-    if plant_late and "learning" in row:
-        log.warning("frame %d: the plant process published %d samples later than one period or never: %s",
-                    k + 1, plant_late, _late_verdict(row["learning"], learner))
+    if learner.late_frames and learner.late_frames[-1] == k + 1:
+        log.warning("frame %d: %s: %s", k + 1, learner.late_why, _late_verdict(row["learning"], learner))
     if learner.stop_reason and row.get("learning") == "stopped":
         log.warning("learning: %s", learner.stop_reason)
     return row
@@ -211,6 +210,20 @@ def _late_verdict(action: str, learner) -> str:
         return (f"not learned from, played again with the same tables (retry {len(learner.retried)} of "
                 f"{learner.late_retries})")
     return "never learned from, never the best frame"
+
+
+def timing_kick(law, rec: dict[str, np.ndarray], table, Ts: float) -> tuple[float, float] | None:
+    """The RMS per axis over the active samples (m) of what the frame's lateness added to its
+    output, predicted by the learning model (:meth:`scanctl.learning.law.IlcLaw.timing_kick`);
+    ``None`` without learning. 0 in lockstep."""
+    if law is None:
+        return None
+    n = table.t.size
+    act = table.active[:n]
+    if not act.any():
+        return None
+    k = law.timing_kick(rec["u"][:n], rec["lateness"][:n], Ts)[act]
+    return float(np.sqrt(np.mean(k[:, 0] ** 2))), float(np.sqrt(np.mean(k[:, 1] ** 2)))
 
 
 def late_ticks(lateness: np.ndarray, Ts: float) -> tuple[int, float]:
