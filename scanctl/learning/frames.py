@@ -14,14 +14,17 @@ frame that stopped it never learned from — on the first of, per axis:
   ``growth_tolerance`` (the sensor noise alone makes the RMS error of a converged loop wander by a
   few per cent).
 
-A frame in which the loop was **late** (real time: ticks that came more than a period after their
-deadline, the ticks the overrun policy counts) measured another system: a late tick holds the
-previous command past its period, and the kick it gives the tube is the timing's, not the table's
-error, and no other frame repeats it. Such a frame is never learned from, never judged by the two
-rules above (it is not "the frame before" of the next one either), never the best; while
-learning, it is played again with the same tables, up to ``late_retries`` times in the job, and
-the next late frame past those stops learning (back to the best table, as a clamped frame does).
-A frame that clamped stops learning whether it was late or not. Lockstep is never late.
+A frame the loop's **lateness** disturbed measured another system: a command that reaches the
+tube late leaves the one before it there longer, a kick of the timing that no other frame
+repeats. The runner gives the learning model's prediction of that kick
+(:meth:`scanctl.learning.law.IlcLaw.timing_kick`); a frame is late when it raised the frame's RMS
+error beyond ``growth_tolerance`` on an axis (or, without a prediction, when a tick was later
+than one period), or when a realtime plant process published samples late. A late frame is never
+learned from, never judged by the two rules above (it is not "the frame before" of the next one
+either), never the best; while learning, it is played again with the same tables, up to
+``late_retries`` times in the job, and the next late frame past those stops learning (back to
+the best table, as a clamped frame does). A frame that clamped stops learning whether it was
+late or not. Lockstep is never late.
 
 (A frame stopped by the loop's supervisor, or by a fault, ends the job: it is never observed.)
 """

@@ -9,15 +9,16 @@ seed for all would be noise the law could learn). A frame that does not end ``do
 fault) ends the job. Every frame runs under its supervisor
 (:func:`scanctl.runtime.prepare.watchdog`).
 
-In real time, a frame with ticks later than one period (``late_ticks`` in its row: the job's
-ticks whose ``lateness`` exceeds the period, the ticks the overrun policy counts; the stop ramp's
-are left out, they come after the measurement), or whose plant process published samples later
-than one period or never (``plant_late_samples``), measured the loop's timing as well as the table:
-the learner never learns from it (:class:`scanctl.learning.frames.FrameLearner`), and while
-learning it is played again with the same tables (``learning: retried``), up to
-``learning.late_retries`` times in the job. ``scan.frames`` counts the frames that are not
-replayed, so a job plays ``scan.frames`` plus its retries; every frame played has its row, its
-number (from 1, in the order played) and its own seed; the results' arrays are the last frame's.
+In real time every frame's row carries its lateness: ``late_ticks`` (the job's ticks later
+than one period, those the overrun policy counts; the stop ramp's come after the measurement),
+``lateness_max_s``, ``timing_kick_m`` (what the lateness added to the output, predicted by the
+learning model: :func:`timing_kick`) and ``plant_late_samples`` (a realtime plant process's own
+late or unpublished samples). A frame the learner finds late
+(:class:`scanctl.learning.frames.FrameLearner`) is never learned from and, while learning, is
+played again with the same tables (``learning: retried``), up to ``learning.late_retries`` times
+in the job. ``scan.frames`` counts the frames that are not replayed, so a job plays
+``scan.frames`` plus its retries; every frame played has its row, its number (from 1, in the
+order played) and its own seed; the results' arrays are the last frame's.
 """
 
 from __future__ import annotations
