@@ -31,7 +31,7 @@ A job knows nothing of the instrument (limits, gains and models are in the scann
       uncertainty: 0.04            # Q keeps |Q (1 - L G)| < 1 for every mode frequency +-4 %
       growth_tolerance: 0.05       # a frame is worse only beyond this fraction of the last
       worse_factor: 1.5            # a frame this much worse than the last on either axis stops learning
-      late_retries: 3              # real time: late frames played again (never learned from), in all
+      late_retries: 3              # real time: frames the timing kicked, played again (never learned from)
       reset: false                 # true: start over, not from the stored learned table
 
 ``scan.frames: K`` (default 1) plays the scan K times; with ``learning.mode: ilc`` the tables
@@ -396,8 +396,8 @@ class Learning:
                                   "a frame worse than the one before by more than this factor on either "
                                   "axis stops learning at once (never learned from)")
     late_retries: int = setting(3, whole(0, 100),
-                                "real time: how many frames with ticks later than one period the job plays "
-                                "again with the same tables (in all; never learned from); the next one stops "
+                                "real time: how many late frames (kicked by the loop's timing; never learned "
+                                "from) the job plays again with the same tables, in all; the next one stops "
                                 "learning")
     reset: bool = setting(False, flag, "true: start from the planned table, not from a stored learned one")
 
