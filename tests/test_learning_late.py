@@ -1,14 +1,17 @@
-"""Learning under real time: a frame in which the loop was late is never learned from.
+"""Learning under real time: a frame the loop's lateness disturbed is never learned from.
 
-A tick later than one period (the ticks the overrun policy counts) holds the previous command past
-its period: the frame measures a kick of the loop's timing that no other frame repeats. The
-learner never learns from such a frame, never judges it (worse / growth rules) nor the next frame
-against it, never keeps it as the best, and plays it again with the same tables up to
-``learning.late_retries`` times in the job; the next late frame stops learning.
+A command that reaches the tube late leaves the one before it there longer: the frame measures a
+kick of the loop's timing that no other frame repeats. The learning model predicts the kick from
+every tick's lateness (``IlcLaw.timing_kick``); a frame is late when the kick raised its RMS error
+beyond ``growth_tolerance`` (without a prediction: when a tick was later than one period), or when
+a realtime plant process published samples late. The learner never learns from a late frame,
+never judges it (worse / growth rules) nor the next frame against it, never keeps it as the best,
+and plays it again with the same tables up to ``learning.late_retries`` times in the job; the
+next late frame stops learning.
 
-No real-time run here: the unit tests mark frames late by hand, and the job test injects the late
-tick deterministically in lockstep (the table held for two periods at a tick, the tick's lateness
-recorded and the supervisor told, as the realtime loop does).
+No real-time run here: the unit tests mark frames late by hand, and the job tests inject the late
+tick deterministically in lockstep (the commands delivered late, the recording and the lateness
+as the realtime loop leaves them, the supervisor told).
 """
 
 from __future__ import annotations
