@@ -216,7 +216,7 @@ def run_job(
     return Run(s, driver_factory, results_dir, hooks, start_table).run()
 
 
-OPEN_LOOP_MAX_AGE_S = 5e-3  # real time, open loop: how long a tick waits for its sample at most
+OPEN_LOOP_MAX_AGE_S = 50e-3  # real time, open loop: how long a tick waits for its sample at most
 
 
 def open_loop_timing(ls: LoopSettings, Ts: float) -> LoopSettings:
