@@ -22,7 +22,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import yaml
-from test_sil import write_job, write_scanner
+from test_sil import CONFIGS, write_job, write_scanner
 
 from drivers.zenoh_embedded import _keep_off
 from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
@@ -170,3 +170,33 @@ def test_the_embedded_plant_is_kept_off_the_loops_core():
     finally:
         p.kill()
         p.wait()
+
+
+def test_the_plants_fifo_priority_is_a_checked_flag_and_the_embedded_plant_gets_the_loops():
+    """``plant-sim serve --fifo-priority``: 1-99 or a clear error naming the flag; the embedded
+    plant of a realtime loop with ``loop.fifo_priority`` gets it on three or more cores only (two
+    SCHED_FIFO spinners on two cores leave none to anything else)."""
+    import argparse
+
+    from plant_sim.schema import ConfigError
+    from plant_sim.sil.serve_cmd import add_arguments, options_from
+    from scanctl.runtime import backends
+    from scanctl.runtime.backends import backend_settings, embedded_args
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    base = ["--model", "m.npz", "--listen", "tcp/127.0.0.1:7447", "--clock", "realtime"]
+    assert options_from(p.parse_args(base + ["--fifo-priority", "80"]))[1].fifo_priority == 80
+    assert options_from(p.parse_args(base))[1].fifo_priority is None
+    with pytest.raises(ConfigError) as e:
+        options_from(p.parse_args(base + ["--fifo-priority", "0"]))
+    assert e.value.field == "--fifo-priority"
+
+    s = setup(load_job(CONFIGS / "jobs" / "paper-raster.yaml"), load_scanner(CONFIGS / "scanner-sil.yaml"))
+    s = replace(s, loop=replace(s.loop, clock="realtime", fifo_priority=70))
+    b = backend_settings(s)
+    for cores, given in ((2, False), (3, True), (8, True)):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(backends, "_cores", lambda c=cores: c)
+            args = embedded_args(s, b, 2e-5)
+        assert (args[args.index("--fifo-priority") + 1] == "70") if given else "--fifo-priority" not in args
