@@ -93,6 +93,22 @@ def adc_step(w: float, lsb: float, r: float) -> float:
 
 
 @njit
+def tube_step(conv: np.ndarray, hyst: tuple, ux: float, uy: float) -> tuple[float, float]:
+    """:meth:`PlantChain.tube_input` for the compiled loops: the tube volts a command ``(ux, uy)``
+    (V) becomes — DAC quantisation (``rint``: half to even, as ``round``), amplifier gain, the play
+    operators (:func:`play_step`, which it moves). ``conv = [dac_lsb, adc_lsb, adc_range, amp_gain,
+    limit_v]``; ``hyst = (there are play operators, hs_x, z_x, r_x, p_x, hs_y, z_y, r_y, p_y)``."""
+    lsb, g = conv[0], conv[3]
+    if lsb:
+        ux, uy = np.rint(ux / lsb) * lsb, np.rint(uy / lsb) * lsb
+    ux, uy = ux * g, uy * g
+    if hyst[0]:
+        ux = play_step(hyst[1], hyst[2], hyst[3], hyst[4], ux)
+        uy = play_step(hyst[5], hyst[6], hyst[7], hyst[8], uy)
+    return ux, uy
+
+
+@njit
 def play_step(hs: np.ndarray, z: np.ndarray, r: np.ndarray, p: np.ndarray, u: float) -> float:
     """One sample of :class:`plant_sim.hysteresis.PlayStack`, compiled, the same operations in the
     same order: ``hs = [p0, d, k, P, S, C, u_prev]``, ``z`` the plays, ``r``, ``p`` the thresholds

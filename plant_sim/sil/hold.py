@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from plant_sim.chain import PlantChain, play_step
+from plant_sim.chain import PlantChain, tube_step
 from plant_sim.exact_zoh import ExactModal, advance, output
 from plant_sim.jit import njit
 
@@ -58,17 +58,11 @@ def run_to(s, f, k, t, Ts, ex) -> int:
 @njit
 def latch(f, conv, hyst, ux, uy) -> None:
     """Latch ``(ux, uy)`` (V) into the float state ``f`` from its time on: DAC quantisation (``rint``:
-    half to even, as ``round``), amplifier gain, the play operators (:func:`plant_sim.chain.play_step`).
+    half to even, as ``round``), amplifier gain, the play operators (:func:`plant_sim.chain.tube_step`).
     ``conv = [dac_lsb, adc_lsb, adc_range, amp_gain, limit_v]``; ``hyst`` as
     :class:`plant_sim.sil.shm_fast.FastServe` makes it (``hyst[0]``: there are play operators)."""
     f[F_HELD], f[F_HELD + 1] = ux, uy
-    lsb, g = conv[0], conv[3]
-    if lsb:
-        ux, uy = np.rint(ux / lsb) * lsb, np.rint(uy / lsb) * lsb
-    ex, ey = ux * g, uy * g
-    if hyst[0]:
-        ex = play_step(hyst[1], hyst[2], hyst[3], hyst[4], ex)
-        ey = play_step(hyst[5], hyst[6], hyst[7], hyst[8], ey)
+    ex, ey = tube_step(conv, hyst, ux, uy)
     f[F_EFF], f[F_EFF + 1] = ex, ey
 
 

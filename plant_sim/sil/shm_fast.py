@@ -28,7 +28,7 @@ import os
 import numpy as np
 
 from plant_sim.atomics import load_acquire, now, relax, store_release
-from plant_sim.chain import ModalPlant, Play, adc_step, plant_step, play_step
+from plant_sim.chain import ModalPlant, Play, adc_step, plant_step, tube_step
 from plant_sim.jit import njit
 from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
 
@@ -63,19 +63,13 @@ MIN_IDLE = 256  # ... and after idle returns in a row (≈ 1-3 µs, then the doo
 def _period(plant, hyst, conv, ux, uy):
     """:meth:`PlantChain.advance`: DAC, amplifier, hysteresis, one exact-ZOH period → the output."""
     pip, pix, pd, xu, pout = plant
-    lsb, gain = conv[0], conv[3]
-    if lsb:
-        ux, uy = np.rint(ux / lsb) * lsb, np.rint(uy / lsb) * lsb
-    ux, uy = ux * gain, uy * gain
-    if hyst[0]:
-        ux = play_step(hyst[1], hyst[2], hyst[3], hyst[4], ux)
-        uy = play_step(hyst[5], hyst[6], hyst[7], hyst[8], uy)
+    ux, uy = tube_step(conv, hyst, ux, uy)
     return plant_step(pip, pix, pd, xu, pout, ux, uy)
 
 
 @njit
-def _publish(a, f, ep, tick, wx, wy, ts):
-    """The measurement mailbox, seqlock (odd while writing), code 0."""
+def publish_sample(a, f, ep, tick, wx, wy, t_sample):
+    """The measurement mailbox, seqlock (odd while writing), code 0, the sample time ``t_sample``."""
     s = load_acquire(a, M_SEQ)
     store_release(a, M_SEQ, s + 1)
     store_release(a, M_EPOCH, ep)
@@ -83,7 +77,7 @@ def _publish(a, f, ep, tick, wx, wy, ts):
     store_release(f, M_WX, wx)
     store_release(f, M_WY, wy)
     store_release(a, M_CODE, 0)
-    store_release(f, M_T_SAMPLE, now(ts))
+    store_release(f, M_T_SAMPLE, t_sample)
     store_release(a, M_SEQ, s + 2)
 
 
@@ -120,7 +114,7 @@ def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
                 wx, wy = wx + noise[tick, 0], wy + noise[tick, 1]
             if adc_lsb:
                 wx, wy = adc_step(wx, adc_lsb, rng), adc_step(wy, adc_lsb, rng)
-            _publish(a, f, ep, tick, wx, wy, ts)
+            publish_sample(a, f, ep, tick, wx, wy, now(ts))
             last = s1
             st[3] += 1
             idle = 0

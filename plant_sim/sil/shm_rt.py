@@ -42,7 +42,7 @@ from plant_sim.chain import PlantChain, Play, adc_step
 from plant_sim.jit import njit
 from plant_sim.sil.hold import F_BW, HonestHold, latch, run_to
 from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
-from plant_sim.sil.shm_fast import compiled_enabled
+from plant_sim.sil.shm_fast import compiled_enabled, publish_sample
 
 __all__ = ["STOP", "SLOW", "WATCHDOG", "NOISE", "CLOSED", "serve_rt", "RtServe", "rt_eligible", "warm"]
 
@@ -59,20 +59,6 @@ H_CLOSED, H_PING, H_PONG = H.CLOSED, H.PING, H.PONG
 M_CODE, M_EPOCH, M_SEQ, M_TICK = M.CODE, M.EPOCH, M.SEQ, M.TICK
 M_T_SAMPLE, M_WX, M_WY = M.T_SAMPLE, M.WX, M.WY
 FAST_EVERY = 1024  # commands between two stores of the C.FAST count while the loop runs
-
-
-@njit
-def _publish_rt(a, f, ep, tick, wx, wy, t_k):
-    """The measurement mailbox (seqlock: odd while writing), code 0, sample time ``t_k``."""
-    s = load_acquire(a, M_SEQ)
-    store_release(a, M_SEQ, s + 1)
-    store_release(a, M_EPOCH, ep)
-    store_release(a, M_TICK, tick)
-    store_release(f, M_WX, wx)
-    store_release(f, M_WY, wy)
-    store_release(a, M_CODE, 0)
-    store_release(f, M_T_SAMPLE, t_k)
-    store_release(a, M_SEQ, s + 2)
 
 
 @njit
@@ -95,7 +81,7 @@ def _boundary(a, f, st, fl, hf, k, conv, noise, late, tc, tm, ts):
         wx, wy = wx + noise[k, 0], wy + noise[k, 1]
     if conv[1]:
         wx, wy = adc_step(wx, conv[1], conv[2]), adc_step(wy, conv[1], conv[2])
-    _publish_rt(a, f, st[S_EPOCH], k, wx, wy, t_k)
+    publish_sample(a, f, st[S_EPOCH], k, wx, wy, t_k)
 
 
 @njit
