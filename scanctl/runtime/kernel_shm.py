@@ -129,6 +129,27 @@ def _record(rec, n, Ts, rx, ry, wx, wy, fx, fy, bx, by, sx, sy):
 
 
 @njit
+def _sat(s, u):
+    """The anti-windup's saturation sign of a channel: 0 when sent as asked, else the side clamped."""
+    return 0.0 if s == u else (1.0 if u > s else -1.0)
+
+
+@njit
+def _supervised(sup, io, fio, n, wx, wy, bx, by, clamped_x, clamped_y):
+    """The supervisor's check of tick ``n - 1`` (:func:`scanctl.runtime.supervisor.check`); true when
+    it stops the loop: its rule in ``io[2]``, the tick's readings and feedback in ``fio[6:10]``."""
+    sup_on, par, st, band2, peak = sup
+    if not sup_on:
+        return False
+    rule = check(par, st, band2, peak, n - 1, wx, wy, bx, by, clamped_x, clamped_y)
+    if rule:
+        io[2] = rule
+        fio[6], fio[7], fio[8], fio[9] = wx, wy, bx, by
+        return True
+    return False
+
+
+@njit
 def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, flags, a, f, spin):
     """Run ticks ``io[0] .. stop - 1`` through the segment ``(a, f)``; returns ``GO | CANCELLED |
     SUPERVISED | NOT_FINITE`` as :func:`scanctl.runtime.kernel.run_ticks` does, or ``WAIT | RING``.
@@ -137,7 +158,6 @@ def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, fla
     1 while the answer to the command of tick ``n - 1`` is still to be taken; ``answers`` counts the
     answers taken here. ``fio`` as :func:`run_ticks` (``w_x, w_y``: the last measurement taken).
     """
-    sup_on, par, st, band2, peak = sup
     n, clamps, pending, cseq, mseq, epoch = io[0], io[1], io[3], io[4], io[5], io[6]
     sat_x, sat_y = fio[0], fio[1]
     w = fio[2:4]
@@ -165,17 +185,12 @@ def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, fla
         cseq = _command(a, f, cseq, epoch, n, sx, sy)  # ... then the command to the plant
         pending = 1
         fio[4], fio[5] = sx, sy
-        sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
-        sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
+        sat_x, sat_y = _sat(sx, ux), _sat(sy, uy)
         _record(rec, n, Ts, rx, ry, wx, wy, fx, fy, bx, by, sx, sy)
         n += 1
-        if sup_on:
-            rule = check(par, st, band2, peak, n - 1, wx, wy, bx, by, sx != ux, sy != uy)
-            if rule:
-                io[2] = rule
-                fio[6], fio[7], fio[8], fio[9] = wx, wy, bx, by
-                status = SUPERVISED
-                break
+        if _supervised(sup, io, fio, n, wx, wy, bx, by, sx != ux, sy != uy):
+            status = SUPERVISED
+            break
         if flags[0]:
             status = CANCELLED
             break
@@ -235,7 +250,7 @@ def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, i
     measurement seq, epoch, the plant's watchdog count]``; ``fio`` as :func:`run_ticks_shm`
     (``fio[6]``: the stale sample's age); ``r_late`` each tick's lateness.
     """
-    sup_on, par, st, band2, peak = sup
+    sup_on, par, st = sup[0], sup[1], sup[2]
     ts = np.zeros(4, np.int64)
     pace = clock[6:12]
     n, clamps, cseq, mseq, epoch, wd0 = io[0], io[1], io[4], io[5], io[6], io[7]
@@ -275,18 +290,13 @@ def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, i
         clamps += cx + cy
         cseq = _command(a, f, cseq, epoch, n, sx, sy)  # the plant latches it when it sees it
         fio[2], fio[3], fio[4], fio[5] = wx, wy, sx, sy
-        sat_x = 0.0 if sx == ux else (1.0 if ux > sx else -1.0)
-        sat_y = 0.0 if sy == uy else (1.0 if uy > sy else -1.0)
+        sat_x, sat_y = _sat(sx, ux), _sat(sy, uy)
         _record(rec, n, Ts, rx, ry, wx, wy, fx, fy, bx, by, sx, sy)
         n += 1
         io[0] = n  # published every tick: the run's own thread watches it for progress
-        if sup_on:
-            rule = check(par, st, band2, peak, n - 1, wx, wy, bx, by, sx != ux, sy != uy)
-            if rule:
-                io[2] = rule
-                fio[6], fio[7], fio[8], fio[9] = wx, wy, bx, by
-                status = SUPERVISED
-                break
+        if _supervised(sup, io, fio, n, wx, wy, bx, by, sx != ux, sy != uy):
+            status = SUPERVISED
+            break
         if flags[0]:
             status = CANCELLED
             break
