@@ -68,6 +68,16 @@ def _period(plant, hyst, conv, ux, uy):
 
 
 @njit
+def echo_ping(a):
+    """Answer the driver's ping (pong = ping, :meth:`drivers.shm_link.ShmLink.ping`); true when the
+    driver has closed the link."""
+    p = load_acquire(a, H_PING)
+    if p != load_acquire(a, H_PONG):
+        store_release(a, H_PONG, p)
+    return load_acquire(a, H_CLOSED) != 0
+
+
+@njit
 def publish_sample(a, f, ep, tick, wx, wy, t_sample):
     """The measurement mailbox, seqlock (odd while writing), code 0, the sample time ``t_sample``."""
     s = load_acquire(a, M_SEQ)
@@ -125,10 +135,7 @@ def serve_fast(a, f, st, plant, hyst, noise, conv, pw, max_idle):
                 status = CHUNK
                 break
             continue
-        p = load_acquire(a, H_PING)
-        if p != load_acquire(a, H_PONG):
-            store_release(a, H_PONG, p)
-        if load_acquire(a, H_CLOSED):
+        if echo_ping(a):
             status = CLOSED
             break
         idle += 1

@@ -41,8 +41,8 @@ from plant_sim.atomics import load_acquire, now, relax, store_release
 from plant_sim.chain import PlantChain, Play, adc_step
 from plant_sim.jit import njit
 from plant_sim.sil.hold import F_BW, HonestHold, latch, run_to
-from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
-from plant_sim.sil.shm_fast import compiled_enabled, publish_sample
+from plant_sim.sil.shm import SEGMENT_BYTES, C, M
+from plant_sim.sil.shm_fast import compiled_enabled, echo_ping, publish_sample
 
 __all__ = ["STOP", "SLOW", "WATCHDOG", "NOISE", "CLOSED", "serve_rt", "RtServe", "rt_eligible", "warm"]
 
@@ -55,7 +55,6 @@ S_LAST, S_EPOCH, S_CMD_TICK, S_COMMANDS, S_PUBLISHED, S_TRIPPED, S_SEEN, S_FAST 
 L_T0, L_TS, L_WD, L_CMD_TIME, L_SEEN = range(5)
 NO_TICK = -1  # plant_sim.sil.wire.NO_TICK: no command yet
 C_EPOCH, C_SEQ, C_TICK, C_UX, C_UY, C_FAST = C.EPOCH, C.SEQ, C.TICK, C.UX, C.UY, C.FAST
-H_CLOSED, H_PING, H_PONG = H.CLOSED, H.PING, H.PONG
 M_CODE, M_EPOCH, M_SEQ, M_TICK = M.CODE, M.EPOCH, M.SEQ, M.TICK
 M_T_SAMPLE, M_WX, M_WY = M.T_SAMPLE, M.WX, M.WY
 FAST_EVERY = 1024  # commands between two stores of the C.FAST count while the loop runs
@@ -142,10 +141,7 @@ def serve_rt(a, f, st, fl, stop, s, hf, hk, ex, conv, hyst, noise, late, tc, tm)
         if hk[0] > st[S_PUBLISHED]:
             _boundary(a, f, st, fl, hf, hk[0], conv, noise, late, tc, tm, ts)
             idle = 0
-        p = load_acquire(a, H_PING)
-        if p != load_acquire(a, H_PONG):
-            store_release(a, H_PONG, p)
-        if load_acquire(a, H_CLOSED):
+        if echo_ping(a):
             status = CLOSED
             break
         if ctick != NO_TICK and not st[S_TRIPPED] and tn - fl[L_CMD_TIME] > fl[L_WD]:
