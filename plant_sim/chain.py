@@ -271,15 +271,20 @@ class PlantChain:
         """Restart the noise generator from ``seed``; no noise is drawn until :meth:`prepare`."""
         self.seed = int(seed)
         self._rng = np.random.default_rng(self.seed)
-        self._noise_list: list = []
-        self.noise = np.zeros((0, 2))  # the same draws as an array, for compiled loops
+        self._set_noise(np.zeros((0, 2)))
+
+    def _set_noise(self, noise: np.ndarray) -> None:
+        """The drawn noise (ticks, 2): an array for the compiled loops, and a flat view of it whose
+        items are Python floats for :meth:`sample` (no copy: a list of the draws would cost as
+        much memory again as the job's table)."""
+        self.noise = np.ascontiguousarray(noise, float)
+        self._noise_flat = memoryview(self.noise.reshape(-1))
 
     def prepare(self, ticks: int) -> None:
         """Draw the sensor noise of ticks 0..ticks at once (continuing the generator)."""
         noise = (self._rng.standard_normal((ticks + 1, 2)) * self.sensor.noise_m
                  if self.sensor.noise_m > 0 else np.zeros((ticks + 1, 2)))
-        self._noise_list = noise.tolist()
-        self.noise = np.ascontiguousarray(noise)
+        self._set_noise(noise)
 
     def extend_noise(self, ticks: int) -> None:
         """Append noise for ``ticks`` more ticks (a free-running plant past the drawn ones)."""
@@ -287,12 +292,11 @@ class PlantChain:
             more = self._rng.standard_normal((ticks, 2)) * self.sensor.noise_m
         else:
             more = np.zeros((ticks, 2))
-        self._noise_list += more.tolist()
-        self.noise = np.concatenate([self.noise, more])
+        self._set_noise(np.concatenate([self.noise, more]))
 
     @property
     def noise_ticks(self) -> int:
-        return len(self._noise_list)
+        return self.noise.shape[0]
 
     def reset(self) -> None:
         """Tube at rest, tick 0, hysteresis virgin (the drawn noise stays)."""
@@ -312,9 +316,9 @@ class PlantChain:
         """ADC reading (m) now: tube output, plus the noise of this tick if drawn, quantised."""
         wx, wy = self.plant.wx, self.plant.wy
         tick = self.tick
-        if tick < len(self._noise_list):
-            nx, ny = self._noise_list[tick]
-            wx, wy = wx + nx, wy + ny
+        if tick < self.noise.shape[0]:
+            nf = self._noise_flat
+            wx, wy = wx + nf[2 * tick], wy + nf[2 * tick + 1]
         lsb = self._adc_lsb
         if lsb:
             r = self._range

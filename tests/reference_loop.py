@@ -84,6 +84,7 @@ class RefSupervisor(Supervisor):
 
     def reset(self) -> None:
         super().reset()
+        self._band2, self._peak = self.band2.tolist(), self.peak.tolist()  # the bounds as the tick read them
         self.sx1 = self.sx2 = self.sy1 = self.sy2 = 0.0  # the high-passes' states
         self.mx = self.my = 0.0  # running mean squares
         self.px = self.py = 0  # ticks in a row beyond the peak bound
@@ -133,6 +134,7 @@ class RefLoop(ControlLoop):
 
     def arm(self) -> None:
         super().arm()
+        self._uff, self._ref = self.u_ff.tolist(), self.w_ref.tolist()  # as the Python tick read them
         self.cx = RefAxisController(self.controller, self.Ts) if self.feedback else None
         self.cy = RefAxisController(self.controller, self.Ts) if self.feedback else None
         chain = getattr(self.driver, "chain", None)

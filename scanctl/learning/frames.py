@@ -116,7 +116,8 @@ class FrameLearner:
             the one of least ``sqrt(x² + y²)`` (a single number: that combined score, both axes alike).
         last : no frame follows (nothing to update).
         clamped : commands the driver clamped in the frame.
-        late_ticks : the frame's ticks later than one period (real time); ``late_max_s`` the latest (s).
+        late_ticks : the frame's ticks later than one period (real time).
+        late_max_s : how late its latest tick was (s).
         plant_late : the samples a plant process published later than one period, or never
             (real time): late too, on the plant's side.
         kick_m : the RMS per axis (m, active samples) of the output the frame's lateness added, as

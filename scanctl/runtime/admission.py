@@ -54,7 +54,9 @@ __all__ = ["PLAN_BYTES_PER_SAMPLE", "RUN_BYTES_PER_SAMPLE", "RRD_BYTES_PER_SAMPL
 # measured slopes, bytes per sample of one frame's table (bench/admission.py prints them; the
 # numbers in the comments are its peak RSS above start-up, paper raster, 2dof, lockstep sim)
 PLAN_BYTES_PER_SAMPLE = 230.0  # 58 MB at 2.0e5 samples, 227 MB at 1.0e6, 453 MB at 2.0e6
-RUN_BYTES_PER_SAMPLE = 670.0  # plan + run + results: 254 MB at 2.0e5, 1454 MB at 2.0e6
+RUN_BYTES_PER_SAMPLE = 670.0  # plan + run + results: 254 MB at 2.0e5, 1454 MB at 2.0e6 (when measured;
+# since the compiled tick no longer copies its tables, noise and bounds into lists: 158 MB at 2.0e5,
+# 311 MB at 6.0e5; the slope is kept, the other kinds' slopes were measured on top of it)
 RRD_BYTES_PER_SAMPLE = 530.0  # with a Rerun recording: 335 MB at 2.0e5, 1295 MB at 1.0e6
 FRAME_BYTES_PER_SAMPLE = 100.0  # + ILC: 3 frames of ilc 184 MB at 2.0e5, 578 MB at 6.0e5 (985 B/sample)
 ILC_BYTES_PER_SAMPLE = 215.0

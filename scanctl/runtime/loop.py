@@ -217,8 +217,6 @@ class ControlLoop:
         # exist at this rate (a notch above Nyquist)
         self.cx = AxisController(self.controller, self.Ts) if self.feedback else None
         self.cy = AxisController(self.controller, self.Ts) if self.feedback else None
-        self._uff = self.u_ff.tolist()
-        self._ref = self.w_ref.tolist()
         self.driver.prepare(N + self.n_ramp + 1)
         self.driver.wall_clock(self.settings.clock == "realtime")
         self.driver.open()
@@ -230,6 +228,8 @@ class ControlLoop:
                 f"in real time: its measured round trip is {served * 1e6:.0f} µs (90th percentile), so "
                 f"at most {1 / served:.0f} Hz; use a lower rate or the lockstep clock"))
         self._warm()
+        if self._compiled is None:  # the Python tick reads the tables as lists (a third of ndarray[n])
+            self._uff, self._ref = self.u_ff.tolist(), self.w_ref.tolist()
         self.state = State.ARMED
 
     def _warm(self) -> None:

@@ -142,7 +142,7 @@ class Supervisor:
     """
 
     __slots__ = ("Ts", "fs", "full_scale_m", "env", "limit_v", "feedback", "b0", "b1", "b2", "a1", "a2", "aw",
-                 "_band2", "_peak", "_n", "peak_ticks", "ac", "clamp_limit", "st", "par", "band2", "peak",
+                 "_n", "peak_ticks", "ac", "clamp_limit", "st", "par", "band2", "peak",
                  "fired", "_rec", "__dict__")
 
     def __init__(self, Ts: float, full_scale_m: tuple[float, float] | None, envelope: Envelope | None = None,
@@ -161,9 +161,9 @@ class Supervisor:
             self.aw = math.exp(-Ts / envelope.window_s)
             nb, npk = np.array(envelope.noise_band_rms_v), np.array(envelope.noise_peak_v)
             # squared band bounds (the running mean square is compared, no sqrt per tick)
-            self._band2 = ((MARGIN * (envelope.band_t + nb)) ** 2).tolist()
-            self._peak = (MARGIN * (envelope.peak_t + npk)).tolist()
-            self._n = len(self._peak)
+            band2 = (MARGIN * (envelope.band_t + nb)) ** 2
+            peak = MARGIN * (envelope.peak_t + npk)
+            self._n = len(peak)
         self.peak_ticks = max(1, int(round(PEAK_TICKS_S / Ts)))
         self.ac = math.exp(-Ts / CLAMP_WINDOW_S)
         self.clamp_limit = CLAMP_FRACTION / (1.0 - self.ac)
@@ -172,8 +172,8 @@ class Supervisor:
         self.par = np.array([self.fs[0], self.fs[1], *((self.b0, self.b1, self.b2, self.a1, self.a2, self.aw)
                              if fb else (0.0,) * 6), self.peak_ticks, self.ac, self.clamp_limit, float(fb),
                              float(hold)])
-        self.band2 = np.ascontiguousarray(self._band2 if fb else np.zeros((1, 2)), float).reshape(-1, 2)
-        self.peak = np.ascontiguousarray(self._peak if fb else np.zeros((1, 2)), float).reshape(-1, 2)
+        self.band2 = np.ascontiguousarray(band2 if fb else np.zeros((1, 2)), float).reshape(-1, 2)
+        self.peak = np.ascontiguousarray(peak if fb else np.zeros((1, 2)), float).reshape(-1, 2)
         self.st = np.zeros(len(_STATE))
         self._rec = None
         self.reset()
