@@ -76,7 +76,7 @@ def job_at(job_path: Path, rate_hz: float, lines: int, where: Path) -> Path:
 def one_run(scanner, job: Path, backend: str, clock: str, policy: str | None, out: Path,
             sched: dict | None = None) -> dict:
     """One run: its metrics, trajectory ``w`` and the drivers used (``sched``: loop settings of a
-    realtime run, ``cpu`` / ``fifo_priority``)."""
+    realtime run, ``cpu`` / ``fifo_priority`` / ``max_sample_age_s``)."""
     loop = replace(scanner.loop, clock=clock)
     if policy is not None:
         loop = replace(loop, overrun_policy=policy)
@@ -141,9 +141,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--policy", choices=("continue", "fault", "scanner"), default="continue")
     p.add_argument("--fifo-priority", type=int, default=None, help="realtime runs: loop.fifo_priority")
     p.add_argument("--cpu", type=int, default=None, help="realtime runs: loop.cpu (pin the ticks to it)")
+    p.add_argument("--max-sample-age-s", type=float, default=None,
+                   help="realtime runs: loop.max_sample_age_s (default two periods)")
     p.add_argument("--json", action="store_true", help="only the JSON object on stdout")
     args = p.parse_args(argv)
-    sched = {k: v for k, v in (("fifo_priority", args.fifo_priority), ("cpu", args.cpu)) if v is not None}
+    sched = {k: v for k, v in (("fifo_priority", args.fifo_priority), ("cpu", args.cpu),
+                               ("max_sample_age_s", args.max_sample_age_s)) if v is not None}
     scanner = load_scanner(Path(args.scanner))
     rates = [float(r) for r in args.rates.split(",") if r]
     backends = [b for b in args.backends.split(",") if b]

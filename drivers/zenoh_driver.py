@@ -84,6 +84,8 @@ class NoPlant(DriverTimeout):
     that did not answer: the command lines exit 3)."""
 
 
+REALTIME_SLACK_S = 2.0  # realtime: plant time drawn ahead for the time between its reset and the run
+
 class ZenohDriver(Driver):
     """A plant process on Zenoh behind the driver interface.
 
@@ -263,7 +265,11 @@ class ZenohDriver(Driver):
     def _reset(self) -> None:
         fields = {"Ts": self.Ts, "seed": self.seed, "clock": self.clock}
         if self._ticks is not None:
-            fields["ticks"] = self._ticks
+            # a realtime plant's ticks run from its reset, not from the loop's first: the noise of
+            # the time in between (opening, arming) drawn as well, so that the plant never stops
+            # mid-run to draw more (a millisecond out of its compiled loop)
+            slack = int(REALTIME_SLACK_S / self.Ts) if self.clock == "realtime" else 0
+            fields["ticks"] = self._ticks + slack
         want = getattr(self.settings, "link", "auto")
         if self.shm is not None:
             self.shm.close()

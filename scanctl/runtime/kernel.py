@@ -309,16 +309,19 @@ def _sleep(ts: np.ndarray, s: float) -> None:
 
 
 @njit
-def _wait(ts, t0, n, Ts, spin, pace, late_rec):
-    """Sleep, then spin, to tick ``n``'s deadline; records its lateness; returns the overrun
-    status: 0 on time, 1 late (counted), 2 late past the policy (``pace`` as :func:`run_ticks_rt`)."""
-    deadline = t0 + n * Ts
+def _until(ts, deadline, spin):
+    """Sleep, then spin (the last ``spin`` s), to the time ``deadline``."""
     now = _now(ts)
     if deadline - now > spin:
         _sleep(ts, deadline - now - spin)
     while _now(ts) < deadline:
         pass
-    late = _now(ts) - deadline
+
+
+@njit
+def _count(late, n, Ts, pace, late_rec):
+    """Tick ``n`` started ``late`` s after its deadline: recorded, and the overrun policy's count;
+    returns 0 on time, 1 late (counted), 2 late past the policy (``pace`` as :func:`run_ticks_rt`)."""
     late_rec[n] = late
     if late > Ts:
         pace[0] += 1.0
@@ -329,6 +332,14 @@ def _wait(ts, t0, n, Ts, spin, pace, late_rec):
         return 1
     pace[1] = 0.0
     return 0
+
+
+@njit
+def _wait(ts, t0, n, Ts, spin, pace, late_rec):
+    """Wait for tick ``n``'s deadline (:func:`_until`), then :func:`_count` its lateness."""
+    deadline = t0 + n * Ts
+    _until(ts, deadline, spin)
+    return _count(_now(ts) - deadline, n, Ts, pace, late_rec)
 
 
 @njit

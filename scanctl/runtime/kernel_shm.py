@@ -40,10 +40,11 @@ from scanctl.runtime.kernel import (
     OVERRUN,
     STALE,
     SUPERVISED,
+    _count,
     _law,
     _no_law,
     _now,
-    _wait,
+    _until,
 )
 from scanctl.runtime.supervisor import check, late
 
@@ -243,7 +244,9 @@ def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, i
     between it and the first tick), and tick ``n`` uses the sample of the plant's tick ``k0 + n``,
     spinning for it if it is not there yet, until it is ``max_age`` old; the sample used is then
     checked for its age (``STALE``), as :meth:`scanctl.runtime.loop._Pacer.check_age` does. A dead
-    or frozen plant therefore stops the run within ``max_age``.
+    or frozen plant therefore stops the run within ``max_age``. A tick's lateness is counted when
+    it has both its deadline and its sample: a plant late to publish makes the tick late (its
+    command goes out late), for the overrun policy and the supervisor's hold as any late tick.
 
     ``clock = [t0, e0, lag, max_age, -, spin, pace (6)]`` (``t0 = 0``: set here; ``pace`` as
     :func:`scanctl.runtime.kernel.run_ticks_rt`); ``io = [n, clamps, rule, k0, command seq,
@@ -262,18 +265,22 @@ def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, i
         io[3] = k0
     t0, k0, max_age = clock[0], io[3], clock[3]
     while n < stop:
-        lag = _wait(ts, t0, n, Ts, clock[5], pace, r_late)
+        deadline = t0 + n * Ts
+        _until(ts, deadline, clock[5])
+        # read: the sample of the plant's edge before this deadline (a plant late to publish it
+        # makes the tick late: it starts when it has both its deadline and its sample)
+        mseq, got = _sample(a, f, mseq, k0 + n, clock[1] + (k0 + n) * Ts + max_age, ts, have, wd0)
+        if got != GO:
+            status = got
+            break
+        t = _now(ts)
+        lag = _count(t - deadline, n, Ts, pace, r_late)
         if lag == 2:
             status = OVERRUN
             break
         if lag == 1 and sup_on:  # a late tick: the supervisor's envelope rules hold their verdict a while
             late(par, st, n)
-        # read: the sample of the plant's edge before this deadline
-        mseq, got = _sample(a, f, mseq, k0 + n, clock[1] + (k0 + n) * Ts + max_age, ts, have, wd0)
-        if got != GO:
-            status = got
-            break
-        age = _now(ts) - have[3]
+        age = t - have[3]
         if age > max_age:
             fio[6] = age
             status = STALE
