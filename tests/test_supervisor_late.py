@@ -3,7 +3,8 @@
 
 A tick later than a period holds the previous command that much longer, a kick the envelope (the
 loop that keeps its period) never predicted: the decaying transient must not be taken for a
-growing oscillation, and a loop still beyond its envelope once the hold is over still is.
+growing oscillation (held on while it falls, up to ``LATE_HOLD_MAX_WINDOWS``), and a loop still
+beyond its envelope once the hold is over, and not falling, still is.
 """
 
 from __future__ import annotations
@@ -43,6 +44,35 @@ def test_a_late_ticks_kick_is_held_and_a_loop_still_beyond_its_envelope_is_not()
     sup.late(1000)
     exc = feed(sup, ring)
     assert exc is not None and exc.rule == "unstable" and exc.tick == 1000 + HOLD
+
+
+MAX_HOLD = int(np.ceil(sv.LATE_HOLD_MAX_WINDOWS * 0.5e-3 / TS))
+
+
+def _ring(at: int, tau_s: float) -> np.ndarray:
+    """A lightly damped mode kicked at tick ``at``: 3 V at 6 kHz decaying with ``tau_s``."""
+    t = (np.arange(N_SYN) - at) * TS
+    return np.where(t >= 0, 3.0 * np.exp(-np.clip(t, 0, None) / tau_s) * np.sin(2 * np.pi * 6000 * t), 0.0)
+
+
+def test_a_kick_still_ringing_at_the_holds_end_is_held_while_it_falls(monkeypatch):
+    """A mode ringing down with a 1.5 ms time constant is still beyond the band's bound (0.31 V RMS)
+    when the 2 ms hold ends (0.56 V): its falling mean square extends the hold a window at a time,
+    and once it is under the bound nothing fires. Without the extension it is stopped right at the
+    hold's end; one that falls too slowly (20 ms) is stopped by the end of the longest hold."""
+    sup = sv.Supervisor(TS, None, flat_envelope(), 150.0)
+    sup.late(1000)
+    assert feed(sup, _ring(1000, 1.5e-3)) is None
+    monkeypatch.setattr(sv, "LATE_HOLD_MAX_WINDOWS", sv.LATE_HOLD_WINDOWS)  # no extension
+    sup = sv.Supervisor(TS, None, flat_envelope(), 150.0)
+    sup.late(1000)
+    exc = feed(sup, _ring(1000, 1.5e-3))
+    assert exc is not None and exc.tick == 1000 + HOLD
+    monkeypatch.undo()
+    sup = sv.Supervisor(TS, None, flat_envelope(), 150.0)
+    sup.late(1000)
+    exc = feed(sup, _ring(1000, 20e-3))
+    assert exc is not None and exc.rule == "unstable" and 1000 + HOLD < exc.tick <= 1000 + MAX_HOLD, exc.tick
 
 
 def test_the_safety_rules_never_hold():

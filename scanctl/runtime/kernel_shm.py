@@ -357,7 +357,7 @@ class Compiled:
         self.cys = _law(loop.cy) if fb else _no_law()
         sup = loop.supervisor
         self.sup = ((True, sup.par, sup.st, sup.band2, sup.peak) if sup is not None else
-                    (False, np.zeros(13), np.zeros(11), np.zeros((1, 2)), np.zeros((1, 2))))
+                    (False, np.zeros(15), np.zeros(14), np.zeros((1, 2)), np.zeros((1, 2))))
         r = loop.rec
         self.rec = (r.t, r.w_ref, r.w, r.u_ff, r.u_fb, r.u)
         self.a, self.f = self.link.seg.arrays()

@@ -21,9 +21,13 @@ The envelope is the loop's **when it keeps its period**. A real-time tick later 
 (one the overrun policy counts) holds the previous command that much longer: on a fast ramp of
 the table a kick the design never predicted (one 66 µs stall at 20 kHz: 3× the band's
 prediction, measured, and gone within a few windows). So for ``LATE_HOLD_WINDOWS`` windows after
-such a tick the two envelope rules hold their verdict (their filters run on, and a loop still
-beyond its envelope after that is stopped); the overrun policy judges the timing, and the
-clamping and over-range rules never pause.
+such a tick the two envelope rules hold their verdict (their filters run on); the overrun policy
+judges the timing, and the clamping and over-range rules never pause. A loop still beyond its
+envelope when the hold ends is stopped, unless its band's running mean square fell over the
+hold's last window on every axis beyond it: a stable loop's kick decays (a lightly damped mode
+rings for longer than the hold: a 5 kHz one at ζ = 0.01 for 3 ms), a growing oscillation does not.
+Then the hold goes on a window at a time while it keeps falling, up to ``LATE_HOLD_MAX_WINDOWS``
+after the late tick.
 
 The predictions (:func:`scanctl.feedback.envelope.predict_envelope`) come from the design model
 and the uncertainty set the controller was designed for, never from the plant. The margins are
@@ -46,7 +50,8 @@ import numpy as np
 from plant_sim.jit import njit
 from scanctl.feedback.envelope import Envelope, highpass
 
-__all__ = ["MARGIN", "PEAK_TICKS_S", "CLAMP_WINDOW_S", "CLAMP_FRACTION", "LATE_HOLD_WINDOWS", "HOLD",
+__all__ = ["MARGIN", "PEAK_TICKS_S", "CLAMP_WINDOW_S", "CLAMP_FRACTION", "LATE_HOLD_WINDOWS",
+           "LATE_HOLD_MAX_WINDOWS", "HOLD",
            "Supervised", "check", "late", "Supervisor"]
 
 MARGIN = 3.0  # x the predicted envelope (see the module docstring)
@@ -54,6 +59,7 @@ PEAK_TICKS_S = 0.2e-3  # |u_fb| beyond its bound this long in a row
 CLAMP_WINDOW_S = 1e-3  # the running window of the clamping rule
 CLAMP_FRACTION = 0.2  # of it at the limit (a tenth of a 1 ms window is 0.1 ms at the rail)
 LATE_HOLD_WINDOWS = 4.0  # after a late tick the envelope rules wait this many windows (e^-4: 2 % left)
+LATE_HOLD_MAX_WINDOWS = 20.0  # ... and, while the band's excess keeps falling, at most this many
 
 
 class Supervised(Exception):
@@ -65,9 +71,10 @@ class Supervised(Exception):
 
 
 # the state array: high-pass states, running mean squares, ticks beyond the peak, running clamps,
-# the tick until which the envelope rules hold (a late tick's kick)
-_STATE = ("sx1", "sx2", "sy1", "sy2", "mx", "my", "px", "py", "cx", "cy", "hold")
-HOLD = 10
+# the tick until which the envelope rules hold (a late tick's kick), the mean squares a window
+# before that, and the tick the hold may last until at most
+_STATE = ("sx1", "sx2", "sy1", "sy2", "mx", "my", "px", "py", "cx", "cy", "hold", "refx", "refy", "until")
+HOLD, REF_X, REF_Y, UNTIL = 10, 11, 12, 13
 # what check() returns: 0 nothing fired; else the rule and its axis
 OVER_RANGE, OSCILLATION, PEAK, CLAMPING = 1, 2, 4, 6  # + axis (0: x, 1: y) for the last three
 
@@ -77,9 +84,9 @@ def check(par: np.ndarray, st: np.ndarray, band2: np.ndarray, peak: np.ndarray, 
           bx: float, by: float, cx: bool, cy: bool) -> int:
     """One tick of the supervisor (module docstring), compiled; returns the rule that fired (0: none).
 
-    ``par = [fs_x, fs_y, b0, b1, b2, a1, a2, aw, peak_ticks, ac, clamp_limit, feedback, hold_ticks]``,
-    ``st`` the state (``_STATE``), ``band2`` and ``peak`` (T, 2) the squared band and the peak bounds
-    per tick.
+    ``par = [fs_x, fs_y, b0, b1, b2, a1, a2, aw, peak_ticks, ac, clamp_limit, feedback, hold_ticks,
+    window_ticks, max_hold_ticks]``, ``st`` the state (``_STATE``), ``band2`` and ``peak`` (T, 2) the
+    squared band and the peak bounds per tick.
     """
     if wx >= par[0] or wx <= -par[0] or wy >= par[1] or wy <= -par[1]:
         return OVER_RANGE
@@ -98,7 +105,7 @@ def check(par: np.ndarray, st: np.ndarray, band2: np.ndarray, peak: np.ndarray, 
     st[5] = aw * st[5] + (1.0 - aw) * yy * yy
     T = band2.shape[0]
     i = n if n < T else T - 1
-    judge = n >= st[HOLD]  # not within a late tick's hold
+    judge = _judge(par, st, band2, n, i)
     if judge and st[4] > band2[i, 0]:
         return OSCILLATION
     if judge and st[5] > band2[i, 1]:
@@ -120,10 +127,30 @@ def check(par: np.ndarray, st: np.ndarray, band2: np.ndarray, peak: np.ndarray, 
 
 
 @njit
+def _judge(par: np.ndarray, st: np.ndarray, band2: np.ndarray, n: int, i: int) -> bool:
+    """Whether the envelope rules judge tick ``n``: not within a late tick's hold, nor at its end with
+    the band's excess falling (module docstring; a window on, while ``n`` is before ``st[UNTIL]``)."""
+    end = st[HOLD]
+    if n < end:
+        if n == end - par[13]:  # a window before the hold ends: the mean squares to compare with then
+            st[REF_X], st[REF_Y] = st[4], st[5]
+        return False
+    over_x, over_y = st[4] > band2[i, 0], st[5] > band2[i, 1]
+    if n < st[UNTIL] and (over_x or over_y) and not (over_x and st[4] >= st[REF_X]) and not (
+            over_y and st[5] >= st[REF_Y]):
+        st[HOLD] = n + par[13]  # falling on every axis beyond its bound: a kick's ringing, a window more
+        st[REF_X], st[REF_Y] = st[4], st[5]
+        return False
+    return True
+
+
+@njit
 def late(par: np.ndarray, st: np.ndarray, n: int) -> None:
     """Tick ``n`` came later than a period (real time): the envelope rules hold their verdict for
-    the next ``par[12]`` ticks (module docstring)."""
+    the next ``par[12]`` ticks, and while the band's excess falls, up to ``par[14]`` (module
+    docstring)."""
     st[HOLD] = n + par[12]
+    st[UNTIL] = n + par[14]
 
 
 def _state_property(k: int) -> property:
@@ -168,17 +195,20 @@ class Supervisor:
         self.ac = math.exp(-Ts / CLAMP_WINDOW_S)
         self.clamp_limit = CLAMP_FRACTION / (1.0 - self.ac)
         fb = self.feedback
+        window = math.ceil(envelope.window_s / Ts) if fb else 0
         hold = math.ceil(LATE_HOLD_WINDOWS * envelope.window_s / Ts) if fb else 0
+        longest = math.ceil(LATE_HOLD_MAX_WINDOWS * envelope.window_s / Ts) if fb else 0
         self.par = np.array([self.fs[0], self.fs[1], *((self.b0, self.b1, self.b2, self.a1, self.a2, self.aw)
                              if fb else (0.0,) * 6), self.peak_ticks, self.ac, self.clamp_limit, float(fb),
-                             float(hold)])
+                             float(hold), float(window), float(longest)])
         self.band2 = np.ascontiguousarray(band2 if fb else np.zeros((1, 2)), float).reshape(-1, 2)
         self.peak = np.ascontiguousarray(peak if fb else np.zeros((1, 2)), float).reshape(-1, 2)
         self.st = np.zeros(len(_STATE))
         self._rec = None
         self.reset()
 
-    sx1, sx2, sy1, sy2, mx, my, px, py, cx, cy, hold = (_state_property(k) for k in range(len(_STATE)))
+    sx1, sx2, sy1, sy2, mx, my, px, py, cx, cy, hold, refx, refy, until = (
+        _state_property(k) for k in range(len(_STATE)))
 
     def reset(self) -> None:
         self.st[:] = 0.0
