@@ -85,6 +85,8 @@ class NoPlant(DriverTimeout):
 
 
 REALTIME_SLACK_S = 2.0  # realtime: plant time drawn ahead for the time between its reset and the run
+REALTIME_SLACK_TICKS = 1 << 20  # ... at most (16 MB of noise)
+
 
 class ZenohDriver(Driver):
     """A plant process on Zenoh behind the driver interface.
@@ -268,8 +270,8 @@ class ZenohDriver(Driver):
             # a realtime plant's ticks run from its reset, not from the loop's first: the noise of
             # the time in between (opening, arming) drawn as well, so that the plant never stops
             # mid-run to draw more (a millisecond out of its compiled loop)
-            slack = int(REALTIME_SLACK_S / self.Ts) if self.clock == "realtime" else 0
-            fields["ticks"] = self._ticks + slack
+            slack = min(int(REALTIME_SLACK_S / self.Ts), REALTIME_SLACK_TICKS)
+            fields["ticks"] = self._ticks + (slack if self.clock == "realtime" else 0)
         want = getattr(self.settings, "link", "auto")
         if self.shm is not None:
             self.shm.close()
