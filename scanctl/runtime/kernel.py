@@ -183,21 +183,14 @@ class Compiled:
         drv = loop.driver
         chain = drv.chain
         p = chain.plant
-        fb = loop.feedback
         self.loop, self.drv, self.chain = loop, drv, chain
-        self.law = (int(fb), int(loop.axes[0]), int(loop.axes[1]))
-        self.cxs = _law(loop.cx) if fb else _no_law()
-        self.cys = _law(loop.cy) if fb else _no_law()
+        self.law, self.cxs, self.cys, self.sup, self.rec = loop_args(loop)
         self.plant = (*p.csr, p._buf[0], p._buf[1])
         h = chain.hyst
         self.hyst = ((True, h[0].hs, h[0].z, h[0].r, h[0].p, h[1].hs, h[1].z, h[1].r, h[1].p) if h is not None
                      else (False, np.zeros(7), *(np.zeros(0),) * 3, np.zeros(7), *(np.zeros(0),) * 3))
         self.conv = np.array([chain._dac_lsb, chain._adc_lsb, chain._range, chain._gain, drv.limit_v], float)
-        sup = loop.supervisor
-        self.sup = ((True, sup.par, sup.st, sup.band2, sup.peak) if sup is not None else
-                    (False, np.zeros(15), np.zeros(14), np.zeros((1, 2)), np.zeros((1, 2))))
         r = loop.rec
-        self.rec = (r.t, r.w_ref, r.w, r.u_ff, r.u_fb, r.u)
         self.io = np.zeros(3, np.int64)
         self.fio = np.zeros(10)
         self.flags = flags
@@ -257,10 +250,27 @@ class Compiled:
 
     @property
     def overruns(self) -> tuple[int, int, float]:
-        """Real time: (late ticks, late in a row, the last lateness past the policy)."""
-        if not self.realtime:
-            return 0, 0, 0.0
-        return int(self.clock[6]), int(self.clock[7]), float(self.clock[11])
+        return pace_overruns(self.clock) if self.realtime else (0, 0, 0.0)
+
+
+def loop_args(loop) -> tuple:
+    """``(law, cxs, cys, sup, rec)``: the control law's, the supervisor's and the recording's
+    arguments of the compiled ticks for an armed ``loop`` (every kernel takes them alike)."""
+    fb = loop.feedback
+    law = (int(fb), int(loop.axes[0]), int(loop.axes[1]))
+    cxs = _law(loop.cx) if fb else _no_law()
+    cys = _law(loop.cy) if fb else _no_law()
+    sup = loop.supervisor
+    sa = ((True, sup.par, sup.st, sup.band2, sup.peak) if sup is not None else
+          (False, np.zeros(15), np.zeros(14), np.zeros((1, 2)), np.zeros((1, 2))))
+    r = loop.rec
+    return law, cxs, cys, sa, (r.t, r.w_ref, r.w, r.u_ff, r.u_fb, r.u)
+
+
+def pace_overruns(clock: np.ndarray) -> tuple[int, int, float]:
+    """(late ticks, late in a row, the last lateness past the policy) of a real-time kernel's
+    ``clock`` (its ``pace`` in ``clock[6:12]``)."""
+    return int(clock[6]), int(clock[7]), float(clock[11])
 
 
 def warm_parts(loop) -> None:

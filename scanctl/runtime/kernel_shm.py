@@ -41,10 +41,10 @@ from scanctl.runtime.kernel import (
     STALE,
     SUPERVISED,
     _count,
-    _law,
-    _no_law,
     _now,
     _until,
+    loop_args,
+    pace_overruns,
 )
 from scanctl.runtime.supervisor import check, late
 
@@ -351,15 +351,7 @@ class Compiled:
     def __init__(self, loop, flags: np.ndarray):
         drv = loop.driver
         self.loop, self.drv, self.link = loop, drv, drv.shm
-        fb = loop.feedback
-        self.law = (int(fb), int(loop.axes[0]), int(loop.axes[1]))
-        self.cxs = _law(loop.cx) if fb else _no_law()
-        self.cys = _law(loop.cy) if fb else _no_law()
-        sup = loop.supervisor
-        self.sup = ((True, sup.par, sup.st, sup.band2, sup.peak) if sup is not None else
-                    (False, np.zeros(15), np.zeros(14), np.zeros((1, 2)), np.zeros((1, 2))))
-        r = loop.rec
-        self.rec = (r.t, r.w_ref, r.w, r.u_ff, r.u_fb, r.u)
+        self.law, self.cxs, self.cys, self.sup, self.rec = loop_args(loop)
         self.a, self.f = self.link.seg.arrays()
         self.io = np.zeros(8, np.int64)
         self.fio = np.zeros(10)
@@ -377,9 +369,7 @@ class Compiled:
     @property
     def overruns(self) -> tuple[int, int, float]:
         """Real time: (late ticks, late in a row, the last lateness past the policy)."""
-        if not self.realtime:
-            return 0, 0, 0.0
-        return int(self.clock[6]), int(self.clock[7]), float(self.clock[11])
+        return pace_overruns(self.clock) if self.realtime else (0, 0, 0.0)
 
     def start(self) -> None:
         """Take the driver's and the link's state (tick 0: the reset's measurement in hand)."""
