@@ -24,7 +24,7 @@ from plant_sim.exact_zoh import ExactModal
 from plant_sim.modal import ModalModel
 from plant_sim.sil import shm_rt
 from plant_sim.sil.server import PlantCore, ServeOptions
-from plant_sim.sil.shm import C, H, M, create_segment
+from plant_sim.sil.shm import RING_SLOTS, C, H, M, R, create_segment
 from plant_sim.sil.shm_serve import serve_shm
 from plant_sim.sil.wire import Status
 
@@ -93,6 +93,38 @@ def test_the_compiled_time_line_is_the_plant_of_before_to_the_bit_and_exact(dac_
         if not dac_bits:
             want = exact(model, steps, k * TS)
             assert np.abs(np.array(ref.bw) - want).max() <= 1e-12 * np.abs(want).max()
+
+
+def test_a_plant_reaching_several_boundaries_at_once_puts_each_ones_sample_in_the_ring():
+    """A wake 5.4 periods after the last command (the plant was preempted): :func:`shm_rt._to`
+    steps a boundary at a time and leaves the state bit for bit as one :func:`run_to` call does
+    (the same intervals, in the same order), and every boundary reached has its own sample in its
+    slot of the ring, stamped ``t0 + k Ts``: the Python time line's reading there, to the bit."""
+    sensor = SensorSettings(noise_m=2e-9, adc_bits=18, adc_range_m=50e-6, seed=3)
+
+    def made():
+        opts = ServeOptions(clock="realtime", Ts=TS, watchdog_s=10.0, sensor=sensor, dac=DacSettings(bits=16))
+        c = PlantCore(two_mode_model(), opts)
+        c.reset(ticks=100)
+        assert c.accept(c.epoch, 0, 7.0, -2.0, now=since_t0(c, 0.3)[0])[0] == 0
+        return c
+
+    cores = made(), made(), made()
+    a, one, steps = cores
+    rt = shm_rt.RtServe(a)
+    rt.load(0)
+    line = a.line
+    shm_rt._to(rt.a, rt.f, rt.st, rt.fl, line._s, line._f, line._k, since_t0(a, 5.4)[1], line._ex,
+               line._conv, a.chain.noise)
+    one.line.run_to(since_t0(one, 5.4)[0])
+    assert line._k[0] == one.line._k[0] == 5
+    assert np.array_equal(line._s, one.line._s) and np.array_equal(line._f, one.line._f)
+    for k in range(1, 6):
+        steps.line.run_to(since_t0(steps, k + 0.01)[0])  # (at k itself, rounding may fall short)
+        b = R.BASE + (k % RING_SLOTS) * 8
+        assert rt.a[b + R.SEQ] == 2 and rt.a[b + R.TICK] == k and rt.a[b + R.EPOCH] == a.epoch
+        assert (rt.f[b + R.WX], rt.f[b + R.WY]) == steps.line.sample()
+        assert rt.f[b + R.T_SAMPLE] == a.t0 + k * TS
 
 
 # ----- the loop in a thread, a Python writer on the driver's side ------------------------------------

@@ -10,7 +10,16 @@ dies. Layout (little endian, 8-byte words; each mailbox on its own 64-byte cache
     line 0  header   magic | version | nonce | plant pid | driver closed | ping | pong | watchdog trips
     line 1  command  seq | epoch | tick | ux (f64) | uy (f64) | plant waits | plant fast | -
     line 2  measure  seq | epoch | tick | wx (f64) | wy (f64) | code | t_sample (f64) | driver waits
-    line 3+ text     the reason of an error reply (code != 0), UTF-8, NUL padded
+    line 3-6 text    the reason of an error reply (code != 0), UTF-8, NUL padded
+    line 7+  ring    RING_SLOTS sample slots: seq | epoch | tick | wx (f64) | wy (f64) | t_sample (f64)
+
+The **sample ring** (version 2) keeps every boundary's sample the realtime plant reached, slot
+``tick % RING_SLOTS`` (each a seqlock of its own, written before the measurement mailbox): a
+plant that was preempted and integrates several periods at once publishes them all, so the loop
+catching up closes each tick on its own edge's sample (as the converter of the in-process real
+time does) rather than on the newest one again and again. Only the compiled realtime plant
+(:mod:`plant_sim.sil.shm_rt`) writes it; a reader that does not find its tick there takes the
+mailbox's newest sample, as before.
 
 Each mailbox is a **seqlock** with one writer: the writer makes ``seq`` odd, writes the fields,
 makes it even again; a reader takes ``seq``, the fields, ``seq`` again, and keeps the fields only
@@ -52,15 +61,18 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["SHM_DIR", "SHM_MAGIC", "SHM_VERSION", "SEGMENT_BYTES", "TEXT_BYTES", "SPIN_PASSES", "MIN_SPIN",
-           "WAIT_S",
-           "H", "C", "M", "Doorbell", "Segment", "create_segment", "attach_segment", "shm_available"]
+           "WAIT_S", "RING_SLOTS", "H", "C", "M", "R", "Doorbell", "Segment", "create_segment",
+           "attach_segment",
+           "shm_available"]
 
 SHM_DIR = "/dev/shm"
 SHM_MAGIC = 0x53434E5353484D31  # b"1MHSSNCS": a scanctl shm link segment
-SHM_VERSION = 1
+SHM_VERSION = 2  # 2: the sample ring
 LINE = 8  # words per cache line
 TEXT_BYTES = 256
-SEGMENT_BYTES = 3 * LINE * 8 + TEXT_BYTES
+RING_SLOTS = 256  # 5.1 ms of samples at 50 kHz: a plant preempted longer loses the oldest
+RING_LINE = 3 + TEXT_BYTES // (LINE * 8)  # the ring's first line
+SEGMENT_BYTES = (RING_LINE + RING_SLOTS) * LINE * 8
 
 
 class H:
@@ -79,6 +91,14 @@ class M:
     """Word indices of the measurement mailbox (line 2)."""
 
     SEQ, EPOCH, TICK, WX, WY, CODE, T_SAMPLE, WAITS = (2 * LINE + i for i in range(8))
+
+
+class R:
+    """The sample ring: slot ``k`` (of the plant's tick ``k``) at word ``BASE + (k % RING_SLOTS) *
+    LINE``, its words at these offsets."""
+
+    BASE = RING_LINE * LINE
+    SEQ, EPOCH, TICK, WX, WY, T_SAMPLE = range(6)
 
 
 SPIN_PASSES = 2000  # a reader spins at most this many passes (≈ 0.1-0.2 ms of Python), then blocks

@@ -30,9 +30,10 @@ import numpy as np
 from plant_sim.atomics import load_acquire, now, relax, store_release
 from plant_sim.chain import ModalPlant, Play, adc_step, plant_step, tube_step
 from plant_sim.jit import njit
-from plant_sim.sil.shm import SEGMENT_BYTES, C, H, M
+from plant_sim.sil.shm import RING_SLOTS, SEGMENT_BYTES, C, H, M, R
 
-__all__ = ["compiled_enabled", "ping_rounds", "IDLE", "SLOW", "RING", "CLOSED", "CHUNK", "CHUNK_COMMANDS",
+__all__ = ["compiled_enabled", "ping_rounds", "publish_ring", "ring_sample", "IDLE", "SLOW", "RING", "CLOSED",
+           "CHUNK", "CHUNK_COMMANDS",
            "IDLE_PASSES",
            "MIN_IDLE", "serve_fast", "FastServe", "fast_eligible", "warm"]
 
@@ -55,6 +56,8 @@ M_T_SAMPLE = M.T_SAMPLE
 M_WAITS = M.WAITS
 M_WX = M.WX
 M_WY = M.WY
+R_BASE, R_SEQ, R_EPOCH, R_TICK = R.BASE, R.SEQ, R.EPOCH, R.TICK
+R_WX, R_WY, R_T_SAMPLE = R.WX, R.WY, R.T_SAMPLE
 IDLE_PASSES = 1 << 16  # idle spin passes before Python looks at its stop flag (≈ 1 ms, yielding)
 MIN_IDLE = 256  # ... and after idle returns in a row (≈ 1-3 µs, then the doorbell)
 
@@ -89,6 +92,37 @@ def publish_sample(a, f, ep, tick, wx, wy, t_sample):
     store_release(a, M_CODE, 0)
     store_release(f, M_T_SAMPLE, t_sample)
     store_release(a, M_SEQ, s + 2)
+
+
+@njit
+def publish_ring(a, f, ep, tick, wx, wy, t_sample):
+    """Tick ``tick``'s sample into its slot of the sample ring (a seqlock of its own)."""
+    b = R_BASE + (tick % RING_SLOTS) * 8
+    s = load_acquire(a, b + R_SEQ)
+    store_release(a, b + R_SEQ, s + 1)
+    store_release(a, b + R_EPOCH, ep)
+    store_release(a, b + R_TICK, tick)
+    store_release(f, b + R_WX, wx)
+    store_release(f, b + R_WY, wy)
+    store_release(f, b + R_T_SAMPLE, t_sample)
+    store_release(a, b + R_SEQ, s + 2)
+
+
+@njit
+def ring_sample(a, f, ep, tick, out):
+    """Tick ``tick``'s sample of the epoch ``ep`` from the sample ring into ``out = [w_x, w_y,
+    t_sample]``; false when its slot holds another tick (not written, or overwritten since) or is
+    being written."""
+    b = R_BASE + (tick % RING_SLOTS) * 8
+    s1 = load_acquire(a, b + R_SEQ)
+    if s1 & 1:
+        return False
+    e, t = load_acquire(a, b + R_EPOCH), load_acquire(a, b + R_TICK)
+    wx, wy, tsm = load_acquire(f, b + R_WX), load_acquire(f, b + R_WY), load_acquire(f, b + R_T_SAMPLE)
+    if load_acquire(a, b + R_SEQ) != s1 or (e & 0xFFFFFFFF) != (ep & 0xFFFFFFFF) or t != tick:
+        return False
+    out[0], out[1], out[2] = wx, wy, tsm
+    return True
 
 
 @njit

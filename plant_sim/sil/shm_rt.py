@@ -14,7 +14,8 @@ running in Python threads) for a whole run in one call: a call from Python costs
 - at a period boundary passed (``now >= t0 + (tick + 1) Ts``) integrates to now and publishes the
   newest boundary's sample, stamped ``t0 + k Ts``, with its lateness and the boundaries it skipped
   counted into the arrays of :class:`plant_sim.sil.timing.TimingStats` (as
-  :meth:`plant_sim.sil.server.PlantCore.poll`);
+  :meth:`plant_sim.sil.server.PlantCore.poll`), after every boundary reached has put its own
+  sample into the segment's sample ring (:func:`_to`: the skipped ones are in the ring);
 - answers ``ping`` with ``pong``.
 
 It returns to Python for everything else, which Python does as its own realtime path does and then
@@ -42,7 +43,7 @@ from plant_sim.chain import PlantChain, Play, adc_step
 from plant_sim.jit import njit
 from plant_sim.sil.hold import F_BW, HonestHold, latch, run_to
 from plant_sim.sil.shm import SEGMENT_BYTES, C, M
-from plant_sim.sil.shm_fast import compiled_enabled, echo_ping, publish_sample
+from plant_sim.sil.shm_fast import compiled_enabled, echo_ping, publish_ring, publish_sample
 
 __all__ = ["STOP", "SLOW", "WATCHDOG", "NOISE", "CLOSED", "serve_rt", "RtServe", "rt_eligible", "warm"]
 
@@ -75,12 +76,34 @@ def _boundary(a, f, st, fl, hf, k, conv, noise, late, tc, tm, ts):
         tm[0] = lat
     tc[2] += k - st[S_PUBLISHED] - 1
     st[S_PUBLISHED] = k
+    wx, wy = _reading(hf, k, conv, noise)
+    publish_sample(a, f, st[S_EPOCH], k, wx, wy, t_k)
+
+
+@njit
+def _reading(hf, k, conv, noise):
+    """The ADC's reading of the tube's output at boundary ``k`` (``hf``'s): that tick's noise,
+    quantised (``PlantCore.poll``'s sample)."""
     wx, wy = hf[F_BW], hf[F_BW + 1]
     if k < noise.shape[0]:
         wx, wy = wx + noise[k, 0], wy + noise[k, 1]
     if conv[1]:
         wx, wy = adc_step(wx, conv[1], conv[2]), adc_step(wy, conv[1], conv[2])
-    publish_sample(a, f, st[S_EPOCH], k, wx, wy, t_k)
+    return wx, wy
+
+
+@njit
+def _to(a, f, st, fl, s, hf, hk, t, ex, conv, noise):
+    """:func:`run_to` time ``t`` (s since t0) a boundary at a time, each boundary's sample into the
+    sample ring as it is reached (a plant preempted for several periods publishes them all). The
+    same arithmetic as one :func:`run_to` call: it steps to each boundary, then within the period."""
+    Ts = fl[L_TS]
+    while t >= (hk[0] + 1) * Ts:
+        run_to(s, hf, hk, (hk[0] + 1) * Ts, Ts, ex)
+        k = hk[0]
+        wx, wy = _reading(hf, k, conv, noise)
+        publish_ring(a, f, st[S_EPOCH], k, wx, wy, fl[L_T0] + k * Ts)
+    run_to(s, hf, hk, t, Ts, ex)
 
 
 @njit
@@ -127,7 +150,7 @@ def serve_rt(a, f, st, fl, stop, s, hf, hk, ex, conv, hyst, noise, late, tc, tm)
                 st[S_SEEN], fl[L_SEEN] = s1, tn
                 status = SLOW  # accept() refuses it with its reason (or logs commands resumed)
                 break
-            run_to(s, hf, hk, tn - t0, Ts, ex)  # the command held so far, to this one's arrival
+            _to(a, f, st, fl, s, hf, hk, tn - t0, ex, conv, noise)  # the command held so far, to its arrival
             latch(hf, conv, hyst, ux, uy)
             last, ctick, fl[L_CMD_TIME] = s1, tk, tn
             st[S_CMD_TICK] = tk  # (live: a status reads it)
@@ -137,7 +160,7 @@ def serve_rt(a, f, st, fl, stop, s, hf, hk, ex, conv, hyst, noise, late, tc, tm)
                 store_release(a, C_FAST, st[S_FAST])
             idle = 0
         elif tn >= t0 + (hk[0] + 1) * Ts:
-            run_to(s, hf, hk, tn - t0, Ts, ex)
+            _to(a, f, st, fl, s, hf, hk, tn - t0, ex, conv, noise)
         if hk[0] > st[S_PUBLISHED]:
             _boundary(a, f, st, fl, hf, hk[0], conv, noise, late, tc, tm, ts)
             idle = 0

@@ -79,12 +79,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         writable_file(args.rrd, "--rrd")
     start = start_table(args.start_table)  # checked against the planned table before anything runs
     s = setup(job, scanner, clock=args.clock)
-    telemetry = None
-    if args.rrd or args.viewer:
-        from scanctl.runtime.telemetry import RerunTelemetry
+    telemetry, viewer = None, args.viewer
+    if args.rrd or viewer:
+        from scanctl.runtime.telemetry import RerunTelemetry, viewer_unreachable
 
+        if viewer and viewer != "spawn" and (where := viewer_unreachable(viewer)) is not None:
+            print(f"warning: telemetry not delivered: no Rerun viewer is listening at {where}; the run "
+                  f"goes on without it (start the viewer first, or save with --rrd PATH)", file=sys.stderr)
+            viewer = None
+    if args.rrd or viewer:
         plant = model_from(scanner.plant_model_path) if scanner.plant_model_path else None
-        telemetry = RerunTelemetry(args.rrd, args.viewer, design=s.design, plant=plant)
+        telemetry = RerunTelemetry(args.rrd, viewer, design=s.design, plant=plant)
     factory = driver_factory(args.backend, scanner.backend_kind, endpoint=args.plant_endpoint,
                              zenoh_config=args.zenoh_config, name=args.plant_name)
     try:

@@ -30,7 +30,7 @@ from drivers.base import DriverFault
 from plant_sim.atomics import load_acquire, relax, store_release
 from plant_sim.jit import njit
 from plant_sim.sil.shm import C, H, M
-from plant_sim.sil.shm_fast import compiled_enabled
+from plant_sim.sil.shm_fast import compiled_enabled, ring_sample
 from plant_sim.sil.wire import Status, status_name
 from scanctl.feedback.laws import law_update
 from scanctl.runtime.kernel import (
@@ -207,12 +207,16 @@ def run_ticks_shm(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, io, fio, fla
 
 
 @njit
-def _sample(a, f, mseq, want, give_up, ts, have, wd0):
+def _sample(a, f, mseq, want, give_up, ts, have, wd0, epoch, rs):
     """Spin until the measurement mailbox holds the sample of the plant's tick ``want`` or a newer
-    one (taken into ``have = [w_x, w_y, tick, t_sample, code]``), or until the time ``give_up``
-    (the newest sample there is stays in ``have``: its age decides); returns ``(seq taken, GO |
-    REFUSED | WATCHDOG)`` (an error reply, its code in ``have[4]``; the plant's watchdog count
-    moved from ``wd0``)."""
+    one, or until the time ``give_up``; returns ``(seq taken, GO | REFUSED | WATCHDOG)`` (an error
+    reply, its code in ``have[4]``; the plant's watchdog count moved from ``wd0``).
+
+    ``have = [w_x, w_y, tick, t_sample, code, u_x, u_y, u_tick, u_t_sample]``: the newest sample
+    the mailbox held (its age says whether the plant is alive and on time), and the one the tick
+    is to use: ``want``'s own from the sample ring when the mailbox is past it (the plant published
+    several at once, or the loop is behind), else the newest (``want``'s, or at ``give_up`` the
+    newest there is: its age decides); ``rs`` scratch (3)."""
     while True:
         s1 = load_acquire(a, M_SEQ)
         if s1 != mseq and not s1 & 1:
@@ -225,10 +229,15 @@ def _sample(a, f, mseq, want, give_up, ts, have, wd0):
                     return mseq, REFUSED
                 have[0], have[1], have[2], have[3] = wx, wy, t, tsm
         if have[2] >= want:
+            if have[2] > want and ring_sample(a, f, epoch, want, rs):
+                have[5], have[6], have[7], have[8] = rs[0], rs[1], want, rs[2]
+            else:
+                have[5], have[6], have[7], have[8] = have[0], have[1], have[2], have[3]
             return mseq, GO
         if load_acquire(a, H_WATCHDOG) != wd0:
             return mseq, WATCHDOG
         if _now(ts) > give_up:
+            have[5], have[6], have[7], have[8] = have[0], have[1], have[2], have[3]
             return mseq, GO
 
 
@@ -242,9 +251,14 @@ def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, i
     The deadlines sit ``lag`` after the plant's sample edges ``e0 + k Ts`` (the plant's ``t0``):
     tick 0's is the first ``e0 + k0 Ts + lag`` from the call on (computed here: no Python runs
     between it and the first tick), and tick ``n`` uses the sample of the plant's tick ``k0 + n``,
-    spinning for it if it is not there yet, until it is ``max_age`` old; the sample used is then
-    checked for its age (``STALE``), as :meth:`scanctl.runtime.loop._Pacer.check_age` does. A dead
-    or frozen plant therefore stops the run within ``max_age``. A tick's lateness is counted when
+    spinning for it if it is not there yet, until it is ``max_age`` old; the newest sample the
+    plant published is then checked for its age (``STALE``), as
+    :meth:`scanctl.runtime.loop._Pacer.check_age` does. A dead or frozen plant therefore stops the
+    run within ``max_age``. The tick closes on its own edge's sample, from the segment's sample
+    ring when the plant has published past it (after a stall it publishes every boundary it
+    reached at once; a late loop catches up on them), as the in-process converter samples on its
+    clock: a late tick delays its command, and never closes twice on one sample (which winds the
+    integrators up on where the tube was). A tick's lateness is counted when
     it has both its deadline and its sample: a plant late to publish makes the tick late (its
     command goes out late), for the overrun policy and the supervisor's hold as any late tick.
 
@@ -255,6 +269,7 @@ def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, i
     """
     sup_on, par, st = sup[0], sup[1], sup[2]
     ts = np.zeros(4, np.int64)
+    rs = np.zeros(3)
     pace = clock[6:12]
     n, clamps, cseq, mseq, epoch, wd0 = io[0], io[1], io[4], io[5], io[6], io[7]
     sat_x, sat_y = fio[0], fio[1]
@@ -269,7 +284,7 @@ def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, i
         _until(ts, deadline, clock[5])
         # read: the sample of the plant's edge before this deadline (a plant late to publish it
         # makes the tick late: it starts when it has both its deadline and its sample)
-        mseq, got = _sample(a, f, mseq, k0 + n, clock[1] + (k0 + n) * Ts + max_age, ts, have, wd0)
+        mseq, got = _sample(a, f, mseq, k0 + n, clock[1] + (k0 + n) * Ts + max_age, ts, have, wd0, epoch, rs)
         if got != GO:
             status = got
             break
@@ -280,12 +295,12 @@ def run_ticks_shm_rt(stop, Ts, uff, ref, law, cxs, cys, lim, sup, rec, r_late, i
             break
         if lag == 1 and sup_on:  # a late tick: the supervisor's envelope rules hold their verdict a while
             late(par, st, n)
-        age = t - have[3]
+        age = t - have[3]  # the newest sample's: the plant alive and publishing on its clock
         if age > max_age:
             fio[6] = age
             status = STALE
             break
-        wx, wy = have[0], have[1]
+        wx, wy = have[5], have[6]  # the tick's own edge's sample when the ring has it
         rx, ry, fx, fy = ref[n, 0], ref[n, 1], uff[n, 0], uff[n, 1]  # update
         bx, by = _update(law, cxs, cys, rx, ry, wx, wy, sat_x, sat_y)
         ux, uy = fx + bx, fy + by
@@ -360,7 +375,7 @@ class Compiled:
         self.rings = 0
         self.realtime = drv.clock == "realtime"
         self.clock = np.zeros(12)
-        self.have = np.zeros(5)
+        self.have = np.zeros(9)
 
     @property
     def answers(self) -> int:
@@ -383,7 +398,8 @@ class Compiled:
             self.clock[:] = (0.0, drv.sample_clock_t0_s, sample_lag(drv, lp.Ts), lp.max_sample_age_s, 0.0,
                              ls.spin_s, 0.0, 0.0, float(ls.overrun_policy == "fault"), ls.max_overruns,
                              ls.max_consecutive_overruns, 0.0)
-            self.have[:] = (*drv._have, -1.0, link.sample_time_s or 0.0, 0.0)
+            self.have[:5] = (*drv._have, -1.0, link.sample_time_s or 0.0, 0.0)
+            self.have[5:] = self.have[:4]
             return
         pending = int(drv._have_tick != 0)
         self.io[:] = (0, drv.clamps, 0, pending, link._cseq, link._mseq, link.epoch, self.io[7])
@@ -453,9 +469,9 @@ class Compiled:
         link._cseq, link._mseq = int(self.io[4]), int(self.io[5])
         if self.realtime:
             h = self.have.tolist()
-            drv._have = (h[0], h[1])
-            if h[2] >= 0:
-                link.sample_time_s = drv.sample_time_s = h[3]
+            drv._have = (h[5], h[6])
+            if h[7] >= 0:
+                link.sample_time_s = drv.sample_time_s = h[8]
                 link._latest_t = time.perf_counter()
         else:
             pending = int(self.io[3])

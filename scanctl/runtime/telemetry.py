@@ -22,12 +22,36 @@ from plant_sim.modal import ModalModel
 
 log = logging.getLogger(__name__)
 
-__all__ = ["TIMELINE", "FRAME_TIMELINE", "SERIES", "spawn_viewer", "layout", "blueprint", "RerunTelemetry",
-           "log_frf_curves"]
+__all__ = ["TIMELINE", "FRAME_TIMELINE", "SERIES", "spawn_viewer", "viewer_unreachable", "layout",
+           "blueprint",
+           "RerunTelemetry", "log_frf_curves"]
 
 TIMELINE = "time"
 FRAME_TIMELINE = "frame"  # a job of frames: per-frame errors (metrics["frames"])
 SERIES = {"position": ("reference", "measured"), "error": ("error",), "voltage": ("u_ff", "u_fb", "u")}
+
+
+def viewer_unreachable(url: str, timeout_s: float = 1.0) -> str | None:
+    """``host:port`` of a viewer's gRPC URL when nothing accepts a TCP connection there (refused,
+    or no answer within ``timeout_s``), else ``None`` (listening, or a URL this does not parse).
+
+    Rerun's gRPC sink keeps trying an address nobody listens on for about 10 s and then waits 5 s
+    more at exit, after the run: a viewer that is not there is better said before the run."""
+    import socket
+    from urllib.parse import urlsplit
+
+    try:
+        u = urlsplit(url.removeprefix("rerun+"))
+        host, port = u.hostname, u.port
+    except ValueError:
+        return None
+    if not host or not port:
+        return None
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            return None
+    except OSError:
+        return f"{host}:{port}"
 
 
 def spawn_viewer(rec: rr.RecordingStream) -> None:
