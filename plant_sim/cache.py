@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 from pathlib import Path
@@ -35,26 +36,60 @@ def build_cached(cfg: TubeConfig) -> tuple[ModalModel, Path, bool]:
     A cache entry that cannot be read (truncated, wrong format) is rebuilt, not trusted. A tube
     with hysteresis or creep is the FE model of its linear part (built, or taken from the cache,
     once for both) behind its nonlinearity, stored as its own file so a plant process can load it.
+    Processes that miss the same entry at once build it once: the first holds the entry's lock
+    (``<hash>.lock``, an advisory ``flock``) while it builds, the others wait for it and load.
     """
     h = config_hash(cfg)
     path = cache_dir() / f"{h}.npz"
-    if path.exists():
-        try:
-            model = load_model(path)
-            if model.meta.get("config_hash") == h:
-                return model, path, True
-        except ConfigError:
-            pass
-        log.warning("cache entry %s unreadable or stale: rebuilding", path)
-    if cfg.linear:
-        model = build_model(cfg)
-    else:
-        linear, _, _ = build_cached(cfg.fe_part())
-        model = linear.with_nonlinearity(*cfg.nonlinearity())
-        model.meta["fe_config_hash"] = linear.meta["config_hash"]
-    model.meta["config_hash"] = h
-    model.save(path)
+    model = _cached(path, h)
+    if model is not None:
+        return model, path, True
+    with _entry_lock(path):
+        model = _cached(path, h, quiet=True)  # built by another process while this one waited
+        if model is not None:
+            return model, path, True
+        if cfg.linear:
+            model = build_model(cfg)
+        else:
+            linear, _, _ = build_cached(cfg.fe_part())
+            model = linear.with_nonlinearity(*cfg.nonlinearity())
+            model.meta["fe_config_hash"] = linear.meta["config_hash"]
+        model.meta["config_hash"] = h
+        model.save(path)
     return model, path, False
+
+
+def _cached(path: Path, h: str, quiet: bool = False) -> ModalModel | None:
+    """The cache entry at ``path`` when it is readable and of the config hash ``h``."""
+    if not path.exists():
+        return None
+    try:
+        model = load_model(path)
+        if model.meta.get("config_hash") == h:
+            return model
+    except ConfigError:
+        pass
+    if not quiet:
+        log.warning("cache entry %s unreadable or stale: rebuilding", path)
+    return None
+
+
+@contextlib.contextmanager
+def _entry_lock(path: Path):
+    """Hold the advisory lock of a cache entry (no lock where ``fcntl`` or the file cannot be had)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        import fcntl
+
+        fd = os.open(path.with_suffix(".lock"), os.O_CREAT | os.O_RDWR, 0o644)
+    except (ImportError, OSError):
+        yield
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # (releases the lock)
 
 
 def model_from(source: str | Path) -> ModalModel:

@@ -13,8 +13,14 @@ CONFIGS = REPO / "configs"
 
 @pytest.fixture(scope="session", autouse=True)
 def model_cache(tmp_path_factory):
-    """Every test session builds into its own cache, so no test sees a stale model."""
-    d = tmp_path_factory.mktemp("model-cache")
+    """Every test session builds into its own cache, so no test sees a stale model; the workers of
+    one parallel session (pytest-xdist) share theirs (``build_cached`` builds an entry once, under
+    its lock, whoever asks first)."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        d = tmp_path_factory.getbasetemp().parent / "model-cache"
+        d.mkdir(exist_ok=True)
+    else:
+        d = tmp_path_factory.mktemp("model-cache")
     old = os.environ.get("SCANCTL_CACHE")
     os.environ["SCANCTL_CACHE"] = str(d)
     yield d

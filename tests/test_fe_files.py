@@ -4,6 +4,7 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -117,6 +118,34 @@ def test_corrupt_cache_entry_is_rebuilt(model_cache, monkeypatch):
     m, path2, hit2 = cache.build_cached(cfg)
     assert not hit2 and path2 == path and m.n_modes == 2
     assert load_model(path).n_modes == 2
+
+
+def test_two_builders_of_one_new_entry_build_it_once(model_cache, monkeypatch):
+    """Two threads (each its own open file, so their ``flock`` locks exclude each other as two
+    processes' do) miss the same new entry at once: one builds it (slowed down, so both are
+    inside the miss together), the other waits on the entry's lock and loads what was built."""
+    import threading
+
+    raw = bad("modes", 3)
+    raw["mesh"] = {"n_theta": 8, "n_z": 4}
+    cfg = parse_tube_config(raw)
+    real, builds = cache.build_model, []
+
+    def slow_build(c):
+        builds.append(threading.get_ident())
+        time.sleep(0.5)
+        return real(c)
+
+    monkeypatch.setattr(cache, "build_model", slow_build)
+    got: list = []
+    threads = [threading.Thread(target=lambda: got.append(cache.build_cached(cfg))) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert len(got) == 2 and len(builds) == 1
+    assert sorted(hit for _, _, hit in got) == [False, True]
+    np.testing.assert_array_equal(got[0][0].omega_rad_s, got[1][0].omega_rad_s)
 
 
 @pytest.mark.parametrize(
