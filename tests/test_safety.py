@@ -111,9 +111,10 @@ def test_a_late_loop_faults_and_ramps_what_the_plant_gets_to_zero(nominal_model,
     Ts = 1e-3
     late = set(late_ticks)
     # the delay sits in the read, after the converter sampled at the deadline: the sample is 2.2
-    # periods old, so the stale check (2 periods by default) is set past it, to test the policy
+    # periods old, four late ticks in a row 8.8 periods, so the stale check (2 periods by default)
+    # is set far past it (a loaded machine's own stalls of a few ms on top), to test the policy
     lp, drv = small_loop(nominal_model, Ts, clock="realtime", late_s=lambda t: 2.2 * Ts if t in late else 0.0,
-                         max_sample_age_s=10 * Ts, **policy)
+                         max_sample_age_s=100 * Ts, **policy)
     out = lp.run()
     assert out.state.value == "faulted" and out.reason == "fault" and expect in out.error
     assert out.ticks < 60 and lp.ramp_ticks == 5

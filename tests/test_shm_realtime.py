@@ -175,6 +175,18 @@ def test_a_realtime_run_over_shm_is_compiled_and_its_clock_is_the_plants(tmp_pat
     assert m["overruns"] == int(np.count_nonzero(late > Ts))
 
 
+def _at_tick(n0: int, act):
+    """An ``on_loop`` hook of :func:`_run_rt`: once the loop is past tick ``n0``, ``act(the plant
+    process's pid, the tick reached)`` on a thread of its own."""
+    def hook(loop, d) -> None:
+        def later() -> None:
+            while loop.rec is None or loop.rec.n < n0:
+                time.sleep(0.005)
+            act(d.launcher.proc.pid, loop.rec.n)
+        threading.Thread(target=later, daemon=True).start()
+    return hook
+
+
 def test_a_plant_killed_mid_run_faults_the_realtime_run_with_its_reason(tmp_path, model_cache):
     """SIGKILL to the plant process once the loop is past tick 200: the compiled ticks find no
     sample newer than the age bound, the driver knows the process exited, and the run faults with
@@ -182,15 +194,11 @@ def test_a_plant_killed_mid_run_faults_the_realtime_run_with_its_reason(tmp_path
     job = _slow_job(tmp_path, 40, "2dof")
     killed: list = []
 
-    def kill_later(loop, d) -> None:
-        def later() -> None:
-            while loop.rec is None or loop.rec.n < 200:
-                time.sleep(0.005)
-            killed.append(loop.rec.n)
-            os.kill(d.launcher.proc.pid, signal.SIGKILL)
-        threading.Thread(target=later, daemon=True).start()
+    def kill(pid: int, n: int) -> None:
+        killed.append(n)
+        os.kill(pid, signal.SIGKILL)
 
-    m, d, loop, _ = _run_rt(tmp_path, "kill", job, kill_later)
+    m, d, loop, _ = _run_rt(tmp_path, "kill", job, _at_tick(200, kill))
     assert killed
     assert m["state"] == "faulted", m
     assert "exited" in m["error"] or "liveliness" in m["error"], m["error"]
@@ -214,19 +222,15 @@ def test_after_a_plant_stall_each_tick_closes_on_its_own_sample_from_the_ring(tm
     job = _slow_job(tmp_path, 40, "2dof")
     stalled: list = []
 
-    def stall_later(loop, d) -> None:
-        def later() -> None:
-            while loop.rec is None or loop.rec.n < 200:
-                time.sleep(0.005)
-            os.kill(d.launcher.proc.pid, signal.SIGSTOP)
-            try:
-                stalled.append(loop.rec.n)
-                time.sleep(STALL_S)
-            finally:
-                os.kill(d.launcher.proc.pid, signal.SIGCONT)
-        threading.Thread(target=later, daemon=True).start()
+    def stall(pid: int, n: int) -> None:
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            stalled.append(n)
+            time.sleep(STALL_S)
+        finally:
+            os.kill(pid, signal.SIGCONT)
 
-    m, d, loop, _ = _run_rt(tmp_path, "stall", job, stall_later)
+    m, d, loop, _ = _run_rt(tmp_path, "stall", job, _at_tick(200, stall))
     assert stalled and m["reason"] == "done", m["error"]
     n = m["ticks"]
     with np.load(tmp_path / "stall" / "run.npz") as z:
