@@ -8,7 +8,6 @@ import os
 from pathlib import Path
 
 from plant_sim import __version__
-from plant_sim.fe.fem import build_model
 from plant_sim.fe.tube_config import TubeConfig, load_tube_config
 from plant_sim.modal import ModalModel, load_model
 from plant_sim.schema import ConfigError
@@ -28,6 +27,14 @@ def cache_dir() -> Path:
 
 def config_hash(cfg: TubeConfig) -> str:
     return cfg.content_hash(f"{__version__}/{MODEL_FORMAT}")
+
+
+def build_model(cfg: TubeConfig) -> ModalModel:
+    """:func:`plant_sim.fe.fem.build_model`, imported when a model is built (the FE stack, scipy's
+    sparse solvers and scikit-fem, is half a second of every command's start otherwise)."""
+    from plant_sim.fe.fem import build_model as build
+
+    return build(cfg)
 
 
 def build_cached(cfg: TubeConfig) -> tuple[ModalModel, Path, bool]:

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
-from plant_sim.fe.fem import tag_axes
 from plant_sim.modal import ModalModel
 from plant_sim.schema import ConfigError
 from scanctl.identify.frf import Frf
@@ -439,6 +438,8 @@ def fit_modal_model(frf: Frf, start: ModalModel, f_max_hz: float, meta: dict | N
     order = np.argsort(omega)
     omega, zeta, b, c = omega[order], zeta[order], b[order], c[:, order]
     meta = dict(meta or {})
+    from plant_sim.fe.fem import tag_axes  # (the FE stack, imported when a fit needs it)
+
     probe = ModalModel(omega, b, c, zeta, tag_axes(b), np.full((2, 2), np.nan), meta, D)
     model = ModalModel(omega, b, c, zeta, tag_axes(b), probe.static_gain(), meta, D)
     err = float(np.sqrt(np.sum(resid**2) / np.sum(y**2)))
