@@ -53,14 +53,37 @@ def test_model(model_cache):
 GENERIC_START = [0.0, 50.0, 0.2, 2.0, 0.5]
 
 
+def once_per_run(tmp_path_factory, name: str, compute):
+    """``compute()`` once for the whole test run: in one process, as it is; with parallel workers
+    (pytest-xdist), by the first worker that asks, under a lock, the others loading its pickle
+    from the run's shared temporary folder (a session fixture is otherwise computed per worker)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return compute()
+    import fcntl
+    import pickle
+
+    root = tmp_path_factory.getbasetemp().parent
+    path = root / f"{name}.pickle"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if path.exists():
+            return pickle.loads(path.read_bytes())
+        value = compute()
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(pickle.dumps(value))
+        tmp.replace(path)
+        return value
+
+
 @pytest.fixture(scope="session")
-def generic_design(nominal_model):
+def generic_design(nominal_model, tmp_path_factory):
     """The generic |S| design (``design_gains``, velocity damping, ms_max 2) of the nominal tube at
     50 kHz: what ``scanctl tune --scanner configs/scanner-sil.yaml`` computes, designed once a
-    session (a Nelder-Mead search over the loop check: the slowest single computation of the suite)."""
+    run (a Nelder-Mead search over the loop check: the slowest single computation of the suite)."""
     from scanctl.feedback.tuning import design_gains
 
-    return design_gains(nominal_model, 2e-5, "velocity", starts=[GENERIC_START])
+    return once_per_run(tmp_path_factory, "generic-design",
+                        lambda: design_gains(nominal_model, 2e-5, "velocity", starts=[GENERIC_START]))
 
 
 def scanner_copy(name: str, where: Path, **models: str | Path):
