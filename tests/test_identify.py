@@ -198,7 +198,8 @@ def test_an_experiment_too_late_for_its_rate_is_refused_and_writes_nothing(tmp_p
     """In real time at 10 MHz (a 0.1 µs period no tick keeps) the open-loop experiment runs to its
     end (late ticks are counted, not faulted: nothing closes on the readings), and identify
     refuses the model because nearly every tick was late (the excitation played is not the one
-    planned): exit 2, the reason in the JSON, no model file."""
+    planned), at once, without fitting it (a fit of that took 30-50 s here): exit 2, the reason in
+    the JSON, no model file."""
     r = subprocess.run([PY, "-m", "scanctl.cli", "identify", "--backend", "sim", "--clock", "realtime",
                         "--rate-hz", "1e7", "--periods", "1", "--settle-periods", "0", "-o",
                         str(tmp_path / "m.npz"), "--json"], capture_output=True, text=True, timeout=300)
@@ -206,6 +207,7 @@ def test_an_experiment_too_late_for_its_rate_is_refused_and_writes_nothing(tmp_p
     out = json.loads(r.stdout)
     assert out["field"] == "identify" and "ticks" in out["error"] and "were late" in out["error"], out
     assert not out["verdict"]["ok"]
+    assert "not fitted, refused" in r.stderr
     assert "Traceback" not in r.stderr and not list(tmp_path.glob("m*"))
 
 

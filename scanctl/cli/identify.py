@@ -117,7 +117,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
         return cmd_identify_hysteresis(args, scanner, factory, rate, options, out)
     try:
         ident = identify(scanner, scanner.design_model(), factory, rate_hz=rate, clock=args.clock,
-                         periods=periods, settle_periods=settle, amplitude_v=amplitude)
+                         fit_late=args.force, periods=periods, settle_periods=settle, amplitude_v=amplitude)
     except (DriverError, RunStopped) as exc:  # nothing is written
         return stopped(exc, args.json)
     if not ident.verdict.ok and not args.force:

@@ -51,10 +51,11 @@ class Experiment:
 
 @dataclass(frozen=True)
 class Identified:
-    """The outcome: the fitted model, the FRF it was fitted to, and the costs."""
+    """The outcome: the fitted model (``None``: not fitted, the experiment was refused before, its
+    verdict says why), the FRF it was fitted to, and the costs."""
 
-    fit: ModalFit
-    frf: Frf
+    fit: ModalFit | None
+    frf: Frf | None
     experiment: Experiment
     plant_time_s: float
     wall_s: float
@@ -134,7 +135,8 @@ def late_verdict(verdict: Verdict, late: int, ticks: int) -> Verdict:
 
 
 def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz: float = 50_000.0,
-             clock: str = "lockstep", hooks: RunHooks | None = None, **experiment: Any) -> Identified:
+             clock: str = "lockstep", hooks: RunHooks | None = None, fit_late: bool = True,
+             **experiment: Any) -> Identified:
     """Excite the scanner's tube through its driver and fit a modal model to what it measured.
 
     Parameters
@@ -145,6 +147,9 @@ def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz
     rate_hz : the sampling rate of the experiment.
     clock : ``lockstep`` or ``realtime``.
     hooks : the run's hooks (progress, the loop, cancel: :mod:`scanctl.runtime.hooks`), ``None``: none.
+    fit_late : fit an experiment with more than :data:`LATE_MAX` of its ticks late, refused anyway
+        (``--force`` writes it); false: refuse it unfitted (``fit`` ``None``), at once: a fit of
+        what was not the planned excitation costs seconds to a minute and says nothing.
     **experiment : options of :func:`design_experiment`.
     """
     t_wall = time.perf_counter()
@@ -164,6 +169,11 @@ def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz
     if out.reason != "done":
         raise RunStopped("identification", out)  # ramped to 0 V: a fault, not bad input
     w = rec["w"][:N].copy()
+    late = int(out.overruns)
+    if not fit_late and late > LATE_MAX * N:
+        verdict = late_verdict(Verdict(False, float("nan"), float("nan"), [], []), late, N)
+        log.info("identify: not fitted, refused: %s", "; ".join(verdict.reasons))
+        return Identified(None, None, ex, N * ex.Ts, time.perf_counter() - t_wall, verdict)
     frf = estimate_frf(ex.table, w, ex.ms, ex.settle_periods, ex.periods, ex.Ts)
     frf = frf.scaled(scanner.amp_gain)  # per tube volt
     f_max = frf.f_hz[-1]
@@ -173,8 +183,8 @@ def identify(scanner: ScannerConfig, design: ModalModel, driver_factory, rate_hz
             "design_model": str(scanner.design_model_path)}
     fit = fit_modal_model(frf, design, 0.999 * f_max, meta)
     fit.model.meta["fit_error"] = fit.fit_error
-    verdict = late_verdict(validate(fit, frf, ex.amplitude_v, ex.max_amplitude_v), out.overruns, N)
-    fit.model.meta["late_ticks"] = int(out.overruns)
+    verdict = late_verdict(validate(fit, frf, ex.amplitude_v, ex.max_amplitude_v), late, N)
+    fit.model.meta["late_ticks"] = late
     stamp(fit.model.meta, verdict, fit)
     fit = replace(fit, model=fit.model.with_nonlinearity(design.hysteresis, design.creep))  # kept with it
     log.info("identify: fitted %d modes, misfit %.3g x the noise, %s", fit.model.n_modes, fit.misfit,
