@@ -9,6 +9,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -91,6 +92,19 @@ def test_ctrl_c_ramps_to_zero(tmp_path, model_cache):
     assert m["final_command_v"] == [0.0, 0.0]
     with np.load(tmp_path / "res" / "run.npz") as z:
         assert np.all(z["u"][-1] == 0.0)
+
+
+@pytest.mark.parametrize("url", ["notaurl", "rerun+http://127.0.0.1:99999/proxy"])
+def test_a_viewer_url_rerun_cannot_use_is_bad_input_before_the_run(tmp_path, model_cache, url):
+    """No scheme, a port out of range: exit 2, the flag named with rerun's reason, nothing run."""
+    out = tmp_path / "res"
+    r = subprocess.run(scanctl("run", str(CONFIGS / "jobs" / "paper-raster.yaml"), "--backend", "sim",
+                               "--viewer", url, "--results", str(out), "--json", "-q"),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    err = json.loads(r.stdout)
+    assert err["field"] == "--viewer" and url in err["error"] and "invalid endpoint" in err["error"]
+    assert "Traceback" not in r.stderr and not out.exists()
 
 
 def test_an_unreachable_viewer_does_not_cost_the_results(tmp_path, model_cache):

@@ -89,7 +89,12 @@ def cmd_run(args: argparse.Namespace) -> int:
             viewer = None
     if args.rrd or viewer:
         plant = model_from(scanner.plant_model_path) if scanner.plant_model_path else None
-        telemetry = RerunTelemetry(args.rrd, viewer, design=s.design, plant=plant)
+        try:
+            telemetry = RerunTelemetry(args.rrd, viewer, design=s.design, plant=plant)
+        except RuntimeError as exc:  # rerun's word for a viewer URL it cannot use
+            if not viewer:
+                raise
+            raise ConfigError("--viewer", f"{viewer}: {exc}") from exc
     factory = driver_factory(args.backend, scanner.backend_kind, endpoint=args.plant_endpoint,
                              zenoh_config=args.zenoh_config, name=args.plant_name)
     try:
